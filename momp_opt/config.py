@@ -1,0 +1,488 @@
+"""Scenario configuration: TOML loading and validation.
+
+A scenario is data (``configs/*.toml``). :func:`load_scenario` reads it, checks every field
+(presence, type, shape, finiteness, sign, symmetric positive semi-definite covariances, no
+unknown keys) and returns an immutable :class:`Scenario`. Any problem raises
+:class:`ConfigError` naming the dotted field path and the offending value *before* any
+simulation work starts.
+
+State conventions (paper Section III): the UAV state is
+``[r_x, r_y, v_x, v_y, c*dt_r, c*dt_r_dot]`` (m, m, m/s, m/s, m, m/s) and an SOP state is
+``[r_x, r_y, c*dt_s, c*dt_s_dot]``; clocks are carried in metres (speed of light times the
+clock bias), as in the paper's Table I.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SPEED_OF_LIGHT = 299_792_458.0
+STRATEGY_NAMES = ("naive", "momp", "adaptive")
+ESTIMATOR_KINDS = ("ekf",)
+PV_NOISE_MODELS = ("continuous", "paper_eq4")
+INFEASIBLE_POLICIES = ("brake",)
+
+
+class ConfigError(ValueError):
+    """A scenario or run setting is missing, malformed or out of range.
+
+    The message always starts with the dotted field path, e.g. ``uav.q_a``.
+    """
+
+    def __init__(self, field_path: str, message: str, value: Any = dataclasses.MISSING):
+        self.field_path = field_path
+        self.value = value
+        shown = "" if value is dataclasses.MISSING else f" (got {value!r})"
+        super().__init__(f"config field '{field_path}': {message}{shown}")
+
+
+# --------------------------------------------------------------------------------------
+# Data classes
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClockSpec:
+    """Power-law coefficients of an oscillator (seconds-based, as in Table I).
+
+    Attributes
+    ----------
+    h0 : float
+        White frequency coefficient :math:`h_0` (s). :math:`S_{\\delta t} = h_0/2`.
+    h_minus2 : float
+        Random-walk frequency coefficient :math:`h_{-2}` (1/s).
+        :math:`S_{\\dot{\\delta t}} = 2\\pi^2 h_{-2}`.
+    """
+
+    h0: float
+    h_minus2: float
+
+
+@dataclass(frozen=True)
+class SOPSpec:
+    """A terrestrial transmitter (signal of opportunity).
+
+    Attributes
+    ----------
+    name : str
+        Label used in records and plots.
+    state : ndarray, shape (4,)
+        True initial state ``[r_x, r_y, c*dt, c*dt_dot]`` (m, m, m, m/s).
+    clock : ClockSpec
+        Oscillator coefficients of this transmitter.
+    measurement_variance : float
+        Pseudorange noise variance :math:`\\sigma_j^2` (m^2), a diagonal entry of R (eq. 12).
+    prior_covariance : ndarray, shape (4, 4), or None
+        :math:`\\Sigma_{s_j}(0|-1)` for an unknown SOP; ``None`` for the anchor, whose state is
+        known to the estimator at all times.
+    """
+
+    name: str
+    state: np.ndarray
+    clock: ClockSpec
+    measurement_variance: float
+    prior_covariance: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Settings of the greedy planners (Section IV-C).
+
+    Attributes
+    ----------
+    n_accel : int
+        Number of acceleration levels of the exhaustive grid, evenly spaced in [0, a_max]
+        (a = 0 is included once, as a single "coast" candidate).
+    n_heading : int
+        Number of headings, evenly spaced in [-pi, pi).
+    speed_cap_strategies : tuple of str
+        Strategies whose velocity limit is the adaptive cap v'_max of eq. (41); the others use
+        v_max. The paper introduces (41) with the adaptive MOMP problem (40) and its Fig. 6 shows
+        plain MOMP circling the waypoint at speed, which the cap would prevent; Table II's 27.5 s
+        for naive implies naive was capped. Default: ``("naive", "adaptive")``.
+    naive_declare_radius : float
+        The naive strategy declares the mission complete when ||r_hat - r_t|| <= this (m).
+    infeasible_policy : str
+        What to do when no input satisfies (8) under v'_max (the estimate jumped and v'_max
+        shrank faster than a_max*T can brake): ``"brake"`` applies the input that minimises the
+        next speed (full braking, or the exact stop if it is within reach). Counted per run.
+    """
+
+    n_accel: int = 20
+    n_heading: int = 72
+    speed_cap_strategies: tuple[str, ...] = ("naive", "adaptive")
+    naive_declare_radius: float = 5.0
+    infeasible_policy: str = "brake"
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Estimator choice (Section III-F).
+
+    Attributes
+    ----------
+    kind : str
+        ``"ekf"``: the paper's extended Kalman filter with Joseph-form update.
+    """
+
+    kind: str = "ekf"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything that defines a mission, validated.
+
+    Attributes
+    ----------
+    name : str
+        Scenario label.
+    T : float
+        Sampling interval (s).
+    timeout : float
+        Mission timeout (s); a mission not declared complete by then ends as a timeout.
+    waypoint : ndarray, shape (2,)
+        Waypoint r_t (m).
+    d : float
+        Distance tolerance around the waypoint (m), eq. (15).
+    alpha : float
+        Allowed miss probability, eq. (15); the certificate is at confidence 1 - alpha.
+    v_max, a_max : float
+        Speed (m/s) and acceleration (m/s^2) limits of (7).
+    q_a, q_theta : float
+        Power spectra of the actuation noise on acceleration ((m/s^2)^2) and heading (rad^2),
+        eq. (5).
+    uav_state : ndarray, shape (6,)
+        True initial UAV state x_r(0).
+    uav_prior_covariance : ndarray, shape (6, 6)
+        Sigma_r(0|-1); the initial estimate is drawn from N(x_r(0), Sigma_r(0|-1)).
+    uav_clock : ClockSpec
+        Receiver oscillator.
+    anchor : SOPSpec
+        The known SOP.
+    sops : tuple of SOPSpec
+        The m >= 1 unknown SOPs.
+    speed_of_light : float
+        c (m/s) used to convert clock spectra to metres.
+    pv_noise_model : str
+        ``"continuous"``: top-left block of Q_pv is T^3/3 Q_c, the exact discretisation of
+        white-noise acceleration and the form used in (25); ``"paper_eq4"``: T^3/2 Q_c as printed
+        in (4).
+    planner : PlannerSettings
+    estimator : EstimatorSettings
+    source : str
+        Path the scenario was loaded from ("" if built in code).
+    """
+
+    name: str
+    T: float
+    timeout: float
+    waypoint: np.ndarray
+    d: float
+    alpha: float
+    v_max: float
+    a_max: float
+    q_a: float
+    q_theta: float
+    uav_state: np.ndarray
+    uav_prior_covariance: np.ndarray
+    uav_clock: ClockSpec
+    anchor: SOPSpec
+    sops: tuple[SOPSpec, ...]
+    speed_of_light: float = SPEED_OF_LIGHT
+    pv_noise_model: str = "continuous"
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+    estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    source: str = ""
+
+    @property
+    def n_sops(self) -> int:
+        """Number m of unknown SOPs."""
+        return len(self.sops)
+
+    @property
+    def state_dim(self) -> int:
+        """Dimension 6 + 4m of the estimated state (13)."""
+        return 6 + 4 * self.n_sops
+
+    @property
+    def n_steps(self) -> int:
+        """Number of planning steps until the timeout."""
+        return int(round(self.timeout / self.T))
+
+    @property
+    def measurement_variances(self) -> np.ndarray:
+        """Diagonal of R, anchor first (eq. 12), shape (m+1,)."""
+        return np.array([self.anchor.measurement_variance] + [s.measurement_variance for s in self.sops])
+
+    def replace(self, **changes: Any) -> Scenario:
+        """Return a copy with some top-level fields (or ``planner=`` / ``estimator=``) replaced."""
+        return dataclasses.replace(self, **changes)
+
+    def with_planner(self, **changes: Any) -> Scenario:
+        """Return a copy with some planner settings replaced (validated)."""
+        raw = dataclasses.asdict(self.planner)
+        raw.update(changes)
+        return self.replace(planner=_parse_planner(raw, "planner"))
+
+
+# --------------------------------------------------------------------------------------
+# Field readers: each names the dotted path in its error.
+# --------------------------------------------------------------------------------------
+
+
+def _take(table: Mapping[str, Any], key: str, path: str, default: Any = dataclasses.MISSING) -> Any:
+    if key in table:
+        return table[key]
+    if default is dataclasses.MISSING:
+        raise ConfigError(f"{path}.{key}" if path else key, "required field is missing")
+    return default
+
+
+def _check_keys(table: Any, allowed: set[str], path: str) -> None:
+    if not isinstance(table, Mapping):
+        raise ConfigError(path, "must be a table", table)
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(
+            f"{path}.{unknown[0]}" if path else unknown[0],
+            f"unknown key (allowed: {', '.join(sorted(allowed))})",
+            table[unknown[0]],
+        )
+
+
+def _real(value: Any, path: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(path, "must be a number", value)
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(path, "must be finite", value)
+    if positive and x <= 0:
+        raise ConfigError(path, "must be positive", value)
+    if nonnegative and x < 0:
+        raise ConfigError(path, "must be non-negative", value)
+    return x
+
+
+def _integer(value: Any, path: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(path, "must be an integer", value)
+    if value < minimum:
+        raise ConfigError(path, f"must be >= {minimum}", value)
+    return int(value)
+
+
+def _vector(value: Any, path: str, length: int) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or any(
+        isinstance(v, bool) or not isinstance(v, (int, float)) for v in value
+    ):
+        raise ConfigError(path, f"must be a list of {length} numbers", value)
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (length,):
+        raise ConfigError(path, f"must have length {length}, has {arr.size}", value)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(path, "must be finite", value)
+    return arr
+
+
+def _covariance(table: Mapping[str, Any], path: str, dim: int) -> np.ndarray:
+    """Read ``prior_covariance`` (full matrix) or ``prior_covariance_diag`` (its diagonal)."""
+    has_full = "prior_covariance" in table
+    has_diag = "prior_covariance_diag" in table
+    if has_full == has_diag:
+        raise ConfigError(
+            f"{path}.prior_covariance",
+            "give exactly one of 'prior_covariance' (matrix) or 'prior_covariance_diag'",
+        )
+    if has_diag:
+        diag = _vector(table["prior_covariance_diag"], f"{path}.prior_covariance_diag", dim)
+        if np.any(diag < 0):
+            raise ConfigError(f"{path}.prior_covariance_diag", "variances must be non-negative", list(diag))
+        cov = np.diag(diag)
+        where = f"{path}.prior_covariance_diag"
+    else:
+        raw = table["prior_covariance"]
+        where = f"{path}.prior_covariance"
+        if not isinstance(raw, (list, tuple)) or len(raw) != dim:
+            raise ConfigError(where, f"must be a {dim}x{dim} matrix (list of {dim} rows)", raw)
+        cov = np.vstack([_vector(row, f"{where}[{i}]", dim) for i, row in enumerate(raw)])
+        if not np.allclose(cov, cov.T, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(cov).max())):
+            raise ConfigError(where, "must be symmetric", raw)
+    eig_min = float(np.linalg.eigvalsh(cov).min())
+    if eig_min < -1e-12 * max(1.0, float(np.abs(cov).max())):
+        raise ConfigError(where, f"must be positive semi-definite (smallest eigenvalue {eig_min:.3g})")
+    if not np.all(np.diag(cov) > 0):
+        raise ConfigError(where, "every prior variance must be positive (an unknown state needs a prior)")
+    return cov
+
+
+def _clock(table: Mapping[str, Any], path: str) -> ClockSpec:
+    return ClockSpec(
+        h0=_real(_take(table, "clock_h0", path), f"{path}.clock_h0", nonnegative=True),
+        h_minus2=_real(_take(table, "clock_h_minus2", path), f"{path}.clock_h_minus2", nonnegative=True),
+    )
+
+
+def _parse_sop(table: Any, path: str, *, anchor: bool, default_name: str) -> SOPSpec:
+    allowed = {"name", "state", "clock_h0", "clock_h_minus2", "measurement_variance"}
+    if not anchor:
+        allowed |= {"prior_covariance", "prior_covariance_diag"}
+    _check_keys(table, allowed, path)
+    name = _take(table, "name", path, default_name)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{path}.name", "must be a non-empty string", name)
+    return SOPSpec(
+        name=name,
+        state=_vector(_take(table, "state", path), f"{path}.state", 4),
+        clock=_clock(table, path),
+        measurement_variance=_real(
+            _take(table, "measurement_variance", path), f"{path}.measurement_variance", positive=True
+        ),
+        prior_covariance=None if anchor else _covariance(table, path, 4),
+    )
+
+
+def _parse_planner(table: Any, path: str) -> PlannerSettings:
+    defaults = PlannerSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(PlannerSettings)}, path)
+    caps = _take(table, "speed_cap_strategies", path, list(defaults.speed_cap_strategies))
+    if not isinstance(caps, (list, tuple)) or any(c not in STRATEGY_NAMES for c in caps):
+        raise ConfigError(
+            f"{path}.speed_cap_strategies", f"must be a list drawn from {list(STRATEGY_NAMES)}", caps
+        )
+    policy = _take(table, "infeasible_policy", path, defaults.infeasible_policy)
+    if policy not in INFEASIBLE_POLICIES:
+        raise ConfigError(f"{path}.infeasible_policy", f"must be one of {list(INFEASIBLE_POLICIES)}", policy)
+    return PlannerSettings(
+        n_accel=_integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2),
+        n_heading=_integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3),
+        speed_cap_strategies=tuple(caps),
+        naive_declare_radius=_real(
+            _take(table, "naive_declare_radius", path, defaults.naive_declare_radius),
+            f"{path}.naive_declare_radius",
+            positive=True,
+        ),
+        infeasible_policy=policy,
+    )
+
+
+def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
+    _check_keys(table, {"kind"}, path)
+    kind = _take(table, "kind", path, "ekf")
+    if kind not in ESTIMATOR_KINDS:
+        raise ConfigError(f"{path}.kind", f"must be one of {list(ESTIMATOR_KINDS)}", kind)
+    return EstimatorSettings(kind=kind)
+
+
+def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
+    """Validate a parsed TOML document and build a :class:`Scenario`.
+
+    Parameters
+    ----------
+    raw : mapping
+        The document, with tables ``scenario``, ``mission``, ``uav``, ``anchor``, ``sop``
+        (array of tables) and optionally ``planner`` and ``estimator``.
+    source : str
+        Where it came from, kept for provenance.
+
+    Raises
+    ------
+    ConfigError
+        On the first problem found, naming the field and the value.
+    """
+    _check_keys(raw, {"scenario", "mission", "uav", "anchor", "sop", "planner", "estimator"}, "")
+    sc = _take(raw, "scenario", "")
+    _check_keys(sc, {"name", "T", "timeout", "speed_of_light", "pv_noise_model", "description"}, "scenario")
+    name = _take(sc, "name", "scenario")
+    if not isinstance(name, str) or not name:
+        raise ConfigError("scenario.name", "must be a non-empty string", name)
+    T = _real(_take(sc, "T", "scenario"), "scenario.T", positive=True)
+    timeout = _real(_take(sc, "timeout", "scenario"), "scenario.timeout", positive=True)
+    if timeout < T:
+        raise ConfigError("scenario.timeout", f"must be at least one step T={T}", timeout)
+    c = _real(_take(sc, "speed_of_light", "scenario", SPEED_OF_LIGHT), "scenario.speed_of_light", positive=True)
+    pv_model = _take(sc, "pv_noise_model", "scenario", "continuous")
+    if pv_model not in PV_NOISE_MODELS:
+        raise ConfigError("scenario.pv_noise_model", f"must be one of {list(PV_NOISE_MODELS)}", pv_model)
+    if "description" in sc and not isinstance(sc["description"], str):
+        raise ConfigError("scenario.description", "must be a string", sc["description"])
+
+    ms = _take(raw, "mission", "")
+    _check_keys(ms, {"waypoint", "d", "alpha"}, "mission")
+    alpha = _real(_take(ms, "alpha", "mission"), "mission.alpha", positive=True)
+    if alpha >= 1:
+        raise ConfigError("mission.alpha", "must lie in (0, 1)", alpha)
+
+    uav = _take(raw, "uav", "")
+    _check_keys(
+        uav,
+        {"state", "prior_covariance", "prior_covariance_diag", "clock_h0", "clock_h_minus2",
+         "v_max", "a_max", "q_a", "q_theta"},
+        "uav",
+    )
+
+    sop_tables = _take(raw, "sop", "")
+    if not isinstance(sop_tables, list):
+        raise ConfigError("sop", "must be an array of tables ([[sop]])", sop_tables)
+    if len(sop_tables) < 1:
+        raise ConfigError("sop", "at least one unknown SOP is required", sop_tables)
+
+    anchor_table = _take(raw, "anchor", "")
+    return Scenario(
+        name=name,
+        T=T,
+        timeout=timeout,
+        waypoint=_vector(_take(ms, "waypoint", "mission"), "mission.waypoint", 2),
+        d=_real(_take(ms, "d", "mission"), "mission.d", positive=True),
+        alpha=alpha,
+        v_max=_real(_take(uav, "v_max", "uav"), "uav.v_max", positive=True),
+        a_max=_real(_take(uav, "a_max", "uav"), "uav.a_max", positive=True),
+        q_a=_real(_take(uav, "q_a", "uav"), "uav.q_a", nonnegative=True),
+        q_theta=_real(_take(uav, "q_theta", "uav"), "uav.q_theta", nonnegative=True),
+        uav_state=_vector(_take(uav, "state", "uav"), "uav.state", 6),
+        uav_prior_covariance=_covariance(uav, "uav", 6),
+        uav_clock=_clock(uav, "uav"),
+        anchor=_parse_sop(anchor_table, "anchor", anchor=True, default_name="anchor"),
+        sops=tuple(
+            _parse_sop(t, f"sop[{i}]", anchor=False, default_name=f"sop{i + 1}") for i, t in enumerate(sop_tables)
+        ),
+        speed_of_light=c,
+        pv_noise_model=pv_model,
+        planner=_parse_planner(raw.get("planner", {}), "planner"),
+        estimator=_parse_estimator(raw.get("estimator", {}), "estimator"),
+        source=source,
+    )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario TOML file.
+
+    Parameters
+    ----------
+    path : str or Path
+        A file such as ``configs/paper_sim.toml``.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not valid TOML, or any field is invalid.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError("<file>", "scenario file not found", str(p))
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from exc
+    return scenario_from_dict(raw, source=str(p))

@@ -1,0 +1,73 @@
+"""The planner interface: a new solver is one new module implementing :class:`Planner`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from momp_opt.config import Scenario
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """One step's planning problem min w1 J1 + w2 J2 s.t. (8), eq. (40).
+
+    Attributes
+    ----------
+    mean : (n,) x_hat(k|k)
+    cov : (n, n) Sigma(k|k)
+    anchor_state : (4,) anchor state at k+1 (known)
+    w1, w2 : float cost weights
+    v_limit : float speed limit of (8): v_max or v'_max of (41)
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    anchor_state: np.ndarray
+    w1: float
+    w2: float
+    v_limit: float
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A planner's answer.
+
+    Attributes
+    ----------
+    a, theta : float
+        The input u(k) = (a, theta).
+    cost : float
+        w1 J1 + w2 J2 at that input (NaN if no feasible input existed).
+    feasible : bool
+        False when no input satisfies (8); the planner then applied the braking input.
+    fallback : bool
+        True when the solver failed and a fallback produced the input.
+    """
+
+    a: float
+    theta: float
+    cost: float
+    feasible: bool = True
+    fallback: bool = False
+
+
+class Planner(Protocol):
+    """Anything that maps a :class:`PlanningProblem` to a :class:`PlanResult`."""
+
+    name: str
+
+    def plan(self, problem: PlanningProblem) -> PlanResult:
+        """Choose u(k) for this step."""
+        ...
+
+
+def make_planner(solver: str, scenario: Scenario) -> Planner:
+    """Planner factory by solver name (``grid``)."""
+    if solver == "grid":
+        from momp_opt.solvers.grid import GridPlanner
+
+        return GridPlanner(scenario)
+    raise ValueError(f"solver: unknown name {solver!r} (available: grid)")

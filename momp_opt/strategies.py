@@ -1,0 +1,85 @@
+"""The three strategies of Section V: what is wanted, independent of how it is solved.
+
+A strategy fixes (i) the weights (w1, w2) of w1 J1 + w2 J2 at the current belief, (ii) the
+stopping rule and (iii) whether the adaptive speed cap (41) applies (a scenario setting).
+
+- ``naive``: w = (1, 0), minimise the predicted distance; declares done at ||r_hat - r_t|| <= 5 m.
+- ``momp``: w = (1, 1), J_Markov of (17)/(38); stops by the certificate (42).
+- ``adaptive``: w = (1(Sigma), 1 - 1(Sigma)) with the indicator (53), eq. (40); stops by (42).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from momp_opt import criteria
+from momp_opt.config import STRATEGY_NAMES, Scenario
+
+
+@dataclass(frozen=True)
+class StopDecision:
+    """Outcome of a stopping test.
+
+    Attributes
+    ----------
+    done : bool
+    bound : float
+        The certificate 1 - F(...) of (42) when it was evaluated, else NaN (it is skipped when the
+        necessary condition (48) fails, since then it exceeds alpha by Lemma IV.2).
+    """
+
+    done: bool
+    bound: float
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """A strategy bound to a scenario.
+
+    Attributes
+    ----------
+    name : str
+        One of ``naive``, ``momp``, ``adaptive``.
+    speed_capped : bool
+        Whether v'_max of (41) replaces v_max in (8).
+    """
+
+    name: str
+    scenario: Scenario
+    speed_capped: bool
+
+    @classmethod
+    def from_name(cls, name: str, scenario: Scenario) -> Strategy:
+        """Build a strategy by name; the cap scope comes from ``planner.speed_cap_strategies``."""
+        if name not in STRATEGY_NAMES:
+            raise ValueError(f"strategy: unknown name {name!r} (choose from {', '.join(STRATEGY_NAMES)})")
+        return cls(name, scenario, name in scenario.planner.speed_cap_strategies)
+
+    def weights(self, indicator_value: float) -> tuple[float, float]:
+        """(w1, w2) of the cost w1 J1 + w2 J2, given eta_alpha lambda_max - d^2 of (48)."""
+        if self.name == "naive":
+            return 1.0, 0.0
+        if self.name == "momp":
+            return 1.0, 1.0
+        w = 1.0 if indicator_value <= 0.0 else 0.0  # eq. (53)
+        return w, 1.0 - w
+
+    def velocity_limit(self, r_hat: np.ndarray) -> float:
+        """v'_max of (41) if this strategy is capped, else v_max."""
+        sc = self.scenario
+        if self.speed_capped:
+            return criteria.speed_cap(r_hat, sc.waypoint, sc.a_max, sc.v_max)
+        return sc.v_max
+
+    def stop(self, r_hat: np.ndarray, Sigma_r: np.ndarray, indicator_value: float) -> StopDecision:
+        """Apply the strategy's stopping rule at the current posterior."""
+        sc = self.scenario
+        if self.name == "naive":
+            dist = float(np.linalg.norm(r_hat - sc.waypoint))
+            return StopDecision(dist <= sc.planner.naive_declare_radius, float("nan"))
+        if indicator_value > 0.0:  # (48) fails, so (42) cannot hold (Lemma IV.2)
+            return StopDecision(False, float("nan"))
+        bound = criteria.stopping_bound(r_hat, Sigma_r, sc.waypoint, sc.d)
+        return StopDecision(bound <= sc.alpha, bound)
