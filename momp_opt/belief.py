@@ -85,7 +85,8 @@ def posterior_position_covariance(
     dy = r_pred[:, 1][None, :] - sop_pos[:, 1:2]
     rng = np.sqrt(dx * dx + dy * dy)
     ux, uy = dx / rng, dy / rng
-    U1 = np.stack([ux, uy, np.ones_like(ux)], axis=1)  # (p, 3, C): [u_j; 1]
+    U1 = np.ones((p, 3, ux.shape[1]))  # [u_j; 1]
+    U1[:, 0], U1[:, 1] = ux, uy
     Wf = W.reshape(model.dim, 3 * p)
     G = (Wf.T @ P0 @ Wf).reshape(p, 3, 3 * p)
     V = (Wf.T @ P0[:, POS]).reshape(p, 3, 2)
@@ -95,15 +96,13 @@ def posterior_position_covariance(
     S = np.empty((p, p, ux.shape[1]))
     for i in range(p):
         S[i] = np.einsum("jbc,jbc->jc", (G[i].T @ U1[i]).reshape(p, 3, -1), U1)
-    S += ux[:, None] * qux[None, :] + uy[:, None] * quy[None, :]
+    S += ux[:, None] * qux[None, :]
+    S += uy[:, None] * quy[None, :]
     S[np.arange(p), np.arange(p)] += np.diag(R)[:, None]
     cross = np.einsum("iac,iak->ikc", U1, V)  # (p, 2, C) = H Sigma(k+1|k)[:, r]
     cross[:, 0] += qux
     cross[:, 1] += quy
-    Y = _forward_substitution(_cholesky_lower(S), cross)  # (p, 2, C)
-    gxx = np.einsum("ic,ic->c", Y[:, 0], Y[:, 0])
-    gxy = np.einsum("ic,ic->c", Y[:, 0], Y[:, 1])
-    gyy = np.einsum("ic,ic->c", Y[:, 1], Y[:, 1])
+    gxx, gxy, gyy = _gain_term(S, cross)
     out = np.empty((ux.shape[1], 2, 2))
     out[:, 0, 0] = P0[0, 0] + qxx - gxx
     out[:, 1, 1] = P0[1, 1] + qyy - gyy
@@ -130,23 +129,36 @@ def _jacobian_basis(n_sops: int, n: int) -> np.ndarray:
     return _BASIS_CACHE[key]
 
 
-def _cholesky_lower(S: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors of SPD matrices stored as S[i, j, c] (candidate axis last)."""
+def _gain_term(S: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entries (xx, xy, yy) of B^T S^-1 B for SPD S[i, j, c] and B[i, r, c] (r = 2).
+
+    Cholesky factorisation S = L L^T and forward substitution Y = L^-1 B written out over plain
+    (C,) rows: for p <= 8 this beats numpy's batched LAPACK wrappers several times over.
+    """
     p = S.shape[0]
-    L = np.zeros_like(S)
+    L = [[None] * p for _ in range(p)]
+    Y = [None] * p
     for j in range(p):
-        L[j, j] = np.sqrt(S[j, j] - np.einsum("kc,kc->c", L[j, :j], L[j, :j]))
+        d = S[j, j].copy()
+        for k in range(j):
+            d -= L[j][k] * L[j][k]
+        L[j][j] = np.sqrt(d)
+        inv = 1.0 / L[j][j]
         for i in range(j + 1, p):
-            L[i, j] = (S[i, j] - np.einsum("kc,kc->c", L[i, :j], L[j, :j])) / L[j, j]
-    return L
-
-
-def _forward_substitution(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Solve L Y = B for L stored as L[i, j, c] and B as B[i, r, c]."""
-    Y = np.empty_like(B)
-    for i in range(L.shape[0]):
-        Y[i] = (B[i] - np.einsum("kc,krc->rc", L[i, :i], Y[:i])) / L[i, i]
-    return Y
+            acc = S[i, j].copy()
+            for k in range(j):
+                acc -= L[i][k] * L[j][k]
+            L[i][j] = acc * inv
+        y = B[j].copy()
+        for k in range(j):
+            y -= L[j][k] * Y[k]
+        Y[j] = y * inv
+    Ya = np.stack(Y)  # (p, 2, C)
+    return (
+        np.einsum("ic,ic->c", Ya[:, 0], Ya[:, 0]),
+        np.einsum("ic,ic->c", Ya[:, 0], Ya[:, 1]),
+        np.einsum("ic,ic->c", Ya[:, 1], Ya[:, 1]),
+    )
 
 
 def predict_update_covariance(

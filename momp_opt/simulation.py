@@ -116,7 +116,8 @@ class TruthSimulator:
         """Advance the truth one interval T under commanded input (a, theta)."""
         xi = self.noise.process[self.k]
         A = input_jacobian(a, theta) * self._sqrt_q
-        w_pv = np.kron(self._L_M, A) @ xi[0:4]
+        # (L_M (x) A) xi, block i = sum_j L_M[i, j] A xi_j, computed as A Xi L_M^T.
+        w_pv = (A @ xi[0:4].reshape(2, 2).T @ self._L_M.T).T.ravel()
         x = self.model.F @ self.x + self.model.Gamma @ accel_vector(a, theta)
         x[PV] += w_pv
         x[CLK_R] += self._L_clk_r @ xi[4:6]

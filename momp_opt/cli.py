@@ -1,0 +1,115 @@
+"""The ``momp`` command: ``momp mc`` (Monte Carlo, Table II) and ``momp run`` (one mission)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from momp_opt.config import STRATEGY_NAMES, ConfigError, load_scenario
+
+
+def _strategies(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    bad = [s for s in names if s not in STRATEGY_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"--strategies: unknown {bad or text!r}; choose from {','.join(STRATEGY_NAMES)}"
+        )
+    return names
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _nonnegative(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Argument parser of the ``momp`` command."""
+    p = argparse.ArgumentParser(prog="momp", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    mc = sub.add_parser("mc", help="Monte Carlo of strategies on common random numbers (Table II)")
+    mc.add_argument("config", help="scenario TOML, e.g. configs/paper_sim.toml")
+    mc.add_argument("--strategies", type=_strategies, default=list(STRATEGY_NAMES),
+                    help="comma-separated subset of naive,momp,adaptive (default: all)")
+    mc.add_argument("--runs", type=_positive, default=500, help="missions per strategy (default 500)")
+    mc.add_argument("--seed", type=_nonnegative, default=0, help="base seed; run i uses seed+i (default 0)")
+    mc.add_argument("--jobs", type=_positive, default=None, help="worker processes (default: all cores)")
+    mc.add_argument("--solver", default="grid", choices=["grid"], help="planner (default grid)")
+    mc.add_argument("--out", default="results/mc", help="output directory (default results/mc)")
+    mc.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    run = sub.add_parser("run", help="one mission and its per-step record")
+    run.add_argument("config")
+    run.add_argument("--strategy", required=True, choices=list(STRATEGY_NAMES))
+    run.add_argument("--seed", type=_nonnegative, default=0)
+    run.add_argument("--solver", default="grid", choices=["grid"])
+    run.add_argument("--out", default=None, help="directory for mission.json and steps.csv")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``momp``."""
+    args = build_parser().parse_args(argv)
+    try:
+        scenario = load_scenario(args.config)
+    except ConfigError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "mc":
+        return _cmd_mc(args, scenario)
+    return _cmd_run(args, scenario)
+
+
+def _cmd_mc(args, scenario) -> int:
+    from momp_opt.montecarlo import format_table, run_monte_carlo
+
+    res = run_monte_carlo(scenario, args.strategies, runs=args.runs, seed=args.seed, jobs=args.jobs,
+                          solver=args.solver, progress=not args.no_progress)
+    res.summary["wall_time_s"] = res.wall_time
+    out = res.write(args.out)
+    print(f"{scenario.name}: {args.runs} runs x {len(args.strategies)} strategies, seed {args.seed}, "
+          f"solver {args.solver}, {res.wall_time:.1f} s wall")
+    print(format_table(res.summary))
+    print(f"\nwrote {out / 'summary.json'} and {out / 'runs.csv'}")
+    return 0
+
+
+def _cmd_run(args, scenario) -> int:
+    from momp_opt.montecarlo import write_csv
+    from momp_opt.simulation import run_mission
+    from momp_opt.solvers.base import make_planner
+
+    res = run_mission(scenario, args.strategy, args.seed, planner=make_planner(args.solver, scenario))
+    row = res.summary_row()
+    print(json.dumps(row, indent=2))
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "mission.json").write_text(json.dumps(row, indent=2))
+        cols = res.record.as_columns()
+        n = len(cols["t"])
+        write_csv(out / "steps.csv", ({k: float(v[i]) for k, v in cols.items()} for i in range(n)))
+        print(f"wrote {out / 'mission.json'} and {out / 'steps.csv'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

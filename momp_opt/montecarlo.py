@@ -1,0 +1,331 @@
+"""Monte Carlo over seeds x strategies on common random numbers (Section V-B).
+
+Run ``i`` of a Monte Carlo with base seed ``S`` is the mission with seed ``S + i`` for every
+strategy, so strategies are compared on identical truth, noise and initial estimates, and
+``momp run --seed S+i`` replays it. Results do not depend on the number of worker processes:
+each mission is a pure function of (scenario, strategy, solver, seed) and rows are sorted by
+(seed, strategy) before summarising.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from momp_opt.config import STRATEGY_NAMES, Scenario
+from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT, run_mission
+from momp_opt.solvers.base import make_planner
+
+LOST_DISTANCE_M = 1000.0  # a mission ending this far from the waypoint is reported as "lost"
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion.
+
+    Parameters
+    ----------
+    successes, n : int
+    confidence : float
+
+    Returns
+    -------
+    (lo, hi) in [0, 1]; (nan, nan) when n = 0.
+    """
+    if n == 0:
+        return float("nan"), float("nan")
+    z = float(stats.norm.ppf(0.5 + confidence / 2.0))
+    p = successes / n
+    denom = 1.0 + z**2 / n
+    centre = (p + z**2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, Any]:
+    """Exact McNemar test of paired binary outcomes (success of two strategies on the same seeds).
+
+    Returns the discordant counts and the two-sided exact binomial p-value on them.
+    """
+    a = np.asarray(a, dtype=bool)
+    b = np.asarray(b, dtype=bool)
+    only_a = int(np.sum(a & ~b))
+    only_b = int(np.sum(~a & b))
+    n = only_a + only_b
+    p = 1.0 if n == 0 else float(stats.binomtest(only_a, n, 0.5).pvalue)
+    return {"both": int(np.sum(a & b)), "neither": int(np.sum(~a & ~b)), "only_first": only_a,
+            "only_second": only_b, "p_value": p}
+
+
+def _mission_task(args: tuple[Scenario, str, str, int]) -> dict[str, Any]:
+    scenario, strategy, solver, seed = args
+    try:
+        planner = make_planner(solver, scenario)  # cheap to build; keeps each task self-contained
+        result = run_mission(scenario, strategy, seed, planner=planner, record=False)
+        return result.summary_row()
+    except Exception as exc:  # a failing mission is recorded; the study goes on
+        return {"seed": seed, "strategy": strategy, "solver": solver, "status": "error",
+                "error": f"{type(exc).__name__}: {exc}"}
+
+
+@dataclass
+class MonteCarloResult:
+    """Rows (one per mission) and the summary of a Monte Carlo.
+
+    Attributes
+    ----------
+    rows : list of dict
+        :meth:`momp_opt.simulation.MissionResult.summary_row` per mission, sorted by (seed, strategy).
+    summary : dict
+        The ``summary.json`` document (see :func:`summarize`).
+    wall_time : float
+        Seconds for the whole run.
+    """
+
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any]
+    wall_time: float
+
+    def write(self, out_dir: str | Path) -> Path:
+        """Write ``summary.json`` and ``runs.csv`` into ``out_dir``; returns the directory."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(json.dumps(self.summary, indent=2, default=_json_default))
+        write_csv(out / "runs.csv", self.rows)
+        return out
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(type(x))
+
+
+def write_csv(path: Path, rows: Iterable[dict[str, Any]]) -> None:
+    """Write dict rows to CSV (the union of keys as columns)."""
+    import csv
+
+    rows = list(rows)
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def run_monte_carlo(
+    scenario: Scenario,
+    strategies: Sequence[str] = STRATEGY_NAMES,
+    runs: int = 500,
+    seed: int = 0,
+    jobs: int | None = None,
+    solver: str = "grid",
+    progress: bool | Callable[[int, int], None] = True,
+) -> MonteCarloResult:
+    """Run ``runs`` missions per strategy on common random numbers.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    strategies : sequence of str
+        Any of ``naive``, ``momp``, ``adaptive``.
+    runs : int
+        Missions per strategy; run ``i`` uses seed ``seed + i``.
+    seed : int
+        Base seed.
+    jobs : int, optional
+        Worker processes (default: all cores). Results are identical for any value.
+    solver : str
+        Planner name (``grid``).
+    progress : bool or callable
+        Show a progress bar on stderr, or call ``progress(done, total)``.
+
+    Returns
+    -------
+    MonteCarloResult
+    """
+    _validate_run_args(strategies, runs, seed, jobs)
+    jobs = jobs or os.cpu_count() or 1
+    # Longest missions first keeps the pool busy to the end.
+    order = {"momp": 0, "adaptive": 1, "naive": 2}
+    tasks = [(scenario, s, solver, seed + i) for s in sorted(strategies, key=lambda s: order.get(s, 3))
+             for i in range(runs)]
+    started = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    bar = _progress(progress, len(tasks))
+    if jobs == 1:
+        for t in tasks:
+            rows.append(_mission_task(t))
+            bar(len(rows))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(_mission_task, t) for t in tasks]
+            for fut in as_completed(futures):
+                rows.append(fut.result())
+                bar(len(rows))
+    bar(None)
+    rows.sort(key=lambda r: (r["seed"], list(strategies).index(r["strategy"])))
+    summary = summarize(rows, scenario, strategies, runs, seed)
+    return MonteCarloResult(rows, summary, time.perf_counter() - started)
+
+
+def _validate_run_args(strategies: Sequence[str], runs: int, seed: int, jobs: int | None) -> None:
+    bad = [s for s in strategies if s not in STRATEGY_NAMES]
+    if bad or not strategies:
+        raise ValueError(f"strategies: unknown or empty {list(strategies)!r} (choose from {list(STRATEGY_NAMES)})")
+    if len(set(strategies)) != len(strategies):
+        raise ValueError(f"strategies: duplicates in {list(strategies)!r}")
+    if not isinstance(runs, int) or runs < 1:
+        raise ValueError(f"runs: must be a positive integer, got {runs!r}")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed: must be a non-negative integer, got {seed!r}")
+    if jobs is not None and (not isinstance(jobs, int) or jobs < 1):
+        raise ValueError(f"jobs: must be a positive integer, got {jobs!r}")
+
+
+def _progress(progress: bool | Callable[[int, int], None], total: int) -> Callable[[int | None], None]:
+    if callable(progress):
+        return lambda done: None if done is None else progress(done, total)
+    if not progress:
+        return lambda done: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="mission", file=sys.stderr, dynamic_ncols=True)
+
+    def update(done: int | None) -> None:
+        if done is None:
+            bar.close()
+        else:
+            bar.update(done - bar.n)
+
+    return update
+
+
+def _rms(values: np.ndarray) -> float:
+    values = values[np.isfinite(values)]
+    return float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
+
+
+def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict[str, Any]:
+    """Section V-B metrics of one strategy's missions, plus the extra columns.
+
+    FRMSE is the RMS of the final estimation error ||r_hat - r||, FRMSD the RMS of the final true
+    distance to the waypoint, over all missions with a finite estimate; ``*_excl_lost`` drop the
+    missions ending more than 1 km off. ``mean_time_s`` counts a timed-out mission at the timeout
+    (as the paper's 200.00 s for MOMP).
+    """
+    n = len(rows)
+    ok = [r for r in rows if r["status"] != "error"]
+    status = np.array([r["status"] for r in ok])
+    success = np.array([bool(r["success"]) for r in ok])
+    end_time = np.array([r["end_time"] for r in ok], dtype=float)
+    err = np.array([r["final_error"] for r in ok], dtype=float)
+    dist = np.array([r["final_distance"] for r in ok], dtype=float)
+    nees = np.array([r["final_nees"] for r in ok], dtype=float)
+    declared = status == STATUS_DECLARED
+    n_ok = len(ok)
+    lo, hi = wilson_interval(int(success.sum()), n_ok)
+    kept = dist <= LOST_DISTANCE_M
+    finite_nees = nees[np.isfinite(nees)]
+    return {
+        "runs": n,
+        "success_rate": float(success.mean()) if n_ok else float("nan"),
+        "success_ci95": [lo, hi],
+        "mean_time_s": float(end_time.mean()) if n_ok else float("nan"),
+        "mean_declared_time_s": float(end_time[declared].mean()) if declared.any() else float("nan"),
+        "frmse_m": _rms(err),
+        "frmsd_m": _rms(dist),
+        "frmse_m_excl_lost": _rms(err[kept]),
+        "frmsd_m_excl_lost": _rms(dist[kept]),
+        "lost": int((~kept).sum()),
+        "declared_rate": float(declared.mean()) if n_ok else float("nan"),
+        "declared_precision": float(success[declared].mean()) if declared.any() else float("nan"),
+        "timeout_rate": float((status == STATUS_TIMEOUT).mean()) if n_ok else float("nan"),
+        "diverged": int((status == STATUS_DIVERGED).sum()),
+        "errors": n - n_ok,
+        "mean_final_nees": float(finite_nees.mean()) if finite_nees.size else float("nan"),
+        "median_final_nees": float(np.median(finite_nees)) if finite_nees.size else float("nan"),
+        "mean_infeasible_steps": float(np.mean([r["infeasible_steps"] for r in ok])) if n_ok else float("nan"),
+        "fallback_steps": int(sum(r["fallback_steps"] for r in ok)),
+    }
+
+
+def summarize(
+    rows: Sequence[dict[str, Any]], scenario: Scenario, strategies: Sequence[str], runs: int, seed: int
+) -> dict[str, Any]:
+    """The ``summary.json`` document: per-strategy metrics and paired McNemar tests.
+
+    Schema: ``{"runs", "seed", "config", "scenario", "strategies": {NAME: {...}}, "paired": {...}}``.
+    """
+    by_strategy = {s: [r for r in rows if r["strategy"] == s] for s in strategies}
+    paired = {}
+    names = list(strategies)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            sa = {r["seed"]: bool(r.get("success", False)) for r in by_strategy[a]}
+            sb = {r["seed"]: bool(r.get("success", False)) for r in by_strategy[b]}
+            common = sorted(set(sa) & set(sb))
+            paired[f"{a}_vs_{b}"] = mcnemar_exact([sa[k] for k in common], [sb[k] for k in common])
+    return {
+        "runs": runs,
+        "seed": seed,
+        "config": scenario.source,
+        "scenario": scenario.name,
+        "strategies": {s: strategy_metrics(by_strategy[s], scenario) for s in strategies},
+        "paired": paired,
+    }
+
+
+def read_summary(path: str | Path) -> dict[str, Any]:
+    """Load a ``summary.json`` (or the one inside a results directory)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "summary.json"
+    return json.loads(p.read_text())
+
+
+PAPER_TABLE_II = {
+    "naive": {"mean_time_s": 27.50, "frmse_m": 77.04, "frmsd_m": 77.19, "success_rate": 0.36},
+    "momp": {"mean_time_s": 200.00, "frmse_m": 210.38, "frmsd_m": 214.15, "success_rate": 0.324},
+    "adaptive": {"mean_time_s": 91.31, "frmse_m": 18.95, "frmsd_m": 19.32, "success_rate": 0.952},
+}
+LABELS = {"naive": "Naive", "momp": "MOMP", "adaptive": "Adaptive MOMP"}
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """Table II's layout (Time, FRMSE, FRMSD, Success) plus the extra columns, as text."""
+    head = (f"{'Strategy':<15}{'Time [s]':>9}{'FRMSE [m]':>11}{'FRMSD [m]':>11}{'Success [%]':>13}"
+            f"{'95% CI':>15}{'Declared':>10}{'Decl.prec':>10}{'Timeout':>9}{'Diverged':>9}{'NEES':>7}")
+    lines = [head, "-" * len(head)]
+    for name, m in summary["strategies"].items():
+        lo, hi = m["success_ci95"]
+        lines.append(
+            f"{LABELS.get(name, name):<15}{m['mean_time_s']:>9.2f}{m['frmse_m']:>11.2f}{m['frmsd_m']:>11.2f}"
+            f"{100 * m['success_rate']:>13.1f}{f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15}"
+            f"{100 * m['declared_rate']:>9.1f}%{_pct(m['declared_precision']):>10}"
+            f"{100 * m['timeout_rate']:>8.1f}%{m['diverged']:>9d}{m['mean_final_nees']:>7.2f}"
+        )
+    if summary.get("paired"):
+        lines.append("")
+        lines.append("Paired exact McNemar tests on success (same seeds):")
+        for key, t in summary["paired"].items():
+            a, b = key.split("_vs_")
+            lines.append(f"  {LABELS.get(a, a)} vs {LABELS.get(b, b)}: only first {t['only_first']}, "
+                         f"only second {t['only_second']}, p = {t['p_value']:.3g}")
+    return "\n".join(lines)
+
+
+def _pct(x: float) -> str:
+    return "  -" if not np.isfinite(x) else f"{100 * x:.1f}%"
