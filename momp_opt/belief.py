@@ -47,6 +47,31 @@ def posterior_position_covariance(
     anchor_state: np.ndarray,
     R: np.ndarray,
 ) -> np.ndarray:
+    """UAV position covariance after predict + update, for each candidate input. Shape (C, 2, 2).
+
+    See :func:`posterior_position_terms` for the parameters and the method; this assembles its
+    three entries into matrices.
+    """
+    xx, xy, yy = posterior_position_terms(
+        model, mean, cov, accel, Q_pv[:, 0, 0], Q_pv[:, 0, 1], Q_pv[:, 1, 1], anchor_state, R
+    )
+    out = np.empty((xx.shape[0], 2, 2))
+    out[:, 0, 0], out[:, 1, 1] = xx, yy
+    out[:, 0, 1] = out[:, 1, 0] = xy
+    return out
+
+
+def posterior_position_terms(
+    model: SystemModel,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    accel: np.ndarray,
+    qxx: np.ndarray,
+    qxy: np.ndarray,
+    qyy: np.ndarray,
+    anchor_state: np.ndarray,
+    R: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """UAV position covariance after predict + update, for each candidate input.
 
     Parameters
@@ -55,13 +80,13 @@ def posterior_position_covariance(
     mean : (n,) x(k|k)
     cov : (n, n) Sigma(k|k)
     accel : (C, 2) g_r(u_c)
-    Q_pv : (C, 4, 4) Q_pv(u_c) of eq. (4)
+    qxx, qxy, qyy : (C,) entries of the position block of Q_pv(u_c), eq. (4)
     anchor_state : (4,) anchor state at k+1 (known)
     R : (p, p) measurement noise covariance
 
     Returns
     -------
-    (C, 2, 2) Sigma_r(k+1|k+1) per candidate; its trace is J2 of eq. (39).
+    xx, xy, yy : (C,) entries of Sigma_r(k+1|k+1) per candidate; xx + yy is J2 of eq. (39).
 
     Notes
     -----
@@ -90,7 +115,6 @@ def posterior_position_covariance(
     Wf = W.reshape(model.dim, 3 * p)
     G = (Wf.T @ P0 @ Wf).reshape(p, 3, 3 * p)
     V = (Wf.T @ P0[:, POS]).reshape(p, 3, 2)
-    qxx, qxy, qyy = Q_pv[:, 0, 0], Q_pv[:, 0, 1], Q_pv[:, 1, 1]
     qux = qxx * ux + qxy * uy  # (p, C): rows of U Q_rr
     quy = qxy * ux + qyy * uy
     S = np.empty((p, p, ux.shape[1]))
@@ -103,11 +127,7 @@ def posterior_position_covariance(
     cross[:, 0] += qux
     cross[:, 1] += quy
     gxx, gxy, gyy = _gain_term(S, cross)
-    out = np.empty((ux.shape[1], 2, 2))
-    out[:, 0, 0] = P0[0, 0] + qxx - gxx
-    out[:, 1, 1] = P0[1, 1] + qyy - gyy
-    out[:, 0, 1] = out[:, 1, 0] = P0[0, 1] + qxy - gxy
-    return out
+    return P0[0, 0] + qxx - gxx, P0[0, 1] + qxy - gxy, P0[1, 1] + qyy - gyy
 
 
 _BASIS_CACHE: dict[tuple[int, int], np.ndarray] = {}

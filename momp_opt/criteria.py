@@ -21,6 +21,14 @@ def eta_alpha(alpha: float, n: int = POSITION_DIM) -> float:
     return float(stats.chi2.ppf(1.0 - alpha, n))
 
 
+def lambda_max(Sigma_r: np.ndarray) -> float:
+    """Largest eigenvalue of a symmetric matrix (closed form for the planar 2 x 2 case)."""
+    if Sigma_r.shape == (2, 2):
+        a, b, c = float(Sigma_r[0, 0]), float(Sigma_r[0, 1]), float(Sigma_r[1, 1])
+        return 0.5 * (a + c) + float(np.hypot(0.5 * (a - c), b))
+    return float(np.linalg.eigvalsh(Sigma_r)[-1])
+
+
 def noncentrality(r_hat: np.ndarray, Sigma_r: np.ndarray, r_t: np.ndarray) -> float:
     """sum_i b_i^2 of Theorem IV.2, with b = Lambda^-1/2 U^T (r_hat - r_t): equals e^T Sigma^-1 e."""
     e = np.asarray(r_hat, dtype=float) - r_t
@@ -41,7 +49,7 @@ def stopping_bound(r_hat: np.ndarray, Sigma_r: np.ndarray, r_t: np.ndarray, d: f
     -------
     float in [0, 1]; the mission may be declared complete when it is <= alpha, eq. (42).
     """
-    lam_max = float(np.linalg.eigvalsh(Sigma_r)[-1])
+    lam_max = lambda_max(Sigma_r)
     nc = noncentrality(r_hat, Sigma_r, r_t)
     x = d**2 / lam_max
     n = Sigma_r.shape[0]
@@ -52,8 +60,7 @@ def stopping_bound(r_hat: np.ndarray, Sigma_r: np.ndarray, r_t: np.ndarray, d: f
 
 def indicator_condition(Sigma_r: np.ndarray, d: float, alpha: float) -> float:
     """eta_alpha lambda_max - d^2 of eq. (48); <= 0 is necessary for (42) (Lemma IV.2)."""
-    lam_max = float(np.linalg.eigvalsh(Sigma_r)[-1])
-    return eta_alpha(alpha, Sigma_r.shape[0]) * lam_max - d**2
+    return eta_alpha(alpha, Sigma_r.shape[0]) * lambda_max(Sigma_r) - d**2
 
 
 def indicator(Sigma_r: np.ndarray, d: float, alpha: float) -> int:

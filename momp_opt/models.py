@@ -10,6 +10,7 @@ wherever an input is ``(..., k)``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -226,22 +227,56 @@ class SystemModel:
 
     def process_covariance(self, a: float, theta: float) -> np.ndarray:
         """Full G Q G^T of (13) for input u = (a, theta). Shape (n, n)."""
+        c, s = math.cos(theta), math.sin(theta)
+        # Q_c = q_a e e^T + q_theta a^2 e_perp e_perp^T, the scalar form of (5).
+        qt = self.q_theta * a * a
+        Qc = np.array([[self.q_a * c * c + qt * s * s, (self.q_a - qt) * c * s],
+                       [(self.q_a - qt) * c * s, self.q_a * s * s + qt * c * c]])
         Q = self.Q_fixed.copy()
-        Q[PV, PV] = self.Q_pv(a, theta)
+        Q[PV, PV] = np.kron(self.pv_kernel, Qc)
         return Q
 
     def predict_mean(self, x: np.ndarray, a: float, theta: float) -> np.ndarray:
         """Mean prediction F x + Gamma g_r(u) of (13). Shape (n,)."""
-        return self.F @ x + self.Gamma @ accel_vector(a, theta)
+        out = self.F @ x
+        ax, ay = a * math.cos(theta), a * math.sin(theta)
+        half = 0.5 * self.T * self.T
+        out[0] += half * ax
+        out[1] += half * ay
+        out[2] += self.T * ax
+        out[3] += self.T * ay
+        return out
+
+    def _sop_states(self, x: np.ndarray, anchor_state: np.ndarray) -> np.ndarray:
+        sops = np.empty((self.n_sops + 1, SOP_DIM))
+        sops[0] = anchor_state
+        sops[1:] = x[UAV_DIM:].reshape(self.n_sops, SOP_DIM)
+        return sops
 
     def measure(self, x: np.ndarray, anchor_state: np.ndarray) -> np.ndarray:
         """Noise-free measurement vector h(x) of (14), anchor first. Shape (m+1,)."""
-        sops = np.vstack([anchor_state, x[UAV_DIM:].reshape(self.n_sops, SOP_DIM)])
-        return pseudorange(x[POS], x[4], sops)
+        return pseudorange(x[POS], x[4], self._sop_states(x, anchor_state))
+
+    def measure_and_jacobian(self, x: np.ndarray, anchor_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """h(x) of (14) and its Jacobian at x, anchor first. Shapes (m+1,), (m+1, n)."""
+        sops = self._sop_states(x, anchor_state)
+        diff = x[POS] - sops[:, :2]
+        rng = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        unit = diff / rng[:, None]
+        m = self.n_sops
+        H = np.zeros((m + 1, self.dim))
+        H[:, 0:2] = unit
+        H[:, 4] = 1.0
+        rows = np.arange(1, m + 1)
+        cols = UAV_DIM + SOP_DIM * np.arange(m)
+        H[rows, cols] = -unit[1:, 0]
+        H[rows, cols + 1] = -unit[1:, 1]
+        H[rows, cols + 2] = -1.0
+        return rng + x[4] - sops[:, 2], H
 
     def jacobian(self, x: np.ndarray, anchor_state: np.ndarray) -> np.ndarray:
         """Jacobian of h at x, eq. (14). Shape (m+1, n)."""
-        return measurement_jacobian(x[POS][None], x, anchor_state, self.n_sops)[0]
+        return self.measure_and_jacobian(x, anchor_state)[1]
 
 
 def measurement_jacobian(

@@ -10,6 +10,7 @@ mission's own input-dependent covariance.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -27,7 +28,6 @@ from momp_opt.models import (
     UAV_DIM,
     SystemModel,
     accel_vector,
-    input_jacobian,
 )
 from momp_opt.solvers.base import Planner, PlanningProblem, make_planner
 from momp_opt.strategies import Strategy
@@ -115,7 +115,8 @@ class TruthSimulator:
     def step(self, a: float, theta: float) -> None:
         """Advance the truth one interval T under commanded input (a, theta)."""
         xi = self.noise.process[self.k]
-        A = input_jacobian(a, theta) * self._sqrt_q
+        c, s = math.cos(theta), math.sin(theta)
+        A = np.array([[c, -a * s], [s, a * c]]) * self._sqrt_q  # D(u) of (6), scaled
         # (L_M (x) A) xi, block i = sum_j L_M[i, j] A xi_j, computed as A Xi L_M^T.
         w_pv = (A @ xi[0:4].reshape(2, 2).T @ self._L_M.T).T.ravel()
         x = self.model.F @ self.x + self.model.Gamma @ accel_vector(a, theta)
@@ -126,7 +127,8 @@ class TruthSimulator:
             x[s : s + 2] += L @ xi[8 + 2 * j : 10 + 2 * j]
         self.x = x
         anchor = self.anchor.copy()
-        anchor[2:] = np.array([[1.0, self.sc.T], [0.0, 1.0]]) @ anchor[2:] + self._L_clk_a @ xi[6:8]
+        anchor[2] += self.sc.T * anchor[3]
+        anchor[2:] += self._L_clk_a @ xi[6:8]
         self.anchor = anchor
         self.k += 1
 
@@ -313,8 +315,7 @@ def run_mission(
         if not (covariance_is_valid(bel.cov) and np.all(np.isfinite(bel.mean))):
             status = STATUS_DIVERGED
             break
-        lam_max = float(np.linalg.eigvalsh(Sigma_r)[-1])
-        ind = eta * lam_max - sc.d**2
+        ind = eta * criteria.lambda_max(Sigma_r) - sc.d**2
         decision = strat.stop(bel.mean[POS], Sigma_r, ind)
         if rec is not None:
             _store(rec, k, sc.T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from momp_opt.models import SystemModel, accel_vector
+from momp_opt.models import SystemModel
 
 
 @dataclass(frozen=True)
@@ -85,13 +85,13 @@ def joseph_update(mean: np.ndarray, cov: np.ndarray, innovation: np.ndarray, H: 
     """
     PHt = cov @ H.T
     S = symmetrize(H @ PHt + R)
-    S_chol = np.linalg.cholesky(S)
-    # K = P H^T S^-1 via two triangular solves on the Cholesky factor of S.
-    K = np.linalg.solve(S_chol.T, np.linalg.solve(S_chol, PHt.T)).T
-    white = np.linalg.solve(S_chol, innovation)
+    # One solve for the gain K = P H^T S^-1 and S^-1 nu (for the NIS); S is SPD and small (p x p).
+    sol = np.linalg.solve(S, np.column_stack([PHt.T, innovation]))
+    K = sol[:, :-1].T
+    s_inv_nu = sol[:, -1]
     IKH = np.eye(cov.shape[0]) - K @ H
     new_cov = symmetrize(IKH @ cov @ IKH.T + K @ R @ K.T)
-    return mean + K @ innovation, new_cov, float(white @ white)
+    return mean + K @ innovation, new_cov, float(innovation @ s_inv_nu)
 
 
 class ExtendedKalmanFilter:
@@ -115,16 +115,14 @@ class ExtendedKalmanFilter:
     def predict(self, belief: Gaussian, a: float, theta: float) -> Gaussian:
         """Propagate the belief with input u = (a, theta): x(k+1|k), Sigma(k+1|k)."""
         m = self.model
-        mean, cov = kalman_predict(
-            belief.mean, belief.cov, m.F, m.Gamma @ accel_vector(a, theta), m.process_covariance(a, theta)
-        )
-        return Gaussian(mean, cov)
+        mean = m.predict_mean(belief.mean, a, theta)
+        return Gaussian(mean, symmetrize(m.F @ belief.cov @ m.F.T + m.process_covariance(a, theta)))
 
     def update(self, belief: Gaussian, z: np.ndarray, anchor_state: np.ndarray) -> tuple[Gaussian, float]:
         """Fuse pseudoranges z (anchor first); returns the posterior and the NIS."""
         m = self.model
-        H = m.jacobian(belief.mean, anchor_state)
-        innovation = z - m.measure(belief.mean, anchor_state)
+        h, H = m.measure_and_jacobian(belief.mean, anchor_state)
+        innovation = z - h
         mean, cov, nis = joseph_update(belief.mean, belief.cov, innovation, H, self.R)
         return Gaussian(mean, cov), nis
 

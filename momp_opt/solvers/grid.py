@@ -13,7 +13,7 @@ import numpy as np
 from momp_opt import belief, criteria
 from momp_opt.config import Scenario
 from momp_opt.models import SystemModel, accel_vector
-from momp_opt.objectives import J1, J2, weighted_cost
+from momp_opt.objectives import J1, weighted_cost
 from momp_opt.solvers.base import PlanningProblem, PlanResult
 
 
@@ -52,38 +52,39 @@ class GridPlanner:
         )
         self.accel = accel_vector(self.a, self.theta)
         self.Q_pv = self.model.Q_pv(self.a, self.theta)
+        self._q_rr = tuple(np.ascontiguousarray(self.Q_pv[:, i, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
 
     @property
     def n_candidates(self) -> int:
         """Number of grid candidates."""
         return self.a.size
 
-    def costs(self, problem: PlanningProblem, idx: np.ndarray) -> np.ndarray:
-        """w1 J1 + w2 J2 for the candidates ``idx`` (vectorised)."""
+    def costs(self, problem: PlanningProblem, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """w1 J1 + w2 J2 for the candidates ``idx`` (vectorised); J2 only evaluated when w2 != 0."""
         sc = self.scenario
-        j1 = J1(belief.predicted_positions(problem.mean, self.accel[idx], sc.T), sc.waypoint)
+        accel = self.accel[idx]
+        j1 = J1(belief.predicted_positions(problem.mean, accel, sc.T), sc.waypoint)
         j2 = None
         if problem.w2 != 0.0:
-            Sigma = belief.posterior_position_covariance(
-                self.model, problem.mean, problem.cov, self.accel[idx], self.Q_pv[idx],
+            xx, _, yy = belief.posterior_position_terms(
+                self.model, problem.mean, problem.cov, accel, *(q[idx] for q in self._q_rr),
                 problem.anchor_state, self.R,
             )
-            j2 = J2(Sigma)
+            j2 = xx + yy  # J2 = tr Sigma_r(k+1|k+1)
         return weighted_cost(problem.w1, j1, problem.w2, j2)
 
     def feasible(self, problem: PlanningProblem) -> np.ndarray:
-        """Indices of the candidates satisfying (8) with the problem's speed limit."""
-        v_hat = problem.mean[2:4]
-        ok = criteria.next_speed(v_hat, self.accel, self.scenario.T) <= problem.v_limit
-        return np.flatnonzero(ok)
+        """Boolean mask of the candidates satisfying (8) with the problem's speed limit."""
+        return criteria.next_speed(problem.mean[2:4], self.accel, self.scenario.T) <= problem.v_limit
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
         """Minimise the weighted cost over the feasible grid; brake if nothing is feasible."""
-        idx = self.feasible(problem)
-        if idx.size == 0:
+        mask = self.feasible(problem)
+        idx = slice(None) if mask.all() else np.flatnonzero(mask)
+        if not isinstance(idx, slice) and idx.size == 0:
             a, theta = criteria.braking_input(problem.mean[2:4], self.scenario.T, self.scenario.a_max)
             return PlanResult(a, theta, float("nan"), feasible=False)
         cost = self.costs(problem, idx)
         best = int(np.argmin(cost))
-        i = idx[best]
+        i = best if isinstance(idx, slice) else int(idx[best])
         return PlanResult(float(self.a[i]), float(self.theta[i]), float(cost[best]))
