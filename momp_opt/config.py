@@ -26,7 +26,7 @@ import numpy as np
 
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
-ESTIMATOR_KINDS = ("ekf",)
+ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
 
@@ -114,6 +114,11 @@ class PlannerSettings:
         What to do when no input satisfies (8) under v'_max (the estimate jumped and v'_max
         shrank faster than a_max*T can brake): ``"brake"`` applies the input that minimises the
         next speed (full braking, or the exact stop if it is within reach). Counted per run.
+    stop_inflation : float
+        kappa >= 1. The MOMP strategies use kappa * Sigma_r in the indicator (53) and declare done
+        only when both the paper's test (42) on Sigma_r and the same test on kappa * Sigma_r hold.
+        1.0 (default) is the paper's rule; a kappa measured from filter consistency makes the
+        certificate conservative (see ``studies/estimator_consistency.py``).
     """
 
     n_accel: int = 20
@@ -121,6 +126,7 @@ class PlannerSettings:
     speed_cap_strategies: tuple[str, ...] = ("naive", "adaptive")
     naive_declare_radius: float = 5.0
     infeasible_policy: str = "brake"
+    stop_inflation: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -130,10 +136,15 @@ class EstimatorSettings:
     Attributes
     ----------
     kind : str
-        ``"ekf"``: the paper's extended Kalman filter with Joseph-form update.
+        ``"ekf"``: the paper's extended Kalman filter with Joseph-form update (default);
+        ``"iekf"``: iterated EKF (Gauss-Newton relinearisation of the update);
+        ``"ukf"``: unscented Kalman filter; ``"ckf"``: cubature Kalman filter.
+    iterations : int
+        Maximum Gauss-Newton iterations of the iterated EKF update.
     """
 
     kind: str = "ekf"
+    iterations: int = 10
 
 
 @dataclass(frozen=True)
@@ -230,7 +241,14 @@ class Scenario:
         """Return a copy with some planner settings replaced (validated)."""
         raw = dataclasses.asdict(self.planner)
         raw.update(changes)
+        raw["speed_cap_strategies"] = list(raw["speed_cap_strategies"])
         return self.replace(planner=_parse_planner(raw, "planner"))
+
+    def with_estimator(self, **changes: Any) -> Scenario:
+        """Return a copy with some estimator settings replaced (validated)."""
+        raw = dataclasses.asdict(self.estimator)
+        raw.update(changes)
+        return self.replace(estimator=_parse_estimator(raw, "estimator"))
 
 
 # --------------------------------------------------------------------------------------
@@ -370,15 +388,26 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
             positive=True,
         ),
         infeasible_policy=policy,
+        stop_inflation=_at_least_one(
+            _take(table, "stop_inflation", path, defaults.stop_inflation), f"{path}.stop_inflation"
+        ),
     )
 
 
+def _at_least_one(value: Any, path: str) -> float:
+    x = _real(value, path, positive=True)
+    if x < 1.0:
+        raise ConfigError(path, "must be >= 1 (an inflation can only make the test more conservative)", value)
+    return x
+
+
 def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
-    _check_keys(table, {"kind"}, path)
+    _check_keys(table, {"kind", "iterations"}, path)
     kind = _take(table, "kind", path, "ekf")
     if kind not in ESTIMATOR_KINDS:
         raise ConfigError(f"{path}.kind", f"must be one of {list(ESTIMATOR_KINDS)}", kind)
-    return EstimatorSettings(kind=kind)
+    iterations = _integer(_take(table, "iterations", path, 10), f"{path}.iterations", 1)
+    return EstimatorSettings(kind=kind, iterations=iterations)
 
 
 def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from momp_opt import criteria
 from momp_opt.config import Scenario
-from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian, covariance_is_valid
+from momp_opt.estimation import make_estimator
+from momp_opt.estimation.ekf import Gaussian, covariance_is_valid
 from momp_opt.models import (
     CLK_R,
     POS,
@@ -210,6 +210,9 @@ class MissionResult:
     fallback_steps : steps where a solver failed and its fallback planned
     steps : number of planning steps taken
     wall_time : s
+    nees_position : (steps + 1,) position NEES after each update (chi-square, 2 dof, if consistent)
+    nees_state : (steps + 1,) full joint-state NEES (chi-square, n dof)
+    nis : (steps + 1,) pseudorange NIS (chi-square, m + 1 dof)
     record : StepRecord or None
     """
 
@@ -228,6 +231,9 @@ class MissionResult:
     fallback_steps: int
     steps: int
     wall_time: float
+    nees_position: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    nees_state: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    nis: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     record: StepRecord | None = field(default=None, repr=False)
 
     @property
@@ -295,15 +301,17 @@ def run_mission(
     strat = Strategy.from_name(strategy, sc)
     planner = planner if planner is not None else make_planner("grid", sc)
     model = SystemModel.from_scenario(sc)
-    ekf = ExtendedKalmanFilter(model, sc.measurement_variances)
+    ekf = make_estimator(sc.estimator, model, sc.measurement_variances)
     noise = MissionNoise.from_seed(seed, sc)
     truth = TruthSimulator(sc, model, noise)
-    eta = criteria.eta_alpha(sc.alpha)
 
     K = sc.n_steps
     m = sc.n_sops
     sop_pos_idx = np.array([[UAV_DIM + SOP_DIM * j, UAV_DIM + SOP_DIM * j + 1] for j in range(m)])
     rec = _allocate_record(K + 1, m) if record else None
+    nees_pos = np.full(K + 1, np.nan)
+    nees_full = np.full(K + 1, np.nan)
+    nis_series = np.full(K + 1, np.nan)
 
     bel = initial_belief(sc, noise)
     bel, nis = ekf.update(bel, truth.measure(), truth.anchor)
@@ -315,7 +323,11 @@ def run_mission(
         if not (covariance_is_valid(bel.cov) and np.all(np.isfinite(bel.mean))):
             status = STATUS_DIVERGED
             break
-        ind = eta * criteria.lambda_max(Sigma_r) - sc.d**2
+        err = truth.x - bel.mean
+        nees_full[k] = err @ np.linalg.solve(bel.cov, err)
+        nees_pos[k] = err[POS] @ np.linalg.solve(Sigma_r, err[POS])
+        nis_series[k] = nis
+        ind = strat.indicator_value(Sigma_r)
         decision = strat.stop(bel.mean[POS], Sigma_r, ind)
         if rec is not None:
             _store(rec, k, sc.T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx)
@@ -373,6 +385,9 @@ def run_mission(
         fallback_steps=int(fallback),
         steps=k,
         wall_time=time.perf_counter() - started,
+        nees_position=nees_pos[: k + 1],
+        nees_state=nees_full[: k + 1],
+        nis=nis_series[: k + 1],
         record=rec,
     )
 

@@ -57,6 +57,12 @@ class Strategy:
             raise ValueError(f"strategy: unknown name {name!r} (choose from {', '.join(STRATEGY_NAMES)})")
         return cls(name, scenario, name in scenario.planner.speed_cap_strategies)
 
+    def indicator_value(self, Sigma_r: np.ndarray) -> float:
+        """eta_alpha kappa lambda_max - d^2, the condition (48) on the (possibly inflated) covariance."""
+        sc = self.scenario
+        eta = criteria.eta_alpha(sc.alpha, Sigma_r.shape[0])
+        return eta * sc.planner.stop_inflation * criteria.lambda_max(Sigma_r) - sc.d**2
+
     def weights(self, indicator_value: float) -> tuple[float, float]:
         """(w1, w2) of the cost w1 J1 + w2 J2, given eta_alpha lambda_max - d^2 of (48)."""
         if self.name == "naive":
@@ -74,7 +80,12 @@ class Strategy:
         return sc.v_max
 
     def stop(self, r_hat: np.ndarray, Sigma_r: np.ndarray, indicator_value: float) -> StopDecision:
-        """Apply the strategy's stopping rule at the current posterior."""
+        """Apply the strategy's stopping rule at the current posterior.
+
+        ``indicator_value`` is :meth:`indicator_value` of ``Sigma_r``. With ``stop_inflation``
+        kappa > 1 the test (42) must hold on both Sigma_r and kappa Sigma_r, so this rule never
+        declares at a step where the paper's rule would not.
+        """
         sc = self.scenario
         if self.name == "naive":
             dist = float(np.linalg.norm(r_hat - sc.waypoint))
@@ -82,4 +93,7 @@ class Strategy:
         if indicator_value > 0.0:  # (48) fails, so (42) cannot hold (Lemma IV.2)
             return StopDecision(False, float("nan"))
         bound = criteria.stopping_bound(r_hat, Sigma_r, sc.waypoint, sc.d)
+        kappa = sc.planner.stop_inflation
+        if kappa != 1.0 and bound <= sc.alpha:
+            bound = max(bound, criteria.stopping_bound(r_hat, kappa * Sigma_r, sc.waypoint, sc.d))
         return StopDecision(bound <= sc.alpha, bound)

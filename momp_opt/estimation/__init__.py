@@ -1,4 +1,13 @@
-"""Estimators of the joint UAV/SOP state (Section III-F)."""
+"""Estimators of the joint UAV/SOP state (Section III-F), all with one interface.
+
+``predict(belief, a, theta) -> Gaussian`` and ``update(belief, z, anchor_state) -> (Gaussian, nis)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
 
 from momp_opt.estimation.ekf import (
     ExtendedKalmanFilter,
@@ -8,4 +17,40 @@ from momp_opt.estimation.ekf import (
     kalman_predict,
 )
 
-__all__ = ["ExtendedKalmanFilter", "Gaussian", "covariance_is_valid", "joseph_update", "kalman_predict"]
+
+def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
+    """Build the estimator named by ``settings.kind`` (an ``EstimatorSettings``) for ``model``.
+
+    Parameters
+    ----------
+    settings : EstimatorSettings
+        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``; ``iterations`` for the iterated EKF.
+    model : SystemModel
+    R : (m+1,) measurement noise variances
+    """
+    kind = settings.kind
+    if kind == "ekf":
+        return ExtendedKalmanFilter(model, R)
+    if kind == "iekf":
+        from momp_opt.estimation.iekf import IteratedExtendedKalmanFilter
+
+        return IteratedExtendedKalmanFilter(model, R, max_iterations=settings.iterations)
+    if kind == "ukf":
+        from momp_opt.estimation.ukf import UnscentedKalmanFilter
+
+        return UnscentedKalmanFilter(model, R)
+    if kind == "ckf":
+        from momp_opt.estimation.ukf import CubatureKalmanFilter
+
+        return CubatureKalmanFilter(model, R)
+    raise ValueError(f"estimator.kind: unknown {kind!r}")
+
+
+__all__ = [
+    "ExtendedKalmanFilter",
+    "Gaussian",
+    "covariance_is_valid",
+    "joseph_update",
+    "kalman_predict",
+    "make_estimator",
+]
