@@ -24,10 +24,13 @@ import numpy as np
 from scipy import stats
 
 from momp_opt.config import STRATEGY_NAMES, Scenario
+from momp_opt.estimation.consistency import in_band_fraction
 from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT, run_mission
 from momp_opt.solvers.base import make_planner
 
 LOST_DISTANCE_M = 1000.0  # a mission ending this far from the waypoint is reported as "lost"
+SERIES_STRIDE = 10  # consistency time series are kept every SERIES_STRIDE steps (1 s at T = 0.1 s)
+SERIES_KEYS = ("nees_position", "nees_state", "nis")
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -72,7 +75,10 @@ def _mission_task(args: tuple[Scenario, str, str, int]) -> dict[str, Any]:
     try:
         planner = make_planner(solver, scenario)  # cheap to build; keeps each task self-contained
         result = run_mission(scenario, strategy, seed, planner=planner, record=False)
-        return result.summary_row()
+        row = result.summary_row()
+        for key in SERIES_KEYS:
+            row["_" + key] = getattr(result, key)[::SERIES_STRIDE].copy()
+        return row
     except Exception as exc:  # a failing mission is recorded; the study goes on
         return {"seed": seed, "strategy": strategy, "solver": solver, "status": "error",
                 "error": f"{type(exc).__name__}: {exc}"}
@@ -85,7 +91,8 @@ class MonteCarloResult:
     Attributes
     ----------
     rows : list of dict
-        :meth:`momp_opt.simulation.MissionResult.summary_row` per mission, sorted by (seed, strategy).
+        :meth:`momp_opt.simulation.MissionResult.summary_row` per mission, sorted by (seed, strategy);
+        keys starting with ``_`` hold the consistency time series (every ``SERIES_STRIDE`` steps).
     summary : dict
         The ``summary.json`` document (see :func:`summarize`).
     wall_time : float
@@ -97,11 +104,16 @@ class MonteCarloResult:
     wall_time: float
 
     def write(self, out_dir: str | Path) -> Path:
-        """Write ``summary.json`` and ``runs.csv`` into ``out_dir``; returns the directory."""
+        """Write ``summary.json``, ``runs.csv`` and ``consistency.npz`` into ``out_dir``.
+
+        ``consistency.npz`` holds, per strategy and statistic, a (runs, time) array (NaN after a
+        mission ended) and the time axis ``t``, for NEES-over-time plots.
+        """
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(self.summary, indent=2, default=_json_default))
-        write_csv(out / "runs.csv", self.rows)
+        write_csv(out / "runs.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in self.rows])
+        np.savez_compressed(out / "consistency.npz", **consistency_series(self.rows))
         return out
 
 
@@ -213,6 +225,28 @@ def _progress(progress: bool | Callable[[int, int], None], total: int) -> Callab
     return update
 
 
+def series_matrix(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:
+    """Stack one consistency series over missions into (runs, time), NaN-padded."""
+    series = [np.asarray(r.get("_" + key, []), dtype=float) for r in rows]
+    width = max((s.size for s in series), default=0)
+    out = np.full((len(series), width), np.nan)
+    for i, s in enumerate(series):
+        out[i, : s.size] = s
+    return out
+
+
+def consistency_series(rows: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """``{"<strategy>/<stat>": (runs, time)}`` for every strategy and statistic, plus ``t`` (s)."""
+    out: dict[str, np.ndarray] = {}
+    width = 0
+    for name in dict.fromkeys(r["strategy"] for r in rows):
+        mine = [r for r in rows if r["strategy"] == name]
+        for key in SERIES_KEYS:
+            out[f"{name}/{key}"] = series_matrix(mine, key)
+            width = max(width, out[f"{name}/{key}"].shape[1])
+    return out | {"stride_steps": np.array(SERIES_STRIDE)}
+
+
 def _rms(values: np.ndarray) -> float:
     values = values[np.isfinite(values)]
     return float(np.sqrt(np.mean(values**2))) if values.size else float("nan")
@@ -239,6 +273,8 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
     lo, hi = wilson_interval(int(success.sum()), n_ok)
     kept = dist <= LOST_DISTANCE_M
     finite_nees = nees[np.isfinite(nees)]
+    pos_series = series_matrix(ok, "nees_position")
+    n_meas = scenario.n_sops + 1
     return {
         "runs": n,
         "success_rate": float(success.mean()) if n_ok else float("nan"),
@@ -257,6 +293,14 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
         "errors": n - n_ok,
         "mean_final_nees": float(finite_nees.mean()) if finite_nees.size else float("nan"),
         "median_final_nees": float(np.median(finite_nees)) if finite_nees.size else float("nan"),
+        # Share of 1-s time points where the run-averaged position NEES is inside its two-sided 95 %
+        # chi-square band (time points with at least 10 active missions).
+        "nees_in_band_fraction": in_band_fraction(pos_series, 2, min_runs=10) if pos_series.size else float("nan"),
+        "mean_nees_position": float(np.nanmean(pos_series)) if np.isfinite(pos_series).any() else float("nan"),
+        "mean_nees_state": _nanmean(series_matrix(ok, "nees_state")),
+        "mean_nis": _nanmean(series_matrix(ok, "nis")),
+        "nis_dof": n_meas,
+        "state_dof": scenario.state_dim,
         "mean_infeasible_steps": float(np.mean([r["infeasible_steps"] for r in ok])) if n_ok else float("nan"),
         "fallback_steps": int(sum(r["fallback_steps"] for r in ok)),
     }
@@ -325,6 +369,10 @@ def format_table(summary: dict[str, Any]) -> str:
             lines.append(f"  {LABELS.get(a, a)} vs {LABELS.get(b, b)}: only first {t['only_first']}, "
                          f"only second {t['only_second']}, p = {t['p_value']:.3g}")
     return "\n".join(lines)
+
+
+def _nanmean(a: np.ndarray) -> float:
+    return float(np.nanmean(a)) if np.isfinite(a).any() else float("nan")
 
 
 def _pct(x: float) -> str:
