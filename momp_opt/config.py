@@ -144,7 +144,7 @@ class EstimatorSettings:
     """
 
     kind: str = "ekf"
-    iterations: int = 10
+    iterations: int = 20
 
 
 @dataclass(frozen=True)
@@ -406,7 +406,7 @@ def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
     kind = _take(table, "kind", path, "ekf")
     if kind not in ESTIMATOR_KINDS:
         raise ConfigError(f"{path}.kind", f"must be one of {list(ESTIMATOR_KINDS)}", kind)
-    iterations = _integer(_take(table, "iterations", path, 10), f"{path}.iterations", 1)
+    iterations = _integer(_take(table, "iterations", path, 20), f"{path}.iterations", 1)
     return EstimatorSettings(kind=kind, iterations=iterations)
 
 

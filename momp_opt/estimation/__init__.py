@@ -34,7 +34,7 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     if kind == "iekf":
         from momp_opt.estimation.iekf import IteratedExtendedKalmanFilter
 
-        return IteratedExtendedKalmanFilter(model, R, max_iterations=settings.iterations)
+        return IteratedExtendedKalmanFilter(model, R, max_iterations=settings.iterations, tolerance=1e-4)
     if kind == "ukf":
         from momp_opt.estimation.ukf import UnscentedKalmanFilter
 

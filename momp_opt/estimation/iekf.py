@@ -100,7 +100,9 @@ def iterated_update(
     """
     x_i = mean
     converged = False
-    for it in range(1, max_iterations + 1):
+    iterations = 0
+    for _ in range(max_iterations):
+        iterations += 1
         h, H = model.measure_and_jacobian(x_i, anchor_state)
         nu = z - h - H @ (mean - x_i)
         PHt = cov @ H.T
@@ -117,7 +119,7 @@ def iterated_update(
     # Joseph form with the last (H, K); joseph_update recomputes K from the same H, so its mean is
     # the last iterate x_i.
     new_mean, new_cov, nis = joseph_update(mean, cov, nu, H, R)
-    return IteratedUpdate(new_mean, new_cov, nis, it, converged)
+    return IteratedUpdate(new_mean, new_cov, nis, iterations, converged)
 
 
 class IteratedExtendedKalmanFilter:
