@@ -1,0 +1,71 @@
+"""Shared fixtures: the shipped scenarios, short/coarse variants and small random-matrix helpers."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from momp_opt.config import load_scenario, scenario_from_dict
+from momp_opt.models import SystemModel
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+PAPER_SIM = CONFIGS / "paper_sim.toml"
+PAPER_EXPERIMENT = CONFIGS / "paper_experiment.toml"
+
+
+def load_raw(path: Path = PAPER_SIM) -> dict:
+    """The parsed TOML document of a shipped config (a fresh, mutable copy)."""
+    return tomllib.loads(path.read_text())
+
+
+def random_spd(rng: np.random.Generator, n: int, scale: float = 1.0, floor: float = 1e-2) -> np.ndarray:
+    """A well-conditioned random symmetric positive definite matrix."""
+    A = rng.standard_normal((n, n))
+    return scale * (A @ A.T / n + floor * np.eye(n))
+
+
+def spd_with_eigs(rng: np.random.Generator, eigs: np.ndarray) -> np.ndarray:
+    """U diag(eigs) U^T with a random rotation U."""
+    Q, _ = np.linalg.qr(rng.standard_normal((len(eigs), len(eigs))))
+    return (Q * np.asarray(eigs)) @ Q.T
+
+
+@pytest.fixture(scope="session")
+def paper_raw() -> dict:
+    """Parsed paper_sim.toml; tests must deep-copy before mutating (use the ``raw`` fixture)."""
+    return load_raw(PAPER_SIM)
+
+
+@pytest.fixture
+def raw(paper_raw) -> dict:
+    """A fresh mutable copy of paper_sim.toml's document."""
+    return copy.deepcopy(paper_raw)
+
+
+@pytest.fixture(scope="session")
+def paper_sc():
+    return load_scenario(PAPER_SIM)
+
+
+@pytest.fixture(scope="session")
+def short_sc(paper_sc):
+    """Paper scenario cut to 5 s on a coarse grid (fast closed-loop runs)."""
+    return paper_sc.replace(timeout=5.0).with_planner(n_accel=5, n_heading=12)
+
+
+@pytest.fixture(scope="session")
+def model(paper_sc) -> SystemModel:
+    return SystemModel.from_scenario(paper_sc)
+
+
+@pytest.fixture(scope="session")
+def one_sop_sc(paper_raw):
+    """A variant with a single unknown SOP (measurement dimension 2)."""
+    d = copy.deepcopy(paper_raw)
+    d["sop"] = d["sop"][:1]
+    return scenario_from_dict(d)
