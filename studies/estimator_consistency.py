@@ -46,9 +46,10 @@ def run_config(sc: Scenario, label: str, strategies: list[str], runs: int, seed:
     where = out / label
     if (where / "summary.json").is_file() and (where / "runs.csv").is_file():
         summary = read_summary(where)
-        if summary["runs"] == runs and summary["seed"] == seed and set(summary["strategies"]) == set(strategies):
+        if summary["runs"] == runs and summary["seed"] == seed and set(strategies) <= set(summary["strategies"]):
             print(f"[{label}] reusing {where}", file=sys.stderr)
-            return summary, _read_rows(where / "runs.csv")
+            rows = [r for r in _read_rows(where / "runs.csv") if r["strategy"] in strategies]
+            return summary, rows
     print(f"[{label}] running {runs} seeds x {strategies}", file=sys.stderr)
     res = run_monte_carlo(sc, strategies, runs=runs, seed=seed, jobs=jobs, progress=True)
     res.summary["label"] = label
@@ -90,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration-runs", type=int, default=200)
     p.add_argument("--jobs", type=int, default=None)
     p.add_argument("--out", default="results/estimator_consistency")
+    p.add_argument("--reuse-ekf", default=None,
+                   help="a finished `momp mc` output directory on the same config and seeds to use as the EKF rows")
     args = p.parse_args(argv)
 
     base = load_scenario(args.config)
@@ -99,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     results: dict[str, tuple[dict, list[dict]]] = {}
+    if args.reuse_ekf and not (out / "ekf" / "summary.json").is_file():
+        import shutil
+
+        shutil.copytree(args.reuse_ekf, out / "ekf", dirs_exist_ok=True)
     for est in estimators:
         sc = base.with_estimator(kind=est)
         results[est] = run_config(sc, est, strategies, args.runs, args.seed, args.jobs, out)
