@@ -352,7 +352,8 @@ LABELS = {"naive": "Naive", "momp": "MOMP", "adaptive": "Adaptive MOMP"}
 def format_table(summary: dict[str, Any]) -> str:
     """Table II's layout (Time, FRMSE, FRMSD, Success) plus the extra columns, as text."""
     head = (f"{'Strategy':<15}{'Time [s]':>9}{'FRMSE [m]':>11}{'FRMSD [m]':>11}{'Success [%]':>13}"
-            f"{'95% CI':>15}{'Declared':>10}{'Decl.prec':>10}{'Timeout':>9}{'Diverged':>9}{'NEES':>7}")
+            f"{'95% CI':>15}{'Declared':>10}{'Decl.prec':>10}{'Timeout':>9}{'Diverged':>9}{'med.NEES':>9}"
+            f"{'NEES in band':>13}")
     lines = [head, "-" * len(head)]
     for name, m in summary["strategies"].items():
         lo, hi = m["success_ci95"]
@@ -360,8 +361,13 @@ def format_table(summary: dict[str, Any]) -> str:
             f"{LABELS.get(name, name):<15}{m['mean_time_s']:>9.2f}{m['frmse_m']:>11.2f}{m['frmsd_m']:>11.2f}"
             f"{100 * m['success_rate']:>13.1f}{f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15}"
             f"{100 * m['declared_rate']:>9.1f}%{_pct(m['declared_precision']):>10}"
-            f"{100 * m['timeout_rate']:>8.1f}%{m['diverged']:>9d}{m['mean_final_nees']:>7.2f}"
+            f"{100 * m['timeout_rate']:>8.1f}%{m['diverged']:>9d}{m['median_final_nees']:>9.2f}"
+            f"{_pct(m.get('nees_in_band_fraction', float('nan'))):>13}"
         )
+    lines.append("")
+    lines.append("FRMSE / FRMSD without the missions ending more than 1 km off (lost): "
+                 + "; ".join(f"{LABELS.get(n, n)} {m['frmse_m_excl_lost']:.1f} / {m['frmsd_m_excl_lost']:.1f} m "
+                             f"({m['lost']} lost)" for n, m in summary["strategies"].items()))
     if summary.get("paired"):
         lines.append("")
         lines.append("Paired exact McNemar tests on success (same seeds):")
