@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from momp_opt.config import STRATEGY_NAMES, ConfigError, load_scenario
+from momp_opt.solvers.base import SOLVER_NAMES
 
 
 def _strategies(text: str) -> list[str]:
@@ -52,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--runs", type=_positive, default=500, help="missions per strategy (default 500)")
     mc.add_argument("--seed", type=_nonnegative, default=0, help="base seed; run i uses seed+i (default 0)")
     mc.add_argument("--jobs", type=_positive, default=None, help="worker processes (default: all cores)")
-    mc.add_argument("--solver", default="grid", choices=["grid"], help="planner (default grid)")
+    mc.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES), help="planner (default grid)")
+    mc.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (default 1, greedy)")
     mc.add_argument("--out", default="results/mc", help="output directory (default results/mc)")
     mc.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -60,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("config")
     run.add_argument("--strategy", required=True, choices=list(STRATEGY_NAMES))
     run.add_argument("--seed", type=_nonnegative, default=0)
-    run.add_argument("--solver", default="grid", choices=["grid"])
+    run.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES))
+    run.add_argument("--horizon", type=_positive, default=1)
     run.add_argument("--out", default=None, help="directory for mission.json and steps.csv")
     return p
 
@@ -80,13 +83,19 @@ def main(argv: list[str] | None = None) -> int:
 
 def _cmd_mc(args, scenario) -> int:
     from momp_opt.montecarlo import format_table, run_monte_carlo
+    from momp_opt.solvers.base import make_planner
 
+    try:
+        make_planner(args.solver, scenario, args.horizon)
+    except ValueError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
     res = run_monte_carlo(scenario, args.strategies, runs=args.runs, seed=args.seed, jobs=args.jobs,
-                          solver=args.solver, progress=not args.no_progress)
+                          solver=args.solver, progress=not args.no_progress, horizon=args.horizon)
     res.summary["wall_time_s"] = res.wall_time
     out = res.write(args.out)
     print(f"{scenario.name}: {args.runs} runs x {len(args.strategies)} strategies, seed {args.seed}, "
-          f"solver {args.solver}, {res.wall_time:.1f} s wall")
+          f"solver {args.solver}, horizon {args.horizon}, {res.wall_time:.1f} s wall")
     print(format_table(res.summary))
     print(f"\nwrote {out / 'summary.json'} and {out / 'runs.csv'}")
     return 0
@@ -97,7 +106,12 @@ def _cmd_run(args, scenario) -> int:
     from momp_opt.simulation import run_mission
     from momp_opt.solvers.base import make_planner
 
-    res = run_mission(scenario, args.strategy, args.seed, planner=make_planner(args.solver, scenario))
+    try:
+        planner = make_planner(args.solver, scenario, args.horizon)
+    except ValueError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
+    res = run_mission(scenario, args.strategy, args.seed, planner=planner)
     row = res.summary_row()
     print(json.dumps(row, indent=2))
     if args.out:

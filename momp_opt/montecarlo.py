@@ -71,10 +71,12 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, Any]:
             "only_second": only_b, "p_value": p}
 
 
-def _mission_task(args: tuple[Scenario, str, str, int]) -> dict[str, Any]:
-    scenario, strategy, solver, seed = args
+def _mission_task(args: tuple[Scenario, str, str, int, int]) -> dict[str, Any]:
+    scenario, strategy, solver, horizon, seed = args
     try:
-        planner = make_planner(solver, scenario)  # cheap to build; keeps each task self-contained
+        # A fresh planner per mission: no warm start leaks between missions, so results do not
+        # depend on task order or worker count.
+        planner = make_planner(solver, scenario, horizon)
         result = run_mission(scenario, strategy, seed, planner=planner, record=False)
         row = result.summary_row()
         for key in SERIES_KEYS:
@@ -146,6 +148,7 @@ def run_monte_carlo(
     jobs: int | None = None,
     solver: str = "grid",
     progress: bool | Callable[[int, int], None] = True,
+    horizon: int = 1,
 ) -> MonteCarloResult:
     """Run ``runs`` missions per strategy on common random numbers.
 
@@ -161,9 +164,11 @@ def run_monte_carlo(
     jobs : int, optional
         Worker processes (default: all cores). Results are identical for any value.
     solver : str
-        Planner name (``grid``).
+        Planner name (``grid``, ``ipopt``, ``sqp``).
     progress : bool or callable
         Show a progress bar on stderr, or call ``progress(done, total)``.
+    horizon : int
+        Planning look-ahead N (1 = greedy).
 
     Returns
     -------
@@ -173,7 +178,8 @@ def run_monte_carlo(
     jobs = jobs or os.cpu_count() or 1
     # Longest missions first keeps the pool busy to the end.
     order = {"momp": 0, "adaptive": 1, "naive": 2}
-    tasks = [(scenario, s, solver, seed + i) for s in sorted(strategies, key=lambda s: order.get(s, 3))
+    make_planner(solver, scenario, horizon)  # fail on a bad solver/horizon before any work
+    tasks = [(scenario, s, solver, horizon, seed + i) for s in sorted(strategies, key=lambda s: order.get(s, 3))
              for i in range(runs)]
     started = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -191,6 +197,7 @@ def run_monte_carlo(
     bar(None)
     rows.sort(key=lambda r: (r["seed"], list(strategies).index(r["strategy"])))
     summary = summarize(rows, scenario, strategies, runs, seed)
+    summary["solver"], summary["horizon"] = solver, horizon
     return MonteCarloResult(rows, summary, time.perf_counter() - started)
 
 

@@ -25,9 +25,12 @@ u. We use the smoothed, trace-preserving form
 
 which is smooth everywhere, has trace q_a exactly, equals q_a I / 2 (the heading average) at
 u = 0, and differs from q_a e e^T by q_a eps^2 / (a^2 + eps^2) (I/2 - e e^T), i.e. by a relative
-1e-4 at a = 1e-3 and 1e-10 at a = 1 on the q_a term alone. Since Q_pv enters Sigma_r(k+1|k+1) with
-the factor T^3/3 (about 3e-5 m^2 here) the resulting relative error of the outputs is below 1e-10
-for a >= 1e-3 on the paper scenario (checked against numpy in ``tests/test_symbolic.py``).
+1e-6 at a = 1e-3 and 1e-12 at a = 1 on the q_a term alone. Since Q_pv enters Sigma_r(k+1|k+1) with
+the factor T^3/3 (about 3e-5 m^2 here), the resulting relative error of the outputs stays below
+3e-11 for a >= 1e-3 on the paper scenario, also for covariances shrunk 1000-fold (checked against
+numpy in ``tests/test_symbolic.py``; eps = 1e-5 would already give 3e-9). The price is a curvature
+of order q_a / eps^2 inside the ball |u| < eps, so planners should not start a solver exactly at
+u = 0 (:class:`momp_opt.solvers.nlp.NLPPlanner` moves such starts off zero).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from momp_opt.config import Scenario
 from momp_opt.models import SOP_DIM, UAV_DIM, SystemModel
 
 #: Smoothing of the direction-dependent q_a term of Q_c at a -> 0 (see the module docstring), m/s^2.
-SMOOTH_EPS = 1e-5
+SMOOTH_EPS = 1e-6
 
 _CACHE: dict[tuple, ca.Function] = {}
 

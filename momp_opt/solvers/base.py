@@ -64,10 +64,31 @@ class Planner(Protocol):
         ...
 
 
-def make_planner(solver: str, scenario: Scenario) -> Planner:
-    """Planner factory by solver name (``grid``)."""
+SOLVER_NAMES = ("grid", "ipopt", "sqp")
+
+
+def make_planner(solver: str, scenario: Scenario, horizon: int = 1) -> Planner:
+    """Planner factory by solver name.
+
+    Parameters
+    ----------
+    solver : str
+        ``grid`` (the paper's exhaustive search, greedy only), ``ipopt`` or ``sqp`` (CasADi NLPs of
+        :mod:`momp_opt.solvers.nlp`, greedy or N-step receding horizon).
+    scenario : Scenario
+    horizon : int
+        Look-ahead N; 1 is the paper's greedy planner.
+    """
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon: must be a positive integer, got {horizon!r}")
     if solver == "grid":
+        if horizon != 1:
+            raise ValueError(f"horizon: the grid solver is greedy (horizon 1), got {horizon}")
         from momp_opt.solvers.grid import GridPlanner
 
         return GridPlanner(scenario)
-    raise ValueError(f"solver: unknown name {solver!r} (available: grid)")
+    if solver in ("ipopt", "sqp"):
+        from momp_opt.solvers.nlp import NLPPlanner
+
+        return NLPPlanner(scenario, solver, horizon=horizon)
+    raise ValueError(f"solver: unknown name {solver!r} (available: {', '.join(SOLVER_NAMES)})")

@@ -1,0 +1,413 @@
+"""Continuous NLP planner: the problem (40) solved by IPOPT or SQP over a receding horizon.
+
+Decision variables are the acceleration vectors u_j = g_r(a_j, theta_j) = [a_x, a_y] of (1),
+j = 0..N-1. The cost is the weighted sum (39) over the horizon,
+
+    w1 sum_j ||r_hat(k+j+1|k) - r_t||^2 + w2 sum_j tr Sigma_r(k+j+1|k+j+1),
+
+with the open-loop mean and the predict + update covariance of :mod:`momp_opt.symbolic`
+(eqs. (3)-(5), (13)-(14)); N = 1 is the paper's greedy problem. The constraints (8) at every
+horizon step are written smoothly as squared norms,
+
+    |u_j|^2 <= a_max^2,   ||v_j + T u_j||^2 <= v_limit^2,   v_{j+1} = v_j + T u_j  (open loop),
+
+with v_limit = v_max or v'_max of (41). The nlpsol is built once per planner, with the belief
+(mean, lower triangle of the covariance, anchor position), the weights and v_limit as parameters.
+
+Each step (:meth:`NLPPlanner.plan`):
+
+1. evaluates a coarse input grid (:func:`momp_opt.solvers.grid.input_grid`, default 5 x 24) with the
+   batched numpy belief of :mod:`momp_opt.belief`;
+2. starts the NLP from the previous step's solution (shifted) and from the best few feasible grid
+   candidates (for N > 1 each is held over the horizon while (8) allows it, then the UAV coasts);
+3. projects each solution onto (8) (speed first, then |u|) and rejects it if a violation above
+   1e-6 remains;
+4. returns the best surviving solution unless the best grid candidate is at least as good, so the
+   planner never does worse than the coarse grid (for N = 1 both costs are evaluated by the same
+   numpy code, so the comparison is exact).
+
+If every NLP start fails (exception, non-finite output, or the solver not reporting success), the
+step falls back to the grid (the scenario's GridPlanner, or the coarse grid if better) and the
+result carries ``fallback=True``. If no grid candidate satisfies (8), the NLP is started from the
+braking input of :func:`momp_opt.criteria.braking_input` (the input of least next speed); if that
+does not give a feasible solution either, the braking input is returned, with ``feasible`` telling
+whether it satisfies (8) (it does not when no input can, as in GridPlanner).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from momp_opt import belief, criteria
+from momp_opt.config import Scenario
+from momp_opt.models import POS, VEL, SystemModel
+from momp_opt.objectives import J1, weighted_cost
+from momp_opt.solvers.base import PlanningProblem, PlanResult
+from momp_opt.solvers.grid import GridPlanner
+from momp_opt.symbolic import build_belief_function
+
+SOLVERS = ("ipopt", "sqp")
+FEAS_TOL = 1e-6
+
+
+def _ipopt_options(hessian: str, horizon: int) -> dict:
+    opts = {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.print_timing_statistics": "no",
+        "ipopt.hessian_approximation": hessian,
+        "ipopt.max_iter": 200,
+    }
+    if horizon > 1:
+        # measured (studies/nlp_timing.py): same cost to ~1e-15 relative at half the iterations
+        opts.update({"ipopt.tol": 1e-6, "ipopt.limited_memory_max_history": 20})
+    return opts
+
+
+def _sqp_options(hessian: str) -> dict:
+    return {
+        "qpsol": "qrqp",
+        "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "hessian_approximation": hessian,
+        "convexify_strategy": "regularize",
+        "max_iter": 100,
+        "tol_pr": 1e-9,
+        "tol_du": 1e-9,
+        "min_step_size": 1e-12,
+    }
+
+
+@dataclass
+class NLPStats:
+    """Counters over the planner's lifetime.
+
+    Attributes
+    ----------
+    steps : planning calls
+    solves : NLP solves started
+    failures : solves that raised, returned non-finite values or did not report success
+    rejected : successful solves whose projected solution still violated (8) by more than 1e-6
+    grid_wins : steps where the coarse-grid candidate was returned because no NLP solution beat it
+    fallbacks : steps where every solve failed and the grid planned (``fallback=True``)
+    """
+
+    steps: int = 0
+    solves: int = 0
+    failures: int = 0
+    rejected: int = 0
+    grid_wins: int = 0
+    fallbacks: int = 0
+
+
+class NLPPlanner:
+    """Gradient-based planner of (40) with IPOPT or CasADi's SQP method (qrqp QPs).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    solver : {"ipopt", "sqp"}
+    horizon : int
+        N; 1 is the paper's greedy problem, N > 1 sums (39) over the horizon and returns u_0.
+    n_starts : int
+        Number of best feasible coarse-grid candidates the NLP is started from (besides the
+        previous solution).
+    coarse_grid : (int, int)
+        (n_accel, n_heading) of the coarse grid used for the starts and as the safety net.
+    hessian : {"exact", "limited-memory"}, optional
+        Hessian of the Lagrangian. Default: "exact" for greedy IPOPT, "limited-memory" (BFGS)
+        otherwise, the faster choice at the same cost in studies/nlp_timing.py (the exact Hessian
+        of the N-step rollout costs about 4 N objective evaluations; IPOPT's fixed per-iteration
+        overhead favours the exact Hessian's fewer iterations at N = 1).
+    warm_start : bool
+        Also start from the previous step's solution (shifted by one step for N > 1).
+    fallback : Planner, optional
+        Used when every solve fails; default GridPlanner(scenario).
+    solver_options : mapping, optional
+        Extra options merged into the nlpsol options.
+
+    Attributes
+    ----------
+    name : str
+        ``ipopt`` / ``sqp``, with ``-N<horizon>`` appended when N > 1.
+    stats : NLPStats
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        solver: str = "ipopt",
+        horizon: int = 1,
+        *,
+        n_starts: int = 2,
+        coarse_grid: tuple[int, int] = (5, 24),
+        hessian: str | None = None,
+        warm_start: bool = True,
+        fallback=None,
+        solver_options: Mapping | None = None,
+    ):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver: unknown NLP solver {solver!r} (available: {', '.join(SOLVERS)})")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1 (got {horizon})")
+        self.scenario = scenario
+        self.solver = solver
+        self.horizon = int(horizon)
+        self.n_starts = int(n_starts)
+        self.warm_start = warm_start
+        self.name = solver if horizon == 1 else f"{solver}-N{horizon}"
+        self.model = SystemModel.from_scenario(scenario)
+        self.R = np.diag(scenario.measurement_variances)
+        self.coarse = GridPlanner(scenario, n_accel=coarse_grid[0], n_heading=coarse_grid[1])
+        self.fallback = fallback if fallback is not None else GridPlanner(scenario)
+        self.hessian = hessian or ("exact" if solver == "ipopt" and horizon == 1 else "limited-memory")
+        self.stats = NLPStats()
+        self._prev: np.ndarray | None = None
+        self._build(solver_options or {})
+
+    # ------------------------------------------------------------------ construction
+
+    def _build(self, extra: Mapping) -> None:
+        sc, model, N = self.scenario, self.model, self.horizon
+        n = model.dim
+        lower = ca.Sparsity.lower(n)
+        rows, cols = lower.get_triplet()
+        self._tril = (np.asarray(rows), np.asarray(cols))
+        x = ca.SX.sym("x", n)
+        p_nz = ca.SX.sym("P", lower.nnz())
+        anchor = ca.SX.sym("anchor", 2)
+        w1, w2, vlim = ca.SX.sym("w1"), ca.SX.sym("w2"), ca.SX.sym("v_limit")
+        w = ca.SX.sym("u", 2 * N)
+        U = ca.reshape(w, 2, N)
+        # the one cached symbolic belief model, inlined (SX call on SX arguments)
+        mean, cov = build_belief_function(sc, N)(x, ca.SX(lower, p_nz), anchor, U)
+        rt = ca.DM(sc.waypoint)
+        j1 = sum(ca.sumsqr(mean[0:2, j] - rt) for j in range(N))
+        j2 = sum(cov[0, j] + cov[2, j] for j in range(N))
+        f = w1 * j1 + w2 * j2
+        g = []
+        v = x[2:4]
+        for j in range(N):
+            u = U[:, j]
+            v = v + sc.T * u
+            g += [ca.sumsqr(u), ca.sumsqr(v) - vlim * vlim]
+        params = ca.vertcat(x, p_nz, anchor, w1, w2, vlim)
+        nlp = {"x": w, "p": params, "f": f, "g": ca.vertcat(*g)}
+        opts = {"expand": True, "print_time": False, "calc_lam_p": False, "error_on_fail": False}
+        opts.update(_ipopt_options(self.hessian, N) if self.solver == "ipopt" else _sqp_options(self.hessian))
+        opts.update(dict(extra))
+        plugin = "ipopt" if self.solver == "ipopt" else "sqpmethod"
+        self._solver = ca.nlpsol(f"momp_{self.name.replace('-', '_')}", plugin, nlp, opts)
+        self._cost_fn = ca.Function("horizon_cost", [params, w], [f])
+        self._ubg = np.tile([sc.a_max**2, 0.0], N)
+        self._lbg = np.full(2 * N, -np.inf)
+        self._lbx = np.full(2 * N, -sc.a_max)
+        self._ubx = np.full(2 * N, sc.a_max)
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. between missions)."""
+        self._prev = None
+
+    # ------------------------------------------------------------------ helpers
+
+    def _params(self, problem: PlanningProblem) -> np.ndarray:
+        return np.concatenate([
+            problem.mean, problem.cov[self._tril], problem.anchor_state[:2],
+            [problem.w1, problem.w2, problem.v_limit],
+        ])
+
+    def _project(self, U: np.ndarray, v0: np.ndarray, v_limit: float) -> tuple[np.ndarray, float]:
+        """Project each u_j onto (8) (speed disc, then |u| <= a_max) along the open-loop velocity.
+
+        Returns the projected (2, N) inputs and the largest remaining violation of (8).
+        """
+        sc = self.scenario
+        U = U.copy()
+        v = np.asarray(v0, dtype=float).copy()
+        worst = 0.0
+        for j in range(U.shape[1]):
+            u = U[:, j]
+            vn = v + sc.T * u
+            s = math.hypot(vn[0], vn[1])
+            if s > v_limit:
+                u = (vn * (v_limit / s) - v) / sc.T
+            a = math.hypot(u[0], u[1])
+            if a > sc.a_max:
+                u = u * (sc.a_max / a)
+            # (a, theta) is what the UAV applies: evaluate (8) on exactly that representation
+            a, th = math.hypot(u[0], u[1]), math.atan2(u[1], u[0])
+            u = np.array([a * math.cos(th), a * math.sin(th)])
+            v = v + sc.T * u
+            worst = max(worst, a - sc.a_max, math.hypot(v[0], v[1]) - v_limit)
+            U[:, j] = u
+        return U, worst
+
+    def _hold_sequence(self, u0: np.ndarray, v0: np.ndarray, v_limit: float) -> np.ndarray:
+        """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards (feasible if u0 is)."""
+        U = np.zeros((2, self.horizon))
+        v = np.asarray(v0, dtype=float).copy()
+        for j in range(self.horizon):
+            if j == 0 or np.linalg.norm(v + self.scenario.T * u0) <= v_limit:
+                U[:, j] = u0
+                v = v + self.scenario.T * u0
+            else:
+                break
+        return U
+
+    def _off_zero(self, U: np.ndarray, problem: PlanningProblem) -> np.ndarray:
+        """Move start inputs with |u| < 1e-3 to |u| = 1e-2 towards the waypoint.
+
+        Inside |u| < eps the smoothed Q_c of :mod:`momp_opt.symbolic` has curvature ~ q_a / eps^2,
+        so a solver started at u = 0 (the grid's coasting candidate) would crawl.
+        """
+        small = np.hypot(U[0], U[1]) < 1e-3
+        if not small.any():
+            return U
+        d = self.scenario.waypoint - (problem.mean[POS] + self.scenario.T * problem.mean[VEL])
+        nd = float(np.linalg.norm(d))
+        e = d / nd if nd > 0.0 else np.array([1.0, 0.0])
+        U = U.copy()
+        U[:, small] = 1e-2 * e[:, None]
+        return U
+
+    def _braking_sequence(self, v0: np.ndarray) -> np.ndarray:
+        """Brake with min(a_max, |v|/T) against the velocity at every step (least next speeds)."""
+        sc = self.scenario
+        U = np.zeros((2, self.horizon))
+        v = np.asarray(v0, dtype=float).copy()
+        for j in range(self.horizon):
+            a, th = criteria.braking_input(v, sc.T, sc.a_max)
+            U[:, j] = a * math.cos(th), a * math.sin(th)
+            v = v + sc.T * U[:, j]
+        return U
+
+    def _step_costs(self, problem: PlanningProblem, accel: np.ndarray) -> np.ndarray:
+        """Greedy cost w1 J1 + w2 J2 (39) of candidate accelerations (C, 2), numpy path as GridPlanner."""
+        sc = self.scenario
+        j1 = J1(belief.predicted_positions(problem.mean, accel, sc.T), sc.waypoint)
+        j2 = None
+        if problem.w2 != 0.0:
+            a = np.hypot(accel[:, 0], accel[:, 1])
+            th = np.arctan2(accel[:, 1], accel[:, 0])
+            Q = self.model.Q_pv(a, th)
+            xx, _, yy = belief.posterior_position_terms(
+                self.model, problem.mean, problem.cov, accel, Q[:, 0, 0], Q[:, 0, 1], Q[:, 1, 1],
+                problem.anchor_state, self.R,
+            )
+            j2 = xx + yy
+        return weighted_cost(problem.w1, j1, problem.w2, j2)
+
+    def _costs(self, problem: PlanningProblem, params: np.ndarray, seqs: list[np.ndarray]) -> np.ndarray:
+        """Objective of input sequences (2, N): numpy for N = 1, the symbolic rollout for N > 1."""
+        if not seqs:
+            return np.empty(0)
+        if self.horizon == 1:
+            return np.asarray(self._step_costs(problem, np.stack([s[:, 0] for s in seqs])), dtype=float)
+        return np.array([float(self._cost_fn(params, s.ravel(order="F"))) for s in seqs])
+
+    def _solve(self, x0: np.ndarray, params: np.ndarray) -> np.ndarray | None:
+        """One NLP solve from x0; None on any failure (exception, non-finite, not success)."""
+        self.stats.solves += 1
+        try:
+            sol = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+            w = np.asarray(sol["x"], dtype=float).ravel()
+            if w.shape != (2 * self.horizon,) or not np.all(np.isfinite(w)) or not np.isfinite(float(sol["f"])):
+                raise FloatingPointError("non-finite NLP solution")
+            if not self._solver.stats().get("success", False):
+                raise RuntimeError("NLP solver did not report success")
+        except Exception:  # noqa: BLE001 - any solver failure falls back to the grid
+            self.stats.failures += 1
+            return None
+        return w.reshape(2, self.horizon, order="F")
+
+    # ------------------------------------------------------------------ planning
+
+    def plan(self, problem: PlanningProblem) -> PlanResult:
+        """Solve (40) for this step; never worse than the coarse grid (module docstring)."""
+        self.stats.steps += 1
+        v0 = problem.mean[VEL]
+        params = self._params(problem)
+
+        # 1. coarse grid: starts and safety net
+        idx = np.flatnonzero(self.coarse.feasible(problem))
+        grid_seqs: list[np.ndarray] = []
+        grid_costs = np.empty(0)
+        if idx.size:
+            greedy = self.coarse.costs(problem, idx)
+            order = np.argsort(greedy, kind="stable")[: max(self.n_starts, 1)]
+            grid_seqs = [self._hold_sequence(self.coarse.accel[idx[i]], v0, problem.v_limit) for i in order]
+            grid_costs = greedy[order] if self.horizon == 1 else self._costs(problem, params, grid_seqs)
+
+        # 2. starts: the previous solution (shifted) and the best grid candidates (or the brake)
+        if not grid_seqs and not self._brake_feasible(problem):
+            return self._brake(problem, params, failed=False)  # no input satisfies (8): nothing to solve
+        starts: list[np.ndarray] = []
+        if self.warm_start and self._prev is not None:
+            starts.append(np.hstack([self._prev[:, 1:], self._prev[:, -1:]]))
+        starts += grid_seqs[: self.n_starts] if grid_seqs else [self._braking_sequence(v0)]
+
+        # 3. solve, project onto (8), keep the feasible solutions
+        sols: list[np.ndarray] = []
+        n_ok = 0
+        for s in starts:
+            U = self._solve(self._off_zero(s, problem).ravel(order="F"), params)
+            if U is None:
+                continue
+            n_ok += 1
+            U, viol = self._project(U, v0, problem.v_limit)
+            if viol > FEAS_TOL:
+                self.stats.rejected += 1
+                continue
+            sols.append(U)
+        failed = bool(starts) and n_ok == 0
+        if failed:  # every start failed: the grid planner plans this step
+            self.stats.fallbacks += 1
+            fb = self.fallback.plan(problem)
+            if fb.feasible:
+                u = np.array([fb.a * math.cos(fb.theta), fb.a * math.sin(fb.theta)])
+                sols.append(self._hold_sequence(u, v0, problem.v_limit))
+        costs = self._costs(problem, params, sols)
+
+        # 4. the best solution unless the best grid candidate is at least as good
+        cands, cand_costs = sols, list(costs)
+        if grid_seqs:
+            g = int(np.argmin(grid_costs))
+            if not (cand_costs and min(cand_costs) < grid_costs[g]):
+                self.stats.grid_wins += not failed
+                return self._result(grid_seqs[g], float(grid_costs[g]), failed)
+        if cand_costs:
+            b = int(np.argmin(cand_costs))
+            return self._result(cands[b], float(cand_costs[b]), failed)
+
+        # 5. nothing feasible found: brake
+        return self._brake(problem, params, failed)
+
+    def _brake_feasible(self, problem: PlanningProblem) -> bool:
+        """Whether the braking input (least next speed) satisfies (8), i.e. whether any input does."""
+        a, theta = criteria.braking_input(problem.mean[VEL], self.scenario.T, self.scenario.a_max)
+        g = np.array([a * math.cos(theta), a * math.sin(theta)])
+        return bool(criteria.next_speed(problem.mean[VEL], g, self.scenario.T) <= problem.v_limit)
+
+    def _brake(self, problem: PlanningProblem, params: np.ndarray, failed: bool) -> PlanResult:
+        """The braking input of :func:`criteria.braking_input`; feasible iff it satisfies (8)."""
+        self._prev = None
+        v0 = problem.mean[VEL]
+        a, theta = criteria.braking_input(v0, self.scenario.T, self.scenario.a_max)
+        ok = self._brake_feasible(problem)
+        cost = float(self._costs(problem, params, [self._braking_sequence(v0)])[0]) if ok else float("nan")
+        return PlanResult(a, theta, cost, feasible=ok, fallback=failed)
+
+    def _result(self, U: np.ndarray, cost: float, fallback: bool) -> PlanResult:
+        self._prev = U.copy()
+        ux, uy = float(U[0, 0]), float(U[1, 0])
+        return PlanResult(math.hypot(ux, uy), math.atan2(uy, ux), cost, feasible=True, fallback=fallback)
+
+
+__all__ = ["NLPPlanner", "NLPStats", "SOLVERS"]

@@ -1,0 +1,205 @@
+"""NLP planners (momp_opt.solvers.nlp): constraints (8), never worse than the coarse grid, fallback, closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import PAPER_SIM
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from momp_opt import belief, criteria
+from momp_opt.config import load_scenario
+from momp_opt.models import POS, SystemModel, accel_vector
+from momp_opt.simulation import initial_truth, prior_covariance, run_mission
+from momp_opt.solvers.base import PlanningProblem
+from momp_opt.solvers.grid import GridPlanner
+from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner
+
+_SC = load_scenario(PAPER_SIM)
+_MODEL = SystemModel.from_scenario(_SC)
+_R = np.diag(_SC.measurement_variances)
+_PLANNERS = {"ipopt": NLPPlanner(_SC, "ipopt"), "sqp": NLPPlanner(_SC, "sqp")}
+_COARSE = GridPlanner(_SC, n_accel=5, n_heading=24)
+_FINE = GridPlanner(_SC)
+WEIGHTS = [(1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+
+
+def _problem(pos, vel, shrink, weights, capped, anchor_shift=(0.0, 0.0)):
+    mean = initial_truth(_SC).astype(float)
+    mean[0:2], mean[2:4] = pos, vel
+    cov = shrink * prior_covariance(_SC)
+    v_limit = criteria.speed_cap(mean[POS], _SC.waypoint, _SC.a_max, _SC.v_max) if capped else _SC.v_max
+    anchor = _SC.anchor.state.copy()
+    anchor[:2] += anchor_shift
+    return PlanningProblem(mean, cov, anchor, weights[0], weights[1], v_limit)
+
+
+def _cost_of(problem, a, theta):
+    """w1 J1 + w2 J2 at (a, theta) through the dense numpy reference."""
+    x_pred, P = belief.predict_update_covariance(_MODEL, problem.mean, problem.cov, a, theta, problem.anchor_state, _R)
+    j1 = float(np.sum((x_pred[:2] - _SC.waypoint) ** 2))
+    return problem.w1 * j1 + (problem.w2 * float(np.trace(P[POS, POS])) if problem.w2 else 0.0)
+
+
+def _check_eq8(res, problem):
+    v = problem.mean[2:4]
+    if res.feasible:
+        assert res.a <= _SC.a_max + FEAS_TOL
+        assert criteria.next_speed(v, accel_vector(res.a, res.theta), _SC.T) <= problem.v_limit + FEAS_TOL
+        assert np.isfinite(res.cost)
+    else:  # only when no input can satisfy (8): even the hardest brake leaves the speed above the limit
+        assert (res.a, res.theta) == criteria.braking_input(v, _SC.T, _SC.a_max)
+        assert np.linalg.norm(v) - _SC.T * _SC.a_max > problem.v_limit
+        assert np.isnan(res.cost)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    x=st.floats(-100.0, 500.0),
+    y=st.floats(-100.0, 400.0),
+    speed_frac=st.floats(0.0, 1.0),
+    heading=st.floats(-np.pi, np.pi),
+    shrink=st.sampled_from([1.0, 0.1, 0.01]),
+    weights=st.sampled_from(WEIGHTS),
+    capped=st.booleans(),
+    solver=st.sampled_from(["ipopt", "sqp"]),
+)
+def test_output_satisfies_eq8_and_beats_coarse_grid(x, y, speed_frac, heading, shrink, weights, capped, solver):
+    vel = speed_frac * _SC.v_max * np.array([np.cos(heading), np.sin(heading)])
+    problem = _problem(np.array([x, y]), vel, shrink, weights, capped)
+    planner = _PLANNERS[solver]
+    planner.reset()
+    res = planner.plan(problem)
+    _check_eq8(res, problem)
+    grid = _COARSE.plan(problem)
+    if grid.feasible:
+        assert res.feasible
+        assert res.cost <= grid.cost + 1e-9
+    if res.feasible:  # the reported cost is the cost of the returned input
+        assert res.cost == pytest.approx(_cost_of(problem, res.a, res.theta), rel=1e-9)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqp"])
+@pytest.mark.parametrize("weights", WEIGHTS)
+def test_greedy_cost_not_above_coarse_grid(solver, weights):
+    """Random beliefs (seeded), warm start carried across them as in closed loop."""
+    rng = np.random.default_rng(11)
+    planner = _PLANNERS[solver]
+    planner.reset()
+    for _ in range(4):
+        problem = _problem(rng.uniform(-50, 450, 2), rng.uniform(-10, 10, 2), rng.choice([1.0, 0.05]), weights,
+                           bool(rng.integers(2)), rng.normal(0, 5, 2))
+        res = planner.plan(problem)
+        grid = _COARSE.plan(problem)
+        _check_eq8(res, problem)
+        assert grid.feasible and res.feasible
+        assert res.cost <= grid.cost + 1e-9
+
+
+def test_nlp_improves_on_grid_somewhere():
+    """The continuous optimum is typically off the grid: strictly better than the paper's fine grid."""
+    problem = _problem(np.array([10.0, 5.0]), np.array([3.0, 1.0]), 1.0, (1.0, 1.0), False)
+    res = _PLANNERS["ipopt"].plan(problem)
+    assert res.cost < _FINE.plan(problem).cost - 1e-6
+    sqp = _PLANNERS["sqp"].plan(problem)
+    assert sqp.cost == pytest.approx(res.cost, rel=1e-9)
+
+
+class _Raising:
+    def __call__(self, **kwargs):
+        raise RuntimeError("injected solver failure")
+
+    def stats(self):
+        return {"success": True}
+
+
+class _NaN:
+    def __init__(self, success=True):
+        self.success = success
+
+    def __call__(self, x0, **kwargs):
+        x = np.full_like(np.asarray(x0, dtype=float), np.nan) if self.success else np.asarray(x0) * 0.5
+        return {"x": x, "f": np.nan if self.success else 1.0}
+
+    def stats(self):
+        return {"success": False if not self.success else True, "return_status": "injected"}
+
+
+@pytest.mark.parametrize("fake", [_Raising(), _NaN(), _NaN(success=False)], ids=["raise", "nan", "no-success"])
+def test_solver_failure_falls_back_to_grid(monkeypatch, fake):
+    planner = NLPPlanner(_SC, "ipopt")
+    monkeypatch.setattr(planner, "_solver", fake)
+    problem = _problem(np.array([50.0, 20.0]), np.array([2.0, 4.0]), 1.0, (1.0, 1.0), True)
+    res = planner.plan(problem)
+    assert res.fallback and res.feasible
+    _check_eq8(res, problem)
+    # the grid's answer: the better of the scenario's grid and the coarse grid
+    best = min(_FINE.plan(problem).cost, _COARSE.plan(problem).cost)
+    assert res.cost == pytest.approx(best, rel=1e-12)
+    assert planner.stats.fallbacks == 1 and planner.stats.failures == planner.stats.solves >= 1
+
+
+def test_infeasible_state_brakes():
+    """Fast and next to the waypoint under the cap (41): no input satisfies (8), as in test_planner."""
+    problem = _problem(_SC.waypoint + np.array([0.5, 0.0]), np.array([0.0, 15.0]), 1.0, (1.0, 0.0), True)
+    for planner in _PLANNERS.values():
+        res = planner.plan(problem)
+        assert not res.feasible and not res.fallback
+        assert res.a == pytest.approx(_SC.a_max) and res.theta == pytest.approx(-np.pi / 2)
+        _check_eq8(res, problem)
+
+
+def test_only_braking_region_feasible():
+    """Speed just above the limit, -v between two grid headings: no coarse-grid input satisfies (8), braking does."""
+    heading = np.deg2rad(7.5)  # the coarse headings are 15 deg apart, -v is 7.5 deg off the nearest ones
+    vel = 20.498 * np.array([np.cos(heading), np.sin(heading)])  # v - T a_max = 19.998 m/s <= v_max
+    problem = _problem(np.array([100.0, 50.0]), vel, 1.0, (1.0, 1.0), False)
+    assert not _COARSE.plan(problem).feasible
+    for planner in _PLANNERS.values():
+        res = planner.plan(problem)
+        assert res.feasible
+        _check_eq8(res, problem)
+
+
+def test_horizon_planner():
+    planner = NLPPlanner(_SC, "ipopt", horizon=3)
+    assert planner.name == "ipopt-N3"
+    problem = _problem(np.array([20.0, -10.0]), np.array([8.0, 6.0]), 0.1, (1.0, 1.0), True)
+    res = planner.plan(problem)
+    _check_eq8(res, problem)
+    # never worse than the coarse grid's best candidate held over the horizon
+    grid = _COARSE.plan(problem)
+    seq = planner._hold_sequence(accel_vector(grid.a, grid.theta), problem.mean[2:4], problem.v_limit)
+    assert res.cost <= float(planner._cost_fn(planner._params(problem), seq.ravel(order="F"))) + 1e-9
+    assert planner._prev.shape == (2, 3)
+    res2 = planner.plan(problem)  # warm-started from the shifted previous solution
+    assert res2.cost <= res.cost * (1 + 1e-9)
+
+
+def test_invalid_arguments():
+    with pytest.raises(ValueError):
+        NLPPlanner(_SC, "snopt")
+    with pytest.raises(ValueError):
+        NLPPlanner(_SC, "ipopt", horizon=0)
+
+
+def test_closed_loop_mission():
+    sc = _SC.replace(timeout=3.0)
+    planner = NLPPlanner(sc, "ipopt")
+    r = run_mission(sc, "adaptive", 2, planner=planner)
+    assert r.solver == "ipopt"
+    assert r.steps == 30 and r.status == "timeout"
+    assert r.fallback_steps == 0
+    inputs = r.record.input[:-1]
+    assert np.all(np.isfinite(inputs)) and np.all(inputs[:, 0] <= sc.a_max + FEAS_TOL)
+    assert planner.stats.steps == 30 and planner.stats.failures == 0
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqp"])
+def test_coasting_optimum_at_zero_input(solver):
+    """At the waypoint at rest J1 is minimal at u = 0, where Q_c is smoothed: the coast is returned."""
+    problem = _problem(_SC.waypoint.copy(), np.zeros(2), 0.1, (1.0, 0.0), True)
+    res = _PLANNERS[solver].plan(problem)
+    _check_eq8(res, problem)
+    assert res.cost <= 1e-9 and res.a <= 1e-3
