@@ -196,8 +196,7 @@ def run_monte_carlo(
                 bar(len(rows))
     bar(None)
     rows.sort(key=lambda r: (r["seed"], list(strategies).index(r["strategy"])))
-    summary = summarize(rows, scenario, strategies, runs, seed)
-    summary["solver"], summary["horizon"] = solver, horizon
+    summary = summarize(rows, scenario, strategies, runs, seed, solver=solver, horizon=horizon)
     return MonteCarloResult(rows, summary, time.perf_counter() - started)
 
 
@@ -315,11 +314,18 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
 
 
 def summarize(
-    rows: Sequence[dict[str, Any]], scenario: Scenario, strategies: Sequence[str], runs: int, seed: int
+    rows: Sequence[dict[str, Any]],
+    scenario: Scenario,
+    strategies: Sequence[str],
+    runs: int,
+    seed: int,
+    solver: str = "grid",
+    horizon: int = 1,
 ) -> dict[str, Any]:
     """The ``summary.json`` document: per-strategy metrics and paired McNemar tests.
 
-    Schema: ``{"runs", "seed", "config", "scenario", "strategies": {NAME: {...}}, "paired": {...}}``.
+    Schema: ``{"runs", "seed", "config", "scenario", "solver", "horizon", "estimator",
+    "strategies": {NAME: {...}}, "paired": {...}}``.
     """
     by_strategy = {s: [r for r in rows if r["strategy"] == s] for s in strategies}
     paired = {}
@@ -335,6 +341,9 @@ def summarize(
         "seed": seed,
         "config": scenario.source,
         "scenario": scenario.name,
+        "solver": solver,
+        "horizon": horizon,
+        "estimator": scenario.estimator.kind,
         "strategies": {s: strategy_metrics(by_strategy[s], scenario) for s in strategies},
         "paired": paired,
     }
