@@ -6,7 +6,7 @@ and reports success (Wilson 95 % CI), declared precision (share of declared miss
 d), mean time, FRMSE, FRMSD, position NEES (final and over time, with the share of time inside the
 chi-square band) and exact McNemar tests of each estimator against the paper's EKF.
 
-Optionally (``--calibrate``) it measures a covariance inflation kappa for the conservative stopping
+Optionally (``--calibrate EST,...``) it measures a covariance inflation kappa for the conservative stopping
 rule (``planner.stop_inflation``) from the consistency of each estimator on a *separate* block of
 calibration seeds (never the evaluation seeds): kappa = q95(NEES at declaration) / chi2_2^-1(0.95),
 i.e. the factor by which the filter's position covariance must grow for its 95th-percentile
@@ -19,7 +19,7 @@ rerun, so an interrupted study resumes where it stopped.
 Usage::
 
     python studies/estimator_consistency.py [--config configs/paper_sim.toml] [--runs 500]
-        [--estimators ekf,iekf,ukf] [--strategies adaptive] [--calibrate] [--jobs J]
+        [--estimators ekf,iekf,ukf] [--strategies adaptive] [--calibrate ekf,ukf] [--jobs J]
         [--out results/estimator_consistency]
 """
 
@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--estimators", default="ekf,iekf,ukf")
     p.add_argument("--strategies", default="adaptive")
-    p.add_argument("--calibrate", action="store_true", help="measure kappa and evaluate the conservative rule")
+    p.add_argument("--calibrate", default="",
+                   help="comma-separated estimators for which to measure kappa and evaluate the conservative rule")
     p.add_argument("--calibration-runs", type=int, default=200)
     p.add_argument("--jobs", type=int, default=None)
     p.add_argument("--out", default="results/estimator_consistency")
@@ -111,17 +112,17 @@ def main(argv: list[str] | None = None) -> int:
         results[est] = run_config(sc, est, strategies, args.runs, args.seed, args.jobs, out)
 
     kappas: dict[str, float] = {}
-    if args.calibrate:
-        for est in estimators:
-            sc = base.with_estimator(kind=est)
-            _, cal_rows = run_config(sc, f"{est}-calibration", ["adaptive"], args.calibration_runs,
-                                     args.seed + CALIBRATION_SEED_OFFSET, args.jobs, out)
-            kappa = calibrate_inflation(cal_rows, "adaptive")
-            kappas[est] = kappa
-            if kappa > 1.0:
-                label = f"{est}-conservative"
-                results[label] = run_config(sc.with_planner(stop_inflation=round(kappa, 3)), label, strategies,
-                                            args.runs, args.seed, args.jobs, out)
+    # The inflation only changes the certificate's strategies; naive's 5 m rule ignores it.
+    certified = [s for s in strategies if s != "naive"] or ["adaptive"]
+    for est in [e.strip() for e in args.calibrate.split(",") if e.strip()]:
+        sc = base.with_estimator(kind=est)
+        _, cal_rows = run_config(sc, f"{est}-calibration", ["adaptive"], args.calibration_runs,
+                                 args.seed + CALIBRATION_SEED_OFFSET, args.jobs, out)
+        kappas[est] = calibrate_inflation(cal_rows, "adaptive")
+        if kappas[est] > 1.0:
+            label = f"{est}-conservative"
+            results[label] = run_config(sc.with_planner(stop_inflation=round(kappas[est], 3)), label, certified,
+                                        args.runs, args.seed, args.jobs, out)
 
     table = build_table(results, strategies, reference="ekf" if "ekf" in results else estimators[0])
     (out / "table.json").write_text(json.dumps({"rows": table, "kappa": kappas}, indent=2))
@@ -140,6 +141,8 @@ def build_table(results: dict[str, tuple[dict, list[dict]]], strategies: list[st
     table = []
     for label, (summary, rows) in results.items():
         for s in strategies:
+            if s not in summary["strategies"]:
+                continue
             m = summary["strategies"][s]
             ref_rows = {r["seed"]: r["success"] for r in results[reference][1] if r["strategy"] == s}
             mine = {r["seed"]: r["success"] for r in rows if r["strategy"] == s}
