@@ -94,6 +94,15 @@ def joseph_update(mean: np.ndarray, cov: np.ndarray, innovation: np.ndarray, H: 
     return mean + K @ innovation, new_cov, float(innovation @ s_inv_nu)
 
 
+def linear_predict(model: SystemModel, belief: Gaussian, a: float, theta: float) -> Gaussian:
+    """Exact Kalman prediction through the linear dynamics (13) with input u = (a, theta).
+
+    Shared by every estimator: the dynamics are linear, only the pseudorange update differs.
+    """
+    mean = model.predict_mean(belief.mean, a, theta)
+    return Gaussian(mean, symmetrize(model.F @ belief.cov @ model.F.T + model.process_covariance(a, theta)))
+
+
 class ExtendedKalmanFilter:
     """The paper's EKF on x = [x_r, x_s1, ..., x_sm] with a known anchor (Section III-F).
 
@@ -114,9 +123,7 @@ class ExtendedKalmanFilter:
 
     def predict(self, belief: Gaussian, a: float, theta: float) -> Gaussian:
         """Propagate the belief with input u = (a, theta): x(k+1|k), Sigma(k+1|k)."""
-        m = self.model
-        mean = m.predict_mean(belief.mean, a, theta)
-        return Gaussian(mean, symmetrize(m.F @ belief.cov @ m.F.T + m.process_covariance(a, theta)))
+        return linear_predict(self.model, belief, a, theta)
 
     def update(self, belief: Gaussian, z: np.ndarray, anchor_state: np.ndarray) -> tuple[Gaussian, float]:
         """Fuse pseudoranges z (anchor first); returns the posterior and the NIS."""

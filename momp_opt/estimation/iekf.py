@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from momp_opt.estimation.ekf import Gaussian, joseph_update, symmetrize
+from momp_opt.estimation.ekf import Gaussian, joseph_update, linear_predict, symmetrize
 from momp_opt.models import SystemModel
 
 
@@ -161,9 +161,7 @@ class IteratedExtendedKalmanFilter:
 
     def predict(self, belief: Gaussian, a: float, theta: float) -> Gaussian:
         """Propagate the belief with input u = (a, theta): x(k+1|k), Sigma(k+1|k) of (13)."""
-        m = self.model
-        mean = m.predict_mean(belief.mean, a, theta)
-        return Gaussian(mean, symmetrize(m.F @ belief.cov @ m.F.T + m.process_covariance(a, theta)))
+        return linear_predict(self.model, belief, a, theta)
 
     def update(self, belief: Gaussian, z: np.ndarray, anchor_state: np.ndarray) -> tuple[Gaussian, float]:
         """Fuse pseudoranges z (anchor first) by iterated relinearisation; returns posterior and NIS."""

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from momp_opt.estimation.ekf import Gaussian, symmetrize
+from momp_opt.estimation.ekf import Gaussian, linear_predict, symmetrize
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel, pseudorange
 
 
@@ -206,9 +206,7 @@ class UnscentedKalmanFilter:
 
         Exact: the unscented transform of the linear map (13) equals the Kalman prediction.
         """
-        m = self.model
-        mean = m.predict_mean(belief.mean, a, theta)
-        return Gaussian(mean, symmetrize(m.F @ belief.cov @ m.F.T + m.process_covariance(a, theta)))
+        return linear_predict(self.model, belief, a, theta)
 
     def update(self, belief: Gaussian, z: np.ndarray, anchor_state: np.ndarray) -> tuple[Gaussian, float]:
         """Fuse pseudoranges z (anchor first) through sigma points; returns the posterior and the NIS."""
