@@ -9,8 +9,8 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
-from momp_opt.config import ConfigError, Scenario, load_scenario
-from momp_opt.simulation import MissionResult, run_mission
+from momp_opt.config import ConfigError, Scenario, load_scenario  # noqa: E402
+from momp_opt.simulation import MissionResult, run_mission  # noqa: E402
 
 __all__ = ["ConfigError", "MissionResult", "Scenario", "load_scenario", "run_mission"]
 __version__ = "0.1.0"
