@@ -90,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibrate", default="",
                    help="comma-separated estimators for which to measure kappa and evaluate the conservative rule")
     p.add_argument("--calibration-runs", type=int, default=200)
+    p.add_argument("--kappas", default="",
+                   help="also evaluate these fixed inflations (comma-separated) for the --calibrate estimators")
+    p.add_argument("--kappa-runs", type=int, default=None, help="seeds for the --kappas runs (default --runs)")
     p.add_argument("--jobs", type=int, default=None)
     p.add_argument("--out", default="results/estimator_consistency")
     p.add_argument("--reuse-ekf", default=None,
@@ -123,6 +126,11 @@ def main(argv: list[str] | None = None) -> int:
             label = f"{est}-conservative"
             results[label] = run_config(sc.with_planner(stop_inflation=round(kappas[est], 3)), label, certified,
                                         args.runs, args.seed, args.jobs, out)
+        # The trade-off curve: a fixed kappa between the paper's rule (1) and the measured one.
+        for kappa in [float(k) for k in args.kappas.split(",") if k.strip()]:
+            label = f"{est}-kappa{kappa:g}"
+            results[label] = run_config(sc.with_planner(stop_inflation=kappa), label, certified,
+                                        args.kappa_runs or args.runs, args.seed, args.jobs, out)
 
     table = build_table(results, strategies, reference="ekf" if "ekf" in results else estimators[0])
     (out / "table.json").write_text(json.dumps({"rows": table, "kappa": kappas}, indent=2))
