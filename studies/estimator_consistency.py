@@ -90,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibrate", default="",
                    help="comma-separated estimators for which to measure kappa and evaluate the conservative rule")
     p.add_argument("--calibration-runs", type=int, default=200)
+    p.add_argument("--run-measured", default=None,
+                   help="estimators whose measured kappa is evaluated on --runs seeds (default: all of --calibrate)")
     p.add_argument("--kappas", default="",
                    help="also evaluate these fixed inflations (comma-separated) for the --calibrate estimators")
     p.add_argument("--kappa-runs", type=int, default=None, help="seeds for the --kappas runs (default --runs)")
@@ -122,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         _, cal_rows = run_config(sc, f"{est}-calibration", ["adaptive"], args.calibration_runs,
                                  args.seed + CALIBRATION_SEED_OFFSET, args.jobs, out)
         kappas[est] = calibrate_inflation(cal_rows, "adaptive")
-        if kappas[est] > 1.0:
+        run_measured = args.run_measured is None or est in args.run_measured.split(",")
+        if kappas[est] > 1.0 and run_measured:
             label = f"{est}-conservative"
             results[label] = run_config(sc.with_planner(stop_inflation=round(kappas[est], 3)), label, certified,
                                         args.runs, args.seed, args.jobs, out)
