@@ -10,14 +10,20 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy import special, stats
 
 POSITION_DIM = 2
 
 
+@functools.lru_cache(maxsize=64)
 def eta_alpha(alpha: float, n: int = POSITION_DIM) -> float:
-    """eta_alpha = F^-1(1 - alpha; n, 0), the central chi-square quantile of Lemma IV.2."""
+    """eta_alpha = F^-1(1 - alpha; n, 0), the central chi-square quantile of Lemma IV.2.
+
+    Cached: it is asked for every step with the same (alpha, n), and scipy's ppf costs ~0.25 ms.
+    """
     return float(stats.chi2.ppf(1.0 - alpha, n))
 
 

@@ -233,7 +233,11 @@ class SystemModel:
         Qc = np.array([[self.q_a * c * c + qt * s * s, (self.q_a - qt) * c * s],
                        [(self.q_a - qt) * c * s, self.q_a * s * s + qt * c * c]])
         Q = self.Q_fixed.copy()
-        Q[PV, PV] = np.kron(self.pv_kernel, Qc)
+        M = self.pv_kernel
+        Q[0:2, 0:2] = M[0, 0] * Qc  # kron(M, Q_c) written out, block by block
+        Q[0:2, 2:4] = M[0, 1] * Qc
+        Q[2:4, 0:2] = M[1, 0] * Qc
+        Q[2:4, 2:4] = M[1, 1] * Qc
         return Q
 
     def predict_mean(self, x: np.ndarray, a: float, theta: float) -> np.ndarray:
