@@ -1,4 +1,5 @@
-"""The ``momp`` command: ``momp mc`` (Monte Carlo, Table II) and ``momp run`` (one mission)."""
+"""The ``momp`` command: ``momp mc`` (Monte Carlo, Table II), ``momp run`` (one mission) and the
+subcommands of :data:`COMMAND_MODULES`."""
 
 from __future__ import annotations
 
@@ -41,8 +42,15 @@ _positive = _integer_at_least(1)
 _nonnegative = _integer_at_least(0)
 
 
+# Modules that contribute subcommands: each has ``add_commands(subparsers)``, which adds its parsers
+# and sets ``func`` (``args -> exit code``) on each.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of the ``momp`` command."""
+    import importlib
+
     p = argparse.ArgumentParser(prog="momp", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -65,20 +73,31 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES))
     run.add_argument("--horizon", type=_positive, default=1)
     run.add_argument("--out", default=None, help="directory for mission.json and steps.csv")
+    mc.set_defaults(func=_with_scenario(_cmd_mc))
+    run.set_defaults(func=_with_scenario(_cmd_run))
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_commands(sub)
     return p
+
+
+def _with_scenario(command):
+    """Wrap ``command(args, scenario)`` as ``func(args)``: load and validate ``args.config`` first."""
+
+    def run(args) -> int:
+        try:
+            scenario = load_scenario(args.config)
+        except ConfigError as exc:
+            print(f"momp: {exc}", file=sys.stderr)
+            return 2
+        return command(args, scenario)
+
+    return run
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``momp``."""
     args = build_parser().parse_args(argv)
-    try:
-        scenario = load_scenario(args.config)
-    except ConfigError as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
-    if args.command == "mc":
-        return _cmd_mc(args, scenario)
-    return _cmd_run(args, scenario)
+    return int(args.func(args))
 
 
 def _cmd_mc(args, scenario) -> int:
