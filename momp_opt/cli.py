@@ -44,7 +44,7 @@ _nonnegative = _integer_at_least(0)
 
 # Modules that contribute subcommands: each has ``add_commands(subparsers)``, which adds its parsers
 # and sets ``func`` (``args -> exit code``) on each.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("momp_opt.study_cli",)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,6 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (default 1, greedy)")
     mc.add_argument("--out", default="results/mc", help="output directory (default results/mc)")
     mc.add_argument("--no-progress", action="store_true", help="no progress bar")
+    mc.add_argument("--db", default=None,
+                    help="results database: store every mission as it ends and skip stored ones (resume)")
+    mc.add_argument("--executor", choices=["local", "dask"], default="local", help="process pool or Dask")
+    mc.add_argument("--scheduler", default=None, help="address of a running Dask scheduler, tcp://HOST:PORT")
 
     run = sub.add_parser("run", help="one mission and its per-step record")
     run.add_argument("config")
@@ -109,8 +113,19 @@ def _cmd_mc(args, scenario) -> int:
     except ValueError as exc:
         print(f"momp: {exc}", file=sys.stderr)
         return 2
-    res = run_monte_carlo(scenario, args.strategies, runs=args.runs, seed=args.seed, jobs=args.jobs,
-                          solver=args.solver, progress=not args.no_progress, horizon=args.horizon)
+    from momp_opt.store import StoreError
+    from momp_opt.sweep import SweepInterrupted
+
+    try:
+        res = run_monte_carlo(scenario, args.strategies, runs=args.runs, seed=args.seed, jobs=args.jobs,
+                              solver=args.solver, progress=not args.no_progress, horizon=args.horizon, db=args.db,
+                              executor=args.executor, scheduler=args.scheduler)
+    except StoreError as exc:
+        print(f"momp: --db: {exc}", file=sys.stderr)
+        return 2
+    except SweepInterrupted as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 130
     res.summary["wall_time_s"] = res.wall_time
     out = res.write(args.out)
     print(f"{scenario.name}: {args.runs} runs x {len(args.strategies)} strategies, seed {args.seed}, "

@@ -507,11 +507,45 @@ def load_scenario(path: str | Path) -> Scenario:
     ConfigError
         If the file is missing, is not valid TOML, or any field is invalid.
     """
+    return scenario_from_dict(load_toml(path), source=str(path))
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file into a dict, with a :class:`ConfigError` if it is missing or malformed."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError("<file>", "scenario file not found", str(p))
+        raise ConfigError("<file>", "file not found", str(p))
     try:
-        raw = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from exc
-    return scenario_from_dict(raw, source=str(p))
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The TOML document of a scenario: ``scenario_from_dict(scenario_to_dict(s))`` rebuilds ``s``.
+
+    Plain Python types only (lists and floats), so the result can be written as JSON or TOML and
+    hashed (:func:`momp_opt.sweep.config_hash`). Covariances are written in full.
+    """
+
+    def sop(s: SOPSpec) -> dict[str, Any]:
+        out: dict[str, Any] = {"name": s.name, "state": s.state.tolist(), "clock_h0": s.clock.h0,
+                               "clock_h_minus2": s.clock.h_minus2, "measurement_variance": s.measurement_variance}
+        if s.prior_covariance is not None:
+            out["prior_covariance"] = s.prior_covariance.tolist()
+        return out
+
+    planner = dataclasses.asdict(scenario.planner)
+    planner["speed_cap_strategies"] = list(planner["speed_cap_strategies"])
+    return {
+        "scenario": {"name": scenario.name, "T": scenario.T, "timeout": scenario.timeout,
+                     "speed_of_light": scenario.speed_of_light, "pv_noise_model": scenario.pv_noise_model},
+        "mission": {"waypoint": scenario.waypoint.tolist(), "d": scenario.d, "alpha": scenario.alpha},
+        "uav": {"state": scenario.uav_state.tolist(), "prior_covariance": scenario.uav_prior_covariance.tolist(),
+                "clock_h0": scenario.uav_clock.h0, "clock_h_minus2": scenario.uav_clock.h_minus2,
+                "v_max": scenario.v_max, "a_max": scenario.a_max, "q_a": scenario.q_a, "q_theta": scenario.q_theta},
+        "anchor": sop(scenario.anchor),
+        "sop": [sop(s) for s in scenario.sops],
+        "planner": planner,
+        "estimator": dataclasses.asdict(scenario.estimator),
+    }

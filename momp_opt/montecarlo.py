@@ -11,11 +11,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,12 +22,11 @@ from scipy import stats
 
 from momp_opt.config import STRATEGY_NAMES, Scenario
 from momp_opt.estimation.consistency import in_band_fraction
-from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT, run_mission
-from momp_opt.solvers.base import make_planner
+from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT
+from momp_opt.sweep import SERIES_KEYS, SERIES_STRIDE, run_sweep, single_cell_sweep
 
 LOST_DISTANCE_M = 1000.0  # a mission ending this far from the waypoint is reported as "lost"
-SERIES_STRIDE = 10  # consistency time series are kept every SERIES_STRIDE steps (1 s at T = 0.1 s)
-SERIES_KEYS = ("nees_position", "nees_state", "nis")
+__all__ = ["SERIES_KEYS", "SERIES_STRIDE"]  # re-exported from momp_opt.sweep
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -69,22 +65,6 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, Any]:
     p = 1.0 if n == 0 else float(stats.binomtest(only_a, n, 0.5).pvalue)
     return {"both": int(np.sum(a & b)), "neither": int(np.sum(~a & ~b)), "only_first": only_a,
             "only_second": only_b, "p_value": p}
-
-
-def _mission_task(args: tuple[Scenario, str, str, int, int]) -> dict[str, Any]:
-    scenario, strategy, solver, horizon, seed = args
-    try:
-        # A fresh planner per mission: no warm start leaks between missions, so results do not
-        # depend on task order or worker count.
-        planner = make_planner(solver, scenario, horizon)
-        result = run_mission(scenario, strategy, seed, planner=planner, record=False)
-        row = result.summary_row()
-        for key in SERIES_KEYS:
-            row["_" + key] = getattr(result, key)[::SERIES_STRIDE].copy()
-        return row
-    except Exception as exc:  # a failing mission is recorded; the study goes on
-        return {"seed": seed, "strategy": strategy, "solver": solver, "status": "error",
-                "error": f"{type(exc).__name__}: {exc}"}
 
 
 @dataclass
@@ -149,8 +129,11 @@ def run_monte_carlo(
     solver: str = "grid",
     progress: bool | Callable[[int, int], None] = True,
     horizon: int = 1,
+    db: str | Path | None = None,
+    executor: str = "local",
+    scheduler: str | None = None,
 ) -> MonteCarloResult:
-    """Run ``runs`` missions per strategy on common random numbers.
+    """Run ``runs`` missions per strategy on common random numbers: a one-cell sweep.
 
     Parameters
     ----------
@@ -164,37 +147,35 @@ def run_monte_carlo(
     jobs : int, optional
         Worker processes (default: all cores). Results are identical for any value.
     solver : str
-        Planner name (``grid``, ``ipopt``, ``sqp``).
+        Planner name (:data:`momp_opt.solvers.base.SOLVER_NAMES`).
     progress : bool or callable
         Show a progress bar on stderr, or call ``progress(done, total)``.
     horizon : int
         Planning look-ahead N (1 = greedy).
+    db : str or Path, optional
+        Results database (:mod:`momp_opt.store`): every mission is stored as it finishes, and
+        missions already in it are not rerun, so an interrupted Monte Carlo resumes.
+    executor, scheduler : str
+        As for :func:`momp_opt.sweep.run_sweep` (``"local"`` or ``"dask"``).
 
     Returns
     -------
     MonteCarloResult
+        Rows sorted by (seed, strategy) — the stored ones included when ``db`` is given.
     """
     _validate_run_args(strategies, runs, seed, jobs)
-    jobs = jobs or os.cpu_count() or 1
-    # Longest missions first keeps the pool busy to the end.
-    order = {"momp": 0, "adaptive": 1, "naive": 2}
-    make_planner(solver, scenario, horizon)  # fail on a bad solver/horizon before any work
-    tasks = [(scenario, s, solver, horizon, seed + i) for s in sorted(strategies, key=lambda s: order.get(s, 3))
-             for i in range(runs)]
+    spec = single_cell_sweep(scenario, strategies, range(seed, seed + runs), solver=solver, horizon=horizon)
     started = time.perf_counter()
-    rows: list[dict[str, Any]] = []
-    bar = _progress(progress, len(tasks))
-    if jobs == 1:
-        for t in tasks:
-            rows.append(_mission_task(t))
-            bar(len(rows))
+    outcome = run_sweep(spec, store=db, jobs=jobs, executor=executor, scheduler=scheduler, progress=progress)
+    if db is None:
+        rows = outcome.rows
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(_mission_task, t) for t in tasks]
-            for fut in as_completed(futures):
-                rows.append(fut.result())
-                bar(len(rows))
-    bar(None)
+        from momp_opt.store import ResultStore
+
+        seeds = set(spec.seeds)
+        with ResultStore(db) as store:
+            rows = [r for r in store.missions(cell=spec.cells[0].config_hash, series=True)
+                    if r["seed"] in seeds and r["strategy"] in strategies]
     rows.sort(key=lambda r: (r["seed"], list(strategies).index(r["strategy"])))
     summary = summarize(rows, scenario, strategies, runs, seed, solver=solver, horizon=horizon)
     return MonteCarloResult(rows, summary, time.perf_counter() - started)
@@ -212,24 +193,6 @@ def _validate_run_args(strategies: Sequence[str], runs: int, seed: int, jobs: in
         raise ValueError(f"seed: must be a non-negative integer, got {seed!r}")
     if jobs is not None and (not isinstance(jobs, int) or jobs < 1):
         raise ValueError(f"jobs: must be a positive integer, got {jobs!r}")
-
-
-def _progress(progress: bool | Callable[[int, int], None], total: int) -> Callable[[int | None], None]:
-    if callable(progress):
-        return lambda done: None if done is None else progress(done, total)
-    if not progress:
-        return lambda done: None
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, unit="mission", file=sys.stderr, dynamic_ncols=True)
-
-    def update(done: int | None) -> None:
-        if done is None:
-            bar.close()
-        else:
-            bar.update(done - bar.n)
-
-    return update
 
 
 def series_matrix(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:

@@ -116,7 +116,7 @@ def test_monte_carlo_independent_of_jobs(mc_pair):
     sc, r1, r2 = mc_pair
     assert len(r1.rows) == len(r2.rows) == 4 * len(STRATS)
     for a, b in zip(r1.rows, r2.rows, strict=True):
-        assert _rows_equal(a, b)
+        assert _rows_equal(a, b, skip=("wall_time", "finished_at"))
     s1, s2 = json.dumps(r1.summary, sort_keys=True), json.dumps(r2.summary, sort_keys=True)
     assert s1 == s2
 
@@ -128,7 +128,8 @@ def test_monte_carlo_rows_replay_single_missions(mc_pair):
     for row in r1.rows:
         assert row["status"] != "error"
         ref = run_mission(sc, row["strategy"], row["seed"], record=False).summary_row()
-        assert _rows_equal(row, ref, public_only=True)
+        # the Monte Carlo row is the mission's row plus the sweep's identification columns
+        assert _rows_equal({k: row[k] for k in ref}, ref)
 
 
 def test_monte_carlo_summary_recomputed(mc_pair):

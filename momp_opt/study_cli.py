@@ -1,0 +1,122 @@
+"""``momp sweep`` (run a sweep file into a results database) and ``momp results`` (read one)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from momp_opt.config import ConfigError
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Add the ``sweep`` and ``results`` subcommands to the ``momp`` parser."""
+    from momp_opt.cli import _positive
+    from momp_opt.sweep import EXECUTORS
+
+    sw = sub.add_parser("sweep", help="run a sweep file (strategies x solvers x horizons x ... x seeds), resumable")
+    sw.add_argument("sweep", help="sweep TOML, e.g. configs/sweeps/table2.toml")
+    sw.add_argument("--jobs", type=_positive, default=None, help="worker processes (default: all cores)")
+    sw.add_argument("--executor", choices=list(EXECUTORS), default="local",
+                    help="local process pool (default) or a Dask cluster (LocalCluster unless --scheduler)")
+    sw.add_argument("--scheduler", default=None, help="address of a running Dask scheduler, tcp://HOST:PORT")
+    sw.add_argument("--db", default=None, help="results database (default results/<sweep name>.sqlite)")
+    sw.add_argument("--dry-run", action="store_true", help="validate and print the cells and counts, run nothing")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
+
+    rs = sub.add_parser("results", help="summary tables of a results database; export CSV / Parquet / directories")
+    rs.add_argument("db", help="results database written by momp sweep or momp mc --db")
+    rs.add_argument("--csv", default=None, help="write every mission row to this CSV file")
+    rs.add_argument("--parquet", default=None, help="write every mission row to this Parquet file")
+    rs.add_argument("--export", default=None,
+                    help="write one Monte Carlo directory (summary.json, runs.csv, consistency.npz) per cell here")
+    rs.add_argument("--json", action="store_true", help="print the summaries as JSON instead of tables")
+    rs.set_defaults(func=cmd_results)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``momp sweep``: validate everything, then run what is not yet stored."""
+    from momp_opt.store import ResultStore, StoreError
+    from momp_opt.sweep import SweepInterrupted, load_sweep, run_sweep
+
+    try:
+        spec = load_sweep(args.sweep)
+    except ConfigError as exc:
+        print(f"momp: {args.sweep}: {exc}", file=sys.stderr)
+        return 2
+    db_path = Path(args.db) if args.db else Path("results") / f"{spec.name}.sqlite"
+    print(f"sweep {spec.name}: {len(spec.cells)} cells x {len(spec.strategies)} strategies x {len(spec.seeds)} "
+          f"seeds = {spec.n_missions} missions -> {db_path}", file=sys.stderr)
+    for note in spec.skipped:
+        print(f"  skipped: {note}", file=sys.stderr)
+    if args.dry_run:
+        for c in spec.cells:
+            print(f"  {c.config_hash}  {c.label}")
+        return 0
+    try:
+        store = ResultStore(db_path)
+    except StoreError as exc:
+        print(f"momp: --db: {exc}", file=sys.stderr)
+        return 2
+    with store:
+        _warn_code_versions(store)
+        try:
+            outcome = run_sweep(spec, store=store, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
+                                progress=not args.no_progress)
+        except SweepInterrupted as exc:
+            print(f"momp: {exc}", file=sys.stderr)
+            return 130
+        print(f"{outcome.skipped} missions already stored, {outcome.ran} run now ({outcome.errors} raised), "
+              f"{outcome.wall_time:.1f} s wall", file=sys.stderr)
+        _print_tables(store)
+    return 0
+
+
+def _warn_code_versions(store) -> None:
+    from momp_opt.sweep import code_version
+
+    stored = {r["code_version"] for r in store.missions()} - {None}
+    now = code_version()
+    if stored and stored != {now}:
+        print(f"momp: note: the database holds missions from code version(s) {sorted(stored)}; "
+              f"new missions are run with {now} (mission keys do not include the code version)", file=sys.stderr)
+
+
+def _print_tables(store) -> None:
+    from momp_opt.montecarlo import format_table
+    from momp_opt.sweep import cell_summaries
+
+    for res in cell_summaries(store):
+        print(f"\n== {res.summary['label']}  ({res.summary['missions']} missions, config {res.summary['config_hash']})")
+        print(format_table(res.summary))
+
+
+def cmd_results(args: argparse.Namespace) -> int:
+    """``momp results``: print per-cell tables and optionally export."""
+    from momp_opt.store import ResultStore, StoreError
+    from momp_opt.sweep import cell_summaries, export_cells
+
+    try:
+        store = ResultStore(args.db, create=False)
+    except StoreError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
+    with store:
+        if args.json:
+            print(json.dumps([res.summary for res in cell_summaries(store)], indent=2, default=str))
+        else:
+            _print_tables(store)
+        if args.csv:
+            print(f"wrote {store.export_csv(args.csv)}", file=sys.stderr)
+        if args.parquet:
+            try:
+                print(f"wrote {store.export_parquet(args.parquet)}", file=sys.stderr)
+            except StoreError as exc:
+                print(f"momp: {exc}", file=sys.stderr)
+                return 2
+        if args.export:
+            for p in export_cells(store, args.export):
+                print(f"wrote {p}", file=sys.stderr)
+    return 0
