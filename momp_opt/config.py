@@ -29,6 +29,7 @@ STRATEGY_NAMES = ("naive", "momp", "adaptive")
 ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
+WEIGHT_MODES = ("indicator", "sigmoid")
 
 
 class ConfigError(ValueError):
@@ -39,6 +40,7 @@ class ConfigError(ValueError):
 
     def __init__(self, field_path: str, message: str, value: Any = dataclasses.MISSING):
         self.field_path = field_path
+        self.reason = message
         self.value = value
         shown = "" if value is dataclasses.MISSING else f" (got {value!r})"
         super().__init__(f"config field '{field_path}': {message}{shown}")
@@ -119,6 +121,18 @@ class PlannerSettings:
         only when both the paper's test (42) on Sigma_r and the same test on kappa * Sigma_r hold.
         1.0 (default) is the paper's rule; a kappa measured from filter consistency makes the
         certificate conservative (see ``studies/estimator_consistency.py``).
+    move_block : int
+        K >= 1: hold each planned input K steps and re-plan every K steps (earlier when the held
+        input would violate (8) or the weights changed); the N-step NLP planners also make their
+        inputs piecewise constant over blocks of K steps. 1 (default) re-plans every step, as
+        the paper does.
+    weight_mode : str
+        How adaptive MOMP weights J1 and J2: ``"indicator"`` (default) is the paper's hard switch
+        w1 = 1(Sigma) of (53); ``"sigmoid"`` is the smooth extension the paper suggests,
+        w1 = 1 / (1 + exp(s / weight_width)), w2 = 1 - w1, with s = eta_alpha kappa lambda_max - d^2
+        the indicator value of (48). The stopping rule is unchanged.
+    weight_width : float
+        Width of the sigmoid weight in m^2 (only read when ``weight_mode = "sigmoid"``).
     """
 
     n_accel: int = 20
@@ -127,6 +141,9 @@ class PlannerSettings:
     naive_declare_radius: float = 5.0
     infeasible_policy: str = "brake"
     stop_inflation: float = 1.0
+    move_block: int = 1
+    weight_mode: str = "indicator"
+    weight_width: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -378,6 +395,9 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
     policy = _take(table, "infeasible_policy", path, defaults.infeasible_policy)
     if policy not in INFEASIBLE_POLICIES:
         raise ConfigError(f"{path}.infeasible_policy", f"must be one of {list(INFEASIBLE_POLICIES)}", policy)
+    weight_mode = _take(table, "weight_mode", path, defaults.weight_mode)
+    if weight_mode not in WEIGHT_MODES:
+        raise ConfigError(f"{path}.weight_mode", f"must be one of {list(WEIGHT_MODES)}", weight_mode)
     return PlannerSettings(
         n_accel=_integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2),
         n_heading=_integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3),
@@ -390,6 +410,11 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
         infeasible_policy=policy,
         stop_inflation=_at_least_one(
             _take(table, "stop_inflation", path, defaults.stop_inflation), f"{path}.stop_inflation"
+        ),
+        move_block=_integer(_take(table, "move_block", path, defaults.move_block), f"{path}.move_block", 1),
+        weight_mode=weight_mode,
+        weight_width=_real(
+            _take(table, "weight_width", path, defaults.weight_width), f"{path}.weight_width", positive=True
         ),
     )
 

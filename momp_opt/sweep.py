@@ -212,7 +212,7 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
         base_raw = load_toml(scenario_path)
         base = scenario_from_dict(base_raw, source=str(scenario_path))
     except ConfigError as exc:
-        raise ConfigError(f"sweep.scenario -> {exc.field_path}", str(exc), sw["scenario"]) from exc
+        raise ConfigError(f"sweep.scenario ({sw['scenario']}): {exc.field_path}", exc.reason, exc.value) from exc
 
     strategies = _string_list(sw.get("strategies", list(STRATEGY_NAMES)), "sweep.strategies", STRATEGY_NAMES)
     solvers = _string_list(sw.get("solvers", ["grid"]), "sweep.solvers", SOLVER_NAMES)
@@ -247,8 +247,12 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
         try:
             sc = scenario_from_dict(doc, source=str(scenario_path))
         except ConfigError as exc:
-            field_name = f"sweep.vary.{exc.field_path}" if exc.field_path in changes else exc.field_path
-            raise ConfigError(field_name, str(exc), changes.get(exc.field_path)) from exc
+            # The base scenario is valid, so the error comes from a varied value.
+            if exc.field_path == "estimator.kind":
+                prefix = "sweep.estimators -> "
+            else:
+                prefix = "sweep.vary." if exc.field_path in changes else "sweep.vary -> "
+            raise ConfigError(prefix + exc.field_path, exc.reason, exc.value) from exc
         variants.append((changes, sc))
 
     cells: list[Cell] = []
