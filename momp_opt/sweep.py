@@ -146,10 +146,10 @@ class SweepSpec:
 
 def cell_label(scenario: Scenario, solver: str, horizon: int, varied: Mapping[str, Any],
                environment: int | None) -> str:
-    """``scenario|solver|N<h>|estimator[|field=value ...][|env<i>]``."""
+    """``scenario|solver|N<h>|estimator[|field=value ...]`` (family environments are named ``<base>-env<i>``)."""
     parts = [scenario.name, solver, f"N{horizon}", scenario.estimator.kind]
     parts += [f"{k}={_short(v)}" for k, v in varied.items() if k != "estimator.kind"]
-    if environment is not None:
+    if environment is not None and f"env{environment:03d}" not in scenario.name:
         parts.append(f"env{environment:03d}")
     return "|".join(parts)
 

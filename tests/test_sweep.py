@@ -159,7 +159,7 @@ def test_sweep_over_a_family_has_one_cell_per_environment():
     spec = sweep_from_dict(doc)
     assert len(spec.cells) == FAMILY["environments"]
     assert [c.environment for c in spec.cells] == list(range(5))
-    assert all(c.label.endswith(f"env{c.environment:03d}") for c in spec.cells)
+    assert all(c.label.startswith(f"paper_sim-env{c.environment:03d}|") for c in spec.cells)
 
 
 # ------------------------------------------------------------------ running
