@@ -312,3 +312,27 @@ def test_sigkill_mid_sweep_then_rerun_loses_and_duplicates_nothing(tmp_path):
     reference = tmp_path / "ref.sqlite"
     run_sweep(load_sweep(sweep_file), store=reference, jobs=1, progress=False)
     assert _summaries(db) == _summaries(reference)
+
+
+@pytest.mark.slow
+def test_external_dask_scheduler_gives_identical_summary(tmp_path):
+    """``--scheduler tcp://...``: a separately started scheduler and two worker processes on loopback."""
+    pytest.importorskip("distributed")
+    dask = Path(sys.executable).with_name("dask")
+    port = 8000 + os.getpid() % 1000
+    sched = subprocess.Popen([str(dask), "scheduler", "--port", str(port), "--no-dashboard"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([str(dask), "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "2", "--nthreads", "1",
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        spec = sweep_from_dict(_doc())
+        ext, ref = tmp_path / "ext.sqlite", tmp_path / "ref.sqlite"
+        time.sleep(3)
+        run_sweep(spec, store=ext, scheduler=f"tcp://127.0.0.1:{port}", progress=False)
+        run_sweep(spec, store=ref, jobs=1, progress=False)
+        assert _summaries(ext) == _summaries(ref)
+    finally:
+        worker.terminate()
+        sched.terminate()
+        worker.wait(timeout=30)
+        sched.wait(timeout=30)
