@@ -44,7 +44,7 @@ _nonnegative = _integer_at_least(0)
 
 # Modules that contribute subcommands: each has ``add_commands(subparsers)``, which adds its parsers
 # and sets ``func`` (``args -> exit code``) on each.
-COMMAND_MODULES: tuple[str, ...] = ("momp_opt.study_cli",)
+COMMAND_MODULES: tuple[str, ...] = ("momp_opt.study_cli", "momp_opt.plots.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

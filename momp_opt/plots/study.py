@@ -1,0 +1,378 @@
+"""Study plots from stored Monte Carlo results: one results directory or the cells of a sweep.
+
+Per cell (a Monte Carlo directory: one solver / horizon / estimator / scenario) and strategy:
+success with its 95 % Wilson interval, the distribution of mission times, FRMSD, declared precision
+(share of declared missions truly within d, the promise of Theorem IV.2) with its Wilson interval;
+the run-averaged position NEES over time with its two-sided chi-square band; and, from
+``studies/solver_comparison.py``, each solver's cost gap against its solve time.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+from momp_opt.estimation.consistency import average_nees_band
+from momp_opt.montecarlo import wilson_interval
+from momp_opt.plots._common import ResultsCell, new_figure, strategy_color, strategy_label
+
+_DESCRIPTORS = ("solver", "horizon", "estimator", "scenario")
+
+
+LABEL_SEPARATOR = "|"  # sweep cell labels are "scenario|solver|N<h>|estimator[|field=value ...]"
+
+
+def common_label_parts(cells: Sequence[ResultsCell]) -> list[str]:
+    """The ``|``-separated parts shared by every cell's label (empty for a single cell or plain labels)."""
+    if len(cells) < 2:
+        return []
+    parts = [c.label.split(LABEL_SEPARATOR) for c in cells]
+    if len({len(p) for p in parts}) != 1 or len(parts[0]) < 2:
+        return []
+    return [p for i, p in enumerate(parts[0]) if all(q[i] == p for q in parts)]
+
+
+def short_label(cell: ResultsCell, common: Sequence[str]) -> str:
+    """A cell's label without the parts every cell shares, one part per line."""
+    rest = [p for p in cell.label.split(LABEL_SEPARATOR) if p not in common] if common else [cell.label]
+    return "\n".join(rest) or cell.label
+
+
+def cell_tick_labels(cells: Sequence[ResultsCell]) -> list[str]:
+    """Tick label per cell: its label without the parts all cells share, plus the descriptors (solver, horizon,
+    estimator, scenario) that differ between the cells that state them and are not already in the label."""
+    def known(c: ResultsCell, k: str) -> str | None:
+        v = c.summary.get(k)
+        return None if v is None else str(v)
+
+    varying = [k for k in _DESCRIPTORS if len({known(c, k) for c in cells} - {None}) > 1]
+    common = common_label_parts(cells)
+    out = []
+    for c in cells:
+        extra = [f"{k} {known(c, k)}" for k in varying if known(c, k) is not None and known(c, k) not in c.label]
+        out.append("\n".join([short_label(c, common)] + extra))
+    return out
+
+
+def _common_note(ax: Axes, cells: Sequence[ResultsCell]) -> None:
+    common = common_label_parts(cells)
+    if common:
+        ax.annotate("all cells: " + " | ".join(common), (0.0, 1.0), xycoords="axes fraction", xytext=(0, 16),
+                    textcoords="offset points", fontsize=7, color="0.35", va="bottom")
+
+
+def bar_positions(cells: Sequence[ResultsCell]) -> tuple[dict[str, list[tuple[int, float]]], dict[int, float]]:
+    """Where each strategy's bar of each cell goes: cell j at x = j, its strategies side by side in 0.8.
+
+    Returns
+    -------
+    positions : strategy -> [(cell index, x)]
+    widths : cell index -> bar width in that cell
+    """
+    positions: dict[str, list[tuple[int, float]]] = {s: [] for s in all_strategies(cells)}
+    widths = {}
+    for j, c in enumerate(cells):
+        present = [s for s in positions if s in c.strategies]
+        widths[j] = 0.8 / max(len(present), 1)
+        for i, s in enumerate(present):
+            positions[s].append((j, j - 0.4 + widths[j] * (i + 0.5)))
+    return positions, widths
+
+
+def all_strategies(cells: Sequence[ResultsCell]) -> list[str]:
+    """Union of the cells' strategies, in first-seen order."""
+    return list(dict.fromkeys(s for c in cells for s in c.strategies))
+
+
+def declared_precision_interval(cell: ResultsCell, strategy: str) -> tuple[float, float, float, int]:
+    """Declared precision and its 95 % Wilson interval from ``runs.csv``.
+
+    Returns
+    -------
+    (rate, lo, hi, n_declared); NaNs (and the summary's rate, if any) when runs.csv is absent or
+    nothing was declared.
+    """
+    rows = [r for r in cell.rows(strategy) if r.get("status") == "declared"]
+    if not rows:
+        rate = float(cell.summary["strategies"][strategy].get("declared_precision", float("nan")))
+        return rate, float("nan"), float("nan"), 0
+    k = sum(bool(r.get("success")) for r in rows)
+    lo, hi = wilson_interval(k, len(rows))
+    return k / len(rows), lo, hi, len(rows)
+
+
+def _grouped_bars(
+    ax: Axes,
+    cells: Sequence[ResultsCell],
+    value: Any,
+    ylabel: str,
+    percent: bool,
+) -> None:
+    """Bars grouped by cell, one colour per strategy; ``value(cell, strategy) -> (y, lo, hi)``."""
+    positions, widths = bar_positions(cells)
+    x = np.arange(len(cells))
+    scale = 100.0 if percent else 1.0
+    for i, (s, where) in enumerate(positions.items()):
+        ys, err_lo, err_hi, pos, wid = [], [], [], [], []
+        for j, xpos in where:
+            y, lo, hi = value(cells[j], s)
+            ys.append(scale * y)
+            err_lo.append(scale * (y - lo) if np.isfinite(lo) else 0.0)
+            err_hi.append(scale * (hi - y) if np.isfinite(hi) else 0.0)
+            pos.append(xpos)
+            wid.append(widths[j] * 0.92)
+        ax.bar(pos, ys, wid, color=strategy_color(s, i), label=strategy_label(s), gid=f"bars_{s}")
+        if any(e > 0 for e in err_lo + err_hi):
+            ax.errorbar(pos, ys, yerr=[err_lo, err_hi], fmt="none", ecolor="black", capsize=3, lw=1,
+                        label=f"_wilson_{s}")
+    ax.set_xticks(x, cell_tick_labels(cells), fontsize=8, rotation=20 if len(cells) > 4 else 0,
+                  ha="right" if len(cells) > 4 else "center")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, axis="y", alpha=0.3)
+
+
+def _width(cells: Sequence[ResultsCell]) -> float:
+    bars = sum(len(c.strategies) for c in cells)
+    return min(5.0 + 0.5 * bars + 0.5 * len(cells), 20.0)
+
+
+def success_figure(cells: Sequence[ResultsCell]) -> Figure:
+    """Success rate per cell and strategy with 95 % Wilson intervals (``success_ci95`` of summary.json).
+
+    Returns
+    -------
+    Figure; one bar container per strategy (label = strategy name), heights in percent.
+    """
+    fig = new_figure(_width(cells), 4.3)
+    ax = fig.subplots()
+
+    def value(c: ResultsCell, s: str) -> tuple[float, float, float]:
+        m = c.summary["strategies"][s]
+        lo, hi = m.get("success_ci95", [math.nan, math.nan])
+        return float(m["success_rate"]), float(lo), float(hi)
+
+    _grouped_bars(ax, cells, value, "success [%] (95 % Wilson interval)", percent=True)
+    ax.set_ylim(0, 100)
+    ax.set_title("Success: true final position within d", fontsize=10)
+    _common_note(ax, cells)
+    ax.legend(fontsize=8)
+    return fig
+
+
+def declared_precision_figure(cells: Sequence[ResultsCell], target: float | None = None) -> Figure:
+    """Declared precision (share of declared missions truly within d) with 95 % Wilson intervals.
+
+    Parameters
+    ----------
+    cells : results cells
+    target : float, optional
+        1 - alpha, drawn as the promise of Theorem IV.2.
+    """
+    fig = new_figure(_width(cells), 4.3)
+    ax = fig.subplots()
+    _grouped_bars(ax, cells, lambda c, s: declared_precision_interval(c, s)[:3],
+                  "declared precision [%] (95 % Wilson interval)", percent=True)
+    if target is not None:
+        ax.axhline(100 * target, color="black", ls=":", lw=1.2, label=f"1 - alpha = {100 * target:.0f} %")
+    ax.set_ylim(0, 100)
+    ax.set_title("Declared precision: of the missions declared complete, the share truly within d", fontsize=10)
+    _common_note(ax, cells)
+    ax.legend(fontsize=8)
+    return fig
+
+
+def frmsd_figure(cells: Sequence[ResultsCell]) -> Figure:
+    """FRMSD (root-mean-square final distance to the waypoint) per cell and strategy, all missions and
+    without the missions ending more than 1 km off (``frmsd_m_excl_lost``), log scale."""
+    fig = new_figure(_width(cells), 4.3)
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, key, title in ((axes[0], "frmsd_m", "FRMSD, all missions"),
+                           (axes[1], "frmsd_m_excl_lost", "FRMSD without missions ending > 1 km off")):
+        _grouped_bars(ax, cells, lambda c, s, key=key: (float(c.summary["strategies"][s].get(key, math.nan)),
+                                                        math.nan, math.nan), "FRMSD [m]", percent=False)
+        ax.set_yscale("log")
+        ax.set_title(title, fontsize=10)
+    axes[0].legend(fontsize=8)
+    _common_note(axes[0], cells)
+    return fig
+
+
+def mission_time_figure(cells: Sequence[ResultsCell]) -> Figure:
+    """Distribution of mission end times (declaration, or the timeout) per cell and strategy, from runs.csv.
+
+    Raises
+    ------
+    ValueError
+        If no cell has a runs.csv.
+    """
+    if not any(c.runs for c in cells):
+        raise ValueError("cells: no runs.csv in any results directory; mission times need per-mission rows")
+    positions, widths = bar_positions(cells)
+    fig = new_figure(_width(cells), 4.3)
+    ax = fig.subplots()
+    for i, (s, where) in enumerate(positions.items()):
+        data, pos, wid = [], [], []
+        for j, xpos in where:
+            t = cells[j].column(s, "end_time")
+            if t.size:
+                data.append(t)
+                pos.append(xpos)
+                wid.append(widths[j] * 0.85)
+        if not data:
+            continue
+        bp = ax.boxplot(data, positions=pos, widths=wid, patch_artist=True, whis=(5, 95),
+                        showfliers=False, manage_ticks=False)
+        for box in bp["boxes"]:
+            box.set_facecolor(strategy_color(s, i))
+            box.set_alpha(0.75)
+            box.set_gid(f"box_{s}")
+        for med in bp["medians"]:
+            med.set_color("black")
+        ax.plot(pos, [float(np.mean(d)) for d in data], "D", color="white", mec="black", ms=4, ls="none",
+                gid=f"mean_{s}")
+        ax.plot([], [], "s", color=strategy_color(s, i), label=strategy_label(s), ms=8)
+    ax.set_xticks(np.arange(len(cells)), cell_tick_labels(cells), fontsize=8)
+    ax.set_ylabel("mission time [s]")
+    ax.set_title("Mission time: box = quartiles, whiskers = 5-95 %, diamond = mean (timeouts at the timeout)",
+                 fontsize=10)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    _common_note(ax, cells)
+    return fig
+
+
+def run_average(series: np.ndarray, min_runs: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Average over active runs of a (runs, time) series (NaN after a mission ended).
+
+    Returns
+    -------
+    mean : (time,) NaN where fewer than ``min_runs`` runs are active
+    n_active : (time,) int
+    """
+    series = np.asarray(series, dtype=float)
+    active = np.isfinite(series)
+    n = active.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n >= min_runs, np.nansum(series, axis=0) / n, np.nan)
+    return mean, n
+
+
+def nees_figure(
+    cells: Sequence[ResultsCell],
+    stat: str = "nees_position",
+    dof: int = 2,
+    min_runs: int = 10,
+    confidence: float = 0.95,
+) -> Figure:
+    """Run-averaged NEES (or NIS) over time with its two-sided chi-square band, one panel per cell.
+
+    The median over active runs is drawn dashed: a few lost missions dominate the mean.
+
+    For N active runs of a consistent filter, N times the average is chi-square with N dof degrees of
+    freedom (:func:`momp_opt.estimation.consistency.average_nees_band`); the band narrows as N grows and
+    widens as missions end.
+
+    Parameters
+    ----------
+    cells : results cells with ``consistency.npz``
+    stat : ``nees_position`` (dof 2), ``nees_state`` or ``nis``
+    dof : degrees of freedom of one run's statistic
+    min_runs : time points with fewer active runs are not drawn (all runs, if the Monte Carlo is smaller)
+    confidence : band probability
+
+    Raises
+    ------
+    ValueError
+        If no cell has the series ``<strategy>/<stat>``.
+    """
+    usable = [c for c in cells if any(f"{s}/{stat}" in c.consistency for s in c.strategies)]
+    if not usable:
+        raise ValueError(f"cells: no consistency.npz holds '<strategy>/{stat}'")
+    ncol = min(len(usable), 3)
+    nrow = math.ceil(len(usable) / ncol)
+    fig = new_figure(5.2 * ncol, 3.6 * nrow + 0.3)
+    axes = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).ravel()
+    common = common_label_parts(usable)
+    for ax, c in zip(axes, usable, strict=False):
+        T = c.time_step()
+        step = c.stride_steps * (T if T is not None else 1.0)
+        for i, s in enumerate(c.strategies):
+            key = f"{s}/{stat}"
+            if key not in c.consistency:
+                continue
+            need = min(min_runs, c.consistency[key].shape[0])  # a Monte Carlo smaller than min_runs: all runs
+            mean, n = run_average(c.consistency[key], need)
+            t = np.arange(mean.size) * step
+            color = strategy_color(s, i)
+            ax.plot(t, mean, color=color, lw=1.3, label=f"{strategy_label(s)}: mean", gid=f"nees_{s}")
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns after every mission ended
+                median = np.where(n >= need, np.nanmedian(c.consistency[key], axis=0), np.nan)
+            ax.plot(t, median, color=color, lw=1.0, ls="--", alpha=0.8, label=f"{strategy_label(s)}: median",
+                    gid=f"nees_median_{s}")
+            lo, hi = average_nees_band(np.maximum(n, 1), dof, confidence)
+            show = n >= need
+            ax.fill_between(t, np.where(show, lo, np.nan), np.where(show, hi, np.nan), color=color, alpha=0.18,
+                            lw=0, gid=f"band_{s}")
+        ax.axhline(dof, color="black", ls=":", lw=1.0)
+        ax.set_yscale("log")
+        ax.set_xlabel("time [s]" if T is not None else f"sample (every {c.stride_steps} steps)")
+        ax.set_ylabel(f"average {stat.replace('_', ' ')}")
+        name = short_label(c, common).replace("\n", " | ")
+        ax.set_title(f"{name}: {100 * confidence:.0f} % band, expectation {dof}", fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes[len(usable):]:
+        ax.set_visible(False)
+    if common:
+        fig.suptitle("all cells: " + " | ".join(common), fontsize=8, color="0.35")
+    return fig
+
+
+def read_solver_comparison(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of ``studies/solver_comparison.py``'s ``results.csv`` (solver, gap_rel, time_ms, ...)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for key in ("solver", "gap_rel", "time_ms"):
+        if rows and key not in rows[0]:
+            raise ValueError(f"{path}: column {key!r} missing")
+    return rows
+
+
+def solver_gap_figure(rows: Sequence[dict[str, Any]], floor: float = 1e-16) -> Figure:
+    """Relative cost gap against solve time, one colour per solver: every problem and the solver's median.
+
+    Parameters
+    ----------
+    rows : rows of results.csv (``solver``, ``gap_rel``, ``time_ms``)
+    floor : gaps below it (including exact zeros) are drawn at it on the log axis
+    """
+    if not rows:
+        raise ValueError("rows: empty solver comparison")
+    solvers = list(dict.fromkeys(str(r["solver"]) for r in rows))
+    fig = new_figure(8.0, 5.0)
+    ax = fig.subplots()
+    for i, s in enumerate(solvers):
+        mine = [r for r in rows if str(r["solver"]) == s and r["gap_rel"] not in ("", "nan")]
+        gap = np.maximum(np.array([float(r["gap_rel"]) for r in mine]), floor)
+        ms = np.array([float(r["time_ms"]) for r in mine])
+        ok = np.isfinite(gap) & np.isfinite(ms)
+        ax.scatter(ms[ok], gap[ok], s=6, alpha=0.25, color=f"C{i}", rasterized=True)
+        ax.plot([np.median(ms[ok])], [np.median(gap[ok])], "o", ms=9, mec="black", color=f"C{i}", label=s,
+                gid=f"median_{s}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("solve time per planning step [ms]")
+    ax.set_ylabel(f"relative cost gap to the best (floored at {floor:g})")
+    ax.set_title("Solvers on identical recorded beliefs: dots = problems, circles = medians", fontsize=10)
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=7, ncol=2)
+    return fig

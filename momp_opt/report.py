@@ -1,0 +1,251 @@
+"""``momp report``: one self-contained HTML page summarising a Monte Carlo or a sweep.
+
+:func:`write_report` reads one Monte Carlo results directory (``summary.json``, ``runs.csv``,
+``consistency.npz``) or a parent directory whose subdirectories are such directories (the cells of a
+sweep, e.g. ``momp results DB --export DIR``), and writes ``report.html``: the cells' settings, the
+Table II metrics per cell and strategy (success and declared precision with 95 % Wilson intervals),
+the paired exact McNemar tests, and the study figures of :mod:`momp_opt.plots.study` embedded as
+base64 PNG. The page loads nothing from the network (inline CSS, no scripts, data: URIs only).
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from momp_opt.plots._common import ResultsCell, figure_png_bytes, load_results, strategy_label
+from momp_opt.plots.study import (
+    declared_precision_figure,
+    declared_precision_interval,
+    frmsd_figure,
+    mission_time_figure,
+    nees_figure,
+    read_solver_comparison,
+    solver_gap_figure,
+    success_figure,
+)
+
+REPORT_NAME = "report.html"
+
+_CSS = """
+body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto; max-width: 1300px;
+       color: #222; line-height: 1.45; padding: 0 1em; }
+h1 { font-size: 1.6em; margin-bottom: 0.2em; } h2 { font-size: 1.25em; margin-top: 1.8em;
+     border-bottom: 1px solid #ddd; padding-bottom: 0.2em; }
+p.meta { color: #666; margin-top: 0; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.88em; }
+th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: right; }
+td { white-space: nowrap; } div.scroll { overflow-x: auto; }
+th { background: #f2f2f2; } td.text, th.text { text-align: left; }
+tbody tr:nth-child(even) { background: #fafafa; }
+figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
+figcaption { color: #555; font-size: 0.9em; }
+"""
+
+
+def _fmt(x: Any, digits: int = 2) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int | float):
+        if not math.isfinite(float(x)):
+            return "–"
+        if isinstance(x, int):
+            return str(x)
+        return f"{x:.{digits}f}" if abs(x) < 1e5 else f"{x:.3g}"
+    return str(x)
+
+
+def _pct(x: float, lo: float | None = None, hi: float | None = None) -> str:
+    if x is None or not math.isfinite(float(x)):
+        return "–"
+    text = f"{100 * x:.1f} %"
+    if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
+        text += f" [{100 * lo:.1f}, {100 * hi:.1f}]"
+    return text
+
+
+def _table(table_id: str, header: Sequence[str], rows: Sequence[Sequence[str]], text_cols: int = 1,
+           text_last: bool = False) -> str:
+    """An HTML table (in a horizontally scrolling box); the first ``text_cols`` columns (and the last, if
+    ``text_last``) are left-aligned text. Every cell is escaped."""
+    def cls(i: int) -> str:
+        return ' class="text"' if i < text_cols or (text_last and i == len(header) - 1) else ""
+
+    head = "".join(f"<th{cls(i)}>{html.escape(h)}</th>" for i, h in enumerate(header))
+    body = "\n".join("<tr>" + "".join(f"<td{cls(i)}>{html.escape(str(c))}</td>" for i, c in enumerate(r)) + "</tr>"
+                     for r in rows)
+    return (f'<div class="scroll"><table id="{table_id}">\n<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n'
+            "</tbody>\n</table></div>")
+
+
+def cells_table(cells: Sequence[ResultsCell]) -> str:
+    """Settings of every cell: label, scenario, solver, horizon, estimator, runs, base seed, directory."""
+    rows = [[c.label, c.summary.get("scenario", "–"), c.summary.get("solver", "–"), _fmt(c.summary.get("horizon")),
+             c.summary.get("estimator", "–"), _fmt(c.summary.get("runs")), _fmt(c.summary.get("seed")),
+             ", ".join(strategy_label(s) for s in c.strategies)] for c in cells]
+    return _table("cells", ["cell", "scenario", "solver", "horizon", "estimator", "runs", "seed", "strategies"],
+                  rows, text_cols=5, text_last=True)
+
+
+def metrics_table(cells: Sequence[ResultsCell]) -> str:
+    """Table II metrics and the extra columns, one row per cell and strategy."""
+    header = ["cell", "strategy", "success [95 % CI]", "mean time [s]", "FRMSE [m]", "FRMSD [m]",
+              "FRMSD excl. lost [m]", "lost", "declared", "declared precision [95 % CI]", "timeout", "diverged",
+              "median final NEES", "NEES in band"]
+    rows = []
+    for c in cells:
+        for s in c.strategies:
+            m = c.summary["strategies"][s]
+            lo, hi = (m.get("success_ci95") or [math.nan, math.nan])[:2]
+            prec, plo, phi, _ = declared_precision_interval(c, s)
+            rows.append([c.label, strategy_label(s), _pct(m.get("success_rate", math.nan), lo, hi),
+                         _fmt(m.get("mean_time_s")), _fmt(m.get("frmse_m"), 1), _fmt(m.get("frmsd_m"), 1),
+                         _fmt(m.get("frmsd_m_excl_lost"), 1), _fmt(m.get("lost")),
+                         _pct(m.get("declared_rate", math.nan)), _pct(prec, plo, phi),
+                         _pct(m.get("timeout_rate", math.nan)), _fmt(m.get("diverged")),
+                         _fmt(m.get("median_final_nees")), _pct(m.get("nees_in_band_fraction", math.nan))])
+    return _table("metrics", header, rows, text_cols=2)
+
+
+def paired_table(cells: Sequence[ResultsCell]) -> str:
+    """Exact McNemar tests on success between strategies of the same cell (same seeds)."""
+    rows = []
+    for c in cells:
+        for key, t in (c.summary.get("paired") or {}).items():
+            a, _, b = key.partition("_vs_")
+            rows.append([c.label, f"{strategy_label(a)} vs {strategy_label(b)}", _fmt(t.get("only_first")),
+                         _fmt(t.get("only_second")), _fmt(t.get("both")), _fmt(t.get("neither")),
+                         f"{t.get('p_value', math.nan):.3g}"])
+    return _table("paired", ["cell", "pair", "only first succeeds", "only second succeeds", "both", "neither",
+                             "p (exact McNemar)"], rows, text_cols=2)
+
+
+def _figure_html(fig_id: str, png: bytes, caption: str) -> str:
+    data = base64.b64encode(png).decode("ascii")
+    return (f'<figure id="{fig_id}"><img alt="{html.escape(caption)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _alpha_target(cells: Sequence[ResultsCell]) -> float | None:
+    alphas = set()
+    for c in cells:
+        sc = c.scenario()
+        if sc is not None:
+            alphas.add(float(sc.alpha))
+    return 1.0 - alphas.pop() if len(alphas) == 1 else None
+
+
+def report_figures(
+    cells: Sequence[ResultsCell], solver_rows: Sequence[dict] | None = None
+) -> list[tuple[str, bytes, str]]:
+    """(id, PNG bytes, caption) of every figure the report embeds; figures whose data is absent are skipped."""
+    specs: list[tuple[str, Callable[[], Any], str]] = [
+        ("fig-success", lambda: success_figure(cells),
+         "Success (true final position within d) per cell and strategy, with 95 % Wilson intervals."),
+        ("fig-declared-precision", lambda: declared_precision_figure(cells, _alpha_target(cells)),
+         "Declared precision: share of declared missions truly within d (Theorem IV.2 promises at least "
+         "1 - alpha), with 95 % Wilson intervals."),
+        ("fig-frmsd", lambda: frmsd_figure(cells),
+         "FRMSD (root-mean-square final distance to the waypoint), all missions and without those ending "
+         "more than 1 km off."),
+    ]
+    if any(c.runs for c in cells):
+        specs.append(("fig-mission-time", lambda: mission_time_figure(cells),
+                      "Mission time per cell and strategy (timeouts counted at the timeout)."))
+    if any(c.consistency for c in cells):
+        specs.append(("fig-nees", lambda: nees_figure(cells),
+                      "Run-averaged position NEES over time with its two-sided 95 % chi-square band "
+                      "(expectation 2 for a consistent filter)."))
+    if solver_rows:
+        specs.append(("fig-solver-gap", lambda: solver_gap_figure(solver_rows),
+                      "Solver comparison: relative cost gap against solve time per planning problem."))
+    return [(fid, figure_png_bytes(make()), caption) for fid, make, caption in specs]
+
+
+def render_report(cells: Sequence[ResultsCell], title: str, source: str,
+                  solver_rows: Sequence[dict] | None = None) -> str:
+    """The report as an HTML string (see :func:`write_report`)."""
+    if not cells:
+        raise ValueError("cells: no results to report")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    runs = sum(int(c.summary.get("runs", 0)) * len(c.strategies) for c in cells)
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en">',
+        "<head>",
+        '<meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{html.escape(title)}</title>",
+        f"<style>{_CSS}</style>",
+        "</head>",
+        "<body>",
+        f"<h1>{html.escape(title)}</h1>",
+        f'<p class="meta">Source: {html.escape(source)} &middot; {len(cells)} '
+        f"{'cell' if len(cells) == 1 else 'cells'} &middot; {runs} missions &middot; generated {stamp} "
+        "by <code>momp report</code>.</p>",
+        "<h2>Cells</h2>",
+        cells_table(cells),
+        "<h2>Results</h2>",
+        "<p>Success: true final position within d. Declared precision: share of missions declared complete "
+        "that are truly within d. Mean time counts a timeout at the timeout. Lost: missions ending more than "
+        "1 km off. NEES in band: share of time points where the run-averaged position NEES lies in its "
+        "95 % chi-square band.</p>",
+        metrics_table(cells),
+        "<h2>Paired tests</h2>",
+        "<p>Exact McNemar tests on success between strategies flown on the same seeds "
+        "(common random numbers).</p>",
+        paired_table(cells),
+        "<h2>Figures</h2>",
+    ]
+    parts += [_figure_html(fid, png, caption) for fid, png, caption in report_figures(cells, solver_rows)]
+    parts += ["</body>", "</html>", ""]
+    return "\n".join(parts)
+
+
+def write_report(
+    source_dir: str | Path,
+    out_dir: str | Path,
+    title: str | None = None,
+    solver_csv: str | Path | None = None,
+) -> Path:
+    """Write ``out_dir/report.html`` for a Monte Carlo directory or a parent of several (a sweep export).
+
+    Parameters
+    ----------
+    source_dir : path
+        A directory with ``summary.json`` (and ``runs.csv``, ``consistency.npz``), or one whose
+        subdirectories are such directories; each becomes a cell, labelled by ``summary["label"]`` or
+        its directory name.
+    out_dir : path
+        Created if needed.
+    title : str, optional
+    solver_csv : path, optional
+        ``results.csv`` of ``studies/solver_comparison.py``, adds the gap-vs-time figure.
+
+    Returns
+    -------
+    Path of the written ``report.html``.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``source_dir`` holds no Monte Carlo results.
+    """
+    cells = load_results(source_dir)
+    solver_rows = read_solver_comparison(solver_csv) if solver_csv is not None else None
+    if title is None:
+        names = sorted({str(c.summary.get("scenario", "")) for c in cells} - {""})
+        title = f"momp study report: {', '.join(names) or Path(source_dir).name}"
+    text = render_report(cells, title, str(source_dir), solver_rows)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / REPORT_NAME
+    path.write_text(text, encoding="utf-8")
+    return path
