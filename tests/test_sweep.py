@@ -336,3 +336,31 @@ def test_external_dask_scheduler_gives_identical_summary(tmp_path):
         sched.terminate()
         worker.wait(timeout=30)
         sched.wait(timeout=30)
+
+
+def test_momp_results_and_report_read_a_database(tmp_path, capsys):
+    from html.parser import HTMLParser
+
+    from momp_opt.cli import main
+
+    spec = sweep_from_dict(_doc(estimators=["ekf", "ukf"]))
+    db = tmp_path / "r.sqlite"
+    run_sweep(spec, store=db, jobs=1, progress=False)
+    assert main(["results", str(db), "--csv", str(tmp_path / "m.csv")]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("== paper_sim|grid|N1|") == 2 and "Adaptive MOMP" in printed
+    assert len((tmp_path / "m.csv").read_text().splitlines()) == 1 + spec.n_missions
+    assert main(["report", str(db), "--out", str(tmp_path / "rep")]) == 0
+    html = (tmp_path / "rep" / "report.html").read_text()
+
+    class Collect(HTMLParser):
+        tables = images = 0
+
+        def handle_starttag(self, tag, attrs):
+            Collect.tables += tag == "table"
+            Collect.images += tag == "img" and dict(attrs).get("src", "").startswith("data:image/png;base64,")
+
+    Collect().feed(html)
+    assert Collect.tables >= 2 and Collect.images >= 1
+    assert "ekf" in html and "ukf" in html
+    assert main(["results", str(tmp_path / "missing.sqlite")]) == 2

@@ -218,15 +218,46 @@ def _cmd_report(args) -> int:
     from momp_opt.report import write_report
 
     src = Path(args.source)
+    if src.is_file():
+        return _report_from_database(src, args)
     if not src.is_dir():
-        print(f"momp: report source {str(src)!r}: expected a results directory (one Monte Carlo, or a parent of "
-              "several)", file=sys.stderr)
+        print(f"momp: report source {str(src)!r}: expected a results database (momp sweep / momp mc --db) or a "
+              "results directory (one Monte Carlo, or a parent of several)", file=sys.stderr)
         return 2
     try:
         path = write_report(src, args.out, title=args.title, solver_csv=args.solver_csv)
     except (FileNotFoundError, ValueError) as exc:
         print(f"momp: {exc}", file=sys.stderr)
         return 2
+    print(f"wrote {path}")
+    return 0
+
+
+def _report_from_database(db: Path, args) -> int:
+    """``momp report DB``: export every cell to a temporary results tree, then report on it."""
+    import tempfile
+
+    from momp_opt.report import write_report
+    from momp_opt.store import ResultStore, StoreError
+    from momp_opt.sweep import export_cells
+
+    try:
+        store = ResultStore(db, create=False)
+    except StoreError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
+    with store, tempfile.TemporaryDirectory(prefix="momp-report-") as tmp:
+        cells = export_cells(store, tmp)
+        if not cells:
+            print(f"momp: {str(db)!r} holds no missions yet", file=sys.stderr)
+            return 2
+        source = cells[0] if len(cells) == 1 else Path(tmp)
+        try:
+            path = write_report(source, args.out, title=args.title or f"momp-opt results: {db.name}",
+                                solver_csv=args.solver_csv)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"momp: {exc}", file=sys.stderr)
+            return 2
     print(f"wrote {path}")
     return 0
 
@@ -311,7 +342,7 @@ def add_commands(subparsers) -> None:
     p.set_defaults(func=_cmd_experiment)
 
     p = subparsers.add_parser("report", help="self-contained HTML report of a Monte Carlo or sweep")
-    p.add_argument("source", help="results directory (summary.json) or a parent of several (sweep cells)")
+    p.add_argument("source", help="results database, results directory (summary.json) or a parent of several")
     p.add_argument("--out", required=True, help="output directory (report.html)")
     p.add_argument("--title", default=None)
     p.add_argument("--solver-csv", default=None, help="studies/solver_comparison.py results.csv to include")
