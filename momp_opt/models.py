@@ -317,3 +317,115 @@ def measurement_jacobian(
         H[:, j + 1, s : s + 2] = -unit[:, j + 1]
         H[:, j + 1, s + 2] = -1.0
     return H
+
+
+# --------------------------------------------------------------------------------------
+# Stacked (batch-invariant) kernels shared by the one-mission path and the lockstep engine
+# --------------------------------------------------------------------------------------
+#
+# Every function below acts on a leading batch axis B (one row per mission) with elementwise
+# numpy operations (and, where noted, numpy's per-matrix BLAS/LAPACK loops), so the value computed
+# for one mission does not depend on which other missions share the batch: the one-mission code
+# paths call them with B = 1 and :mod:`momp_opt.lockstep` with B > 1, and both give identical bits.
+
+
+def transition_pairs(model: SystemModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F = I + N with N sparse: rows r, columns c and values v of N's entries (cached on the model).
+
+    F of (13) is the identity plus T on (position, velocity) and (clock bias, clock drift) pairs;
+    this is checked, and it lets F x and F P F^T be written as a few elementwise operations.
+    """
+    cached = model.__dict__.get("_transition_pairs")
+    if cached is not None:
+        return cached
+    F = model.F
+    if not np.array_equal(np.diag(F), np.ones(F.shape[0])):
+        raise ValueError("transition_pairs: F must have a unit diagonal")
+    off = F - np.eye(F.shape[0])
+    rows, cols = np.nonzero(off)
+    if len(set(rows.tolist())) != rows.size or set(rows.tolist()) & set(cols.tolist()):
+        raise ValueError("transition_pairs: F must have at most one off-diagonal entry per row, outside their columns")
+    out = (rows, cols, off[rows, cols])
+    object.__setattr__(model, "_transition_pairs", out)
+    return out
+
+
+def transition_mean_stacked(model: SystemModel, X: np.ndarray) -> np.ndarray:
+    """F x of (13) for stacked states X (B, n), written out elementwise. Shape (B, n)."""
+    rows, cols, vals = transition_pairs(model)
+    out = X.copy()
+    out[:, rows] = X[:, rows] + vals * X[:, cols]
+    return out
+
+
+def transition_cov_stacked(model: SystemModel, P: np.ndarray) -> np.ndarray:
+    """F P F^T of (13) for stacked covariances P (B, n, n), written out elementwise. Shape (B, n, n)."""
+    rows, cols, vals = transition_pairs(model)
+    A = P.copy()
+    A[:, rows, :] = P[:, rows, :] + vals[:, None] * P[:, cols, :]
+    out = A.copy()
+    out[:, :, rows] = A[:, :, rows] + vals * A[:, :, cols]
+    return out
+
+
+def sop_positions_stacked(X: np.ndarray, anchor_state: np.ndarray, n_sops: int) -> tuple[np.ndarray, ...]:
+    """Emitter x, y and clock bias per row, anchor first: three arrays (B, m+1) from X (B, n), anchor (B, 4)."""
+    B = X.shape[0]
+    out = []
+    for a in range(3):
+        s = np.empty((B, n_sops + 1))
+        s[:, 0] = anchor_state[:, a]
+        s[:, 1:] = X[:, UAV_DIM + a :: SOP_DIM]
+        out.append(s)
+    return tuple(out)
+
+
+def pseudorange_stacked(
+    X: np.ndarray, anchor_state: np.ndarray, n_sops: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pseudoranges (12) of stacked joint states and the line-of-sight unit vectors of (14).
+
+    Parameters
+    ----------
+    X : (B, n) joint states (13)
+    anchor_state : (B, 4) anchor states
+    n_sops : int
+
+    Returns
+    -------
+    h : (B, m+1) ||r - r_s|| + c dt_r - c dt_s, anchor first
+    ux, uy : (B, m+1) components of (r - r_s) / ||r - r_s||
+    """
+    sx, sy, sclk = sop_positions_stacked(X, anchor_state, n_sops)
+    dx = X[:, 0:1] - sx
+    dy = X[:, 1:2] - sy
+    rng = np.sqrt(dx * dx + dy * dy)
+    return rng + X[:, 4:5] - sclk, dx / rng, dy / rng
+
+
+def jacobian_stacked(ux: np.ndarray, uy: np.ndarray, n: int) -> np.ndarray:
+    """Pseudorange Jacobians (14) from the unit vectors of :func:`pseudorange_stacked`. Shape (B, m+1, n)."""
+    B, p = ux.shape
+    H = np.zeros((B, p, n))
+    H[:, :, 0] = ux
+    H[:, :, 1] = uy
+    H[:, :, 4] = 1.0
+    for j in range(1, p):
+        s = UAV_DIM + SOP_DIM * (j - 1)
+        H[:, j, s] = -ux[:, j]
+        H[:, j, s + 1] = -uy[:, j]
+        H[:, j, s + 2] = -1.0
+    return H
+
+
+def process_noise_blocks_stacked(
+    model: SystemModel, a: np.ndarray, cos_t: np.ndarray, sin_t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entries (xx, xy, yy) of Q_c(u) of (5) per row, the scalar form of :meth:`SystemModel.process_covariance`.
+
+    ``cos_t``/``sin_t`` are cos(theta), sin(theta) computed by the caller (with :func:`math.cos`, so
+    every path uses the same rounding). Shapes (B,).
+    """
+    c, s, q_a = cos_t, sin_t, model.q_a
+    qt = model.q_theta * a * a
+    return q_a * c * c + qt * s * s, (q_a - qt) * c * s, q_a * s * s + qt * c * c

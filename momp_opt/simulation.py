@@ -21,13 +21,12 @@ from momp_opt.config import Scenario
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.ekf import Gaussian, covariance_is_valid
 from momp_opt.models import (
-    CLK_R,
     POS,
-    PV,
     SOP_DIM,
     UAV_DIM,
     SystemModel,
-    accel_vector,
+    pseudorange_stacked,
+    transition_mean_stacked,
 )
 from momp_opt.solvers.base import Planner, PlanningProblem, make_planner
 from momp_opt.strategies import Strategy
@@ -113,28 +112,77 @@ class TruthSimulator:
         self._sigma = np.sqrt(scenario.measurement_variances)
 
     def step(self, a: float, theta: float) -> None:
-        """Advance the truth one interval T under commanded input (a, theta)."""
-        xi = self.noise.process[self.k]
-        c, s = math.cos(theta), math.sin(theta)
-        A = np.array([[c, -a * s], [s, a * c]]) * self._sqrt_q  # D(u) of (6), scaled
-        # (L_M (x) A) xi, block i = sum_j L_M[i, j] A xi_j, computed as A Xi L_M^T.
-        w_pv = (A @ xi[0:4].reshape(2, 2).T @ self._L_M.T).T.ravel()
-        x = self.model.F @ self.x + self.model.Gamma @ accel_vector(a, theta)
-        x[PV] += w_pv
-        x[CLK_R] += self._L_clk_r @ xi[4:6]
-        for j, L in enumerate(self._L_clk_s):
-            s = UAV_DIM + SOP_DIM * j + 2
-            x[s : s + 2] += L @ xi[8 + 2 * j : 10 + 2 * j]
-        self.x = x
-        anchor = self.anchor.copy()
-        anchor[2] += self.sc.T * anchor[3]
-        anchor[2:] += self._L_clk_a @ xi[6:8]
-        self.anchor = anchor
+        """Advance the truth one interval T under commanded input (a, theta).
+
+        The B = 1 case of :meth:`step_stacked` (identical bits to the lockstep engine).
+        """
+        a, theta = float(a), float(theta)
+        X, anchor = self.step_stacked(
+            self.x[None], self.anchor[None], self.noise.process[self.k][None], np.array([a]),
+            np.array([math.cos(theta)]), np.array([math.sin(theta)]),
+        )
+        self.x, self.anchor = X[0], anchor[0]
         self.k += 1
+
+    def step_stacked(
+        self, X: np.ndarray, anchor: np.ndarray, xi: np.ndarray, a: np.ndarray, cos_t: np.ndarray,
+        sin_t: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One truth step for B stacked missions of this scenario, elementwise (batch-invariant).
+
+        Parameters
+        ----------
+        X : (B, n) true joint states; anchor : (B, 4) true anchor states
+        xi : (B, 6 + 2 (m + 1)) the missions' process-noise draws for this step
+        a, cos_t, sin_t : (B,) commanded acceleration and cos/sin of the heading
+
+        Returns
+        -------
+        X, anchor : the states one interval T later (new arrays).
+        """
+        T = self.sc.T
+        sq_a, sq_t = self._sqrt_q
+        L = self._L_M
+        # D(u) of (6) scaled by diag(sqrt q_a, sqrt q_theta); w_pv block i = sum_j L_M[i, j] A xi_j.
+        A = ((cos_t * sq_a, -a * sin_t * sq_t), (sin_t * sq_a, a * cos_t * sq_t))
+        AX = [[A[r][0] * xi[:, 2 * j] + A[r][1] * xi[:, 2 * j + 1] for j in range(2)] for r in range(2)]
+        ax, ay = a * cos_t, a * sin_t
+        half = 0.5 * T * T
+        x = transition_mean_stacked(self.model, X)
+        x[:, 0] += half * ax
+        x[:, 1] += half * ay
+        x[:, 2] += T * ax
+        x[:, 3] += T * ay
+        for i in range(2):
+            for r in range(2):
+                x[:, 2 * i + r] += AX[r][0] * L[i, 0] + AX[r][1] * L[i, 1]
+        _add_clock_noise(x, 4, self._L_clk_r, xi[:, 4], xi[:, 5])
+        for j, Lj in enumerate(self._L_clk_s):
+            _add_clock_noise(x, UAV_DIM + SOP_DIM * j + 2, Lj, xi[:, 8 + 2 * j], xi[:, 9 + 2 * j])
+        an = anchor.copy()
+        an[:, 2] += T * an[:, 3]
+        _add_clock_noise(an, 2, self._L_clk_a, xi[:, 6], xi[:, 7])
+        return x, an
 
     def measure(self) -> np.ndarray:
         """Pseudoranges (12) at the current epoch, anchor first, with noise from R."""
-        return self.model.measure(self.x, self.anchor) + self._sigma * self.noise.measurement[self.k]
+        return self.measure_stacked(self.x[None], self.anchor[None], self.noise.measurement[self.k][None])[0]
+
+    def measure_stacked(self, X: np.ndarray, anchor: np.ndarray, eps: np.ndarray) -> np.ndarray:
+        """Noisy pseudoranges of B stacked missions: h(X) of (12) + sqrt(R) eps, eps (B, m+1) standard normal."""
+        return pseudorange_stacked(X, anchor, self.model.n_sops)[0] + self._sigma * eps
+
+
+def _add_clock_noise(x: np.ndarray, s: int, L: np.ndarray, e0: np.ndarray, e1: np.ndarray) -> None:
+    """x[:, s:s+2] += L [e0; e1], elementwise over rows."""
+    x[:, s] += L[0, 0] * e0 + L[0, 1] * e1
+    x[:, s + 1] += L[1, 0] * e0 + L[1, 1] * e1
+
+
+def nees_stacked(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """e^T P^-1 e per row for err (B, k) and cov (B, k, k) (LAPACK solve per matrix). Shape (B,)."""
+    sol = np.linalg.solve(cov, err[:, :, None])
+    return (err[:, None, :] @ sol)[:, 0, 0]
 
 
 @dataclass
@@ -323,9 +371,9 @@ def run_mission(
         if not (covariance_is_valid(bel.cov) and np.all(np.isfinite(bel.mean))):
             status = STATUS_DIVERGED
             break
-        err = truth.x - bel.mean
-        nees_full[k] = err @ np.linalg.solve(bel.cov, err)
-        nees_pos[k] = err[POS] @ np.linalg.solve(Sigma_r, err[POS])
+        err = (truth.x - bel.mean)[None]
+        nees_full[k] = nees_stacked(err, bel.cov[None])[0]
+        nees_pos[k] = nees_stacked(err[:, POS], Sigma_r[None])[0]
         nis_series[k] = nis
         ind = strat.indicator_value(Sigma_r)
         decision = strat.stop(bel.mean[POS], Sigma_r, ind)
@@ -357,22 +405,51 @@ def run_mission(
             break
         k += 1
 
-    r_true = truth.x[POS].copy()
-    r_hat = bel.mean[POS].copy()
-    err = r_hat - r_true
-    if status == STATUS_DIVERGED:
-        nees = float("nan")
-    else:
-        nees = float(err @ np.linalg.solve(bel.cov[POS, POS], err))
-    final_distance = float(np.linalg.norm(r_true - sc.waypoint))
     if rec is not None:
         rec = _trim_record(rec, k + 1 if status != STATUS_DIVERGED else k)
         if rec.t.size and np.isnan(rec.stopping_bound).any():
             _fill_stopping_bounds(rec, sc)
+    return mission_result(
+        sc, strategy, seed, getattr(planner, "name", type(planner).__name__), status, k, truth.x, bel.mean,
+        bel.cov, infeasible, fallback, time.perf_counter() - started, nees_pos, nees_full, nis_series, rec,
+    )
+
+
+def mission_result(
+    sc: Scenario,
+    strategy: str,
+    seed: int,
+    solver: str,
+    status: str,
+    k: int,
+    x_true: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    infeasible: int,
+    fallback: int,
+    wall_time: float,
+    nees_pos: np.ndarray,
+    nees_full: np.ndarray,
+    nis_series: np.ndarray,
+    record: StepRecord | None = None,
+) -> MissionResult:
+    """Assemble the :class:`MissionResult` of a finished mission (shared by run_mission and the lockstep engine).
+
+    ``k`` is the number of steps taken; ``x_true``, ``mean`` and ``cov`` are the final truth and
+    belief; the per-step series are cut to their first k + 1 entries (copied).
+    """
+    r_true = x_true[POS].copy()
+    r_hat = mean[POS].copy()
+    err = r_hat - r_true
+    if status == STATUS_DIVERGED:
+        nees = float("nan")
+    else:
+        nees = float(err @ np.linalg.solve(cov[POS, POS], err))
+    final_distance = float(np.linalg.norm(r_true - sc.waypoint))
     return MissionResult(
         seed=seed,
         strategy=strategy,
-        solver=getattr(planner, "name", type(planner).__name__),
+        solver=solver,
         status=status,
         success=bool(final_distance <= sc.d),
         end_time=sc.T * k,
@@ -383,12 +460,12 @@ def run_mission(
         final_nees=nees,
         infeasible_steps=int(infeasible),
         fallback_steps=int(fallback),
-        steps=k,
-        wall_time=time.perf_counter() - started,
-        nees_position=nees_pos[: k + 1],
-        nees_state=nees_full[: k + 1],
-        nis=nis_series[: k + 1],
-        record=rec,
+        steps=int(k),
+        wall_time=wall_time,
+        nees_position=nees_pos[: k + 1].copy(),
+        nees_state=nees_full[: k + 1].copy(),
+        nis=nis_series[: k + 1].copy(),
+        record=record,
     )
 
 

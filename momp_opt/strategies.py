@@ -10,6 +10,7 @@ stopping rule and (iii) whether the adaptive speed cap (41) applies (a scenario 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,11 +65,20 @@ class Strategy:
         return eta * sc.planner.stop_inflation * criteria.lambda_max(Sigma_r) - sc.d**2
 
     def weights(self, indicator_value: float) -> tuple[float, float]:
-        """(w1, w2) of the cost w1 J1 + w2 J2, given eta_alpha lambda_max - d^2 of (48)."""
+        """(w1, w2) of the cost w1 J1 + w2 J2, given s = eta_alpha lambda_max - d^2 of (48).
+
+        Adaptive MOMP: w1 = 1(s <= 0) of (53) (``planner.weight_mode = "indicator"``), or the smooth
+        w1 = 1 / (1 + exp(s / planner.weight_width)) (``"sigmoid"``); w2 = 1 - w1.
+        """
         if self.name == "naive":
             return 1.0, 0.0
         if self.name == "momp":
             return 1.0, 1.0
+        if self.scenario.planner.weight_mode == "sigmoid":
+            z = indicator_value / self.scenario.planner.weight_width
+            # numerically stable logistic 1 / (1 + e^z); exactly 0 or 1 only in the far tails
+            w = 1.0 / (1.0 + math.exp(z)) if z <= 0.0 else math.exp(-z) / (1.0 + math.exp(-z))
+            return w, 1.0 - w
         w = 1.0 if indicator_value <= 0.0 else 0.0  # eq. (53)
         return w, 1.0 - w
 

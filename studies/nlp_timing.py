@@ -1,39 +1,53 @@
-"""Plan time per step of the NLP planners (momp_opt.solvers.nlp) on realistic beliefs.
+"""Plan time per step of the NLP planners (momp_opt.solvers.nlp) on realistic beliefs, cold and warm.
 
 Usage (from the repository root)::
 
-    .venv/bin/python studies/nlp_timing.py [--config CONFIG] [--seed N] [--snapshots N]
-                                           [--strategy momp] [--quick]
+    .venv/bin/python studies/nlp_timing.py [--config CONFIG] [--seed N] [--snapshots N] [--start K]
+                                           [--strategy adaptive] [--horizons 1,5,10] [--quick]
+                                           [--out docs/results/nlp_timing.md]
 
 The script first flies one mission of ``--strategy`` in closed loop with the scenario's grid planner
 (the loop of :func:`momp_opt.simulation.run_mission`: paper EKF, truth simulator, common-random-number
 noise of ``--seed``) and keeps ``--snapshots`` consecutive planning problems (belief mean and
-covariance, next anchor state, weights and speed limit of (8)/(41)) starting at step ``--start``.
-Each planner variant is then built once (its build time is reported), warmed up on the first three
-snapshots, reset, and replays all snapshots in order, so the warm start of step k is the solution of
-step k-1 as in closed loop. Every ``plan`` call is timed with ``time.perf_counter`` (garbage
-collector disabled). The markdown table gives the median and 95th percentile plan time per step, the
-number of NLP solves per step, failures, the steps where the coarse grid won, and the mean cost
-relative to the reference of its horizon (the first variant of that horizon in the table), which shows whether
-the variants reach the same cost; for the greedy variants also whether every cost is <= the coarse
-grid's (the planner's guarantee) and the mean relative cost against the scenario's 20 x 72 grid.
-The two grid planners are timed on the same snapshots for reference. Runtime is about 1 minute
-with the defaults (``--quick``: the four headline variants only, about 15 s).
+covariance, next anchor state, weights and speed limit of (8)/(41)) starting at step ``--start``
+(default: adaptive MOMP from step 10, i.e. its J2 phase, w = (0, 1), where a mission spends most of
+its steps and the covariance rollout makes the NLP expensive). Each planner variant is built once
+(build time reported; compiled variants load their cached library, see below), warmed up on the first
+three snapshots, reset, and replays all snapshots in order, so the warm start of step k is the
+solution of step k-1 as in closed loop. ``warm`` rows use that warm start; ``cold`` rows plan every
+snapshot from scratch (``warm_start=False``: the NLP starts from the best coarse-grid candidates
+only). Every ``plan`` call is timed with ``time.perf_counter`` (wall) and ``time.process_time``
+(CPU of this process; on a shared, loaded machine the CPU time is the reproducible number) with
+the garbage collector disabled. The table gives median and 95th percentile per step, solves per
+step, failures, solves stopped by the iteration budget, steps where the coarse grid won, and the
+cost gap to the best cost any variant of that horizon found on the same snapshot (median, max).
 
-Options tried for per-call overhead: ``expand=True`` is
-a no-op (the NLP is built in SX already); ``calc_lam_p=False``, ``mu_strategy=adaptive``,
-``mu_init``/``bound_push`` warm-start settings and ``nlp_scaling_method=none`` changed IPOPT's
-time by < 5 %; JIT compilation (``jit=True``, gcc -O1) of the N = 10 functions took about 130 s
-and saved about 10 % of a solve, since IPOPT's own per-iteration overhead dominates.
+Variants (``NLPPlanner`` keyword arguments in :data:`VARIANTS`): IPOPT and SQP (CasADi
+``sqpmethod``, QP solver daqp or qrqp), exact or limited-memory Hessian, converged (``max_iter``
+200) or real-time (``max_iter`` 10 warm-started from the shifted previous plan, the default for
+N > 1), and ``jit``: the objective and its derivatives compiled to C with gcc -O1 once per scenario
+shape and horizon and cached under ``$MOMP_JIT_CACHE`` (default ``~/.cache/momp_opt/jit``); the
+first build of a compiled N = 10 variant compiles for minutes. Options tried and dropped:
+``expand=True`` is a no-op (the NLP is built in SX already); ``calc_lam_p=False``,
+``mu_strategy=adaptive``, warm-start ``mu_init``/``bound_push`` and ``nlp_scaling_method=none``
+changed IPOPT's time by < 5 %; nlpsol's own ``jit=True`` recompiles in every process (about 130 s
+at N = 10); hpipm failed to initialise on the dense QPs of this single-shooting formulation (HpipmInterface::init
+error; it wants a stage-wise structure, as fatrop does, which would need a multiple-shooting rewrite
+with the 171-entry covariance as a state, not attempted);
+qrqp with a limited-memory Hessian fails on some N = 10 QPs (fallbacks) where daqp does not; the
+exact Hessian costs about 4 N objective evaluations per iteration.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import os
 import platform
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import casadi
 import numpy as np
@@ -52,35 +66,74 @@ DEFAULT_CONFIG = "configs/paper_sim.toml"
 
 @dataclass(frozen=True)
 class Variant:
-    """One planner configuration of the table."""
+    """One planner configuration of the table.
+
+    Attributes
+    ----------
+    label : str
+    solver : str
+        ``ipopt`` or ``sqp``.
+    horizon : int
+    kwargs : dict
+        Keyword arguments of :class:`NLPPlanner` (``hessian``, ``max_iter``, ``jit``, ``solver_options``...).
+    cold : bool
+        Plan every snapshot without the warm start.
+    headline : bool
+        Kept by ``--quick``.
+    """
 
     label: str
     solver: str
     horizon: int
-    hessian: str
-    options: dict
+    kwargs: dict = field(default_factory=dict)
+    cold: bool = False
     headline: bool = False
-    n_starts: int = 2
 
+
+_QRQP = {"qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                                            "error_on_fail": False}}
+_CONVERGED = {"max_iter": 200, "accept_capped": False}
+_OLD_N = {**_CONVERGED, "warm_grid_starts": 2}  # the planner's N > 1 defaults before the real-time budget
 
 VARIANTS = (
-    Variant("greedy IPOPT, exact Hessian (default)", "ipopt", 1, "exact", {}, True),
-    Variant("greedy IPOPT, limited-memory", "ipopt", 1, "limited-memory", {}),
-    Variant("greedy IPOPT, exact, mu_strategy adaptive", "ipopt", 1, "exact", {"ipopt.mu_strategy": "adaptive"}),
-    Variant("greedy IPOPT, exact, 1 grid start", "ipopt", 1, "exact", {}, n_starts=1),
-    Variant("greedy SQP (qrqp), limited-memory (default)", "sqp", 1, "limited-memory", {}, True),
-    Variant("greedy SQP (qrqp), exact Hessian", "sqp", 1, "exact", {}),
-    Variant("N=5 IPOPT, limited-memory (default)", "ipopt", 5, "limited-memory", {}, True),
-    Variant("N=5 IPOPT, exact Hessian", "ipopt", 5, "exact", {}),
-    Variant("N=5 SQP (qrqp), limited-memory", "sqp", 5, "limited-memory", {}),
-    Variant("N=10 IPOPT, limited-memory (default)", "ipopt", 10, "limited-memory", {}, True),
-    Variant("N=10 IPOPT, limited-memory, 1 grid start", "ipopt", 10, "limited-memory", {}, n_starts=1),
-    Variant("N=10 SQP (qrqp), limited-memory", "sqp", 10, "limited-memory", {}),
+    Variant("IPOPT exact Hessian (default)", "ipopt", 1, {}, headline=True),
+    Variant("IPOPT exact Hessian, cold", "ipopt", 1, {}, cold=True),
+    Variant("SQP daqp limited-memory (default)", "sqp", 1, {}, headline=True),
+    Variant("SQP daqp limited-memory, cold", "sqp", 1, {}, cold=True),
+    Variant("SQP qrqp limited-memory (previous default)", "sqp", 1, {"solver_options": _QRQP}),
+    Variant("SQP daqp, compiled", "sqp", 1, {"jit": True}, headline=True),
+    Variant("IPOPT L-BFGS converged, 2 grid starts (previous default)", "ipopt", 5, _OLD_N),
+    Variant("IPOPT L-BFGS converged, cold", "ipopt", 5, _CONVERGED, cold=True),
+    Variant("IPOPT L-BFGS max_iter 10 (default)", "ipopt", 5, {}),
+    Variant("SQP daqp max_iter 10 (default)", "sqp", 5, {}, headline=True),
+    Variant("SQP daqp max_iter 10, compiled", "sqp", 5, {"jit": True}, headline=True),
+    Variant("SQP daqp max_iter 10, compiled, cold", "sqp", 5, {"jit": True}, cold=True),
+    Variant("IPOPT exact Hessian converged, cold", "ipopt", 10, {**_CONVERGED, "hessian": "exact"}, cold=True),
+    Variant("IPOPT L-BFGS converged, 2 grid starts (previous default)", "ipopt", 10, _OLD_N),
+    Variant("IPOPT L-BFGS converged, cold", "ipopt", 10, _CONVERGED, cold=True),
+    Variant("IPOPT L-BFGS max_iter 10 (default)", "ipopt", 10, {}),
+    Variant("SQP qrqp max_iter 10", "sqp", 10, {"solver_options": _QRQP}),
+    Variant("SQP daqp max_iter 10 (default)", "sqp", 10, {}, headline=True),
+    Variant("SQP daqp max_iter 20", "sqp", 10, {"max_iter": 20}),
+    Variant("SQP daqp max_iter 10, compiled", "sqp", 10, {"jit": True}, headline=True),
+    Variant("SQP daqp max_iter 10, compiled, cold", "sqp", 10, {"jit": True}, cold=True, headline=True),
+    Variant("SQP daqp max_iter 10, compiled, move blocking K = 5", "sqp", 10, {"jit": True, "move_block": 5}),
 )
 
 
 def record_problems(sc: Scenario, strategy: str, seed: int, start: int, count: int) -> list[PlanningProblem]:
-    """Fly a grid-planned mission as run_mission does; keep ``count`` consecutive planning problems."""
+    """Fly a grid-planned mission as run_mission does; keep ``count`` consecutive planning problems.
+
+    Parameters
+    ----------
+    sc : Scenario
+    strategy : str
+    seed, start, count : int
+
+    Returns
+    -------
+    list of PlanningProblem
+    """
     strat = Strategy.from_name(strategy, sc)
     planner = GridPlanner(sc)
     model = SystemModel.from_scenario(sc)
@@ -109,105 +162,126 @@ def record_problems(sc: Scenario, strategy: str, seed: int, start: int, count: i
 
 
 def time_variant(sc: Scenario, v: Variant, problems: list[PlanningProblem]) -> dict:
-    """Build, warm up and time one variant over the snapshots (in order, warm-started)."""
+    """Build, warm up and time one variant over the snapshots (in order; warm-started unless ``v.cold``).
+
+    Parameters
+    ----------
+    sc : Scenario
+    v : Variant
+    problems : list of PlanningProblem
+
+    Returns
+    -------
+    dict with ``build_s``, median / p95 wall and CPU ms per step, ``solves_per_step``, ``failures``,
+    ``capped``, ``grid_wins``, ``fallbacks`` and the per-snapshot ``costs``.
+    """
     t0 = time.perf_counter()
-    planner = NLPPlanner(sc, v.solver, v.horizon, hessian=v.hessian, solver_options=v.options, n_starts=v.n_starts)
+    planner = NLPPlanner(sc, v.solver, v.horizon, warm_start=not v.cold, **v.kwargs)
     build = time.perf_counter() - t0
     for p in problems[:3]:
         planner.plan(p)
     planner.reset()
     planner.stats = NLPStats()
-    times, costs, fallback = [], [], 0
+    wall, cpu, costs, fallback = [], [], [], 0
     gc.disable()
     try:
         for p in problems:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             res = planner.plan(p)
-            times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+            wall.append(time.perf_counter() - t)
             costs.append(res.cost)
             fallback += res.fallback
     finally:
         gc.enable()
-    t = np.array(times) * 1e3
+    w, c = np.array(wall) * 1e3, np.array(cpu) * 1e3
     s = planner.stats
     return {
         "build_s": build,
-        "median_ms": float(np.median(t)),
-        "p95_ms": float(np.percentile(t, 95)),
+        "median_ms": float(np.median(w)), "p95_ms": float(np.percentile(w, 95)),
+        "cpu_median_ms": float(np.median(c)), "cpu_p95_ms": float(np.percentile(c, 95)),
         "solves_per_step": s.solves / max(s.steps, 1),
-        "failures": s.failures,
-        "grid_wins": s.grid_wins,
-        "fallbacks": fallback,
+        "failures": s.failures, "capped": s.capped, "grid_wins": s.grid_wins, "fallbacks": fallback,
         "costs": np.array(costs),
     }
 
 
-def time_grid(planner: GridPlanner, problems: list[PlanningProblem], repeat: int = 3) -> np.ndarray:
-    """Plan times (ms) of a grid planner over the snapshots, ``repeat`` passes after one warm-up pass."""
+def time_grid(planner: GridPlanner, problems: list[PlanningProblem], repeat: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and CPU plan times (ms) of a grid planner over the snapshots, ``repeat`` passes after a warm-up."""
     for p in problems:
         planner.plan(p)
-    times = []
+    wall, cpu = [], []
     gc.disable()
     try:
         for _ in range(repeat):
             for p in problems:
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 planner.plan(p)
-                times.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
+                wall.append(time.perf_counter() - t)
     finally:
         gc.enable()
-    return np.array(times) * 1e3
+    return np.array(wall) * 1e3, np.array(cpu) * 1e3
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print (and with ``--out`` write) the markdown table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=DEFAULT_CONFIG)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--strategy", default="momp")
+    ap.add_argument("--strategy", default="adaptive")
     ap.add_argument("--start", type=int, default=10)
     ap.add_argument("--snapshots", type=int, default=50)
-    ap.add_argument("--quick", action="store_true", help="only the four headline variants")
+    ap.add_argument("--horizons", default="1,5,10", help="horizons whose variants are run")
+    ap.add_argument("--quick", action="store_true", help="only the headline variants")
+    ap.add_argument("--out", default=None, help="also write the table (markdown) to this file")
     args = ap.parse_args(argv)
 
     sc = load_scenario(args.config)
+    horizons = {int(x) for x in args.horizons.split(",") if x.strip()}
     problems = record_problems(sc, args.strategy, args.seed, args.start, args.snapshots)
-    grid_coarse = GridPlanner(sc, 5, 24)
-    grid_cost = np.array([grid_coarse.plan(p).cost for p in problems])
-    fine_cost = np.array([GridPlanner(sc).plan(p).cost for p in problems])
-    variants = [v for v in VARIANTS if v.headline or not args.quick]
-    rows, ref = [], {}
+    variants = [v for v in VARIANTS if (v.headline or not args.quick) and v.horizon in horizons]
+    rows = []
     for v in variants:
-        r = time_variant(sc, v, problems)
-        rows.append((v, r))
-        ref.setdefault(v.horizon, r["costs"])  # the first variant of each horizon is the reference
-
-    grid_rows = [(f"GridPlanner {na}x{nh}" + (" (scenario)" if (na, nh) == (sc.planner.n_accel, sc.planner.n_heading)
-                  else ""), time_grid(GridPlanner(sc, na, nh), problems))
-                 for na, nh in ((5, 24), (sc.planner.n_accel, sc.planner.n_heading))]
-
-    print(f"casadi {casadi.__version__}, python {platform.python_version()}, {platform.machine()}; "
-          f"{len(problems)} consecutive snapshots of a '{args.strategy}' mission (seed {args.seed}, "
-          f"steps {args.start}..{args.start + len(problems) - 1}), warm-started\n")
-    print("| planner | build [s] | median [ms/step] | p95 [ms/step] | solves/step | failures | grid wins "
-          "| fallbacks | mean cost / reference - 1 | greedy cost <= coarse grid | greedy cost vs 20x72 grid |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|")
-    for label, t in grid_rows:
-        print(f"| {label} | - | {np.median(t):.2f} | {np.percentile(t, 95):.2f} | - | - | - | - | - | - | - |")
+        print(f"timing {v.label} (N = {v.horizon})", file=sys.stderr, flush=True)
+        rows.append((v, time_variant(sc, v, problems)))
+    best: dict[int, np.ndarray] = {}
     for v, r in rows:
-        ok = np.isfinite(r["costs"]) & np.isfinite(ref[v.horizon])
-        rel = float(np.mean(r["costs"][ok] / ref[v.horizon][ok] - 1.0))
-        vs_fine = "n/a"
-        if v.horizon > 1:
-            beats = "n/a (horizon cost)"
-        else:
-            okf = np.isfinite(r["costs"]) & np.isfinite(fine_cost)
-            vs_fine = f"{np.mean(r['costs'][okf] / fine_cost[okf] - 1.0):+.1e}"
-            g = np.where(np.isnan(grid_cost), np.inf, grid_cost)  # NaN: no coarse candidate satisfies (8)
-            c = r["costs"]
-            beats = "yes" if np.all((c <= g + 1e-9) | (np.isnan(c) & np.isinf(g))) else "NO"
-        print(f"| {v.label} | {r['build_s']:.2f} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
-              f"{r['solves_per_step']:.2f} | {r['failures']} | {r['grid_wins']} | {r['fallbacks']} | "
-              f"{rel:+.1e} | {beats} | {vs_fine} |")
+        c = np.where(np.isfinite(r["costs"]), r["costs"], np.inf)
+        best[v.horizon] = np.minimum(best.get(v.horizon, np.full(c.shape, np.inf)), c)
+    grid_rows = [(f"GridPlanner {na}x{nh}" + (" (scenario)" if (na, nh) == (sc.planner.n_accel, sc.planner.n_heading)
+                  else ""), *time_grid(GridPlanner(sc, na, nh), problems))
+                 for na, nh in ((5, 24), (sc.planner.n_accel, sc.planner.n_heading))]
+    w1 = {(p.w1, p.w2) for p in problems}
+    lines = [
+        f"casadi {casadi.__version__}, python {platform.python_version()}, {platform.machine()}, "
+        f"{os.cpu_count()} cores shared with other jobs (load average at the end: "
+        f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}); {len(problems)} consecutive snapshots of an "
+        f"'{args.strategy}' mission (seed {args.seed}, steps {args.start}..{args.start + len(problems) - 1}, "
+        f"weights {sorted(w1)}). Command: `python studies/nlp_timing.py "
+        f"{' '.join(argv if argv is not None else sys.argv[1:])}`.",
+        "",
+        "| N | planner | start | build [s] | wall median [ms/step] | wall p95 | CPU median [ms/step] | CPU p95 "
+        "| solves/step | failures | capped | grid wins | fallbacks | gap to best: median | max |",
+        "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for label, w, c in grid_rows:
+        lines.append(f"| 1 | {label} | - | - | {np.median(w):.2f} | {np.percentile(w, 95):.2f} | {np.median(c):.2f} | "
+                     f"{np.percentile(c, 95):.2f} | - | - | - | - | - | - | - |")
+    for v, r in rows:
+        c, b = r["costs"], best[v.horizon]
+        ok = np.isfinite(c) & np.isfinite(b)
+        gap = (c[ok] - b[ok]) / np.abs(b[ok]) if ok.any() else np.array([np.nan])
+        lines.append(
+            f"| {v.horizon} | {v.solver}: {v.label} | {'cold' if v.cold else 'warm'} | {r['build_s']:.2f} | "
+            f"{r['median_ms']:.2f} | {r['p95_ms']:.2f} | {r['cpu_median_ms']:.2f} | {r['cpu_p95_ms']:.2f} | "
+            f"{r['solves_per_step']:.2f} | {r['failures']} | {r['capped']} | {r['grid_wins']} | {r['fallbacks']} | "
+            f"{np.median(gap):.1e} | {np.max(gap):.1e} |")
+    md = "\n".join(lines) + "\n"
+    print(md)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(md)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ Two steps:
     ``--record`` stops after this step.
 
 (b) **evaluate** — on every saved state: :class:`GridPlanner` at 5x24, 10x36, 20x72 (the paper
-    default), 40x144 and 80x288 (n_accel x n_heading); :class:`NLPPlanner` greedy IPOPT and SQP,
+    default), 40x144 and 80x288 (n_accel x n_heading); :class:`NLPPlanner` greedy IPOPT and SQP and
+    the trust-region SCP of :class:`momp_opt.solvers.scp.SCPPlanner` (cvxpy + Clarabel),
     "cold" (``reset()`` before each state: no warm start leaks between unrelated states) and "warm"
     (states replayed in their recorded order per mission, ``reset()`` only where the previous saved
     state is not the previous closed-loop step). Each ``plan`` call is timed with
@@ -74,6 +75,7 @@ from momp_opt.simulation import run_mission
 from momp_opt.solvers.base import PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner
+from momp_opt.solvers.scp import SCPPlanner
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "paper_sim.toml"
@@ -438,7 +440,7 @@ def evaluate(sc: Scenario, data: dict[str, np.ndarray], grids: Sequence[tuple[in
         runs.append((label, "grid", _timed_pass(planner, problems, lambda i: None), np.zeros(len(problems), bool)))
     for name in nlp_solvers:
         t0 = time.perf_counter()
-        planner = NLPPlanner(sc, name, horizon=1)
+        planner = SCPPlanner(sc, horizon=1) if name == "scp" else NLPPlanner(sc, name, horizon=1)
         print(f"[eval] {name}: built in {time.perf_counter() - t0:.2f} s", file=sys.stderr)
         for p in warm_up:
             planner.plan(p)
@@ -687,7 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--block", type=int, default=5, help="length of the runs of consecutive steps sampled")
     p.add_argument("--timeout", type=float, default=None, help="override the scenario timeout [s]")
     p.add_argument("--grids", default=DEFAULT_GRIDS, help="n_accel x n_heading list")
-    p.add_argument("--nlp", default="ipopt,sqp", help="NLP solvers to evaluate (comma-separated, may be empty)")
+    p.add_argument("--nlp", default="ipopt,sqp",
+                   help="NLP solvers to evaluate, ipopt, sqp and/or scp (comma-separated, may be empty)")
     p.add_argument("--out", default="results/solver_comparison")
     p.add_argument("--beliefs", default=None, help="beliefs file (default OUT/beliefs.npz)")
     p.add_argument("--record", action="store_true", help="only the record step (reuses an existing file)")

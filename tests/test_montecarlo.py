@@ -170,7 +170,9 @@ def test_monte_carlo_progress_and_subset(paper_sc):
     calls = []
     res = run_monte_carlo(sc, ["adaptive", "naive"], runs=2, seed=3, jobs=1,
                           progress=lambda done, total: calls.append((done, total)))
-    assert calls[-1] == (4, 4) and [c[0] for c in calls] == [1, 2, 3, 4]
+    # one call per finished work unit (a lockstep batch may finish several missions at once)
+    done = [c[0] for c in calls]
+    assert calls[-1] == (4, 4) and all(t == 4 for _, t in calls) and done == sorted(set(done)) and done[0] >= 1
     assert [(r["seed"], r["strategy"]) for r in res.rows] == [(3, "adaptive"), (3, "naive"),
                                                             (4, "adaptive"), (4, "naive")]
     assert list(res.summary["strategies"]) == ["adaptive", "naive"]

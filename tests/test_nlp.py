@@ -203,3 +203,73 @@ def test_coasting_optimum_at_zero_input(solver):
     res = _PLANNERS[solver].plan(problem)
     _check_eq8(res, problem)
     assert res.cost <= 1e-9 and res.a <= 1e-3
+
+
+@pytest.mark.parametrize("fake", [_Raising(), _NaN()], ids=["raise", "nan"])
+def test_j1_phase_solver_failure_falls_back(monkeypatch, fake):
+    """w2 = 0 uses the separate J1-only solver; its failure also falls back to the grid and is counted."""
+    planner = NLPPlanner(_SC, "sqp", horizon=2)
+    monkeypatch.setattr(planner, "_solver_j1", fake)
+    problem = _problem(np.array([50.0, 20.0]), np.array([2.0, 4.0]), 1.0, (1.0, 0.0), True)
+    res = planner.plan(problem)
+    assert res.fallback and res.feasible
+    _check_eq8(res, problem)
+    assert planner.stats.fallbacks == 1 and planner.stats.failures == planner.stats.solves >= 1
+    # the general solver is untouched: a J2 problem solves normally
+    res2 = planner.plan(_problem(np.array([50.0, 20.0]), np.array([2.0, 4.0]), 1.0, (0.0, 1.0), True))
+    assert not res2.fallback and planner.stats.fallbacks == 1
+
+
+def test_j1_only_solver_matches_general_solver():
+    """With w2 = 0 the J1-only NLP and the general NLP (J2 weighted by zero) give the same plan."""
+    problem = _problem(np.array([30.0, -40.0]), np.array([5.0, -2.0]), 1.0, (1.0, 0.0), True)
+    planner = NLPPlanner(_SC, "ipopt", horizon=3, max_iter=200, accept_capped=False, warm_start=False)
+    starts = planner._blocks(planner._hold_sequence(np.array([1.0, 1.0]), problem.mean[2:4], problem.v_limit))
+    params = planner._params(problem)
+    U1 = planner._solve(starts.ravel(order="F"), params, j1_only=True)
+    U2 = planner._solve(starts.ravel(order="F"), params, j1_only=False)
+    assert U1 is not None and U2 is not None
+    c1 = float(planner._cost_fn(params, U1.ravel(order="F")))
+    c2 = float(planner._cost_fn(params, U2.ravel(order="F")))
+    assert c1 == pytest.approx(c2, rel=1e-7)
+
+
+def test_iteration_cap_counted_and_guarded():
+    """A capped solve is used (counted as capped, not a failure) only with accept_capped; it never beats (8)."""
+    problem = _problem(np.array([20.0, -10.0]), np.array([8.0, 6.0]), 0.1, (0.0, 1.0), True)
+    capped = NLPPlanner(_SC, "sqp", horizon=3, max_iter=1, accept_capped=True)
+    res = capped.plan(problem)
+    _check_eq8(res, problem)
+    assert capped.stats.capped >= 1 and capped.stats.failures == 0 and not res.fallback
+    grid = _COARSE.plan(problem)
+    seq = capped._hold_sequence(accel_vector(grid.a, grid.theta), problem.mean[2:4], problem.v_limit)
+    assert res.cost <= float(capped._cost_fn(capped._params(problem), seq.ravel(order="F"))) + 1e-9
+    strict = NLPPlanner(_SC, "sqp", horizon=3, max_iter=1, accept_capped=False)
+    res = strict.plan(problem)
+    assert res.fallback and strict.stats.failures == strict.stats.solves and strict.stats.fallbacks == 1
+    _check_eq8(res, problem)
+
+
+def test_horizon_defaults_are_real_time():
+    from momp_opt.solvers.nlp import RTI_MAX_ITER
+
+    p1, p5 = _PLANNERS["sqp"], NLPPlanner(_SC, "sqp", horizon=5)
+    assert p1.max_iter > RTI_MAX_ITER and not p1.accept_capped and p1.warm_grid_starts == 0
+    assert p5.max_iter == RTI_MAX_ITER and p5.accept_capped and p5.warm_grid_starts == 0
+
+
+def test_compiled_objective_matches_sx(tmp_path, monkeypatch):
+    """jit=True (generated C, cached on disk) plans the same inputs as the SX virtual machine."""
+    monkeypatch.setenv("MOMP_JIT_CACHE", str(tmp_path))
+    jit = NLPPlanner(_SC, "sqp", horizon=1, jit=True)
+    libs = list(tmp_path.glob("*.so"))
+    assert len(libs) == 1
+    sx = NLPPlanner(_SC, "sqp", horizon=1, jit=False)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        problem = _problem(rng.uniform(-50, 450, 2), rng.uniform(-10, 10, 2), 0.1, (0.0, 1.0), False)
+        a, b = jit.plan(problem), sx.plan(problem)
+        assert a.cost == pytest.approx(b.cost, rel=1e-9)
+        assert a.a == pytest.approx(b.a, abs=1e-6) and a.theta == pytest.approx(b.theta, abs=1e-6)
+    again = NLPPlanner(_SC, "sqp", horizon=1, jit=True)  # loaded from the cache, nothing recompiled
+    assert list(tmp_path.glob("*.so")) == libs and again.jit

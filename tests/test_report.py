@@ -157,7 +157,7 @@ def test_report_of_one_directory_and_the_command(sweep_dir, tmp_path, capsys):
     assert [r[0] for r in page.tables["cells"][1:]] == ["ekf-kappa1"]
     _check_images(page)
     assert main(["report", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
-    assert "expected a results directory" in capsys.readouterr().err
+    assert "or a results directory" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main(["report", str(tmp_path / "empty"), "--out", str(tmp_path / "x")]) == 2
     assert "no summary.json" in capsys.readouterr().err

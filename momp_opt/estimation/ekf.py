@@ -7,6 +7,7 @@ Beliefs are immutable :class:`Gaussian` pairs; nothing is hidden in filter state
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,14 +123,117 @@ class ExtendedKalmanFilter:
         self.R = np.diag(R) if R.ndim == 1 else R
 
     def predict(self, belief: Gaussian, a: float, theta: float) -> Gaussian:
-        """Propagate the belief with input u = (a, theta): x(k+1|k), Sigma(k+1|k)."""
-        return linear_predict(self.model, belief, a, theta)
+        """Propagate the belief with input u = (a, theta): x(k+1|k), Sigma(k+1|k).
+
+        The B = 1 case of :func:`ekf_predict_stacked` (identical bits to the lockstep engine).
+        """
+        a, theta = float(a), float(theta)
+        mean, cov = ekf_predict_stacked(
+            self.model, belief.mean[None], belief.cov[None], np.array([a]),
+            np.array([math.cos(theta)]), np.array([math.sin(theta)]),
+        )
+        return Gaussian(mean[0], cov[0])
 
     def update(self, belief: Gaussian, z: np.ndarray, anchor_state: np.ndarray) -> tuple[Gaussian, float]:
-        """Fuse pseudoranges z (anchor first); returns the posterior and the NIS."""
-        m = self.model
-        h, H = m.measure_and_jacobian(belief.mean, anchor_state)
-        innovation = z - h
-        mean, cov, nis = joseph_update(belief.mean, belief.cov, innovation, H, self.R)
-        return Gaussian(mean, cov), nis
+        """Fuse pseudoranges z (anchor first); returns the posterior and the NIS.
 
+        The B = 1 case of :func:`ekf_update_stacked` (Joseph form, as :func:`joseph_update`).
+        """
+        mean, cov, nis = ekf_update_stacked(
+            self.model, self.R, belief.mean[None], belief.cov[None], np.asarray(z, dtype=float)[None],
+            np.asarray(anchor_state, dtype=float)[None],
+        )
+        return Gaussian(mean[0], cov[0]), float(nis[0])
+
+
+
+def ekf_predict_stacked(
+    model: SystemModel, mean: np.ndarray, cov: np.ndarray, a: np.ndarray, cos_t: np.ndarray, sin_t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Time update (13) of B stacked beliefs under inputs u_b = (a_b, theta_b), batch-invariant.
+
+    x(k+1|k) = F x + Gamma g_r(u) and Sigma(k+1|k) = sym(F Sigma F^T + G Q(u) G^T), with the
+    structured F written out elementwise (:func:`momp_opt.models.transition_cov_stacked`) and
+    Q_pv(u) = M (x) Q_c(u) of (4)-(5). ``cos_t``/``sin_t`` are cos/sin of theta (from :func:`math.cos`).
+    The one-mission :class:`ExtendedKalmanFilter` is the B = 1 case, so both give identical bits.
+
+    Parameters
+    ----------
+    model : SystemModel
+    mean : (B, n)
+    cov : (B, n, n)
+    a, cos_t, sin_t : (B,)
+
+    Returns
+    -------
+    mean, cov : (B, n), (B, n, n)
+    """
+    from momp_opt.models import process_noise_blocks_stacked, transition_cov_stacked, transition_mean_stacked
+
+    T = model.T
+    half = 0.5 * T * T
+    ax, ay = a * cos_t, a * sin_t
+    x = transition_mean_stacked(model, mean)
+    x[:, 0] += half * ax
+    x[:, 1] += half * ay
+    x[:, 2] += T * ax
+    x[:, 3] += T * ay
+    P = transition_cov_stacked(model, cov) + model.Q_fixed
+    qxx, qxy, qyy = process_noise_blocks_stacked(model, a, cos_t, sin_t)
+    M = model.pv_kernel
+    for bi, bj in ((0, 0), (0, 2), (2, 0), (2, 2)):  # kron(M, Q_c), block by block
+        m = M[bi // 2, bj // 2]
+        P[:, bi, bj] += m * qxx
+        P[:, bi, bj + 1] += m * qxy
+        P[:, bi + 1, bj] += m * qxy
+        P[:, bi + 1, bj + 1] += m * qyy
+    return x, 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def ekf_update_stacked(
+    model: SystemModel, R: np.ndarray, mean: np.ndarray, cov: np.ndarray, z: np.ndarray, anchor_state: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joseph-form pseudorange update (14) of B stacked beliefs, batch-invariant.
+
+    The same algebra as :func:`joseph_update` with the Jacobian of (14) at each mean, on stacked
+    arrays: numpy's matmul and solve loop over the batch calling BLAS/LAPACK once per matrix, so a
+    mission's result does not depend on the batch it is in (B = 1 is the one-mission filter).
+
+    Parameters
+    ----------
+    model : SystemModel
+    R : (m+1, m+1) measurement noise covariance
+    mean : (B, n) x(k|k-1)
+    cov : (B, n, n) Sigma(k|k-1)
+    z : (B, m+1) pseudoranges, anchor first
+    anchor_state : (B, 4)
+
+    Returns
+    -------
+    mean, cov, nis : (B, n), (B, n, n), (B,)
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If an innovation covariance is singular (for any row: callers re-run rows one by one).
+    """
+    from momp_opt.models import jacobian_stacked, pseudorange_stacked
+
+    B, n = mean.shape
+    h, ux, uy = pseudorange_stacked(mean, anchor_state, model.n_sops)
+    H = jacobian_stacked(ux, uy, n)
+    Ht = np.swapaxes(H, -1, -2)
+    Rb = np.repeat(R[None], B, axis=0)
+    innovation = z - h
+    PHt = cov @ Ht
+    S = H @ PHt + Rb
+    S = 0.5 * (S + np.swapaxes(S, -1, -2))
+    sol = np.linalg.solve(S, np.concatenate([np.swapaxes(PHt, -1, -2), innovation[:, :, None]], axis=-1))
+    K = np.swapaxes(sol[:, :, :-1], -1, -2)
+    s_inv_nu = sol[:, :, -1]
+    IKH = np.eye(n) - K @ H
+    new_cov = IKH @ cov @ np.swapaxes(IKH, -1, -2) + K @ Rb @ np.swapaxes(K, -1, -2)
+    new_cov = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+    new_mean = mean + (K @ innovation[:, :, None])[:, :, 0]
+    nis = (innovation[:, None, :] @ s_inv_nu[:, :, None])[:, 0, 0]
+    return new_mean, new_cov, nis

@@ -64,7 +64,17 @@ class Planner(Protocol):
         ...
 
 
-SOLVER_NAMES = ("grid", "ipopt", "sqp")
+SOLVER_NAMES = ("grid", "ipopt", "sqp", "scp")
+
+
+def _with_move_blocking(planner: Planner, scenario: Scenario) -> Planner:
+    """``planner`` wrapped in MoveBlocking when ``planner.move_block`` > 1, else unchanged."""
+    K = scenario.planner.move_block
+    if K == 1:
+        return planner
+    from momp_opt.solvers.blocking import MoveBlocking
+
+    return MoveBlocking(planner, K, scenario.T, scenario.a_max)
 
 
 def make_planner(solver: str, scenario: Scenario, horizon: int = 1) -> Planner:
@@ -74,10 +84,14 @@ def make_planner(solver: str, scenario: Scenario, horizon: int = 1) -> Planner:
     ----------
     solver : str
         ``grid`` (the paper's exhaustive search, greedy only), ``ipopt`` or ``sqp`` (CasADi NLPs of
-        :mod:`momp_opt.solvers.nlp`, greedy or N-step receding horizon).
+        :mod:`momp_opt.solvers.nlp`, greedy or N-step receding horizon) or ``scp`` (trust-region
+        sequential convex programming on cvxpy + Clarabel, :mod:`momp_opt.solvers.scp`).
     scenario : Scenario
     horizon : int
         Look-ahead N; 1 is the paper's greedy planner.
+
+    With ``planner.move_block`` K > 1 the grid and NLP planners are wrapped in
+    :class:`momp_opt.solvers.blocking.MoveBlocking` (hold each input K steps, re-plan every K steps).
     """
     if not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon: must be a positive integer, got {horizon!r}")
@@ -86,9 +100,14 @@ def make_planner(solver: str, scenario: Scenario, horizon: int = 1) -> Planner:
             raise ValueError(f"horizon: the grid solver is greedy (horizon 1), got {horizon}")
         from momp_opt.solvers.grid import GridPlanner
 
-        return GridPlanner(scenario)
+        return _with_move_blocking(GridPlanner(scenario), scenario)
     if solver in ("ipopt", "sqp"):
         from momp_opt.solvers.nlp import NLPPlanner
 
-        return NLPPlanner(scenario, solver, horizon=horizon)
+        planner = NLPPlanner(scenario, solver, horizon=horizon, move_block=scenario.planner.move_block)
+        return _with_move_blocking(planner, scenario)
+    if solver == "scp":
+        from momp_opt.solvers.scp import SCPPlanner
+
+        return SCPPlanner(scenario, horizon=horizon)
     raise ValueError(f"solver: unknown name {solver!r} (available: {', '.join(SOLVER_NAMES)})")

@@ -8,11 +8,15 @@ w2 > 0, their J2 through the batched belief update of :mod:`momp_opt.belief`.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from momp_opt import belief, criteria
 from momp_opt.config import Scenario
-from momp_opt.models import SystemModel, accel_vector
+from momp_opt.estimation.ekf import ekf_predict_stacked
+from momp_opt.models import SystemModel, accel_vector, jacobian_stacked, pseudorange_stacked
 from momp_opt.objectives import J1, weighted_cost
 from momp_opt.solvers.base import PlanningProblem, PlanResult
 
@@ -26,6 +30,28 @@ def input_grid(a_max: float, n_accel: int, n_heading: int) -> tuple[np.ndarray, 
     headings = -np.pi + 2.0 * np.pi * np.arange(n_heading) / n_heading
     aa, tt = np.meshgrid(levels, headings, indexing="ij")
     return np.concatenate([[0.0], aa.ravel()]), np.concatenate([[0.0], tt.ravel()])
+
+
+@dataclass(frozen=True)
+class StackedPlan:
+    """Answers of :meth:`GridPlanner.plan_stacked`, one row per problem.
+
+    Attributes
+    ----------
+    a, theta : (B,) the inputs u(k)
+    cos_t, sin_t : (B,) cos/sin of theta (as :func:`math.cos` gives them)
+    cost : (B,) w1 J1 + w2 J2 at the input (NaN where nothing was feasible)
+    feasible : (B,) bool, False where no candidate satisfied (8) and the braking input was applied
+    index : (B,) grid index of the chosen candidate (meaningless where not feasible)
+    """
+
+    a: np.ndarray
+    theta: np.ndarray
+    cos_t: np.ndarray
+    sin_t: np.ndarray
+    cost: np.ndarray
+    feasible: np.ndarray
+    index: np.ndarray
 
 
 class GridPlanner:
@@ -53,6 +79,16 @@ class GridPlanner:
         self.accel = accel_vector(self.a, self.theta)
         self.Q_pv = self.model.Q_pv(self.a, self.theta)
         self._q_rr = tuple(np.ascontiguousarray(self.Q_pv[:, i, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
+        T = scenario.T
+        # Candidate constants of the stacked path: r_hat(k+1|k) = (r + T v) + T^2/2 g_r(u), v + T g_r(u).
+        self._half_g = tuple(np.ascontiguousarray(0.5 * T**2 * self.accel[:, i]) for i in range(2))
+        self._T_g = tuple(np.ascontiguousarray(T * self.accel[:, i]) for i in range(2))
+        # cos/sin of each candidate heading as math.cos gives them (the filter and truth use these).
+        self._cos = np.array([math.cos(t) for t in self.theta])
+        self._sin = np.array([math.sin(t) for t in self.theta])
+        self._max_offset = float(np.max(np.hypot(*self._half_g))) * (1.0 + 1e-9)
+        self._T_amax = float(np.max(np.hypot(*self._T_g)))
+        self.prune = True  # skip candidates that provably cannot win (w1 > 0); False evaluates all
 
     @property
     def n_candidates(self) -> int:
@@ -78,13 +114,183 @@ class GridPlanner:
         return criteria.next_speed(problem.mean[2:4], self.accel, self.scenario.T) <= problem.v_limit
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
-        """Minimise the weighted cost over the feasible grid; brake if nothing is feasible."""
-        mask = self.feasible(problem)
-        idx = slice(None) if mask.all() else np.flatnonzero(mask)
-        if not isinstance(idx, slice) and idx.size == 0:
-            a, theta = criteria.braking_input(problem.mean[2:4], self.scenario.T, self.scenario.a_max)
-            return PlanResult(a, theta, float("nan"), feasible=False)
-        cost = self.costs(problem, idx)
-        best = int(np.argmin(cost))
-        i = best if isinstance(idx, slice) else int(idx[best])
-        return PlanResult(float(self.a[i]), float(self.theta[i]), float(cost[best]))
+        """Minimise the weighted cost over the feasible grid; brake if nothing is feasible.
+
+        The B = 1 case of :meth:`plan_stacked` (identical bits to the lockstep engine).
+        """
+        out = self.plan_stacked(
+            problem.mean[None], problem.cov[None], np.asarray(problem.anchor_state, dtype=float)[None],
+            np.array([problem.w1], dtype=float), np.array([problem.w2], dtype=float),
+            np.array([problem.v_limit], dtype=float),
+        )
+        return PlanResult(float(out.a[0]), float(out.theta[0]), float(out.cost[0]), feasible=bool(out.feasible[0]))
+
+    def plan_stacked(
+        self,
+        mean: np.ndarray,
+        cov: np.ndarray,
+        anchor_state: np.ndarray,
+        w1: np.ndarray,
+        w2: np.ndarray,
+        v_limit: np.ndarray,
+        chunk: int = 24_000,
+    ) -> StackedPlan:
+        """Plan for B stacked problems at once; row b equals :meth:`plan` of problem b bit for bit.
+
+        Parameters
+        ----------
+        mean : (B, n), cov : (B, n, n), anchor_state : (B, 4)
+            The beliefs x(k|k), Sigma(k|k) and the anchor states at k+1.
+        w1, w2 : (B,) cost weights of (39)
+        v_limit : (B,) speed limits of (8)
+        chunk : int
+            Target number of (mission, candidate) pairs per J2 evaluation (memory locality only;
+            the result does not depend on it).
+
+        Returns
+        -------
+        StackedPlan
+            Per row: the input (a, theta), cos/sin of theta, the cost and whether (8) was satisfiable.
+
+        Notes
+        -----
+        J1 and (8) are evaluated for every candidate. J2 (only for rows with w2 != 0) is evaluated
+        on each row's feasible candidates, packed to the left of a (rows, C_max) block, by
+        :func:`momp_opt.belief.posterior_position_terms_stacked`, which is elementwise, so a row's
+        costs do not depend on the other rows. The minimiser is the first feasible candidate of least
+        cost (as ``np.argmin`` over the feasible subset).
+        """
+        sc = self.scenario
+        B = mean.shape[0]
+        T = sc.T
+        r0 = mean[:, 0:2] + T * mean[:, 2:4]
+        rx = r0[:, 0:1] + self._half_g[0]
+        ry = r0[:, 1:2] + self._half_g[1]
+        feasible = self._feasible_stacked(mean, v_limit)
+        ex = rx - sc.waypoint[0]
+        ey = ry - sc.waypoint[1]
+        j1 = ex * ex + ey * ey
+        best = np.zeros(B, dtype=np.int64)
+        cost = np.full(B, np.nan)
+        any_feasible = feasible.any(axis=1)
+        j1_rows = np.flatnonzero(any_feasible & (w2 == 0.0))
+        if j1_rows.size:
+            f = feasible[j1_rows]
+            c = np.where(f, w1[j1_rows, None] * j1[j1_rows], np.inf)
+            pick = np.argmin(c, axis=1)
+            lost = ~f[np.arange(pick.size), pick]  # every feasible cost infinite: the first feasible one
+            pick[lost] = np.argmax(f[lost], axis=1)
+            best[j1_rows] = pick
+            cost[j1_rows] = c[np.arange(pick.size), pick]
+        j2_rows = np.flatnonzero(any_feasible & (w2 != 0.0))
+        if j2_rows.size:
+            candidates = feasible[j2_rows]
+            prune = j2_rows[(w1[j2_rows] > 0.0) & np.isfinite(w1[j2_rows]) & np.isfinite(w2[j2_rows])]
+            if self.prune and prune.size:
+                keep = self._surviving_candidates(prune, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry)
+                candidates[np.searchsorted(j2_rows, prune)] = keep
+            self._minimise_j2(j2_rows, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, chunk, best, cost)
+        a = self.a[best]
+        theta = self.theta[best]
+        cos_t, sin_t = self._cos[best], self._sin[best]
+        for b in np.flatnonzero(~any_feasible):
+            a[b], theta[b] = criteria.braking_input(mean[b, 2:4], T, sc.a_max)
+            cos_t[b], sin_t[b] = math.cos(theta[b]), math.sin(theta[b])
+        return StackedPlan(a, theta, cos_t, sin_t, cost, any_feasible, best)
+
+    def _feasible_stacked(self, mean: np.ndarray, v_limit: np.ndarray) -> np.ndarray:
+        """(B, C) mask of (8): ||v + T g_r(u)|| <= v_limit, as :meth:`feasible` computes it.
+
+        Rows whose speed is clearly inside (||v|| + T a_max below v_limit by a relative 1e-9, far more
+        than the round-off of the test) are all-feasible without evaluating it per candidate.
+        """
+        v = mean[:, 2:4]
+        speed = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
+        inside = (speed + self._T_amax) * (1.0 + 1e-9) < v_limit
+        feasible = np.ones((mean.shape[0], self.n_candidates), dtype=bool)
+        rows = np.flatnonzero(~inside)
+        if rows.size:
+            vx = mean[rows, 2:3] + self._T_g[0]
+            vy = mean[rows, 3:4] + self._T_g[1]
+            feasible[rows] = np.sqrt(vx * vx + vy * vy) <= v_limit[rows, None]
+        return feasible
+
+    def _j2_costs(self, rows, idx, mean, cov, anchor_state, w1, w2, j1, rx, ry) -> np.ndarray:
+        """w1 J1 + w2 J2 of the candidates idx (rows, C') of the given rows (elementwise kernel)."""
+        xx, _, yy = belief.posterior_position_terms_stacked(
+            self.model, mean[rows], cov[rows],
+            np.take_along_axis(rx[rows], idx, axis=1), np.take_along_axis(ry[rows], idx, axis=1),
+            self._q_rr[0][idx], self._q_rr[1][idx], self._q_rr[2][idx], anchor_state[rows], self.R,
+            need_xy=False,
+        )
+        return w1[rows, None] * np.take_along_axis(j1[rows], idx, axis=1) + w2[rows, None] * (xx + yy)
+
+    def _minimise_j2(self, rows_all, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, chunk, best, cost):
+        """First least-cost candidate among ``candidates`` (rows, C) bool for each row of ``rows_all``.
+
+        Rows are grouped by their number of candidates (so a row with few does not pay for one
+        with many) into chunks of about ``chunk`` (row, candidate) pairs; within a row the candidates
+        are packed to the left in grid order and padded with its first one (masked out).
+        """
+        n_cand = candidates.sum(axis=1)
+        by_size = np.argsort(n_cand, kind="stable")
+        start = 0
+        while start < by_size.size:
+            end = start + 1
+            while end < by_size.size and (end + 1 - start) * n_cand[by_size[end]] <= chunk:
+                end += 1
+            sel = by_size[start:end]
+            start = end
+            counts = n_cand[sel]
+            width = int(counts.max())
+            ri, ci = np.nonzero(candidates[sel])  # row-major: grid order within each row
+            first = np.cumsum(counts) - counts
+            idx = np.repeat(ci[first], width).reshape(sel.size, width)
+            idx[ri, np.arange(ri.size) - np.repeat(first, counts)] = ci
+            rows = rows_all[sel]
+            c = self._j2_costs(rows, idx, mean, cov, anchor_state, w1, w2, j1, rx, ry)
+            c = np.where(np.arange(width) < counts[:, None], c, np.inf)
+            pick = np.argmin(c, axis=1)  # packed columns keep the grid order; column 0 is a candidate
+            best[rows] = idx[np.arange(sel.size), pick]
+            cost[rows] = c[np.arange(sel.size), pick]
+
+    def _surviving_candidates(self, rows, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry) -> np.ndarray:
+        """Feasible candidates of ``rows`` (w1 > 0) that can still minimise w1 J1 + w2 J2.
+
+        With L <= J2(u) for every u (:func:`momp_opt.belief.j2_lower_bound_stacked`) and U the exact
+        cost of the feasible candidate of least J1, a candidate with w1 J1 + w2 L > U costs more than
+        U (rounding is monotone), so it is neither the minimiser nor tied with it: dropping it
+        leaves the first least-cost candidate, hence the plan, unchanged (bit for bit).
+        """
+        f = feasible[rows]
+        M, P, A = mean[rows], cov[rows], anchor_state[rows]
+        lb = belief.j2_lower_bound_stacked(self.model, M, P, A, self.R, self._max_offset)
+        c1 = np.argmin(np.where(f, w1[rows, None] * j1[rows], np.inf), axis=1)
+        # U: the cost of candidate c1 by the dense predict + update (one small stacked EKF step), raised
+        # by a relative 1e-7 so that it is >= the elementwise kernel's value of the same cost (they
+        # agree to ~1e-14), hence >= the least cost the search will find.
+        _, P1 = ekf_predict_stacked(self.model, M, P, self.a[c1], self._cos[c1], self._sin[c1])
+        j2 = self._posterior_trace(P1, M, A, rx[rows, c1], ry[rows, c1])
+        upper = w1[rows] * j1[rows, c1] + w2[rows] * j2
+        upper = upper + 1e-7 * np.abs(upper)
+        bound = w1[rows, None] * j1[rows] + (w2[rows] * lb)[:, None]
+        keep = f & ~(bound > upper[:, None])
+        keep[np.arange(rows.size), c1] = True
+        bad = ~np.isfinite(lb) | ~np.isfinite(upper)
+        keep[bad] = f[bad]
+        return keep
+
+    def _posterior_trace(
+        self, P_pred: np.ndarray, mean: np.ndarray, anchor_state: np.ndarray, rx: np.ndarray, ry: np.ndarray
+    ) -> np.ndarray:
+        """tr Sigma_r(k+1|k+1) of predicted covariances P_pred (B, n, n), the Jacobian (14) at UAV position (rx, ry)."""
+        x = mean.copy()
+        x[:, 0], x[:, 1] = rx, ry
+        _, ux, uy = pseudorange_stacked(x, anchor_state, self.model.n_sops)
+        H = jacobian_stacked(ux, uy, self.model.dim)
+        PHt = P_pred @ np.swapaxes(H, -1, -2)
+        S = H @ PHt + self.R
+        C = PHt[:, 0:2, :]
+        sol = np.linalg.solve(S, np.swapaxes(C, -1, -2))
+        gain = (C[:, 0:1] @ sol[:, :, 0:1]) + (C[:, 1:2] @ sol[:, :, 1:2])
+        return (P_pred[:, 0, 0] + P_pred[:, 1, 1]) - gain[:, 0, 0]

@@ -13,13 +13,25 @@ horizon step are written smoothly as squared norms,
 
 with v_limit = v_max or v'_max of (41). The nlpsol is built once per planner, with the belief
 (mean, lower triangle of the covariance, anchor position), the weights and v_limit as parameters.
+Two solvers are built: the general one and one for w2 = 0 (the J1 phase of adaptive MOMP (40) and
+naive), whose objective is the open-loop mean only, a convex quadratic without the covariance
+rollout. With move blocking K (``move_block``) the decision variables are ceil(N / K) inputs, each
+held over K consecutive steps of the horizon.
+
+Speed (measured in studies/nlp_timing.py): for N > 1 the solves are real-time iterations by
+default, at most :data:`RTI_MAX_ITER` SQP / IPOPT iterations warm-started from the shifted previous
+plan, whose iterate is used even when the budget stops it (counted in ``NLPStats.capped``; it is
+still projected onto (8) and compared with the coarse grid); SQP uses the dense active-set QP
+solver daqp; and ``jit=True`` (or ``MOMP_NLP_JIT=1``) evaluates the objective and its derivatives
+as C compiled once per scenario shape and cached on disk (:func:`compiled_function`).
 
 Each step (:meth:`NLPPlanner.plan`):
 
 1. evaluates a coarse input grid (:func:`momp_opt.solvers.grid.input_grid`, default 5 x 24) with the
    batched numpy belief of :mod:`momp_opt.belief`;
-2. starts the NLP from the previous step's solution (shifted) and from the best few feasible grid
-   candidates (for N > 1 each is held over the horizon while (8) allows it, then the UAV coasts);
+2. starts the NLP from the previous step's solution (shifted by one block) if there is one, else
+   from the best few feasible grid candidates (for N > 1 each is held over the horizon while (8)
+   allows it, then the UAV coasts);
 3. projects each solution onto (8) (speed first, then |u|) and rejects it if a violation above
    1e-6 remains;
 4. returns the best surviving solution unless the best grid candidate is at least as good, so the
@@ -36,9 +48,15 @@ whether it satisfies (8) (it does not when no input can, as in GridPlanner).
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import shutil
+import subprocess
+import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -49,19 +67,23 @@ from momp_opt.models import POS, VEL, SystemModel
 from momp_opt.objectives import J1, weighted_cost
 from momp_opt.solvers.base import PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
-from momp_opt.symbolic import build_belief_function
+from momp_opt.symbolic import SMOOTH_EPS, _cache_key, build_belief_function
 
 SOLVERS = ("ipopt", "sqp")
 FEAS_TOL = 1e-6
+#: Default iteration budget of the N > 1 solves (a real-time iteration scheme: the solve is warm
+#: started from the shifted previous plan, so a few iterations per step track the optimum;
+#: studies/nlp_timing.py measures the cost it leaves on the table).
+RTI_MAX_ITER = 10
 
 
-def _ipopt_options(hessian: str, horizon: int) -> dict:
+def _ipopt_options(hessian: str, horizon: int, max_iter: int) -> dict:
     opts = {
         "ipopt.print_level": 0,
         "ipopt.sb": "yes",
         "ipopt.print_timing_statistics": "no",
         "ipopt.hessian_approximation": hessian,
-        "ipopt.max_iter": 200,
+        "ipopt.max_iter": max_iter,
     }
     if horizon > 1:
         # measured (studies/nlp_timing.py): same cost to ~1e-15 relative at half the iterations
@@ -69,16 +91,72 @@ def _ipopt_options(hessian: str, horizon: int) -> dict:
     return opts
 
 
-def _sqp_options(hessian: str) -> dict:
+#: Environment variable that turns on compiled (C) objective functions by default (``1``/``0``).
+JIT_ENV = "MOMP_NLP_JIT"
+#: Environment variable naming the cache directory of the compiled objectives.
+JIT_CACHE_ENV = "MOMP_JIT_CACHE"
+#: Compiler flags of the compiled objective (gcc); part of the cache key.
+JIT_FLAGS = ("-O1", "-fPIC", "-shared")
+#: Bump when the generated objective changes shape, to invalidate cached libraries.
+_JIT_VERSION = "1"
+_EXTERNALS: dict[str, ca.Function] = {}
+
+
+def jit_cache_dir() -> Path:
+    """Directory of the compiled objectives: ``$MOMP_JIT_CACHE`` or ``~/.cache/momp_opt/jit``."""
+    return Path(os.environ.get(JIT_CACHE_ENV, Path.home() / ".cache" / "momp_opt" / "jit"))
+
+
+def compiled_function(fn: ca.Function, key: str) -> ca.Function:
+    """``fn`` (SX, scalar output) as compiled C with its Jacobian and reverse derivative, cached on disk.
+
+    The library is ``jit_cache_dir() / <name>_<hash>.so`` with the hash of ``key`` (which must
+    identify the function's mathematics: scenario model, horizon, blocking, code version), the
+    CasADi version and :data:`JIT_FLAGS`; it is compiled once with gcc (minutes for N = 10) and
+    loaded with :func:`casadi.external` afterwards, also by other processes. Compiling writes to a
+    temporary directory and renames atomically, so concurrent processes do not see partial files.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+    key : str
+
+    Returns
+    -------
+    casadi.Function (external)
+    """
+    h = hashlib.sha256("|".join([key, ca.__version__, " ".join(JIT_FLAGS), _JIT_VERSION]).encode()).hexdigest()[:16]
+    name = fn.name()
+    lib = jit_cache_dir() / f"{name}_{h}.so"
+    if str(lib) in _EXTERNALS:
+        return _EXTERNALS[str(lib)]
+    if not lib.is_file():
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+            cg = ca.CodeGenerator(f"{name}.c")
+            cg.add(fn)
+            cg.add(fn.jacobian())
+            cg.add(fn.reverse(1))
+            cg.generate(tmp + os.sep)
+            out = Path(tmp) / f"{name}.so"
+            gcc = shutil.which("gcc") or "gcc"
+            subprocess.run([gcc, *JIT_FLAGS, str(Path(tmp) / f"{name}.c"), "-o", str(out), "-lm"], check=True)
+            os.replace(out, lib)
+    ext = ca.external(name, str(lib))
+    _EXTERNALS[str(lib)] = ext
+    return ext
+
+
+def _sqp_options(hessian: str, max_iter: int) -> dict:
     return {
-        "qpsol": "qrqp",
-        "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
+        "qpsol": "daqp",
+        "qpsol_options": {"error_on_fail": False},
         "print_header": False,
         "print_iteration": False,
         "print_status": False,
         "hessian_approximation": hessian,
         "convexify_strategy": "regularize",
-        "max_iter": 100,
+        "max_iter": max_iter,
         "tol_pr": 1e-9,
         "tol_du": 1e-9,
         "min_step_size": 1e-12,
@@ -94,6 +172,8 @@ class NLPStats:
     steps : planning calls
     solves : NLP solves started
     failures : solves that raised, returned non-finite values or did not report success
+    capped : solves stopped by the iteration budget ``max_iter`` whose iterate was used (only with
+        ``accept_capped=True``; not failures)
     rejected : successful solves whose projected solution still violated (8) by more than 1e-6
     grid_wins : steps where the coarse-grid candidate was returned because no NLP solution beat it
     fallbacks : steps where every solve failed and the grid planned (``fallback=True``)
@@ -102,6 +182,7 @@ class NLPStats:
     steps: int = 0
     solves: int = 0
     failures: int = 0
+    capped: int = 0
     rejected: int = 0
     grid_wins: int = 0
     fallbacks: int = 0
@@ -117,8 +198,14 @@ class NLPPlanner:
     horizon : int
         N; 1 is the paper's greedy problem, N > 1 sums (39) over the horizon and returns u_0.
     n_starts : int
-        Number of best feasible coarse-grid candidates the NLP is started from (besides the
-        previous solution).
+        Number of best feasible coarse-grid candidates the NLP is started from when there is no
+        previous solution (cold start).
+    warm_grid_starts : int, optional
+        Number of grid candidates started from *besides* the shifted previous solution when there
+        is one. Default 0: on recorded closed-loop beliefs the warm start alone reached the same
+        cost as warm start + 2 grid starts (greedy SQP: relative difference <= 4e-16 over 120
+        snapshots of both adaptive phases and MOMP) at 60 % of the time; the grid candidates are
+        still evaluated as the safety net, so the result is never worse than the coarse grid.
     coarse_grid : (int, int)
         (n_accel, n_heading) of the coarse grid used for the starts and as the safety net.
     hessian : {"exact", "limited-memory"}, optional
@@ -127,7 +214,27 @@ class NLPPlanner:
         of the N-step rollout costs about 4 N objective evaluations; IPOPT's fixed per-iteration
         overhead favours the exact Hessian's fewer iterations at N = 1).
     warm_start : bool
-        Also start from the previous step's solution (shifted by one step for N > 1).
+        Also start from the previous step's solution (shifted by one block for N > 1).
+    move_block : int
+        K >= 1: the inputs are piecewise constant over blocks of K steps (ceil(N / K) decision
+        inputs), i.e. the plan holds each input K steps. The hold itself (apply u_0 for K steps,
+        re-plan every K steps) is done by :class:`momp_opt.solvers.blocking.MoveBlocking`
+        (:func:`momp_opt.solvers.base.make_planner` wraps the planner when
+        ``planner.move_block`` > 1); here K only shapes the decision variables and the warm start.
+    max_iter : int, optional
+        Iteration cap of the solver. Default: 200 (IPOPT) / 100 (SQP) for N = 1, which converge
+        well within it; :data:`RTI_MAX_ITER` for N > 1.
+    accept_capped : bool, optional
+        Use the iterate of a solve stopped by ``max_iter`` (a real-time iteration budget) instead
+        of counting it as a failure. It is still projected onto (8) and compared with the coarse
+        grid, so the planner's guarantees hold. Counted in ``stats.capped``. Default: True for
+        N > 1, False for N = 1.
+    jit : bool, optional
+        Evaluate the objective (and its gradient) of the general solver as compiled C
+        (:func:`compiled_function`, cached on disk; the first build per scenario shape, N and K
+        compiles for minutes). Same mathematics, 4-5 times less time per SQP iteration at N = 10
+        (studies/nlp_timing.py). Default: the environment variable ``MOMP_NLP_JIT`` (``1`` = on),
+        else off. The w2 = 0 solver is not compiled (its objective is a small quadratic).
     fallback : Planner, optional
         Used when every solve fails; default GridPlanner(scenario).
     solver_options : mapping, optional
@@ -147,9 +254,14 @@ class NLPPlanner:
         horizon: int = 1,
         *,
         n_starts: int = 2,
+        warm_grid_starts: int | None = None,
         coarse_grid: tuple[int, int] = (5, 24),
         hessian: str | None = None,
         warm_start: bool = True,
+        move_block: int = 1,
+        max_iter: int | None = None,
+        accept_capped: bool | None = None,
+        jit: bool | None = None,
         fallback=None,
         solver_options: Mapping | None = None,
     ):
@@ -157,11 +269,25 @@ class NLPPlanner:
             raise ValueError(f"solver: unknown NLP solver {solver!r} (available: {', '.join(SOLVERS)})")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1 (got {horizon})")
+        if not isinstance(move_block, int) or move_block < 1:
+            raise ValueError(f"move_block must be a positive integer (got {move_block!r})")
+        if max_iter is not None and max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1 (got {max_iter})")
         self.scenario = scenario
         self.solver = solver
         self.horizon = int(horizon)
+        self.move_block = int(move_block)
+        self.n_blocks = -(-self.horizon // self.move_block)
         self.n_starts = int(n_starts)
+        self.warm_grid_starts = (
+            int(warm_grid_starts) if warm_grid_starts is not None else 0
+        )
         self.warm_start = warm_start
+        self.accept_capped = bool(accept_capped) if accept_capped is not None else horizon > 1
+        if max_iter is None:
+            max_iter = RTI_MAX_ITER if horizon > 1 else (200 if solver == "ipopt" else 100)
+        self.max_iter = int(max_iter)
+        self.jit = bool(jit) if jit is not None else os.environ.get(JIT_ENV, "0") == "1"
         self.name = solver if horizon == 1 else f"{solver}-N{horizon}"
         self.model = SystemModel.from_scenario(scenario)
         self.R = np.diag(scenario.measurement_variances)
@@ -174,6 +300,11 @@ class NLPPlanner:
 
     # ------------------------------------------------------------------ construction
 
+    def _expand_sx(self, w: ca.SX) -> ca.SX:
+        """(2, N) per-step inputs from the 2 * n_blocks decision variables (block j // K at step j)."""
+        Ub = ca.reshape(w, 2, self.n_blocks)
+        return ca.horzcat(*[Ub[:, j // self.move_block] for j in range(self.horizon)])
+
     def _build(self, extra: Mapping) -> None:
         sc, model, N = self.scenario, self.model, self.horizon
         n = model.dim
@@ -184,32 +315,53 @@ class NLPPlanner:
         p_nz = ca.SX.sym("P", lower.nnz())
         anchor = ca.SX.sym("anchor", 2)
         w1, w2, vlim = ca.SX.sym("w1"), ca.SX.sym("w2"), ca.SX.sym("v_limit")
-        w = ca.SX.sym("u", 2 * N)
-        U = ca.reshape(w, 2, N)
+        u_full = ca.SX.sym("u", 2 * N)
+        U = ca.reshape(u_full, 2, N)
         # the one cached symbolic belief model, inlined (SX call on SX arguments)
         mean, cov = build_belief_function(sc, N)(x, ca.SX(lower, p_nz), anchor, U)
         rt = ca.DM(sc.waypoint)
         j1 = sum(ca.sumsqr(mean[0:2, j] - rt) for j in range(N))
         j2 = sum(cov[0, j] + cov[2, j] for j in range(N))
-        f = w1 * j1 + w2 * j2
+        f_full = w1 * j1 + w2 * j2
+        params = ca.vertcat(x, p_nz, anchor, w1, w2, vlim)
+        # cost of a per-step sequence (2N,), used to compare candidates
+        self._cost_fn = ca.Function("horizon_cost", [params, u_full], [f_full])
+        w = ca.SX.sym("w", 2 * self.n_blocks)
+        Uw = self._expand_sx(w)
         g = []
         v = x[2:4]
         for j in range(N):
-            u = U[:, j]
+            u = Uw[:, j]
             v = v + sc.T * u
             g += [ca.sumsqr(u), ca.sumsqr(v) - vlim * vlim]
-        params = ca.vertcat(x, p_nz, anchor, w1, w2, vlim)
-        nlp = {"x": w, "p": params, "f": f, "g": ca.vertcat(*g)}
+        g = ca.vertcat(*g)
+        full = ca.Function("f", [params, u_full], [f_full, w1 * j1])
+        f_w, f_j1 = full(params, ca.reshape(Uw, 2 * N, 1))
         opts = {"expand": True, "print_time": False, "calc_lam_p": False, "error_on_fail": False}
-        opts.update(_ipopt_options(self.hessian, N) if self.solver == "ipopt" else _sqp_options(self.hessian))
+        if self.solver == "ipopt":
+            opts.update(_ipopt_options(self.hessian, N, self.max_iter))
+        else:
+            opts.update(_sqp_options(self.hessian, self.max_iter))
         opts.update(dict(extra))
         plugin = "ipopt" if self.solver == "ipopt" else "sqpmethod"
-        self._solver = ca.nlpsol(f"momp_{self.name.replace('-', '_')}", plugin, nlp, opts)
-        self._cost_fn = ca.Function("horizon_cost", [params, w], [f])
+        base = f"momp_{self.name.replace('-', '_')}"
+        if self.jit:
+            name = f"momp_cost_m{model.n_sops}_N{N}_K{self.move_block}"
+            key = repr((_cache_key(model, self.R, N, SMOOTH_EPS), self.move_block, tuple(sc.waypoint)))
+            cost = compiled_function(ca.Function(name, [w, params], [f_w]), key)
+            gfun = ca.Function("g", [w, params], [g])
+            wm, pm = ca.MX.sym("w", w.numel()), ca.MX.sym("p", params.numel())
+            self._solver = ca.nlpsol(base, plugin, {"x": wm, "p": pm, "f": cost(wm, pm), "g": gfun(wm, pm)},
+                                     {**opts, "expand": False})
+        else:
+            self._solver = ca.nlpsol(base, plugin, {"x": w, "p": params, "f": f_w, "g": g}, opts)
+        # w2 = 0 (the J1 phase of adaptive MOMP, naive): the cost is the open-loop mean only, a
+        # convex quadratic of the inputs; a separate solver without the covariance rollout.
+        self._solver_j1 = ca.nlpsol(base + "_j1", plugin, {"x": w, "p": params, "f": f_j1, "g": g}, opts)
         self._ubg = np.tile([sc.a_max**2, 0.0], N)
         self._lbg = np.full(2 * N, -np.inf)
-        self._lbx = np.full(2 * N, -sc.a_max)
-        self._ubx = np.full(2 * N, sc.a_max)
+        self._lbx = np.full(2 * self.n_blocks, -sc.a_max)
+        self._ubx = np.full(2 * self.n_blocks, sc.a_max)
 
     def reset(self) -> None:
         """Forget the warm start (e.g. between missions)."""
@@ -222,6 +374,14 @@ class NLPPlanner:
             problem.mean, problem.cov[self._tril], problem.anchor_state[:2],
             [problem.w1, problem.w2, problem.v_limit],
         ])
+
+    def _expand(self, Ub: np.ndarray) -> np.ndarray:
+        """(2, N) per-step inputs of block inputs (2, n_blocks)."""
+        return np.repeat(Ub, self.move_block, axis=1)[:, : self.horizon]
+
+    def _blocks(self, U: np.ndarray) -> np.ndarray:
+        """Block inputs (2, n_blocks) of a per-step sequence (2, N): the input at each block's first step."""
+        return U[:, :: self.move_block].copy()
 
     def _project(self, U: np.ndarray, v0: np.ndarray, v_limit: float) -> tuple[np.ndarray, float]:
         """Project each u_j onto (8) (speed disc, then |u| <= a_max) along the open-loop velocity.
@@ -250,15 +410,21 @@ class NLPPlanner:
         return U, worst
 
     def _hold_sequence(self, u0: np.ndarray, v0: np.ndarray, v_limit: float) -> np.ndarray:
-        """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards (feasible if u0 is)."""
-        U = np.zeros((2, self.horizon))
+        """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards (feasible if u0 is).
+
+        With move blocking the sequence switches to coasting at a block boundary, so it is block
+        structured too (the first block always holds u0).
+        """
+        N, K, T = self.horizon, self.move_block, self.scenario.T
+        U = np.zeros((2, N))
         v = np.asarray(v0, dtype=float).copy()
-        for j in range(self.horizon):
-            if j == 0 or np.linalg.norm(v + self.scenario.T * u0) <= v_limit:
-                U[:, j] = u0
-                v = v + self.scenario.T * u0
-            else:
+        for b in range(self.n_blocks):
+            steps = range(b * K, min((b + 1) * K, N))
+            if b > 0 and any(np.linalg.norm(v + (i + 1) * T * u0) > v_limit for i in range(len(steps))):
                 break
+            for j in steps:
+                U[:, j] = u0
+                v = v + T * u0
         return U
 
     def _off_zero(self, U: np.ndarray, problem: PlanningProblem) -> np.ndarray:
@@ -305,27 +471,35 @@ class NLPPlanner:
         return weighted_cost(problem.w1, j1, problem.w2, j2)
 
     def _costs(self, problem: PlanningProblem, params: np.ndarray, seqs: list[np.ndarray]) -> np.ndarray:
-        """Objective of input sequences (2, N): numpy for N = 1, the symbolic rollout for N > 1."""
+        """Objective of per-step input sequences (2, N): numpy for N = 1, the symbolic rollout for N > 1."""
         if not seqs:
             return np.empty(0)
         if self.horizon == 1:
             return np.asarray(self._step_costs(problem, np.stack([s[:, 0] for s in seqs])), dtype=float)
         return np.array([float(self._cost_fn(params, s.ravel(order="F"))) for s in seqs])
 
-    def _solve(self, x0: np.ndarray, params: np.ndarray) -> np.ndarray | None:
-        """One NLP solve from x0; None on any failure (exception, non-finite, not success)."""
+    def _solve(self, x0: np.ndarray, params: np.ndarray, j1_only: bool = False) -> np.ndarray | None:
+        """One NLP solve from block inputs x0 (2 n_blocks,); per-step (2, N) inputs, None on any failure.
+
+        A failure is an exception, a non-finite output or the solver not reporting success (a solve
+        stopped by ``max_iter`` is accepted when ``accept_capped``).
+        """
         self.stats.solves += 1
+        solver = self._solver_j1 if j1_only else self._solver
         try:
-            sol = self._solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+            sol = solver(x0=x0, p=params, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
             w = np.asarray(sol["x"], dtype=float).ravel()
-            if w.shape != (2 * self.horizon,) or not np.all(np.isfinite(w)) or not np.isfinite(float(sol["f"])):
+            if w.shape != (2 * self.n_blocks,) or not np.all(np.isfinite(w)) or not np.isfinite(float(sol["f"])):
                 raise FloatingPointError("non-finite NLP solution")
-            if not self._solver.stats().get("success", False):
-                raise RuntimeError("NLP solver did not report success")
+            st = solver.stats()
+            if not st.get("success", False):
+                if not (self.accept_capped and st.get("return_status") == "Maximum_Iterations_Exceeded"):
+                    raise RuntimeError("NLP solver did not report success")
+                self.stats.capped += 1
         except Exception:  # noqa: BLE001 - any solver failure falls back to the grid
             self.stats.failures += 1
             return None
-        return w.reshape(2, self.horizon, order="F")
+        return self._expand(w.reshape(2, self.n_blocks, order="F"))
 
     # ------------------------------------------------------------------ planning
 
@@ -345,19 +519,23 @@ class NLPPlanner:
             grid_seqs = [self._hold_sequence(self.coarse.accel[idx[i]], v0, problem.v_limit) for i in order]
             grid_costs = greedy[order] if self.horizon == 1 else self._costs(problem, params, grid_seqs)
 
-        # 2. starts: the previous solution (shifted) and the best grid candidates (or the brake)
+        # 2. starts: the previous solution (shifted by one block) and the best grid candidates (or the brake)
         if not grid_seqs and not self._brake_feasible(problem):
             return self._brake(problem, params, failed=False)  # no input satisfies (8): nothing to solve
         starts: list[np.ndarray] = []
+        n_grid = self.n_starts
         if self.warm_start and self._prev is not None:
             starts.append(np.hstack([self._prev[:, 1:], self._prev[:, -1:]]))
-        starts += grid_seqs[: self.n_starts] if grid_seqs else [self._braking_sequence(v0)]
+            n_grid = self.warm_grid_starts
+        starts += [self._blocks(s) for s in grid_seqs[:n_grid]] if grid_seqs else [
+            self._blocks(self._braking_sequence(v0))]
 
         # 3. solve, project onto (8), keep the feasible solutions
         sols: list[np.ndarray] = []
         n_ok = 0
+        j1_only = problem.w2 == 0.0
         for s in starts:
-            U = self._solve(self._off_zero(s, problem).ravel(order="F"), params)
+            U = self._solve(self._off_zero(s, problem).ravel(order="F"), params, j1_only)
             if U is None:
                 continue
             n_ok += 1
@@ -405,9 +583,9 @@ class NLPPlanner:
         return PlanResult(a, theta, cost, feasible=ok, fallback=failed)
 
     def _result(self, U: np.ndarray, cost: float, fallback: bool) -> PlanResult:
-        self._prev = U.copy()
+        self._prev = self._blocks(U)
         ux, uy = float(U[0, 0]), float(U[1, 0])
         return PlanResult(math.hypot(ux, uy), math.atan2(uy, ux), cost, feasible=True, fallback=fallback)
 
 
-__all__ = ["NLPPlanner", "NLPStats", "SOLVERS"]
+__all__ = ["JIT_ENV", "NLPPlanner", "NLPStats", "RTI_MAX_ITER", "SOLVERS", "compiled_function", "jit_cache_dir"]
