@@ -19,7 +19,7 @@ and its workers):
 Every mode must return the same results: the script checks that each mode's rows (all fields but
 the wall time) equal the first mode's and says so. ``--before-src DIR`` also times ``pool2`` in a
 subprocess that imports ``momp_opt`` from DIR (e.g. an export of an older commit, made with
-``git archive``), for a before/after comparison on the same missions.
+``git archive``), for a before/after comparison on the same missions (``--before-jobs`` workers).
 
 Output: a markdown table on stdout and ``benchmark.md`` / ``benchmark.csv`` in ``--out`` with, per
 mode, wall time, CPU time, missions/s, mission-steps/s and the extrapolation to the full
@@ -105,8 +105,8 @@ def run_mode(sc: Scenario, missions: list[tuple[str, int]], mode: str, batch: in
                      "batch": batch if kind == "lock" else None}
 
 
-def run_before(src: str, config: str, runs: int, seed: int, strategies: list[str]) -> dict:
-    """Time pool2 with the momp_opt found in ``src`` (a subprocess with PYTHONPATH=src)."""
+def run_before(src: str, config: str, runs: int, seed: int, strategies: list[str], jobs: int = 2) -> dict:
+    """Time poolJ with the momp_opt found in ``src`` (a subprocess with PYTHONPATH=src)."""
     code = f"""
 import json, sys, time, os
 from concurrent.futures import ProcessPoolExecutor
@@ -120,7 +120,7 @@ def one(a):
 sc = load_scenario({config!r})
 missions = [(s, {seed} + i) for i in range({runs}) for s in {strategies!r}]
 t0 = time.perf_counter()
-with ProcessPoolExecutor(max_workers=2) as ex:
+with ProcessPoolExecutor(max_workers={jobs}) as ex:
     steps = sum(ex.map(one, [(sc, s, q) for s, q in missions], chunksize=1))
 wall = time.perf_counter() - t0
 t = os.times()
@@ -131,7 +131,7 @@ print(json.dumps({{"wall_s": wall, "cpu_s": t.children_user + t.children_system 
     load0 = os.getloadavg()[0]
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     info = json.loads(out.stdout.strip().splitlines()[-1])
-    info.update(mode="before-pool2", missions_per_s=info["missions"] / info["wall_s"],
+    info.update(mode=f"before-pool{jobs}", missions_per_s=info["missions"] / info["wall_s"],
                 steps_per_s=info["steps"] / info["wall_s"], load_before=load0, load_after=os.getloadavg()[0],
                 batch=None)
     return info
@@ -161,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="pool1,pool2,lock1,lock2")
     ap.add_argument("--batch", type=int, default=75, help="lockstep missions per batch (at most)")
     ap.add_argument("--before-src", default=None, help="also time pool2 with the momp_opt in this directory")
+    ap.add_argument("--before-jobs", type=int, default=2, help="worker processes of the --before-src pool")
     ap.add_argument("--out", default="results/benchmark_mc")
     args = ap.parse_args(argv)
     if args.runs < 1:
@@ -175,8 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     missions = [(s, args.seed + i) for i in range(args.runs) for s in strategies]
     rows, reference, checks = [], None, {}
     if args.before_src:
-        rows.append(run_before(args.before_src, args.config, args.runs, args.seed, strategies))
-        print(f"before-pool2: {rows[-1]['wall_s']:.1f} s", flush=True)
+        rows.append(run_before(args.before_src, args.config, args.runs, args.seed, strategies, args.before_jobs))
+        print(f"{rows[-1]['mode']}: {rows[-1]['wall_s']:.1f} s", flush=True)
     for mode in [m for m in args.modes.split(",") if m]:
         results, info = run_mode(sc, missions, mode, args.batch)
         if reference is None:
@@ -213,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        same = {True: "yes", False: "NO", None: "(reference)" if r["mode"] != "before-pool2" else "—"}[
+        same = {True: "yes", False: "NO", None: "(reference)" if not r["mode"].startswith("before") else "—"}[
             r["identical_to_first"]]
         lines.append(
             f"| {r['mode']} | {r['batch'] or ''} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {r['missions_per_s']:.3f} "

@@ -10,11 +10,11 @@ import math
 
 import numpy as np
 import pytest
-from conftest import random_spd
+from conftest import PAPER_EXPERIMENT, random_spd
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from momp_opt import belief, lockstep
+from momp_opt import belief, load_scenario, lockstep
 from momp_opt.estimation import ekf as ekf_module
 from momp_opt.estimation.ekf import ExtendedKalmanFilter, ekf_predict_stacked, ekf_update_stacked
 from momp_opt.lockstep import run_lockstep, supports
@@ -30,6 +30,8 @@ from momp_opt.simulation import (
 )
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
+
+_EXPERIMENT = load_scenario(PAPER_EXPERIMENT)
 
 FIELDS = [
     "seed", "strategy", "solver", "status", "success", "end_time", "final_true_position",
@@ -204,12 +206,14 @@ def test_stacked_kernels_are_batch_invariant(paper_sc):
             assert _equal(getattr(plan, name)[b], getattr(p1, name)[0]), name
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 10_000), scale=st.floats(0.5, 3000.0), near=st.booleans(),
-       w1=st.sampled_from([1.0, 0.3, 1e-3]), w2=st.sampled_from([1.0, 0.7, 50.0]))
-def test_pruning_never_changes_the_plan(paper_sc, seed, scale, near, w1, w2):
+       w1=st.sampled_from([1.0, 0.3, 1e-3]), w2=st.sampled_from([1.0, 0.7, 50.0]),
+       which=st.sampled_from(["paper", "one_sop", "experiment"]))
+def test_pruning_never_changes_the_plan(paper_sc, one_sop_sc, seed, scale, near, w1, w2, which):
     """The J2 lower bound holds for every candidate and the pruned search returns the full search's plan."""
-    sc = paper_sc.with_planner(n_accel=6, n_heading=24)
+    base = {"paper": paper_sc, "one_sop": one_sop_sc, "experiment": _EXPERIMENT}[which]
+    sc = base.with_planner(n_accel=6, n_heading=24)
     rng = np.random.default_rng(seed)
     mean, cov = _random_beliefs(rng, sc, 1)
     cov = cov * scale / np.trace(cov[0, :2, :2])
@@ -254,3 +258,11 @@ def test_lower_bound_is_tight_enough_to_prune(paper_sc):
     keep = planner._surviving_candidates(np.array([0]), M, P, A, one, one, j1,
                                          np.ones((1, planner.n_candidates), dtype=bool), rx, ry)
     assert 0 < keep.sum() < 0.5 * planner.n_candidates
+
+
+def test_lockstep_equals_run_mission_experiment_config():
+    """Table III's scenario (other emitters, noise and prior): equality does not depend on the config."""
+    sc = _EXPERIMENT.replace(timeout=3.0).with_planner(n_accel=5, n_heading=12)
+    missions = [(s, seed) for seed in (2, 9) for s in ("naive", "momp", "adaptive")]
+    for (s, seed), r in zip(missions, run_lockstep(sc, missions), strict=True):
+        _assert_same(r, run_mission(sc, s, seed, record=False))

@@ -158,7 +158,9 @@ class GridPlanner:
         on each row's feasible candidates, packed to the left of a (rows, C_max) block, by
         :func:`momp_opt.belief.posterior_position_terms_stacked`, which is elementwise, so a row's
         costs do not depend on the other rows. The minimiser is the first feasible candidate of least
-        cost (as ``np.argmin`` over the feasible subset).
+        cost (as ``np.argmin`` over the feasible subset). When w1 > 0 (MOMP) and ``self.prune``,
+        candidates that provably cost more than the least-J1 candidate are skipped first
+        (:meth:`_surviving_candidates`); this never changes the answer, only the work.
         """
         sc = self.scenario
         B = mean.shape[0]
