@@ -52,7 +52,7 @@ from momp_opt.solvers.base import SOLVER_NAMES, make_planner
 
 SERIES_STRIDE = 10  # NEES/NIS series are kept every SERIES_STRIDE steps (1 s at T = 0.1 s)
 SERIES_KEYS = ("nees_position", "nees_state", "nis")
-DEFAULT_BATCH_SIZE = 100  # missions per lockstep work unit: studies/benchmark_mc.py, 0.35-0.4 ms per mission-step at 90-150
+DEFAULT_BATCH_SIZE = 100  # lockstep missions per unit: 0.35-0.4 ms per mission-step at 90-150 (benchmark_mc.py)
 EXECUTORS = ("local", "dask")
 # Longest missions first keeps every worker busy to the end (plain MOMP mostly times out).
 _STRATEGY_ORDER = {"momp": 0, "adaptive": 1, "naive": 2}
