@@ -243,7 +243,7 @@ def test_almost_solved_is_retried_at_default_tolerances(monkeypatch):
 
     def flaky(theta, backend, settings):
         seen.append(settings["tol_gap_rel"])
-        if settings["tol_gap_rel"] < RETRY_SETTINGS["tol_gap_rel"]:
+        if settings["tol_gap_rel"] < RETRY_SETTINGS[0]["tol_gap_rel"]:
             return None, "AlmostSolved"
         return original(theta, backend, settings)
 
@@ -254,6 +254,26 @@ def test_almost_solved_is_retried_at_default_tolerances(monkeypatch):
     assert planner.stats.relaxed == planner.stats.subproblems >= 1 and len(seen) == 2 * planner.stats.subproblems
     _check_eq8(res, problem)
     assert res.cost <= _COARSE.plan(problem).cost
+
+
+def test_degenerate_speed_limit_subproblem_is_solved():
+    """A J1-phase subproblem from a closed-loop mission (seed 52): speed at the limit of (8), cost gradient
+    nearly along the velocity. Clarabel stops "almost solved" with and without its default tolerances; the
+    retry without equilibration solves it, and the answer satisfies (8) and beats the cone's other points."""
+    theta = np.array([-1.833033636131859, 0.009069705890131844, 1.0, 20.004287105640135, 0.016690561388753453,
+                      20.0, -0.044337677087042976, 0.5990226616771113, 10.0])
+    planner = SCPPlanner(_SC)
+    x, status = planner._subproblem(theta)
+    assert x is not None and status == "Solved" and planner.stats.relaxed == 1
+    q, v0, vlim = theta[:2], theta[3:5], theta[5]
+    assert np.hypot(*x) <= _SC.a_max + FEAS_TOL and np.hypot(*(v0 + _SC.T * x)) <= vlim + FEAS_TOL
+    # independent check: the objective on a dense polar grid of the feasible set is not lower
+    A = planner._A
+    rr, tt = np.meshgrid(np.linspace(0, _SC.a_max, 200), np.linspace(-np.pi, np.pi, 721))
+    pts = np.stack([rr.ravel() * np.cos(tt.ravel()), rr.ravel() * np.sin(tt.ravel())], axis=1)
+    pts = pts[np.hypot(*(v0[:, None] + _SC.T * pts.T)) <= vlim]
+    grid_obj = np.sum((pts @ A.T) ** 2, axis=1) + pts @ q
+    assert float(np.sum((A @ x) ** 2) + q @ x) <= grid_obj.min() + 1e-9
 
 
 def test_no_progress_falls_back_and_is_counted(monkeypatch):

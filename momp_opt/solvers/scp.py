@@ -51,7 +51,7 @@ reuses its step logic: coarse-grid candidates and the shifted previous solution 
 onto (8) with the 1e-6 acceptance test, never worse than the coarse grid, grid fallback (counted in
 ``stats.fallbacks``) when every start fails, braking when no input satisfies (8). A start *fails*
 when a subproblem is not solved to optimality (Clarabel status not ``Solved`` at the tolerances of
-:data:`CLARABEL_DEFAULTS`, nor at :data:`RETRY_SETTINGS` after an "almost solved", or a non-finite
+:data:`CLARABEL_DEFAULTS`, nor with the :data:`RETRY_SETTINGS` after an "almost solved", or a non-finite
 output) or when the run makes no progress (no step accepted before the trust region collapsed or the
 iteration limit, without the convergence test having held).
 
@@ -88,11 +88,17 @@ ETA_ACCEPT, ETA_GOOD, ETA_BAD = 0.1, 0.75, 0.25
 #: greedy SQP: relative cost gap median 5e-14 / max 9e-13 at the defaults, 9e-16 / 1.5e-14 here at
 #: the same time; at 1e-12 Clarabel sometimes stops short of the tolerance (a failed subproblem).
 CLARABEL_DEFAULTS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
-#: A subproblem that stops "almost solved" at those tolerances is solved once more at Clarabel's own
-#: default tolerances (counted in ``SCPStats.relaxed``). On the 240 recorded beliefs of
-#: studies/solver_comparison.py this happened in 18 cold starts, all with the speed at the limit of (8)
-#: (|v| within 1.3 % of v_max); at 1e-8 all of them are solved.
-RETRY_SETTINGS = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8}
+#: A subproblem that stops "almost solved" at those tolerances is solved again with each of these
+#: settings in turn (counted in ``SCPStats.relaxed``): Clarabel's own default tolerances, then those
+#: without equilibration. Both cases occur with the speed at the limit of (8) (|v| within 1.3 % of
+#: v_max) and the cost gradient nearly normal to the speed cone (a flat optimal face). On the 240
+#: recorded beliefs of studies/solver_comparison.py 18 cold starts needed the first retry; in the
+#: 200-seed Monte Carlo, 67 steps (of ~230,000) failed even so, and all 3 of seed 52 are solved
+#: without equilibration.
+RETRY_SETTINGS = (
+    {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8},
+    {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "equilibrate_enable": False},
+)
 _ALMOST = ("AlmostSolved", cp.OPTIMAL_INACCURATE)
 
 _SUBPROBLEMS: dict[tuple, ConvexSubproblem] = {}
@@ -313,7 +319,7 @@ class SCPStats(NLPStats):
     subproblems : convex subproblems solved (one per SCP iteration, plus restorations)
     accepted : steps accepted by the actual / predicted decrease test
     rejected_steps : steps rejected by that test (trust region shrunk)
-    relaxed : subproblems solved only at the looser :data:`RETRY_SETTINGS` tolerances
+    relaxed : subproblems solved only with one of the :data:`RETRY_SETTINGS`
     subproblem_failures : subproblems not solved to optimality (each fails its run)
     no_progress : runs that failed because no step was accepted and the convergence test never held
     """
@@ -435,7 +441,7 @@ class SCPPlanner(NLPPlanner):
         self._init_radius = init_radius
         self.clarabel_settings = {**CLARABEL_DEFAULTS, **dict(clarabel_settings or {})}
         make_clarabel_settings(self.clarabel_settings)  # fail early on a bad name
-        self._retry_settings = {**self.clarabel_settings, **RETRY_SETTINGS}
+        self._retry_settings = [{**self.clarabel_settings, **r} for r in RETRY_SETTINGS]
         self._problem: PlanningProblem | None = None
         # NLPPlanner's constructor sets the shared step machinery and calls our _build (no nlpsol)
         super().__init__(scenario, "sqp", horizon, n_starts=n_starts, coarse_grid=coarse_grid,
@@ -500,11 +506,13 @@ class SCPPlanner(NLPPlanner):
         return f + w2 * float(j2), np.asarray(g, dtype=float).ravel()
 
     def _subproblem(self, theta: np.ndarray) -> tuple[np.ndarray | None, str]:
-        """One convex subproblem solve, retried at :data:`RETRY_SETTINGS` when almost solved."""
+        """One convex subproblem solve, retried with :data:`RETRY_SETTINGS` while almost solved."""
         self.stats.subproblems += 1
         x, status = self.subproblem.solve(theta, self.backend, self.clarabel_settings)
-        if x is None and status in _ALMOST and self._retry_settings != self.clarabel_settings:
-            x, status = self.subproblem.solve(theta, self.backend, self._retry_settings)
+        for retry in self._retry_settings:
+            if x is not None or status not in _ALMOST:
+                break
+            x, status = self.subproblem.solve(theta, self.backend, retry)
             self.stats.relaxed += x is not None
         return x, status
 
