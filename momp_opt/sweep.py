@@ -430,8 +430,13 @@ def _lockstep_supported(scenario: Scenario, solver: str, horizon: int) -> bool:
     return bool(lockstep.supports(scenario, solver, horizon))
 
 
-def make_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]]) -> list[WorkUnit]:
-    """Group pending missions into work units: lockstep batches of one cell and strategy where supported."""
+def make_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]], workers: int = 1) -> list[WorkUnit]:
+    """Group pending missions into work units: lockstep batches of one cell and strategy where supported.
+
+    A group of n missions becomes a multiple of ``workers`` batches of equal size (at most
+    ``spec.batch_size``), so that the workers finish each group together instead of one worker
+    flying the last batch alone. Batching never changes a result (:mod:`momp_opt.lockstep`).
+    """
     units: list[WorkUnit] = []
     by_group: dict[tuple[str, str], list[tuple[Cell, str, int]]] = {}
     for task in pending:
@@ -439,7 +444,10 @@ def make_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]]) -> lis
     for tasks in by_group.values():
         cell = tasks[0][0]
         batched = not spec.trajectories and _lockstep_supported(cell.scenario, cell.solver, cell.horizon)
-        size = spec.batch_size if batched else 1
+        size = 1
+        if batched:
+            n_units = workers * -(-len(tasks) // (workers * spec.batch_size))
+            size = max(1, -(-len(tasks) // n_units))
         for i in range(0, len(tasks), size):
             chunk = tasks[i : i + size]
             units.append(WorkUnit(cell.scenario, cell.solver, cell.horizon,
@@ -602,7 +610,7 @@ def run_sweep(
             done_keys = db.completed_keys()
         tasks = spec.tasks()
         pending = [t for t in tasks if mission_key(t[0].config_hash, t[1], t[2]) not in done_keys]
-        units = make_units(spec, pending)
+        units = make_units(spec, pending, workers=jobs)
         cells = {c.config_hash: c for c in spec.cells}
         version = code_version()
         bar = _progress(progress, len(pending))

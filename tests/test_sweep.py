@@ -364,3 +364,18 @@ def test_momp_results_and_report_read_a_database(tmp_path, capsys):
     assert Collect.tables >= 2 and Collect.images >= 1
     assert "ekf" in html and "ukf" in html
     assert main(["results", str(tmp_path / "missing.sqlite")]) == 2
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_work_units_cover_every_mission_once_in_balanced_batches(workers):
+    from momp_opt.sweep import make_units
+
+    spec = single_cell_sweep(load_scenario(PAPER), ["naive", "momp", "adaptive"], range(250), batch_size=60)
+    units = make_units(spec, spec.tasks(), workers=workers)
+    keys = [k for u in units for k, _, _ in u.missions]
+    assert sorted(keys) == sorted(mission_key(c.config_hash, s, seed) for c, s, seed in spec.tasks())
+    for strategy in spec.strategies:
+        sizes = [len(u.missions) for u in units if u.missions[0][1] == strategy]
+        assert all(len({m[1] for m in u.missions}) == 1 for u in units)
+        assert max(sizes) <= 60 and max(sizes) - min(sizes) <= max(sizes) // len(sizes) + 1
+        assert len(sizes) % workers == 0 or len(sizes) == 250
