@@ -143,7 +143,7 @@ class PlannerSettings:
     stop_inflation: float = 1.0
     move_block: int = 1
     weight_mode: str = "indicator"
-    weight_width: float = 100.0
+    weight_width: float = 10.0
 
 
 @dataclass(frozen=True)
