@@ -117,7 +117,7 @@ class Setting:
         return {"move_block": self.move_block, "weight_width": self.weight_width}
 
 
-_SPEC = re.compile(r"^(grid|ipopt|sqp)(?:-N(\d+))?(?:-K(\d+))?(?:-sig([0-9.eE+]+))?$")
+_SPEC = re.compile(r"^(grid|ipopt|sqp|scp)(?:-N(\d+))?(?:-K(\d+))?(?:-sig([0-9.eE+]+))?$")
 
 
 def parse_setting(text: str) -> Setting:
@@ -133,7 +133,8 @@ def parse_setting(text: str) -> Setting:
     """
     m = _SPEC.match(text.strip())
     if not m:
-        raise ValueError(f"--settings: cannot parse {text!r} (expected <grid|ipopt|sqp>[-N<n>][-K<k>][-sig<width>])")
+        raise ValueError(f"--settings: cannot parse {text!r} "
+                         "(expected <grid|ipopt|sqp|scp>[-N<n>][-K<k>][-sig<width>])")
     solver, n, k, width = m.groups()
     horizon, block = int(n or 1), int(k or 1)
     if horizon < 1 or block < 1:
@@ -415,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--horizons", default="1,2,3,5,8,10")
-    p.add_argument("--solver", default="ipopt", choices=("ipopt", "sqp"))
+    p.add_argument("--solver", default="ipopt", choices=("ipopt", "sqp", "scp"))
     p.add_argument("--settings", default=None,
                    help="comma-separated settings <solver>[-N<n>][-K<k>][-sig<width>] (e.g. sqp-N1,ipopt-N10-K5,"
                         "grid-sig300), run in this order after the grid; overrides --horizons/--solver")
