@@ -23,6 +23,23 @@ def load_raw(path: Path = PAPER_SIM) -> dict:
     return tomllib.loads(path.read_text())
 
 
+def planning_problem(sc, pos, vel, shrink, weights, capped, anchor_shift=(0.0, 0.0)):
+    """A PlanningProblem of scenario ``sc`` at UAV position/velocity ``pos``/``vel`` with the prior
+    covariance scaled by ``shrink``, weights (w1, w2) and the speed cap (41) if ``capped``."""
+    from momp_opt import criteria
+    from momp_opt.models import POS
+    from momp_opt.simulation import initial_truth, prior_covariance
+    from momp_opt.solvers.base import PlanningProblem
+
+    mean = initial_truth(sc).astype(float)
+    mean[0:2], mean[2:4] = pos, vel
+    cov = shrink * prior_covariance(sc)
+    v_limit = criteria.speed_cap(mean[POS], sc.waypoint, sc.a_max, sc.v_max) if capped else sc.v_max
+    anchor = sc.anchor.state.copy()
+    anchor[:2] += anchor_shift
+    return PlanningProblem(mean, cov, anchor, weights[0], weights[1], v_limit)
+
+
 def random_spd(rng: np.random.Generator, n: int, scale: float = 1.0, floor: float = 1e-2) -> np.ndarray:
     """A well-conditioned random symmetric positive definite matrix."""
     A = rng.standard_normal((n, n))

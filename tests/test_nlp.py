@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import PAPER_SIM
+from conftest import PAPER_SIM, planning_problem
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from momp_opt import belief, criteria
 from momp_opt.config import load_scenario
 from momp_opt.models import POS, SystemModel, accel_vector
-from momp_opt.simulation import initial_truth, prior_covariance, run_mission
-from momp_opt.solvers.base import PlanningProblem
+from momp_opt.simulation import run_mission
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner
 
@@ -26,13 +25,7 @@ WEIGHTS = [(1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
 
 
 def _problem(pos, vel, shrink, weights, capped, anchor_shift=(0.0, 0.0)):
-    mean = initial_truth(_SC).astype(float)
-    mean[0:2], mean[2:4] = pos, vel
-    cov = shrink * prior_covariance(_SC)
-    v_limit = criteria.speed_cap(mean[POS], _SC.waypoint, _SC.a_max, _SC.v_max) if capped else _SC.v_max
-    anchor = _SC.anchor.state.copy()
-    anchor[:2] += anchor_shift
-    return PlanningProblem(mean, cov, anchor, weights[0], weights[1], v_limit)
+    return planning_problem(_SC, pos, vel, shrink, weights, capped, anchor_shift)
 
 
 def _cost_of(problem, a, theta):
