@@ -258,6 +258,8 @@ def _report_from_database(db: Path, args) -> int:
         except (FileNotFoundError, ValueError) as exc:
             print(f"momp: {exc}", file=sys.stderr)
             return 2
+        # The page names its source: the database, not the temporary export.
+        path.write_text(path.read_text().replace(str(source), str(db)))
     print(f"wrote {path}")
     return 0
 
