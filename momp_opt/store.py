@@ -30,7 +30,7 @@ import io
 import json
 import sqlite3
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -205,6 +205,10 @@ class ResultStore:
         """Keys of every stored mission (errors included: a raising mission is not retried)."""
         return {r[0] for r in self._conn.execute("SELECT key FROM missions")}
 
+    def code_versions(self) -> set[str]:
+        """Distinct code versions of the stored missions."""
+        return {r[0] for r in self._conn.execute("SELECT DISTINCT code_version FROM missions") if r[0] is not None}
+
     def count(self) -> int:
         """Number of stored missions."""
         return int(self._conn.execute("SELECT COUNT(*) FROM missions").fetchone()[0])
@@ -296,21 +300,3 @@ def _check_sqlite_header(path: Path) -> None:
     if not head:
         raise StoreError(f"{str(path)!r} exists and is empty (not a momp-opt results database); "
                          "remove it or choose another --db")
-
-
-def open_store(path: str | Path, create: bool = True) -> ResultStore:
-    """Open (or create) a results database; see :class:`ResultStore`."""
-    return ResultStore(path, create=create)
-
-
-def rows_by_cell(rows: Iterable[Mapping[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    """Group mission rows by ``config_hash``, keeping order."""
-    out: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        out.setdefault(r["config_hash"], []).append(dict(r))
-    return out
-
-
-def unique(values: Sequence[Any]) -> list[Any]:
-    """Order-preserving distinct values."""
-    return list(dict.fromkeys(values))

@@ -77,7 +77,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _warn_code_versions(store) -> None:
     from momp_opt.sweep import code_version
 
-    stored = {r["code_version"] for r in store.missions()} - {None}
+    stored = store.code_versions()
     now = code_version()
     if stored and stored != {now}:
         print(f"momp: note: the database holds missions from code version(s) {sorted(stored)}; "

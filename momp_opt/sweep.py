@@ -161,7 +161,7 @@ def _short(v: Any) -> str:
 def single_cell_sweep(scenario: Scenario, strategies: Sequence[str], seeds: Sequence[int], solver: str = "grid",
                       horizon: int = 1, name: str = "mc", batch_size: int = DEFAULT_BATCH_SIZE) -> SweepSpec:
     """The sweep of a plain Monte Carlo (``momp mc``): one cell."""
-    _check_strategies(strategies, "strategies")
+    _string_list(list(strategies), "strategies", STRATEGY_NAMES)
     make_planner(solver, scenario, horizon)  # fails on a bad solver/horizon before any work
     cell = Cell(scenario, solver, horizon, cell_label(scenario, solver, horizon, {}, None))
     return SweepSpec(name=name, cells=(cell,), strategies=tuple(strategies), seeds=tuple(int(s) for s in seeds),
@@ -312,10 +312,6 @@ def _set_dotted(doc: dict[str, Any], dotted: str, value: Any) -> None:
     if head not in {"scenario", "mission", "uav", "anchor", "planner", "estimator"}:
         raise ConfigError(f"sweep.vary.{dotted}", "unknown scenario table", head)
     doc.setdefault(head, {})[key] = value
-
-
-def _check_strategies(values: Sequence[str], path: str) -> None:
-    _string_list(list(values), path, STRATEGY_NAMES)
 
 
 def _string_list(value: Any, path: str, allowed: Sequence[str]) -> list[str]:
