@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from momp_opt.config import STRATEGY_NAMES, Scenario
+from momp_opt.config import STRATEGY_NAMES, Scenario, scenario_to_dict
 from momp_opt.estimation.consistency import in_band_fraction
 from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT
 from momp_opt.sweep import SERIES_KEYS, SERIES_STRIDE, run_sweep, single_cell_sweep
@@ -287,9 +287,13 @@ def summarize(
 ) -> dict[str, Any]:
     """The ``summary.json`` document: per-strategy metrics and paired McNemar tests.
 
-    Schema: ``{"runs", "seed", "config", "scenario", "solver", "horizon", "estimator",
-    "strategies": {NAME: {...}}, "paired": {...}}``.
+    Schema: ``{"runs", "seed", "config", "config_sha256", "scenario", "scenario_config", "solver",
+    "horizon", "estimator", "strategies": {NAME: {...}}, "paired": {...}}``. ``scenario_config`` is the
+    scenario itself (:func:`momp_opt.config.scenario_to_dict`), so a results directory describes itself
+    wherever a later command runs; ``config`` is the absolute path it was loaded from (informative only)
+    and ``config_sha256`` the hash of ``scenario_config``.
     """
+
     by_strategy = {s: [r for r in rows if r["strategy"] == s] for s in strategies}
     paired = {}
     names = list(strategies)
@@ -302,14 +306,24 @@ def summarize(
     return {
         "runs": runs,
         "seed": seed,
-        "config": scenario.source,
+        "config": str(Path(scenario.source).resolve()) if scenario.source else "",
+        "config_sha256": scenario_sha256(scenario),
         "scenario": scenario.name,
+        "scenario_config": scenario_to_dict(scenario),
         "solver": solver,
         "horizon": horizon,
         "estimator": scenario.estimator.kind,
         "strategies": {s: strategy_metrics(by_strategy[s], scenario) for s in strategies},
         "paired": paired,
     }
+
+
+def scenario_sha256(scenario: Scenario) -> str:
+    """SHA-256 of the scenario's canonical JSON document (:func:`momp_opt.config.scenario_to_dict`)."""
+    import hashlib
+
+    text = json.dumps(scenario_to_dict(scenario), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def read_summary(path: str | Path) -> dict[str, Any]:

@@ -156,19 +156,27 @@ class ResultsCell:
         return int(s) if s is not None else 1
 
     def scenario(self) -> Any:
-        """The Scenario of the config the summary names (tried as given and relative to the directory),
-        or None if it cannot be read."""
-        from momp_opt.config import ConfigError, load_scenario
+        """The Scenario the missions were flown with, or None for a summary that does not record it.
 
+        Read from the summary's embedded ``scenario_config`` (written since summaries describe
+        themselves), so the answer does not depend on the folder a later command runs from. Older
+        summaries that only name a ``config`` file are read from that file when its path is
+        absolute; a relative path is not guessed at.
+        """
+        from momp_opt.config import ConfigError, load_scenario, scenario_from_dict
+
+        doc = self.summary.get("scenario_config")
+        if isinstance(doc, dict):
+            try:
+                return scenario_from_dict(doc, source=str(self.summary.get("config") or ""))
+            except ConfigError:
+                return None
         cfg = self.summary.get("config")
-        if not cfg:
-            return None
-        for p in (Path(cfg), self.path / cfg):
-            if p.is_file():
-                try:
-                    return load_scenario(p)
-                except (ConfigError, OSError):
-                    return None
+        if cfg and Path(cfg).is_absolute() and Path(cfg).is_file():
+            try:
+                return load_scenario(cfg)
+            except (ConfigError, OSError):
+                return None
         return None
 
     def time_step(self) -> float | None:
