@@ -31,6 +31,13 @@ PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
 WEIGHT_MODES = ("indicator", "sigmoid")
 
+# Stated limits, checked on load so that a typo fails in one line instead of exhausting memory.
+# The grid search evaluates every candidate of every mission of a lockstep batch at once; 50,000
+# candidates is twice the finest grid studied (80 x 288 = 23,040).
+MAX_GRID_CANDIDATES = 50_000
+# Seeds are stored as SQLite INTEGERs (signed 64 bit).
+MAX_SEED = 2**63 - 1
+
 
 class ConfigError(ValueError):
     """A scenario or run setting is missing, malformed or out of range.
@@ -306,11 +313,13 @@ def _real(value: Any, path: str, *, positive: bool = False, nonnegative: bool = 
     return x
 
 
-def _integer(value: Any, path: str, minimum: int) -> int:
+def _integer(value: Any, path: str, minimum: int, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(path, "must be an integer", value)
     if value < minimum:
         raise ConfigError(path, f"must be >= {minimum}", value)
+    if maximum is not None and value > maximum:
+        raise ConfigError(path, f"must be <= {maximum:,}", value)
     return int(value)
 
 
@@ -398,9 +407,17 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
     weight_mode = _take(table, "weight_mode", path, defaults.weight_mode)
     if weight_mode not in WEIGHT_MODES:
         raise ConfigError(f"{path}.weight_mode", f"must be one of {list(WEIGHT_MODES)}", weight_mode)
+    n_accel = _integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2,
+                       MAX_GRID_CANDIDATES // 3)
+    n_heading = _integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3,
+                         MAX_GRID_CANDIDATES // 2)
+    if (n_accel - 1) * n_heading + 1 > MAX_GRID_CANDIDATES:
+        raise ConfigError(f"{path}.n_heading", f"the grid (n_accel - 1) * n_heading + 1 = "
+                          f"{(n_accel - 1) * n_heading + 1:,} candidates exceeds the limit of "
+                          f"{MAX_GRID_CANDIDATES:,}", n_heading)
     return PlannerSettings(
-        n_accel=_integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2),
-        n_heading=_integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3),
+        n_accel=n_accel,
+        n_heading=n_heading,
         speed_cap_strategies=tuple(caps),
         naive_declare_radius=_real(
             _take(table, "naive_declare_radius", path, defaults.naive_declare_radius),
@@ -538,10 +555,21 @@ def load_scenario(path: str | Path) -> Scenario:
 def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file into a dict, with a :class:`ConfigError` if it is missing or malformed."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError("<file>", "is a directory, not a TOML file", str(p))
     if not p.is_file():
         raise ConfigError("<file>", "file not found", str(p))
     try:
-        return tomllib.loads(p.read_text())
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError("<file>", f"cannot be read: {exc.strerror}", str(p)) from exc
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("<file>", f"is not UTF-8 text (TOML must be UTF-8; byte {exc.start} is "
+                          f"0x{data[exc.start]:02x})", str(p)) from exc
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from exc
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,10 +22,14 @@ from scipy import stats
 
 from momp_opt.config import STRATEGY_NAMES, Scenario, scenario_to_dict
 from momp_opt.estimation.consistency import in_band_fraction
+from momp_opt.io import dumps_json, write_csv
 from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT
+from momp_opt.store import MISSION_COLUMNS
 from momp_opt.sweep import SERIES_KEYS, SERIES_STRIDE, run_sweep, single_cell_sweep
 
 LOST_DISTANCE_M = 1000.0  # a mission ending this far from the waypoint is reported as "lost"
+# One schema for runs.csv, whether the rows come from memory or from a results database.
+RUN_COLUMNS: tuple[str, ...] = ("key", *MISSION_COLUMNS)
 __all__ = ["SERIES_KEYS", "SERIES_STRIDE"]  # re-exported from momp_opt.sweep
 
 
@@ -94,30 +98,10 @@ class MonteCarloResult:
         """
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(json.dumps(self.summary, indent=2, default=_json_default))
-        write_csv(out / "runs.csv", [{k: v for k, v in r.items() if not k.startswith("_")} for r in self.rows])
+        (out / "summary.json").write_text(dumps_json(self.summary))
+        write_csv(out / "runs.csv", self.rows, columns=RUN_COLUMNS)
         np.savez_compressed(out / "consistency.npz", **consistency_series(self.rows))
         return out
-
-
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(type(x))
-
-
-def write_csv(path: Path, rows: Iterable[dict[str, Any]]) -> None:
-    """Write dict rows to CSV (the union of keys as columns)."""
-    import csv
-
-    rows = list(rows)
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
 
 
 def run_monte_carlo(
@@ -227,14 +211,16 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
 
     FRMSE is the RMS of the final estimation error ||r_hat - r||, FRMSD the RMS of the final true
     distance to the waypoint, over all missions with a finite estimate; ``*_excl_lost`` drop the
-    missions ending more than 1 km off. ``mean_time_s`` counts a timed-out mission at the timeout
-    (as the paper's 200.00 s for MOMP).
+    missions ending more than 1 km off. ``mean_time_s`` counts a mission that did not declare —
+    timed out or diverged — at the timeout, as the paper counts its failures (MOMP's 200.00 s):
+    a filter that diverges after 0.25 s must not make a strategy look fast.
     """
     n = len(rows)
     ok = [r for r in rows if r["status"] != "error"]
     status = np.array([r["status"] for r in ok])
     success = np.array([bool(r["success"]) for r in ok])
     end_time = np.array([r["end_time"] for r in ok], dtype=float)
+    mission_time = np.where(status == STATUS_DIVERGED, scenario.timeout, end_time)
     err = np.array([r["final_error"] for r in ok], dtype=float)
     dist = np.array([r["final_distance"] for r in ok], dtype=float)
     nees = np.array([r["final_nees"] for r in ok], dtype=float)
@@ -249,7 +235,7 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
         "runs": n,
         "success_rate": float(success.mean()) if n_ok else float("nan"),
         "success_ci95": [lo, hi],
-        "mean_time_s": float(end_time.mean()) if n_ok else float("nan"),
+        "mean_time_s": float(mission_time.mean()) if n_ok else float("nan"),
         "mean_declared_time_s": float(end_time[declared].mean()) if declared.any() else float("nan"),
         "frmse_m": _rms(err),
         "frmsd_m": _rms(dist),
@@ -326,12 +312,47 @@ def scenario_sha256(scenario: Scenario) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+class ResultsError(ValueError):
+    """A results file is missing, truncated or not what it should be; the message names the file."""
+
+
 def read_summary(path: str | Path) -> dict[str, Any]:
-    """Load a ``summary.json`` (or the one inside a results directory)."""
+    """Load a ``summary.json`` (or the one inside a results directory).
+
+    The file holds strict JSON, with ``null`` for an undefined metric; a strategy's metrics (and
+    ``wall_time_s``) are read back with NaN there, so the document equals the :func:`summarize`
+    dict it was written from. Other ``null`` values (settings a study records) stay ``None``.
+
+    Raises
+    ------
+    ResultsError
+        If the file is missing, unreadable, truncated or not a JSON object (the message names it).
+    """
     p = Path(path)
     if p.is_dir():
         p = p / "summary.json"
-    return json.loads(p.read_text())
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ResultsError(f"{p}: no such file (not a Monte Carlo results directory?)") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ResultsError(f"{p}: cannot be read ({exc})") from exc
+    except json.JSONDecodeError as exc:
+        raise ResultsError(f"{p}: not valid JSON, truncated or corrupt ({exc.msg} at line {exc.lineno})") from exc
+    if not isinstance(doc, dict) or not isinstance(doc.get("strategies"), dict):
+        raise ResultsError(f"{p}: not a momp-opt summary (no 'strategies' table)")
+    doc["strategies"] = _nan_for_null(doc["strategies"])
+    if doc.get("wall_time_s", 0.0) is None:
+        doc["wall_time_s"] = float("nan")
+    return doc
+
+
+def _nan_for_null(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _nan_for_null(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_nan_for_null(v) for v in obj]
+    return float("nan") if obj is None else obj
 
 
 PAPER_TABLE_II = {

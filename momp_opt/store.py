@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from momp_opt.io import write_csv
+
 FORMAT_NAME = "momp-opt-results"
 SCHEMA_VERSION = 1
 
@@ -261,11 +263,9 @@ class ResultStore:
 
     def export_csv(self, path: str | Path) -> Path:
         """All mission rows (no blobs) to CSV."""
-        from momp_opt.montecarlo import write_csv
-
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        write_csv(p, self.missions())
+        write_csv(p, self.missions(), columns=["key", *MISSION_COLUMNS])
         return p
 
     def export_parquet(self, path: str | Path) -> Path:

@@ -617,7 +617,7 @@ def run_sweep(
             for out in outputs:
                 cell = cells[out.key.split(":", 1)[0]]
                 row = dict(out.row)
-                row.update(sweep=spec.name, cell=cell.label, config_hash=cell.config_hash,
+                row.update(key=out.key, sweep=spec.name, cell=cell.label, config_hash=cell.config_hash,
                            scenario=cell.scenario.name, environment=cell.environment,
                            estimator=cell.scenario.estimator.kind, code_version=version, finished_at=time.time())
                 errors += row.get("status") == "error"

@@ -51,7 +51,7 @@ import numpy as np
 from scipy import stats
 
 from momp_opt.config import Scenario, load_scenario
-from momp_opt.montecarlo import mcnemar_exact, read_summary, run_monte_carlo
+from momp_opt.montecarlo import mcnemar_exact, read_summary, run_monte_carlo, scenario_sha256
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "paper_sim.toml"
@@ -198,7 +198,7 @@ def run_setting(sc: Scenario, setting: Setting, runs: int, seed: int, jobs: int 
         s = read_summary(where)
         same = (s.get("runs") == runs and s.get("seed") == seed and s.get("solver") == solver
                 and s.get("horizon") == horizon and s.get("timeout") == sc.timeout
-                and s.get("config") == sc.source and STRATEGY in s.get("strategies", {})
+                and s.get("config_sha256") == scenario_sha256(setting.scenario(sc)) and STRATEGY in s.get("strategies", {})
                 and s.get("variant", Setting(label, solver, horizon).variant()) == setting.variant())
         if same:
             print(f"[{label}] reusing {where}", file=sys.stderr)

@@ -88,7 +88,8 @@ def test_strategy_metrics_on_synthetic_rows(paper_sc):
     assert m["runs"] == 5 and m["errors"] == 1
     assert m["success_rate"] == pytest.approx(1 / 4)
     assert m["success_ci95"] == pytest.approx(list(wilson_interval(1, 4)))
-    assert m["mean_time_s"] == pytest.approx((90 + 80 + 200 + 12) / 4)
+    # the diverged mission counts at the timeout, as a failure (not at its 12 s divergence time)
+    assert m["mean_time_s"] == pytest.approx((90 + 80 + 200 + paper_sc.timeout) / 4)
     assert m["mean_declared_time_s"] == pytest.approx(85.0)
     assert m["frmse_m"] == pytest.approx(math.sqrt((9 + 900 + 1600) / 3))
     assert m["frmsd_m"] == pytest.approx(math.sqrt((16 + 784 + 1500**2 + 3600) / 4))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,8 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Ellipse  # noqa: E402
 from scipy import stats  # noqa: E402
+
+from momp_opt.montecarlo import read_summary  # noqa: E402
 
 STRATEGY_LABELS = {"naive": "Naive", "momp": "MOMP", "adaptive": "Adaptive MOMP"}
 STRATEGY_COLORS = {"naive": "tab:orange", "momp": "tab:purple", "adaptive": "tab:green"}
@@ -209,16 +210,14 @@ def load_cell(path: str | Path, label: str | None = None) -> ResultsCell:
     ------
     FileNotFoundError
         If ``path/summary.json`` does not exist.
-    ValueError
-        If summary.json is not a Monte Carlo summary (no ``strategies`` table).
+    momp_opt.montecarlo.ResultsError
+        If summary.json is truncated, corrupt or not a Monte Carlo summary (a ValueError).
     """
     path = Path(path)
     summary_path = path / "summary.json"
     if not summary_path.is_file():
         raise FileNotFoundError(f"results directory {str(path)!r}: no summary.json")
-    summary = json.loads(summary_path.read_text())
-    if not isinstance(summary, dict) or not isinstance(summary.get("strategies"), dict):
-        raise ValueError(f"{summary_path}: field 'strategies' missing or not a table")
+    summary = read_summary(summary_path)
     runs = read_runs_csv(path / "runs.csv") if (path / "runs.csv").is_file() else []
     consistency: dict[str, np.ndarray] = {}
     if (path / "consistency.npz").is_file():

@@ -1,0 +1,66 @@
+"""Plain file formats shared by every writer: CSV with a fixed column schema and strict JSON.
+
+The lowest layer of the package: it imports nothing from momp-opt, so the results store, the
+Monte Carlo and the command line can all use it without importing each other.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with NumPy scalars and arrays made plain and every NaN or infinity made ``None``.
+
+    JSON has no NaN: Python's ``json`` writes a bare ``NaN`` that ``JSON.parse`` and most other
+    readers reject, so an undefined metric (a declared precision with nothing declared) is written
+    as ``null``.
+    """
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def dumps_json(obj: Any, indent: int | None = 2) -> str:
+    """Strict JSON text of ``obj`` (see :func:`json_safe`); raises ``ValueError`` on anything left non-finite."""
+    return json.dumps(json_safe(obj), indent=indent, allow_nan=False)
+
+
+def write_csv(path: str | Path, rows: Iterable[dict[str, Any]], columns: Sequence[str] | None = None) -> None:
+    """Write dict rows to CSV.
+
+    Parameters
+    ----------
+    path : str or Path
+    rows : iterable of dict
+    columns : sequence of str, optional
+        The column schema, in order: a row's missing keys are written empty and its other keys are
+        dropped, so files written from different sources have the same header. Default: the union
+        of the rows' keys in first-seen order.
+    """
+    rows = list(rows)
+    if columns is None:
+        keys: list[str] = []
+        for r in rows:
+            keys += [k for k in r if k not in keys]
+    else:
+        keys = list(columns)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
