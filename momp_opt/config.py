@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -572,6 +572,84 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from exc
+
+
+SCENARIO_TABLES = ("scenario", "mission", "uav", "anchor", "planner", "estimator")
+
+
+def set_field(doc: dict[str, Any], dotted: str, value: Any, where: str | None = None) -> None:
+    """Set ``table.field``, ``sop[i].field`` or ``sop.field`` (every SOP) in a scenario document.
+
+    The document is validated afterwards by :func:`scenario_from_dict` like any file, so a wrong
+    value is reported with its field path there.
+
+    Parameters
+    ----------
+    doc : dict
+        A parsed scenario TOML document, modified in place.
+    dotted : str
+        E.g. ``planner.stop_inflation``, ``sop[0].measurement_variance``.
+    value : Any
+    where : str, optional
+        Field path to name in errors (default ``dotted``).
+    """
+    where = where or dotted
+    head, _, key = dotted.partition(".")
+    if not key or "." in key:
+        raise ConfigError(where, "must be <table>.<field>, e.g. planner.stop_inflation")
+    if head == "sop" or head.startswith("sop["):
+        sops = doc.get("sop", [])
+        if head == "sop":
+            targets = sops
+        else:
+            try:
+                targets = [sops[int(head[4:-1])]]
+            except (ValueError, IndexError) as exc:
+                raise ConfigError(where, f"no such SOP (the scenario has {len(sops)})") from exc
+        for t in targets:
+            t[key] = value
+        return
+    if head not in SCENARIO_TABLES:
+        raise ConfigError(where, f"unknown scenario table (choose from {[*SCENARIO_TABLES, 'sop[i]']})", head)
+    doc.setdefault(head, {})[key] = value
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``"planner.n_accel=10"`` -> ``("planner.n_accel", 10)``: the value is read as a TOML value.
+
+    A value that is not valid TOML (``estimator.kind=ukf``) is taken as a string, so quoting is
+    only needed where a string would otherwise read as a number or boolean.
+    """
+    dotted, eq, raw = text.partition("=")
+    dotted, raw = dotted.strip(), raw.strip()
+    if not eq or not dotted or not raw:
+        raise ConfigError("--set", "must be <table>.<field>=<value>, e.g. planner.n_accel=10", text)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return dotted, value
+
+
+def load_scenario_with(path: str | Path, assignments: Sequence[str] = ()) -> Scenario:
+    """Load a scenario file with ``--set``-style overrides applied before validation.
+
+    Parameters
+    ----------
+    path : str or Path
+    assignments : sequence of str
+        ``table.field=value`` strings (:func:`parse_assignment`), applied in order.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file, the override or the field.
+    """
+    doc = load_toml(path)
+    for text in assignments:
+        dotted, value = parse_assignment(text)
+        set_field(doc, dotted, value, where=f"--set {dotted}")
+    return scenario_from_dict(doc, source=str(path))
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:

@@ -26,11 +26,15 @@ Tables
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import io
 import json
+import os
+import socket
 import sqlite3
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -86,45 +90,102 @@ class ResultStore:
 
     def __init__(self, path: str | Path, create: bool = True):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise StoreError(f"results database {str(self.path)!r} is a directory, not a file")
         exists = self.path.exists()
         if not exists and not create:
             raise StoreError(f"results database {str(self.path)!r} does not exist")
-        if exists and self.path.is_dir():
-            raise StoreError(f"results database {str(self.path)!r} is a directory, not a file")
-        if exists:
+        fresh = not exists or self.path.stat().st_size == 0
+        if not fresh:
             _check_sqlite_header(self.path)
-        else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+        if create:
+            _check_writable(self.path)
         self._conn = sqlite3.connect(str(self.path), timeout=60.0)
         try:
-            if exists:
-                self._check_schema()
+            if create:
+                self._open_for_writing(fresh)
             else:
-                self._create_schema()
+                self._check_schema()
         except sqlite3.DatabaseError as exc:
             self._conn.close()
-            raise StoreError(f"{str(self.path)!r} is not a readable SQLite database: {exc}") from exc
+            raise StoreError(_sqlite_problem(self.path, exc)) from exc
         except StoreError:
             self._conn.close()
             raise
 
     # ------------------------------------------------------------------ schema
 
-    def _create_schema(self) -> None:
+    def _open_for_writing(self, fresh: bool) -> None:
+        """Create the schema in a new (or zero-length) file, or check an existing one.
+
+        The check and the creation happen in one ``BEGIN IMMEDIATE`` transaction: two processes
+        opening the same new file at once serialise on SQLite's own lock, and the second finds the
+        schema the first created (instead of an empty file it would refuse).
+        """
+        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            tables = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            if tables or not fresh:
+                self._check_schema()
+            else:
+                self._create_tables()
+        except BaseException:
+            self._conn.rollback()
+            raise
+        self._conn.commit()
+        # WAL lets readers (momp results, momp report) work while a sweep writes; persistent in the file.
+        self._conn.execute("PRAGMA journal_mode=WAL")
+
+    def _create_tables(self) -> None:
         cols = ", ".join(f"{name} {kind}" for name, kind in MISSION_COLUMNS.items())
-        with self._conn:
-            self._conn.execute("PRAGMA journal_mode=WAL")
-            self._conn.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
-            self._conn.executemany("INSERT INTO meta VALUES (?, ?)",
-                                   [("format", FORMAT_NAME), ("schema_version", str(SCHEMA_VERSION)),
-                                    ("created_at", repr(time.time()))])
-            self._conn.execute("CREATE TABLE cells (config_hash TEXT PRIMARY KEY, sweep TEXT, label TEXT, "
-                               "solver TEXT, horizon INTEGER, estimator TEXT, scenario TEXT, environment INTEGER, "
-                               "raw_config TEXT NOT NULL, source TEXT)")
-            self._conn.execute(f"CREATE TABLE missions (id INTEGER PRIMARY KEY, key TEXT NOT NULL UNIQUE, {cols}, "
-                               "series BLOB)")
-            self._conn.execute("CREATE INDEX missions_cell ON missions (cell, strategy, seed)")
-            self._conn.execute("CREATE TABLE trajectories (key TEXT PRIMARY KEY, record BLOB NOT NULL)")
+        self._conn.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        self._conn.executemany("INSERT INTO meta VALUES (?, ?)",
+                               [("format", FORMAT_NAME), ("schema_version", str(SCHEMA_VERSION)),
+                                ("created_at", repr(time.time()))])
+        self._conn.execute("CREATE TABLE cells (config_hash TEXT PRIMARY KEY, sweep TEXT, label TEXT, "
+                           "solver TEXT, horizon INTEGER, estimator TEXT, scenario TEXT, environment INTEGER, "
+                           "raw_config TEXT NOT NULL, source TEXT)")
+        self._conn.execute(f"CREATE TABLE missions (id INTEGER PRIMARY KEY, key TEXT NOT NULL UNIQUE, {cols}, "
+                           "series BLOB)")
+        self._conn.execute("CREATE INDEX missions_cell ON missions (cell, strategy, seed)")
+        self._conn.execute("CREATE TABLE trajectories (key TEXT PRIMARY KEY, record BLOB NOT NULL)")
+
+    @contextlib.contextmanager
+    def writer_lock(self, on_wait: Callable[[str], None] | None = None) -> Iterator[None]:
+        """Hold the database's writer lock: one sweep at a time writes missions into it.
+
+        A second ``momp sweep`` (or ``momp mc --db``) on the same database waits here until the
+        first finishes, then finds the first's missions stored and runs only what is left, so two
+        processes started together never fly the same mission twice. The lock is an advisory
+        ``flock`` on ``<db>.lock``, released by the kernel when its holder exits, even on SIGKILL.
+
+        Parameters
+        ----------
+        on_wait : callable, optional
+            Called once with a message naming the holder if the lock is taken.
+        """
+        lock_path = self.path.with_name(self.path.name + ".lock")
+        try:
+            fh = open(lock_path, "a+")
+        except OSError as exc:
+            raise StoreError(f"cannot create the lock file {str(lock_path)!r}: {exc.strerror}") from exc
+        try:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                fh.seek(0)
+                holder = fh.read().strip() or "another process"
+                if on_wait is not None:
+                    on_wait(f"{self.path} is being written by {holder}; waiting for it to finish "
+                            "(its missions will then be skipped here)")
+                fcntl.flock(fh, fcntl.LOCK_EX)
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+            fh.flush()
+            yield
+        finally:
+            fh.close()
 
     def _check_schema(self) -> None:
         tables = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -190,15 +251,20 @@ class ResultStore:
         """
         values = [_sql_value(row.get(c)) for c in MISSION_COLUMNS]
         blob = _encode_arrays(series) if series else None
-        with self._conn:
-            cur = self._conn.execute(
-                f"INSERT OR IGNORE INTO missions (key, {', '.join(MISSION_COLUMNS)}, series) "
-                f"VALUES ({', '.join('?' * (len(MISSION_COLUMNS) + 2))})",
-                [key, *values, blob],
-            )
-            inserted = cur.rowcount == 1
-            if inserted and record:
-                self._conn.execute("INSERT OR REPLACE INTO trajectories VALUES (?, ?)", (key, _encode_arrays(record)))
+        try:
+            with self._conn:
+                cur = self._conn.execute(
+                    f"INSERT OR IGNORE INTO missions (key, {', '.join(MISSION_COLUMNS)}, series) "
+                    f"VALUES ({', '.join('?' * (len(MISSION_COLUMNS) + 2))})",
+                    [key, *values, blob],
+                )
+                inserted = cur.rowcount == 1
+                if inserted and record:
+                    self._conn.execute("INSERT OR REPLACE INTO trajectories VALUES (?, ?)",
+                                       (key, _encode_arrays(record)))
+        except sqlite3.Error as exc:
+            raise StoreError(f"{_sqlite_problem(self.path, exc)}; mission {key} was not stored, the "
+                             f"{self.count()} stored before it are kept — rerun to resume") from exc
         return inserted
 
     # ------------------------------------------------------------------ reading
@@ -293,10 +359,37 @@ def _sql_value(v: Any) -> Any:
 
 
 def _check_sqlite_header(path: Path) -> None:
-    with open(path, "rb") as fh:
-        head = fh.read(16)
-    if head and head != b"SQLite format 3\x00":
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except OSError as exc:
+        raise StoreError(f"results database {str(path)!r} cannot be read: {exc.strerror}") from exc
+    if head != b"SQLite format 3\x00":
         raise StoreError(f"{str(path)!r} exists and is not an SQLite database; refusing to overwrite it")
-    if not head:
-        raise StoreError(f"{str(path)!r} exists and is empty (not a momp-opt results database); "
-                         "remove it or choose another --db")
+
+
+def _check_writable(path: Path) -> None:
+    """Refuse, before any work, a database that could be read but never written."""
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StoreError(f"cannot create the directory {str(parent)!r} for results database "
+                         f"{str(path)!r}: {exc.strerror}") from exc
+    # SQLite writes a journal (-wal, -shm) beside the file, so the directory must be writable too.
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise StoreError(f"results database {str(path)!r}: directory {str(parent)!r} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise StoreError(f"results database {str(path)!r} is read-only; choose another --db")
+
+
+def _sqlite_problem(path: Path, exc: sqlite3.Error) -> str:
+    """One line on what SQLite refused, naming the database."""
+    text = str(exc)
+    if "readonly" in text:
+        return f"results database {str(path)!r} is read-only ({text}); choose another --db"
+    if "disk is full" in text or "database or disk is full" in text:
+        return f"results database {str(path)!r}: the disk is full ({text})"
+    if "unable to open" in text:
+        return f"results database {str(path)!r} cannot be opened ({text})"
+    return f"{str(path)!r} is not a readable SQLite database: {text}"

@@ -27,6 +27,7 @@ import hashlib
 import itertools
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -40,12 +41,14 @@ import numpy as np
 
 from momp_opt.config import (
     ESTIMATOR_KINDS,
+    MAX_SEED,
     STRATEGY_NAMES,
     ConfigError,
     Scenario,
     load_toml,
     scenario_from_dict,
     scenario_to_dict,
+    set_field,
 )
 from momp_opt.families import family_from_dict
 from momp_opt.solvers.base import SOLVER_NAMES, make_planner
@@ -54,6 +57,10 @@ SERIES_STRIDE = 10  # NEES/NIS series are kept every SERIES_STRIDE steps (1 s at
 SERIES_KEYS = ("nees_position", "nees_state", "nis")
 DEFAULT_BATCH_SIZE = 100  # lockstep missions per unit: 0.35-0.4 ms per mission-step at 90-150 (benchmark_mc.py)
 EXECUTORS = ("local", "dask")
+# A sweep's seeds are held in memory as a list; a million per sweep is far beyond any published study.
+MAX_SEEDS_PER_SWEEP = 1_000_000
+# A sweep name becomes a file name (results/<name>.sqlite): no path separators, no "..".
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 # Longest missions first keeps every worker busy to the end (plain MOMP mostly times out).
 _STRATEGY_ORDER = {"momp": 0, "adaptive": 1, "naive": 2}
 
@@ -202,8 +209,9 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
     if bad:
         raise ConfigError(f"sweep.{bad[0]}", f"unknown key (allowed: {sorted(_SWEEP_KEYS)})")
     name = sw.get("name", Path(source).stem or "sweep")
-    if not isinstance(name, str) or not name:
-        raise ConfigError("sweep.name", "must be a non-empty string", name)
+    if not isinstance(name, str) or not _PLAIN_NAME.fullmatch(name):
+        raise ConfigError("sweep.name", "must be a plain name of letters, digits, '.', '_' and '-' (no path: it "
+                          "names the database results/<name>.sqlite)", name)
     if "scenario" not in sw or not isinstance(sw["scenario"], str):
         raise ConfigError("sweep.scenario", "must name a scenario TOML file (relative to the sweep file)",
                           sw.get("scenario"))
@@ -243,7 +251,7 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
         changes = dict(zip(keys, combo, strict=True))
         doc = copy.deepcopy(base_raw)
         for dotted, value in changes.items():
-            _set_dotted(doc, dotted, value)
+            set_field(doc, dotted, value, where=f"sweep.vary.{dotted}")
         try:
             sc = scenario_from_dict(doc, source=str(scenario_path))
         except ConfigError as exc:
@@ -292,28 +300,6 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _set_dotted(doc: dict[str, Any], dotted: str, value: Any) -> None:
-    """Set ``table.key`` or ``sop[i].key`` (``sop.key``: every SOP) in a scenario document."""
-    head, _, key = dotted.partition(".")
-    if not key or "." in key:
-        raise ConfigError(f"sweep.vary.{dotted}", "must be <table>.<field>, e.g. planner.stop_inflation")
-    if head == "sop" or head.startswith("sop["):
-        sops = doc.get("sop", [])
-        if head == "sop":
-            targets = sops
-        else:
-            try:
-                targets = [sops[int(head[4:-1])]]
-            except (ValueError, IndexError) as exc:
-                raise ConfigError(f"sweep.vary.{dotted}", f"no such SOP (the scenario has {len(sops)})") from exc
-        for t in targets:
-            t[key] = value
-        return
-    if head not in {"scenario", "mission", "uav", "anchor", "planner", "estimator"}:
-        raise ConfigError(f"sweep.vary.{dotted}", "unknown scenario table", head)
-    doc.setdefault(head, {})[key] = value
-
-
 def _string_list(value: Any, path: str, allowed: Sequence[str]) -> list[str]:
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise ConfigError(path, "must be a non-empty list of strings", value)
@@ -339,12 +325,20 @@ def _seeds(value: Any, path: str) -> list[int]:
         if set(value) != {"start", "count"}:
             raise ConfigError(path, "must be {start = S, count = N} or a list of seeds", value)
         start, count = value["start"], value["count"]
-        if not isinstance(start, int) or isinstance(start, bool) or start < 0:
-            raise ConfigError(f"{path}.start", "must be a non-negative integer", start)
-        if not isinstance(count, int) or isinstance(count, bool) or count < 1:
-            raise ConfigError(f"{path}.count", "must be a positive integer", count)
+        if not isinstance(start, int) or isinstance(start, bool) or not 0 <= start <= MAX_SEED:
+            raise ConfigError(f"{path}.start", f"must be an integer in [0, {MAX_SEED}]", start)
+        if not isinstance(count, int) or isinstance(count, bool) or not 1 <= count <= MAX_SEEDS_PER_SWEEP:
+            raise ConfigError(f"{path}.count", f"must be an integer in [1, {MAX_SEEDS_PER_SWEEP:,}]", count)
+        if start + count - 1 > MAX_SEED:
+            raise ConfigError(f"{path}.count", f"the last seed start + count - 1 exceeds {MAX_SEED} (the largest "
+                              "seed a results database stores)", count)
         return list(range(start, start + count))
-    return _int_list(value, path, 0)
+    seeds = _int_list(value, path, 0)
+    if len(seeds) > MAX_SEEDS_PER_SWEEP:
+        raise ConfigError(path, f"more than {MAX_SEEDS_PER_SWEEP:,} seeds", len(seeds))
+    if max(seeds) > MAX_SEED:
+        raise ConfigError(path, f"seeds must be <= {MAX_SEED}", max(seeds))
+    return seeds
 
 
 # ---------------------------------------------------------------------------------------------
@@ -593,51 +587,60 @@ def run_sweep(
     jobs = jobs or os.cpu_count() or 1
     owned = store is not None and not isinstance(store, ResultStore)
     db = ResultStore(store) if owned else store
-    started = time.perf_counter()
-    rows: list[dict[str, Any]] = []
     try:
-        done_keys: set[str] = set()
-        if db is not None:
-            for c in spec.cells:
-                db.add_cell(c.config_hash, sweep=spec.name, label=c.label, solver=c.solver, horizon=c.horizon,
-                            estimator=c.scenario.estimator.kind, scenario=c.scenario.name,
-                            environment=c.environment, raw_config=scenario_to_dict(c.scenario),
-                            source=c.scenario.source)
-            done_keys = db.completed_keys()
-        tasks = spec.tasks()
-        pending = [t for t in tasks if mission_key(t[0].config_hash, t[1], t[2]) not in done_keys]
-        units = make_units(spec, pending, workers=jobs)
-        cells = {c.config_hash: c for c in spec.cells}
-        version = code_version()
-        bar = _progress(progress, len(pending))
-        errors = 0
-
-        def on_done(outputs: list[MissionOutput]) -> None:
-            nonlocal errors
-            for out in outputs:
-                cell = cells[out.key.split(":", 1)[0]]
-                row = dict(out.row)
-                row.update(key=out.key, sweep=spec.name, cell=cell.label, config_hash=cell.config_hash,
-                           scenario=cell.scenario.name, environment=cell.environment,
-                           estimator=cell.scenario.estimator.kind, code_version=version, finished_at=time.time())
-                errors += row.get("status") == "error"
-                if db is not None:
-                    db.add_mission(out.key, row, out.series or None, out.record)
-                rows.append(row | {"_" + k: v for k, v in out.series.items()})
-            bar(len(rows))
-
-        try:
-            _run_units(units, jobs, executor, scheduler, on_done)
-        except KeyboardInterrupt as exc:
-            bar(None)
-            raise SweepInterrupted(f"interrupted after {len(rows)} of {len(pending)} pending missions; "
-                                   "they are stored — rerun the same command to resume") from exc
-        bar(None)
-        return SweepOutcome(spec, len(tasks), len(tasks) - len(pending), len(rows), errors,
-                            time.perf_counter() - started, rows)
+        if db is None:
+            return _run_pending(spec, None, jobs, executor, scheduler, progress)
+        with db.writer_lock(on_wait=lambda msg: print(f"momp: {msg}", file=sys.stderr)):
+            return _run_pending(spec, db, jobs, executor, scheduler, progress)
     finally:
         if owned and db is not None:
             db.close()
+
+
+def _run_pending(spec: SweepSpec, db: Any, jobs: int, executor: str, scheduler: str | None,
+                 progress: bool | Callable[[int, int], None]) -> SweepOutcome:
+    """The body of :func:`run_sweep`, with the store (if any) open and its writer lock held."""
+    started = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    done_keys: set[str] = set()
+    if db is not None:
+        for c in spec.cells:
+            db.add_cell(c.config_hash, sweep=spec.name, label=c.label, solver=c.solver, horizon=c.horizon,
+                        estimator=c.scenario.estimator.kind, scenario=c.scenario.name,
+                        environment=c.environment, raw_config=scenario_to_dict(c.scenario),
+                        source=c.scenario.source)
+        done_keys = db.completed_keys()
+    tasks = spec.tasks()
+    pending = [t for t in tasks if mission_key(t[0].config_hash, t[1], t[2]) not in done_keys]
+    units = make_units(spec, pending, workers=jobs)
+    cells = {c.config_hash: c for c in spec.cells}
+    version = code_version()
+    bar = _progress(progress, len(pending))
+    errors = 0
+
+    def on_done(outputs: list[MissionOutput]) -> None:
+        nonlocal errors
+        for out in outputs:
+            cell = cells[out.key.split(":", 1)[0]]
+            row = dict(out.row)
+            row.update(key=out.key, sweep=spec.name, cell=cell.label, config_hash=cell.config_hash,
+                       scenario=cell.scenario.name, environment=cell.environment,
+                       estimator=cell.scenario.estimator.kind, code_version=version, finished_at=time.time())
+            errors += row.get("status") == "error"
+            if db is not None:
+                db.add_mission(out.key, row, out.series or None, out.record)
+            rows.append(row | {"_" + k: v for k, v in out.series.items()})
+        bar(len(rows))
+
+    try:
+        _run_units(units, jobs, executor, scheduler, on_done)
+    except KeyboardInterrupt as exc:
+        bar(None)
+        raise SweepInterrupted(f"interrupted after {len(rows)} of {len(pending)} pending missions; "
+                               "they are stored — rerun the same command to resume") from exc
+    bar(None)
+    return SweepOutcome(spec, len(tasks), len(tasks) - len(pending), len(rows), errors,
+                        time.perf_counter() - started, rows)
 
 
 def _progress(progress: bool | Callable[[int, int], None], total: int) -> Callable[[int | None], None]:
