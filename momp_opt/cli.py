@@ -1,15 +1,43 @@
 """The ``momp`` command: ``momp mc`` (Monte Carlo, Table II), ``momp run`` (one mission) and the
 subcommands of :data:`COMMAND_MODULES`."""
 
+
+
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+import tempfile
 from pathlib import Path
 
-from momp_opt.config import STRATEGY_NAMES, ConfigError, load_scenario
+from momp_opt.config import ESTIMATOR_KINDS, MAX_SEED, STRATEGY_NAMES, ConfigError, load_scenario_with
+from momp_opt.io import dumps_json
 from momp_opt.solvers.base import SOLVER_NAMES
+
+DESCRIPTION = """Multiobjective motion planning for UAV waypoint navigation with signals of opportunity:
+run the paper's Monte Carlo (mc), one mission (run), sweeps into a results database (sweep, results),
+figures (plot) and an HTML report (report). Every command validates its inputs before any work and
+exits with status 2 and one line naming the file or field on bad input."""
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that states every option's default (unless its text already does, or it has none)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("default" in text or action.default is None or action.default is False
+                or action.default == argparse.SUPPRESS or action.default == [] or not action.option_strings):
+            return text
+        default = ",".join(map(str, action.default)) if isinstance(action.default, list) else action.default
+        return f"{text} (default: {default})"
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` with :class:`HelpFormatter`, for ``momp`` and all its subcommands."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
 
 def _strategies(text: str) -> list[str]:
@@ -51,32 +79,41 @@ def build_parser() -> argparse.ArgumentParser:
     """Argument parser of the ``momp`` command."""
     import importlib
 
-    p = argparse.ArgumentParser(prog="momp", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    from momp_opt import __version__
 
-    mc = sub.add_parser("mc", help="Monte Carlo of strategies on common random numbers (Table II)")
+    p = ArgumentParser(prog="momp", description=DESCRIPTION)
+    p.add_argument("--version", action="version", version=f"momp-opt {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+
+    mc = sub.add_parser("mc", help="Monte Carlo of strategies on common random numbers (Table II)",
+                        description="Fly --runs missions per strategy; run i uses seed --seed + i for every "
+                        "strategy. Writes summary.json, runs.csv and consistency.npz into --out.")
     mc.add_argument("config", help="scenario TOML, e.g. configs/paper_sim.toml")
     mc.add_argument("--strategies", type=_strategies, default=list(STRATEGY_NAMES),
-                    help="comma-separated subset of naive,momp,adaptive (default: all)")
-    mc.add_argument("--runs", type=_positive, default=500, help="missions per strategy (default 500)")
-    mc.add_argument("--seed", type=_nonnegative, default=0, help="base seed; run i uses seed+i (default 0)")
+                    help="comma-separated subset of naive,momp,adaptive")
+    mc.add_argument("--runs", type=_positive, default=500, help="missions per strategy")
+    mc.add_argument("--seed", type=_nonnegative, default=0, help="base seed; run i uses seed+i")
     mc.add_argument("--jobs", type=_positive, default=None, help="worker processes (default: all cores)")
-    mc.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES), help="planner (default grid)")
-    mc.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (default 1, greedy)")
-    mc.add_argument("--out", default="results/mc", help="output directory (default results/mc)")
+    _planning_options(mc)
+    mc.add_argument("--out", default="results/mc",
+                    help="results directory to create (refused if it already holds results, unless --force)")
+    mc.add_argument("--force", action="store_true", help="replace the results already in --out")
     mc.add_argument("--no-progress", action="store_true", help="no progress bar")
     mc.add_argument("--db", default=None,
                     help="results database: store every mission as it ends and skip stored ones (resume)")
     mc.add_argument("--executor", choices=["local", "dask"], default="local", help="process pool or Dask")
     mc.add_argument("--scheduler", default=None, help="address of a running Dask scheduler, tcp://HOST:PORT")
 
-    run = sub.add_parser("run", help="one mission and its per-step record")
-    run.add_argument("config")
-    run.add_argument("--strategy", required=True, choices=list(STRATEGY_NAMES))
-    run.add_argument("--seed", type=_nonnegative, default=0)
-    run.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES))
-    run.add_argument("--horizon", type=_positive, default=1)
-    run.add_argument("--out", default=None, help="directory for mission.json and steps.csv")
+    run = sub.add_parser("run", help="one mission and its per-step record",
+                         description="Fly one mission; with --out, write mission.json and steps.csv there.")
+    run.add_argument("config", help="scenario TOML, e.g. configs/paper_sim.toml")
+    run.add_argument("--strategy", required=True, choices=list(STRATEGY_NAMES), help="which strategy flies")
+    run.add_argument("--seed", type=_nonnegative, default=0, help="mission seed (run i of a Monte Carlo: seed+i)")
+    _planning_options(run)
+    run.add_argument("--out", default=None,
+                     help="directory to create for mission.json and steps.csv (refused if it already holds a "
+                     "mission, unless --force)")
+    run.add_argument("--force", action="store_true", help="replace the mission already in --out")
     mc.set_defaults(func=_with_scenario(_cmd_mc))
     run.set_defaults(func=_with_scenario(_cmd_run))
     for name in COMMAND_MODULES:
@@ -84,18 +121,59 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _planning_options(p: argparse.ArgumentParser) -> None:
+    """Options that choose what flies: solver, horizon, estimator and any scenario field."""
+    p.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES), help="planner")
+    p.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (1 = greedy)")
+    p.add_argument("--estimator", default=None, choices=list(ESTIMATOR_KINDS),
+                   help="estimator (default: the config's estimator.kind); same as --set estimator.kind=NAME")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.FIELD=VALUE",
+                   help="override one scenario field, validated like the file (repeatable), e.g. "
+                   "--set planner.n_accel=10 --set 'sop[0].measurement_variance=200'")
+
+
 def _with_scenario(command):
-    """Wrap ``command(args, scenario)`` as ``func(args)``: load and validate ``args.config`` first."""
+    """Wrap ``command(args, scenario)`` as ``func(args)``: load and validate ``args.config`` (with
+    ``--estimator`` and ``--set`` applied) first."""
 
     def run(args) -> int:
+        overrides = list(args.overrides)
+        if args.estimator:
+            overrides.insert(0, f"estimator.kind={args.estimator}")
         try:
-            scenario = load_scenario(args.config)
+            scenario = load_scenario_with(args.config, overrides)
         except ConfigError as exc:
-            print(f"momp: {exc}", file=sys.stderr)
+            print(f"momp: {args.config}: {exc}", file=sys.stderr)
             return 2
         return command(args, scenario)
 
     return run
+
+
+def fail(message: str, status: int = 2) -> int:
+    """Print ``momp: message`` on stderr and return ``status`` (2: bad input)."""
+    print(f"momp: {message}", file=sys.stderr)
+    return status
+
+
+def check_destination(out: Path, marker: str, force: bool) -> str | None:
+    """Why results cannot be written into directory ``out`` (None if they can), checked before work.
+
+    ``out`` must be a directory or not exist; one that already holds ``marker`` (an earlier run's
+    results) is refused unless ``force``; and it must be writable (probed by creating a file).
+    """
+    if out.exists() and not out.is_dir():
+        return f"--out {out}: exists and is not a directory"
+    if (out / marker).exists() and not force:
+        return (f"--out {out}: already holds results ({marker}); choose another --out or pass --force to "
+                "replace them")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".momp-write-probe-"):
+            pass
+    except OSError as exc:
+        return f"--out {out}: cannot write there ({exc.strerror or exc})"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,55 +185,80 @@ def main(argv: list[str] | None = None) -> int:
 def _cmd_mc(args, scenario) -> int:
     from momp_opt.montecarlo import format_table, run_monte_carlo
     from momp_opt.solvers.base import make_planner
+    from momp_opt.store import StoreError
+    from momp_opt.sweep import SchedulerUnreachable, SweepInterrupted
 
+    if args.seed + args.runs - 1 > MAX_SEED:
+        return fail(f"--seed {args.seed} with --runs {args.runs}: the last seed exceeds {MAX_SEED} (the largest "
+                    "seed a results database stores)")
     try:
         make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
-    from momp_opt.store import StoreError
-    from momp_opt.sweep import SweepInterrupted
-
+        return fail(str(exc))
+    out = Path(args.out)
+    problem = check_destination(out, "summary.json", args.force)
+    if problem:
+        return fail(problem)
     try:
         res = run_monte_carlo(scenario, args.strategies, runs=args.runs, seed=args.seed, jobs=args.jobs,
                               solver=args.solver, progress=not args.no_progress, horizon=args.horizon, db=args.db,
                               executor=args.executor, scheduler=args.scheduler)
     except StoreError as exc:
-        print(f"momp: --db: {exc}", file=sys.stderr)
-        return 2
+        return fail(f"--db: {exc}")
+    except SchedulerUnreachable as exc:
+        return fail(str(exc))
     except SweepInterrupted as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 130
+        return fail(str(exc), 130)
     res.summary["wall_time_s"] = res.wall_time
-    out = res.write(args.out)
     print(f"{scenario.name}: {args.runs} runs x {len(args.strategies)} strategies, seed {args.seed}, "
-          f"solver {args.solver}, horizon {args.horizon}, {res.wall_time:.1f} s wall")
+          f"solver {args.solver}, horizon {args.horizon}, estimator {scenario.estimator.kind}, "
+          f"{res.wall_time:.1f} s wall")
     print(format_table(res.summary))
+    try:
+        res.write(out)
+    except OSError as exc:
+        rescue = Path(tempfile.mkdtemp(prefix="momp-mc-"))
+        res.write(rescue)
+        return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); the results were saved "
+                    f"to {rescue} instead", 1)
     print(f"\nwrote {out / 'summary.json'} and {out / 'runs.csv'}")
     return 0
 
 
 def _cmd_run(args, scenario) -> int:
-    from momp_opt.montecarlo import write_csv
+    from momp_opt.io import write_csv
     from momp_opt.simulation import run_mission
     from momp_opt.solvers.base import make_planner
 
     try:
         planner = make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
+        return fail(str(exc))
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        problem = check_destination(out, "mission.json", args.force)
+        if problem:
+            return fail(problem)
     res = run_mission(scenario, args.strategy, args.seed, planner=planner)
     row = res.summary_row()
-    print(json.dumps(row, indent=2))
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "mission.json").write_text(json.dumps(row, indent=2))
+    print(dumps_json(row))
+    if out is None:
+        return 0
+
+    def write(where: Path) -> None:
+        (where / "mission.json").write_text(dumps_json(row))
         cols = res.record.as_columns()
         n = len(cols["t"])
-        write_csv(out / "steps.csv", ({k: float(v[i]) for k, v in cols.items()} for i in range(n)))
-        print(f"wrote {out / 'mission.json'} and {out / 'steps.csv'}", file=sys.stderr)
+        write_csv(where / "steps.csv", ({k: float(v[i]) for k, v in cols.items()} for i in range(n)))
+
+    try:
+        write(out)
+    except OSError as exc:
+        rescue = Path(tempfile.mkdtemp(prefix="momp-run-"))
+        write(rescue)
+        return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); the mission was saved "
+                    f"to {rescue} instead", 1)
+    print(f"wrote {out / 'mission.json'} and {out / 'steps.csv'}", file=sys.stderr)
     return 0
 
 

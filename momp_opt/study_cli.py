@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from momp_opt.config import ConfigError
+from momp_opt.io import dumps_json
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +39,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``momp sweep``: validate everything, then run what is not yet stored."""
     from momp_opt.store import ResultStore, StoreError
-    from momp_opt.sweep import SweepInterrupted, load_sweep, run_sweep
+    from momp_opt.sweep import SchedulerUnreachable, SweepInterrupted, load_sweep, run_sweep
 
     try:
         spec = load_sweep(args.sweep)
@@ -68,6 +68,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         except SweepInterrupted as exc:
             print(f"momp: {exc}", file=sys.stderr)
             return 130
+        except (StoreError, SchedulerUnreachable) as exc:
+            print(f"momp: {exc}", file=sys.stderr)
+            return 2
         print(f"{outcome.skipped} missions already stored, {outcome.ran} run now ({outcome.errors} raised), "
               f"{outcome.wall_time:.1f} s wall", file=sys.stderr)
         _print_tables(store)
@@ -104,8 +107,12 @@ def cmd_results(args: argparse.Namespace) -> int:
         print(f"momp: {exc}", file=sys.stderr)
         return 2
     with store:
+        if store.count() == 0:
+            print(f"momp: {args.db}: the database holds no missions yet (nothing to show or export)",
+                  file=sys.stderr)
+            return 1
         if args.json:
-            print(json.dumps([res.summary for res in cell_summaries(store)], indent=2, default=str))
+            print(dumps_json([res.summary for res in cell_summaries(store)]))
         else:
             _print_tables(store)
         if args.csv:

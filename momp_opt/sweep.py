@@ -480,6 +480,13 @@ def _run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: s
 _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+SCHEDULER_TIMEOUT_S = 10
+
+
+class SchedulerUnreachable(RuntimeError):
+    """The Dask scheduler given with ``--scheduler`` could not be reached (before any mission ran)."""
+
+
 def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
               on_done: Callable[[list[MissionOutput]], None]) -> None:
     try:
@@ -488,7 +495,12 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
         raise RuntimeError("--executor dask needs dask.distributed: pip install 'momp-opt[cluster]'") from exc
     cluster = None
     if scheduler:
-        client = Client(scheduler, timeout="30s")
+        try:
+            client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise SchedulerUnreachable(f"--scheduler {scheduler}: no Dask scheduler answered within "
+                                       f"{SCHEDULER_TIMEOUT_S} s ({reason}); no mission was run") from exc
     else:
         cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
                                env=_WORKER_ENV)
