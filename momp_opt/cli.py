@@ -143,7 +143,7 @@ def _with_scenario(command):
         try:
             scenario = load_scenario_with(args.config, overrides)
         except ConfigError as exc:
-            print(f"momp: {args.config}: {exc}", file=sys.stderr)
+            print(f"momp: {exc.line(args.config)}", file=sys.stderr)
             return 2
         return command(args, scenario)
 

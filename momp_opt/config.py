@@ -39,6 +39,9 @@ MAX_GRID_CANDIDATES = 50_000
 MAX_SEED = 2**63 - 1
 
 
+FILE_FIELD = "<file>"  # ConfigError.field_path of a file that cannot be read as TOML at all
+
+
 class ConfigError(ValueError):
     """A scenario or run setting is missing, malformed or out of range.
 
@@ -49,8 +52,15 @@ class ConfigError(ValueError):
         self.field_path = field_path
         self.reason = message
         self.value = value
-        shown = "" if value is dataclasses.MISSING else f" (got {value!r})"
-        super().__init__(f"config field '{field_path}': {message}{shown}")
+        if field_path == FILE_FIELD:  # the file itself: name it, there is no field to name
+            super().__init__(f"{value}: {message}")
+        else:
+            shown = "" if value is dataclasses.MISSING else f" (got {value!r})"
+            super().__init__(f"config field '{field_path}': {message}{shown}")
+
+    def line(self, source: str | Path) -> str:
+        """The one line a command prints: the file, then the field (once each)."""
+        return str(self) if self.field_path == FILE_FIELD else f"{source}: {self}"
 
 
 # --------------------------------------------------------------------------------------
@@ -313,13 +323,11 @@ def _real(value: Any, path: str, *, positive: bool = False, nonnegative: bool = 
     return x
 
 
-def _integer(value: Any, path: str, minimum: int, maximum: int | None = None) -> int:
+def _integer(value: Any, path: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(path, "must be an integer", value)
     if value < minimum:
         raise ConfigError(path, f"must be >= {minimum}", value)
-    if maximum is not None and value > maximum:
-        raise ConfigError(path, f"must be <= {maximum:,}", value)
     return int(value)
 
 
@@ -407,14 +415,14 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
     weight_mode = _take(table, "weight_mode", path, defaults.weight_mode)
     if weight_mode not in WEIGHT_MODES:
         raise ConfigError(f"{path}.weight_mode", f"must be one of {list(WEIGHT_MODES)}", weight_mode)
-    n_accel = _integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2,
-                       MAX_GRID_CANDIDATES // 3)
-    n_heading = _integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3,
-                         MAX_GRID_CANDIDATES // 2)
-    if (n_accel - 1) * n_heading + 1 > MAX_GRID_CANDIDATES:
-        raise ConfigError(f"{path}.n_heading", f"the grid (n_accel - 1) * n_heading + 1 = "
-                          f"{(n_accel - 1) * n_heading + 1:,} candidates exceeds the limit of "
-                          f"{MAX_GRID_CANDIDATES:,}", n_heading)
+    n_accel = _integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2)
+    n_heading = _integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3)
+    candidates = (n_accel - 1) * n_heading + 1
+    if candidates > MAX_GRID_CANDIDATES:
+        field_name = "n_accel" if n_accel - 1 > n_heading else "n_heading"
+        raise ConfigError(f"{path}.{field_name}", f"the grid (n_accel - 1) x n_heading + 1 = {candidates:,} "
+                          f"candidates exceeds the limit of {MAX_GRID_CANDIDATES:,}",
+                          n_accel if field_name == "n_accel" else n_heading)
     return PlannerSettings(
         n_accel=n_accel,
         n_heading=n_heading,
@@ -556,22 +564,22 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file into a dict, with a :class:`ConfigError` if it is missing or malformed."""
     p = Path(path)
     if p.is_dir():
-        raise ConfigError("<file>", "is a directory, not a TOML file", str(p))
+        raise ConfigError(FILE_FIELD, "is a directory, not a TOML file", str(p))
     if not p.is_file():
-        raise ConfigError("<file>", "file not found", str(p))
+        raise ConfigError(FILE_FIELD, "file not found", str(p))
     try:
         data = p.read_bytes()
     except OSError as exc:
-        raise ConfigError("<file>", f"cannot be read: {exc.strerror}", str(p)) from exc
+        raise ConfigError(FILE_FIELD, f"cannot be read: {exc.strerror}", str(p)) from exc
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError("<file>", f"is not UTF-8 text (TOML must be UTF-8; byte {exc.start} is "
+        raise ConfigError(FILE_FIELD, f"is not UTF-8 text (TOML must be UTF-8; byte {exc.start} is "
                           f"0x{data[exc.start]:02x})", str(p)) from exc
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from exc
+        raise ConfigError(FILE_FIELD, f"not valid TOML: {exc}", str(p)) from exc
 
 
 SCENARIO_TABLES = ("scenario", "mission", "uav", "anchor", "planner", "estimator")

@@ -100,7 +100,10 @@ class ResultStore:
             _check_sqlite_header(self.path)
         if create:
             _check_writable(self.path)
-        self._conn = sqlite3.connect(str(self.path), timeout=60.0)
+        try:
+            self._conn = sqlite3.connect(str(self.path), timeout=60.0)
+        except sqlite3.Error as exc:
+            raise StoreError(_sqlite_problem(self.path, exc)) from exc
         try:
             if create:
                 self._open_for_writing(fresh)

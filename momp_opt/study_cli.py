@@ -44,7 +44,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     try:
         spec = load_sweep(args.sweep)
     except ConfigError as exc:
-        print(f"momp: {args.sweep}: {exc}", file=sys.stderr)
+        print(f"momp: {exc.line(args.sweep)}", file=sys.stderr)
         return 2
     db_path = Path(args.db) if args.db else Path("results") / f"{spec.name}.sqlite"
     print(f"sweep {spec.name}: {len(spec.cells)} cells x {len(spec.strategies)} strategies x {len(spec.seeds)} "

@@ -198,7 +198,8 @@ def run_setting(sc: Scenario, setting: Setting, runs: int, seed: int, jobs: int 
         s = read_summary(where)
         same = (s.get("runs") == runs and s.get("seed") == seed and s.get("solver") == solver
                 and s.get("horizon") == horizon and s.get("timeout") == sc.timeout
-                and s.get("config_sha256") == scenario_sha256(setting.scenario(sc)) and STRATEGY in s.get("strategies", {})
+                and s.get("config_sha256") == scenario_sha256(setting.scenario(sc))
+                and STRATEGY in s.get("strategies", {})
                 and s.get("variant", Setting(label, solver, horizon).variant()) == setting.variant())
         if same:
             print(f"[{label}] reusing {where}", file=sys.stderr)

@@ -119,7 +119,7 @@ def test_bad_config_exit_code_2(tmp_path, capsys, sub):
 
 def test_missing_config_file_exit_code_2(tmp_path, capsys):
     assert main(["run", str(tmp_path / "nope.toml"), "--strategy", "naive"]) == 2
-    assert "<file>" in capsys.readouterr().err
+    assert "nope.toml: file not found" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv", [

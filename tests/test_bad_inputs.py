@@ -1,0 +1,185 @@
+"""Bad input gets one clear line naming the file or field, exit status 2, before any work.
+
+Every case runs the real ``momp`` entry point in-process: a traceback would fail the test, and a
+case that reaches the missions fails through the ``no_work`` fixture.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+from conftest import PAPER_SIM
+
+from momp_opt import cli, montecarlo, sweep
+from momp_opt.cli import main
+from momp_opt.store import ResultStore, StoreError, _sqlite_problem
+
+CORPUS = Path(__file__).parent / "bad_inputs"
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fail the test if any mission would be flown."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("work started before the input was validated")
+
+    monkeypatch.setattr(sweep, "_run_units", refuse)
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, list[str]]:
+    code = main(argv)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    return code, err
+
+
+CASES = {
+    "config not UTF-8": (["mc", str(CORPUS / "not_utf8.toml"), "--runs", "1"], ["not_utf8.toml", "UTF-8"]),
+    "config is a directory": (["mc", str(CORPUS), "--runs", "1"], ["bad_inputs", "is a directory"]),
+    "config missing": (["run", str(CORPUS / "nope.toml"), "--strategy", "naive"], ["nope.toml", "not found"]),
+    "grid too large": (["mc", str(CORPUS / "huge_grid.toml"), "--runs", "1"], ["planner.n_accel", "50,000"]),
+    "--set grid too large": (["mc", str(PAPER_SIM), "--set", "planner.n_heading=40000"],
+                             ["planner.n_heading", "50,000"]),
+    "--set without =": (["mc", str(PAPER_SIM), "--set", "planner.n_accel"], ["--set", "planner.n_accel"]),
+    "--set unknown table": (["run", str(PAPER_SIM), "--strategy", "naive", "--set", "foo.bar=1"],
+                            ["--set foo.bar", "unknown scenario table"]),
+    "--set unknown field": (["mc", str(PAPER_SIM), "--set", "planner.n_acel=3"], ["planner", "n_acel"]),
+    "--set bad value": (["mc", str(PAPER_SIM), "--set", "uav.q_a=-1"], ["uav.q_a", "-1"]),
+    "--seed beyond SQLite": (["mc", str(PAPER_SIM), "--runs", "2", "--seed", str(2**63 - 1)],
+                             ["--seed", "9223372036854775807"]),
+    "sweep name with a path": (["sweep", str(CORPUS / "sweep_name_traversal.toml")], ["sweep.name", "../../x"]),
+    "sweep seed count": (["sweep", str(CORPUS / "sweep_huge_count.toml")], ["sweep.seeds.count", "1,000,000"]),
+    "sweep seed overflow": (["sweep", str(CORPUS / "sweep_seed_overflow.toml")],
+                            ["sweep.seeds", "9223372036854775807"]),
+    "sweep not UTF-8": (["sweep", str(CORPUS / "sweep_not_utf8.toml")], ["sweep_not_utf8.toml", "UTF-8"]),
+    "results of a missing database": (["results", str(CORPUS / "nope.sqlite")], ["nope.sqlite", "does not exist"]),
+    "results of a directory": (["results", str(CORPUS)], ["bad_inputs", "is a directory"]),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_input_is_one_line_and_exit_2(name, capsys, no_work):
+    argv, needles = CASES[name]
+    code, err = run_cli(argv, capsys)
+    assert code == 2, (name, err)
+    assert len(err) == 1, err
+    for needle in needles:
+        assert needle in err[0], (needle, err[0])
+
+
+def test_out_that_is_a_file_is_refused_before_any_mission(tmp_path, capsys, no_work):
+    existing = tmp_path / "taken"
+    existing.write_text("precious")
+    code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--out", str(existing)], capsys)
+    assert code == 2 and len(err) == 1 and "taken" in err[0] and "not a directory" in err[0]
+    assert existing.read_text() == "precious"
+    code, err = run_cli(["run", str(PAPER_SIM), "--strategy", "naive", "--out", str(existing)], capsys)
+    assert code == 2 and "not a directory" in err[0]
+
+
+def test_out_holding_results_is_not_replaced_without_force(tmp_path, capsys, no_work):
+    out = tmp_path / "mc"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--out", str(out)], capsys)
+    assert code == 2 and "already holds results" in err[0] and "--force" in err[0]
+    assert (out / "summary.json").read_text() == "{}"
+
+
+def test_out_that_cannot_be_created_is_refused_before_any_mission(capsys, no_work):
+    # /proc refuses new directories even to root, unlike a chmod-ed directory
+    code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--out", "/proc/momp-test-out"], capsys)
+    assert code == 2 and len(err) == 1 and "/proc/momp-test-out" in err[0] and "cannot write" in err[0]
+
+
+def test_db_that_cannot_be_created_is_one_line(capsys, no_work):
+    code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--out", "/dev/null/x", "--db", "/proc/m.sqlite"],
+                        capsys)
+    assert code == 2 and len(err) == 1
+
+
+def test_db_in_an_unwritable_place_is_refused(capsys, no_work, tmp_path):
+    code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--out", str(tmp_path / "o"), "--db",
+                         "/proc/momp.sqlite"], capsys)
+    assert code == 2 and len(err) == 1 and "/proc/momp.sqlite" in err[0]
+
+
+def test_sqlite_refusals_are_named():
+    """The real errors SQLite raises for a read-only or full database become one line naming the file."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "x.sqlite"
+        sqlite3.connect(path).execute("CREATE TABLE t (x)").connection.commit()
+        ro = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        with pytest.raises(sqlite3.OperationalError) as exc:
+            ro.execute("INSERT INTO t VALUES (1)")
+        ro.close()
+        msg = _sqlite_problem(path, exc.value)
+        assert "read-only" in msg and str(path) in msg
+
+
+def test_full_disk_mid_sweep_keeps_what_was_stored(tmp_path):
+    """A database that fills up raises StoreError naming it; the missions stored before stay."""
+    db = tmp_path / "full.sqlite"
+    store = ResultStore(db)
+    row = {"seed": 0, "strategy": "naive", "status": "declared"}
+    assert store.add_mission("k0", row)
+    pages = store._conn.execute("PRAGMA page_count").fetchone()[0]
+    store._conn.execute(f"PRAGMA max_page_count = {pages}")  # what a full disk looks like to SQLite
+    with pytest.raises(StoreError, match="disk is full") as exc:
+        for i in range(1, 200):
+            store.add_mission(f"k{i}", row | {"seed": i, "error": "x" * 4000})
+    assert str(db) in str(exc.value) and "rerun to resume" in str(exc.value)
+    stored = store.count()
+    store.close()
+    with ResultStore(db, create=False) as again:
+        assert again.count() == stored >= 1
+
+
+def test_unreachable_scheduler_is_one_line(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(sweep, "SCHEDULER_TIMEOUT_S", 1)
+    code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--strategies", "naive", "--no-progress",
+                         "--out", str(tmp_path / "o"), "--scheduler", "tcp://127.0.0.1:9"], capsys)
+    assert code == 2 and len(err) == 1
+    assert "tcp://127.0.0.1:9" in err[0] and "no mission was run" in err[0]
+
+
+def test_truncated_summary_names_the_file():
+    with pytest.raises(montecarlo.ResultsError, match="summary.json.*not valid JSON"):
+        montecarlo.read_summary(CORPUS / "truncated_results")
+
+
+def test_results_of_an_empty_database_says_so(tmp_path, capsys):
+    db = tmp_path / "empty.sqlite"
+    ResultStore(db).close()
+    code, err = run_cli(["results", str(db)], capsys)
+    assert code == 1 and len(err) == 1 and "holds no missions" in err[0] and "empty.sqlite" in err[0]
+
+
+def test_help_states_defaults_and_has_no_markup(capsys):
+    for argv in (["mc", "--help"], ["run", "--help"], ["sweep", "--help"], ["--help"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        text = capsys.readouterr().out
+        assert "``" not in text and ":func:" not in text, argv
+    with pytest.raises(SystemExit):
+        main(["mc", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 500)" in text and "(default: results/mc)" in text and "(default: grid)" in text
+
+
+def test_version(capsys):
+    from momp_opt import __version__
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and __version__ in capsys.readouterr().out
+
+
+def test_check_destination_probe_leaves_nothing(tmp_path):
+    out = tmp_path / "new" / "dir"
+    assert cli.check_destination(out, "summary.json", force=False) is None
+    assert out.is_dir() and list(out.iterdir()) == []
