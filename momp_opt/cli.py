@@ -186,8 +186,10 @@ def _cmd_mc(args, scenario) -> int:
     from momp_opt.montecarlo import format_table, run_monte_carlo
     from momp_opt.solvers.base import make_planner
     from momp_opt.store import StoreError
-    from momp_opt.sweep import SchedulerUnreachable, SweepInterrupted
+    from momp_opt.sweep import MAX_SEEDS_PER_SWEEP, SchedulerUnreachable, SweepInterrupted
 
+    if args.runs > MAX_SEEDS_PER_SWEEP:
+        return fail(f"--runs {args.runs}: at most {MAX_SEEDS_PER_SWEEP:,} missions per strategy")
     if args.seed + args.runs - 1 > MAX_SEED:
         return fail(f"--seed {args.seed} with --runs {args.runs}: the last seed exceeds {MAX_SEED} (the largest "
                     "seed a results database stores)")

@@ -49,6 +49,7 @@ CASES = {
     "--set bad value": (["mc", str(PAPER_SIM), "--set", "uav.q_a=-1"], ["uav.q_a", "-1"]),
     "--seed beyond SQLite": (["mc", str(PAPER_SIM), "--runs", "2", "--seed", str(2**63 - 1)],
                              ["--seed", "9223372036854775807"]),
+    "--runs too many": (["mc", str(PAPER_SIM), "--runs", "1000000000000"], ["--runs", "1,000,000"]),
     "sweep name with a path": (["sweep", str(CORPUS / "sweep_name_traversal.toml")], ["sweep.name", "../../x"]),
     "sweep seed count": (["sweep", str(CORPUS / "sweep_huge_count.toml")], ["sweep.seeds.count", "1,000,000"]),
     "sweep seed overflow": (["sweep", str(CORPUS / "sweep_seed_overflow.toml")],

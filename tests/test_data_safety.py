@@ -10,13 +10,12 @@ import subprocess
 import sys
 
 import pytest
+from conftest import PAPER_SIM
 
 from momp_opt import montecarlo
 from momp_opt.cli import main
 from momp_opt.config import scenario_from_dict, scenario_to_dict
 from momp_opt.montecarlo import RUN_COLUMNS, read_summary, run_monte_carlo, scenario_sha256
-
-from conftest import PAPER_SIM
 
 
 def _strict_json(text: str):
