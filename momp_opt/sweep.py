@@ -51,6 +51,7 @@ from momp_opt.config import (
     set_field,
 )
 from momp_opt.families import family_from_dict
+from momp_opt.process import BLAS_THREAD_ENV, configure_process
 from momp_opt.solvers.base import SOLVER_NAMES, make_planner
 
 SERIES_STRIDE = 10  # NEES/NIS series are kept every SERIES_STRIDE steps (1 s at T = 0.1 s)
@@ -466,7 +467,7 @@ def _run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: s
         return
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    pool = ProcessPoolExecutor(max_workers=jobs)
+    pool = ProcessPoolExecutor(max_workers=jobs, initializer=configure_process)
     try:
         futures = [pool.submit(execute_unit, u) for u in units]
         for fut in as_completed(futures):
@@ -477,7 +478,6 @@ def _run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: s
     pool.shutdown()
 
 
-_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 SCHEDULER_TIMEOUT_S = 10
@@ -503,9 +503,12 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
                                        f"{SCHEDULER_TIMEOUT_S} s ({reason}); no mission was run") from exc
     else:
         cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
-                               env=_WORKER_ENV)
+                               env=BLAS_THREAD_ENV)
         client = Client(cluster)
     try:
+        # Workers of a running cluster were started by someone else: their BLAS is already loaded,
+        # but the allocator setting still applies (run on every worker before any mission).
+        client.run(configure_process)
         futures = [client.submit(execute_unit, u, pure=False) for u in units]
         for fut in as_completed(futures):
             on_done(fut.result())

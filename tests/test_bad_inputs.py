@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from conftest import PAPER_SIM
 
-from momp_opt import cli, montecarlo, sweep
-from momp_opt.cli import main
+from momp_opt import montecarlo, sweep
+from momp_opt.cli import app, main
 from momp_opt.store import ResultStore, StoreError, _sqlite_problem
 
 CORPUS = Path(__file__).parent / "bad_inputs"
@@ -182,5 +182,5 @@ def test_version(capsys):
 
 def test_check_destination_probe_leaves_nothing(tmp_path):
     out = tmp_path / "new" / "dir"
-    assert cli.check_destination(out, "summary.json", force=False) is None
+    assert app.check_destination(out, "summary.json", force=False) is None
     assert out.is_dir() and list(out.iterdir()) == []

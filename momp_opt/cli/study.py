@@ -12,12 +12,12 @@ from momp_opt.io import dumps_json
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add the ``sweep`` and ``results`` subcommands to the ``momp`` parser."""
-    from momp_opt.cli import _positive
+    from momp_opt.cli.types import positive
     from momp_opt.sweep import EXECUTORS
 
     sw = sub.add_parser("sweep", help="run a sweep file (strategies x solvers x horizons x ... x seeds), resumable")
     sw.add_argument("sweep", help="sweep TOML, e.g. configs/sweeps/table2.toml")
-    sw.add_argument("--jobs", type=_positive, default=None, help="worker processes (default: all cores)")
+    sw.add_argument("--jobs", type=positive, default=None, help="worker processes (default: all cores)")
     sw.add_argument("--executor", choices=list(EXECUTORS), default="local",
                     help="local process pool (default) or a Dask cluster (LocalCluster unless --scheduler)")
     sw.add_argument("--scheduler", default=None, help="address of a running Dask scheduler, tcp://HOST:PORT")

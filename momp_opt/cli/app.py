@@ -1,5 +1,5 @@
-"""The ``momp`` command: ``momp mc`` (Monte Carlo, Table II), ``momp run`` (one mission) and the
-subcommands of :data:`COMMAND_MODULES`."""
+"""The ``momp`` parser and its ``mc`` (Monte Carlo, Table II) and ``run`` (one mission) commands;
+the subcommands of :data:`COMMAND_MODULES` add theirs."""
 
 
 
@@ -10,6 +10,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from momp_opt.cli.types import nonnegative as _nonnegative
+from momp_opt.cli.types import positive as _positive
+from momp_opt.cli.types import strategies as _strategies
 from momp_opt.config import ESTIMATOR_KINDS, MAX_SEED, STRATEGY_NAMES, ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.solvers.base import SOLVER_NAMES
@@ -40,39 +43,9 @@ class ArgumentParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
-def _strategies(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    bad = [s for s in names if s not in STRATEGY_NAMES]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(
-            f"--strategies: unknown {bad or text!r}; choose from {','.join(STRATEGY_NAMES)}"
-        )
-    return names
-
-
-def _integer_at_least(minimum: int):
-    """argparse type: an integer >= ``minimum``, with an error naming the value."""
-    kind = "positive" if minimum == 1 else "non-negative" if minimum == 0 else f">= {minimum}"
-
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            v = minimum - 1
-        if v < minimum:
-            raise argparse.ArgumentTypeError(f"expected a {kind} integer, got {text!r}")
-        return v
-
-    return parse
-
-
-_positive = _integer_at_least(1)
-_nonnegative = _integer_at_least(0)
-
-
 # Modules that contribute subcommands: each has ``add_commands(subparsers)``, which adds its parsers
 # and sets ``func`` (``args -> exit code``) on each.
-COMMAND_MODULES: tuple[str, ...] = ("momp_opt.study_cli", "momp_opt.plots.cli")
+COMMAND_MODULES: tuple[str, ...] = ("momp_opt.cli.study", "momp_opt.plots.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -176,8 +149,8 @@ def check_destination(out: Path, marker: str, force: bool) -> str | None:
     return None
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``momp``."""
+def run(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the subcommand (:func:`momp_opt.cli.main` sets up the process first)."""
     args = build_parser().parse_args(argv)
     return int(args.func(args))
 
@@ -264,5 +237,3 @@ def _cmd_run(args, scenario) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
