@@ -15,8 +15,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
+from momp_opt import criteria
 from momp_opt.config import Scenario
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.ekf import Gaussian, covariance_is_valid
@@ -506,10 +506,6 @@ def _fill_stopping_bounds(rec: StepRecord, sc: Scenario) -> None:
     """Evaluate (42) for every recorded step in one vectorised call (it was skipped online where
     the indicator proved it above alpha, and for naive, whose rule does not use it)."""
     ok = np.isfinite(rec.position_cov).all(axis=(1, 2))
-    if not ok.any():
-        return
-    P = rec.position_cov[ok]
-    e = rec.estimate[ok, :2] - sc.waypoint
-    lam_max = np.linalg.eigvalsh(P)[:, -1]
-    nc = np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
-    rec.stopping_bound[ok] = stats.ncx2.sf(sc.d**2 / lam_max, 2, np.maximum(nc, 1e-300))
+    if ok.any():
+        rec.stopping_bound[ok] = criteria.stopping_bound(rec.estimate[ok, :2], rec.position_cov[ok], sc.waypoint,
+                                                         sc.d)

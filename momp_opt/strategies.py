@@ -61,8 +61,7 @@ class Strategy:
     def indicator_value(self, Sigma_r: np.ndarray) -> float:
         """eta_alpha kappa lambda_max - d^2, the condition (48) on the (possibly inflated) covariance."""
         sc = self.scenario
-        eta = criteria.eta_alpha(sc.alpha, Sigma_r.shape[0])
-        return eta * sc.planner.stop_inflation * criteria.lambda_max(Sigma_r) - sc.d**2
+        return criteria.indicator_condition(Sigma_r, sc.d, sc.alpha, sc.planner.stop_inflation)
 
     def weights(self, indicator_value: float) -> tuple[float, float]:
         """(w1, w2) of the cost w1 J1 + w2 J2, given s = eta_alpha lambda_max - d^2 of (48).
@@ -79,7 +78,7 @@ class Strategy:
             # numerically stable logistic 1 / (1 + e^z); exactly 0 or 1 only in the far tails
             w = 1.0 / (1.0 + math.exp(z)) if z <= 0.0 else math.exp(-z) / (1.0 + math.exp(-z))
             return w, 1.0 - w
-        w = 1.0 if indicator_value <= 0.0 else 0.0  # eq. (53)
+        w = criteria.indicator_weight(indicator_value)
         return w, 1.0 - w
 
     def velocity_limit(self, r_hat: np.ndarray) -> float:

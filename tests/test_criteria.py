@@ -212,3 +212,26 @@ def test_stop_inflation_never_declares_where_the_paper_rule_would_not(eigs, angl
         if strat.stop(r_hat, S, ind_k).done:
             assert paper.stop(r_hat, S, ind_p).done
             assert criteria.stopping_bound(r_hat, kappa * S, base.waypoint, base.d) <= base.alpha
+
+
+def test_vectorised_criteria_equal_the_one_matrix_case_and_scipy():
+    """(42), (48) and (53) on a stack equal the same functions on each matrix, and scipy's ncx2."""
+    rng = np.random.default_rng(11)
+    n = 64
+    A = rng.standard_normal((n, 2, 2))
+    S = 50.0 * (A @ np.swapaxes(A, 1, 2)) + 5.0 * np.eye(2)
+    r_hat = rng.normal(0.0, 15.0, size=(n, 2))
+    r_t, d, alpha = np.zeros(2), 25.0, 0.05
+    bound = criteria.stopping_bound(r_hat, S, r_t, d)
+    cond = criteria.indicator_condition(S, d, alpha, kappa=1.5)
+    ind = criteria.indicator(S, d, alpha, kappa=1.5)
+    assert bound.shape == cond.shape == ind.shape == (n,)
+    for i in range(n):
+        # equal to rounding: the stacked solve and dot product may round the last bit differently
+        assert bound[i] == pytest.approx(criteria.stopping_bound(r_hat[i], S[i], r_t, d), rel=1e-12, abs=1e-300)
+        assert cond[i] == criteria.indicator_condition(S[i], d, alpha, kappa=1.5)
+        assert ind[i] == criteria.indicator(S[i], d, alpha, kappa=1.5) == int(cond[i] <= 0)
+        lam = np.linalg.eigvalsh(S[i])[-1]
+        nc = r_hat[i] @ np.linalg.solve(S[i], r_hat[i])
+        assert bound[i] == pytest.approx(stats.ncx2.sf(d**2 / lam, 2, nc), rel=1e-8, abs=1e-300)
+    assert (bound < 1e-6).any() and (bound > 0.5).any()  # both branches of the tail switch are exercised
