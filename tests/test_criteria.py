@@ -221,6 +221,8 @@ def test_vectorised_criteria_equal_the_one_matrix_case_and_scipy():
     A = rng.standard_normal((n, 2, 2))
     S = 50.0 * (A @ np.swapaxes(A, 1, 2)) + 5.0 * np.eye(2)
     r_hat = rng.normal(0.0, 15.0, size=(n, 2))
+    S[:8], r_hat[:8] = 4.0 * np.eye(2), rng.normal(0.0, 1.0, size=(8, 2))  # confident and close: tiny tails
+    r_hat[8] = 0.0  # central chi-square
     r_t, d, alpha = np.zeros(2), 25.0, 0.05
     bound = criteria.stopping_bound(r_hat, S, r_t, d)
     cond = criteria.indicator_condition(S, d, alpha, kappa=1.5)
