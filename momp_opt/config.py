@@ -664,7 +664,7 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     """The TOML document of a scenario: ``scenario_from_dict(scenario_to_dict(s))`` rebuilds ``s``.
 
     Plain Python types only (lists and floats), so the result can be written as JSON or TOML and
-    hashed (:func:`momp_opt.sweep.config_hash`). Covariances are written in full.
+    hashed (:func:`momp_opt.study.spec.config_hash`). Covariances are written in full.
     """
 
     def sop(s: SOPSpec) -> dict[str, Any]:

@@ -24,8 +24,7 @@ import time
 from pathlib import Path
 
 from momp_opt.config import load_scenario
-from momp_opt.store import ResultStore
-from momp_opt.sweep import cell_summaries, run_sweep, single_cell_sweep
+from momp_opt.study import ResultStore, cell_summaries, run_sweep, single_cell_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 

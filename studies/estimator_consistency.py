@@ -35,7 +35,7 @@ import numpy as np
 from scipy import stats
 
 from momp_opt.config import Scenario, load_scenario
-from momp_opt.montecarlo import LABELS, mcnemar_exact, read_summary, run_monte_carlo
+from momp_opt.study import LABELS, mcnemar_exact, read_summary, run_monte_carlo
 
 CALIBRATION_SEED_OFFSET = 1_000_000  # calibration seeds never overlap evaluation seeds
 

@@ -7,7 +7,7 @@ Usage (from the repository root)::
         [--timeout SECONDS] [--available-only] [--out results/horizon_length]
 
 Each setting flies the adaptive strategy on seeds ``seed .. seed + runs - 1`` through
-:func:`momp_opt.montecarlo.run_monte_carlo` (common random numbers: every setting sees the same truth,
+:func:`momp_opt.study.run_monte_carlo` (common random numbers: every setting sees the same truth,
 noise and initial estimates); the paper's greedy grid planner with the indicator weights (53) on the
 same seeds is the reference row ``grid``. A setting is ``<solver>[-N<n>][-K<k>][-sig<width>]``:
 solver ``grid``, ``ipopt`` or ``sqp`` (:class:`momp_opt.solvers.nlp.NLPPlanner`, N-step receding
@@ -51,7 +51,7 @@ import numpy as np
 from scipy import stats
 
 from momp_opt.config import Scenario, load_scenario
-from momp_opt.montecarlo import mcnemar_exact, read_summary, run_monte_carlo, scenario_sha256
+from momp_opt.study import mcnemar_exact, read_summary, run_monte_carlo, scenario_sha256
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "paper_sim.toml"

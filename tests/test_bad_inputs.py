@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 from conftest import PAPER_SIM
 
-from momp_opt import montecarlo, sweep
 from momp_opt.cli import app, main
-from momp_opt.store import ResultStore, StoreError, _sqlite_problem
+from momp_opt.study import ResultStore, StoreError, executors, results
+from momp_opt.study.store import _sqlite_problem
 
 CORPUS = Path(__file__).parent / "bad_inputs"
 
@@ -26,7 +26,7 @@ def no_work(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("work started before the input was validated")
 
-    monkeypatch.setattr(sweep, "_run_units", refuse)
+    monkeypatch.setattr(executors, "run_units", refuse)
 
 
 def run_cli(argv: list[str], capsys) -> tuple[int, list[str]]:
@@ -141,7 +141,7 @@ def test_full_disk_mid_sweep_keeps_what_was_stored(tmp_path):
 
 
 def test_unreachable_scheduler_is_one_line(monkeypatch, capsys, tmp_path):
-    monkeypatch.setattr(sweep, "SCHEDULER_TIMEOUT_S", 1)
+    monkeypatch.setattr(executors, "SCHEDULER_TIMEOUT_S", 1)
     code, err = run_cli(["mc", str(PAPER_SIM), "--runs", "1", "--strategies", "naive", "--no-progress",
                          "--out", str(tmp_path / "o"), "--scheduler", "tcp://127.0.0.1:9"], capsys)
     assert code == 2 and len(err) == 1
@@ -149,8 +149,8 @@ def test_unreachable_scheduler_is_one_line(monkeypatch, capsys, tmp_path):
 
 
 def test_truncated_summary_names_the_file():
-    with pytest.raises(montecarlo.ResultsError, match="summary.json.*not valid JSON"):
-        montecarlo.read_summary(CORPUS / "truncated_results")
+    with pytest.raises(results.ResultsError, match="summary.json.*not valid JSON"):
+        results.read_summary(CORPUS / "truncated_results")
 
 
 def test_results_of_an_empty_database_says_so(tmp_path, capsys):

@@ -12,10 +12,9 @@ import sys
 import pytest
 from conftest import PAPER_SIM
 
-from momp_opt import montecarlo
 from momp_opt.cli import main
 from momp_opt.config import scenario_from_dict, scenario_to_dict
-from momp_opt.montecarlo import RUN_COLUMNS, read_summary, run_monte_carlo, scenario_sha256
+from momp_opt.study import RUN_COLUMNS, read_summary, results, run_monte_carlo, scenario_sha256
 
 
 def _strict_json(text: str):
@@ -71,14 +70,14 @@ def test_runs_csv_has_one_schema_with_and_without_db(short_sc, tmp_path):
 
 def test_mc_results_are_rescued_when_the_final_write_fails(tmp_path, monkeypatch, capsys):
     out = tmp_path / "mc"
-    real_write = montecarlo.MonteCarloResult.write
+    real_write = results.MonteCarloResult.write
 
     def write(self, where):
         if str(where) == str(out):
             raise OSError(28, "No space left on device")
         return real_write(self, where)
 
-    monkeypatch.setattr(montecarlo.MonteCarloResult, "write", write)
+    monkeypatch.setattr(results.MonteCarloResult, "write", write)
     code = main(["mc", str(PAPER_SIM), "--runs", "1", "--strategies", "naive", "--jobs", "1", "--no-progress",
                  "--set", "scenario.timeout=1.0", "--set", "planner.n_accel=3", "--set", "planner.n_heading=8",
                  "--out", str(out)])

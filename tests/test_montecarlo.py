@@ -11,7 +11,8 @@ import pytest
 from scipy import stats
 from test_simulation import _rows_equal, _same
 
-from momp_opt.montecarlo import (
+from momp_opt.simulation import run_mission
+from momp_opt.study import (
     mcnemar_exact,
     read_summary,
     run_monte_carlo,
@@ -19,7 +20,6 @@ from momp_opt.montecarlo import (
     summarize,
     wilson_interval,
 )
-from momp_opt.simulation import run_mission
 
 STRATS = ("naive", "momp", "adaptive")
 

@@ -24,7 +24,6 @@ from scipy import stats  # noqa: E402
 
 from momp_opt.cli import main  # noqa: E402
 from momp_opt.config import load_scenario  # noqa: E402
-from momp_opt.montecarlo import run_monte_carlo  # noqa: E402
 from momp_opt.plots._common import ellipse_axes, load_results  # noqa: E402
 from momp_opt.plots.bounds import cost_bound_samples, cost_bounds_figure, sample_bounded_covariances  # noqa: E402
 from momp_opt.plots.experiment import experiment_figure, experiment_table, mission_row, trajectory_rmse  # noqa: E402
@@ -37,6 +36,7 @@ from momp_opt.plots.study import (  # noqa: E402
     solver_gap_figure,
     success_figure,
 )
+from momp_opt.study import run_monte_carlo  # noqa: E402
 
 STRATEGIES = ["naive", "momp", "adaptive"]
 RUNS = 4  # missions per strategy and cell of the small Monte Carlo behind the study plots

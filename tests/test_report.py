@@ -16,8 +16,8 @@ import pytest  # noqa: E402
 from conftest import PAPER_SIM  # noqa: E402
 
 from momp_opt.cli import main  # noqa: E402
-from momp_opt.montecarlo import run_monte_carlo  # noqa: E402
 from momp_opt.report import REPORT_NAME, write_report  # noqa: E402
+from momp_opt.study import run_monte_carlo  # noqa: E402
 
 VOID = {"meta", "img", "br", "hr", "link", "input", "col", "area", "base", "wbr", "source"}
 

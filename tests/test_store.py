@@ -7,7 +7,7 @@ import sqlite3
 import numpy as np
 import pytest
 
-from momp_opt.store import MISSION_COLUMNS, ResultStore, StoreError
+from momp_opt.study import MISSION_COLUMNS, ResultStore, StoreError
 
 
 def _row(seed: int, **extra) -> dict:

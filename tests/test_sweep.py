@@ -17,12 +17,13 @@ import pytest
 
 from momp_opt import simulation
 from momp_opt.config import ConfigError, load_scenario, scenario_from_dict, scenario_to_dict
-from momp_opt.families import FamilySpec, family_from_dict
-from momp_opt.store import ResultStore
-from momp_opt.sweep import (
+from momp_opt.study import (
+    FamilySpec,
+    ResultStore,
     cell_summaries,
     config_hash,
     export_cells,
+    family_from_dict,
     load_sweep,
     mission_key,
     run_sweep,
@@ -260,7 +261,7 @@ def test_foreign_database_refused_before_any_work(tmp_path):
     con.commit()
     con.close()
     before = path.read_bytes()
-    from momp_opt.store import StoreError
+    from momp_opt.study import StoreError
 
     with pytest.raises(StoreError):
         run_sweep(single_cell_sweep(load_scenario(PAPER).replace(timeout=1.0), ["naive"], [0]), store=path,
@@ -368,7 +369,7 @@ def test_momp_results_and_report_read_a_database(tmp_path, capsys):
 
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_work_units_cover_every_mission_once_in_balanced_batches(workers):
-    from momp_opt.sweep import make_units
+    from momp_opt.study import make_units
 
     spec = single_cell_sweep(load_scenario(PAPER), ["naive", "momp", "adaptive"], range(250), batch_size=60)
     units = make_units(spec, spec.tasks(), workers=workers)

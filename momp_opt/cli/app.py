@@ -156,10 +156,15 @@ def run(argv: list[str] | None = None) -> int:
 
 
 def _cmd_mc(args, scenario) -> int:
-    from momp_opt.montecarlo import format_table, run_monte_carlo
     from momp_opt.solvers.base import make_planner
-    from momp_opt.store import StoreError
-    from momp_opt.sweep import MAX_SEEDS_PER_SWEEP, SchedulerUnreachable, SweepInterrupted
+    from momp_opt.study import (
+        MAX_SEEDS_PER_SWEEP,
+        SchedulerUnreachable,
+        StoreError,
+        SweepInterrupted,
+        format_table,
+        run_monte_carlo,
+    )
 
     if args.runs > MAX_SEEDS_PER_SWEEP:
         return fail(f"--runs {args.runs}: at most {MAX_SEEDS_PER_SWEEP:,} missions per strategy")

@@ -13,7 +13,7 @@ from momp_opt.io import dumps_json
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add the ``sweep`` and ``results`` subcommands to the ``momp`` parser."""
     from momp_opt.cli.types import positive
-    from momp_opt.sweep import EXECUTORS
+    from momp_opt.study import EXECUTORS
 
     sw = sub.add_parser("sweep", help="run a sweep file (strategies x solvers x horizons x ... x seeds), resumable")
     sw.add_argument("sweep", help="sweep TOML, e.g. configs/sweeps/table2.toml")
@@ -38,8 +38,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``momp sweep``: validate everything, then run what is not yet stored."""
-    from momp_opt.store import ResultStore, StoreError
-    from momp_opt.sweep import SchedulerUnreachable, SweepInterrupted, load_sweep, run_sweep
+    from momp_opt.study import ResultStore, SchedulerUnreachable, StoreError, SweepInterrupted, load_sweep, run_sweep
 
     try:
         spec = load_sweep(args.sweep)
@@ -78,7 +77,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _warn_code_versions(store) -> None:
-    from momp_opt.sweep import code_version
+    from momp_opt.study import code_version
 
     stored = store.code_versions()
     now = code_version()
@@ -88,8 +87,7 @@ def _warn_code_versions(store) -> None:
 
 
 def _print_tables(store) -> None:
-    from momp_opt.montecarlo import format_table
-    from momp_opt.sweep import cell_summaries
+    from momp_opt.study import cell_summaries, format_table
 
     for res in cell_summaries(store):
         print(f"\n== {res.summary['label']}  ({res.summary['missions']} missions, config {res.summary['config_hash']})")
@@ -98,8 +96,7 @@ def _print_tables(store) -> None:
 
 def cmd_results(args: argparse.Namespace) -> int:
     """``momp results``: print per-cell tables and optionally export."""
-    from momp_opt.store import ResultStore, StoreError
-    from momp_opt.sweep import cell_summaries, export_cells
+    from momp_opt.study import ResultStore, StoreError, cell_summaries, export_cells
 
     try:
         store = ResultStore(args.db, create=False)

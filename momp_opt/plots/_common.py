@@ -19,7 +19,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Ellipse  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from momp_opt.montecarlo import read_summary  # noqa: E402
+from momp_opt.study import read_summary  # noqa: E402
 
 STRATEGY_LABELS = {"naive": "Naive", "momp": "MOMP", "adaptive": "Adaptive MOMP"}
 STRATEGY_COLORS = {"naive": "tab:orange", "momp": "tab:purple", "adaptive": "tab:green"}
@@ -210,7 +210,7 @@ def load_cell(path: str | Path, label: str | None = None) -> ResultsCell:
     ------
     FileNotFoundError
         If ``path/summary.json`` does not exist.
-    momp_opt.montecarlo.ResultsError
+    momp_opt.study.results.ResultsError
         If summary.json is truncated, corrupt or not a Monte Carlo summary (a ValueError).
     """
     path = Path(path)

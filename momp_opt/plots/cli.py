@@ -184,7 +184,7 @@ def _cmd_solvers(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    from momp_opt.montecarlo import write_csv
+    from momp_opt.io import write_csv
     from momp_opt.plots._common import save_figure
     from momp_opt.plots.experiment import experiment_figure, experiment_rows, experiment_table, mission_row
     from momp_opt.plots.mission import fly_missions
@@ -238,8 +238,7 @@ def _report_from_database(db: Path, args) -> int:
     import tempfile
 
     from momp_opt.report import write_report
-    from momp_opt.store import ResultStore, StoreError
-    from momp_opt.sweep import export_cells
+    from momp_opt.study import ResultStore, StoreError, export_cells
 
     try:
         store = ResultStore(db, create=False)

@@ -21,8 +21,8 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from momp_opt.estimation.consistency import average_nees_band
-from momp_opt.montecarlo import wilson_interval
 from momp_opt.plots._common import ResultsCell, new_figure, strategy_color, strategy_label
+from momp_opt.study import wilson_interval
 
 _DESCRIPTORS = ("solver", "horizon", "estimator", "scenario")
 
