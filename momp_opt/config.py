@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from momp_opt.registry import STRATEGIES
+
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
 ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf")
@@ -405,9 +407,9 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
     defaults = PlannerSettings()
     _check_keys(table, {f.name for f in dataclasses.fields(PlannerSettings)}, path)
     caps = _take(table, "speed_cap_strategies", path, list(defaults.speed_cap_strategies))
-    if not isinstance(caps, (list, tuple)) or any(c not in STRATEGY_NAMES for c in caps):
+    if not isinstance(caps, (list, tuple)) or any(c not in STRATEGIES for c in caps):
         raise ConfigError(
-            f"{path}.speed_cap_strategies", f"must be a list drawn from {list(STRATEGY_NAMES)}", caps
+            f"{path}.speed_cap_strategies", f"must be a list drawn from {list(STRATEGIES.names())}", caps
         )
     policy = _take(table, "infeasible_policy", path, defaults.infeasible_policy)
     if policy not in INFEASIBLE_POLICIES:

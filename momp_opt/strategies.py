@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from momp_opt import criteria
-from momp_opt.config import STRATEGY_NAMES, Scenario
+from momp_opt.config import Scenario
+from momp_opt.registry import STRATEGIES
 
 
 @dataclass(frozen=True)
@@ -53,10 +54,8 @@ class Strategy:
 
     @classmethod
     def from_name(cls, name: str, scenario: Scenario) -> Strategy:
-        """Build a strategy by name; the cap scope comes from ``planner.speed_cap_strategies``."""
-        if name not in STRATEGY_NAMES:
-            raise ValueError(f"strategy: unknown name {name!r} (choose from {', '.join(STRATEGY_NAMES)})")
-        return cls(name, scenario, name in scenario.planner.speed_cap_strategies)
+        """Build a registered strategy by name (:func:`make_strategy`)."""
+        return make_strategy(name, scenario)
 
     def indicator_value(self, Sigma_r: np.ndarray) -> float:
         """eta_alpha kappa lambda_max - d^2, the condition (48) on the (possibly inflated) covariance."""
@@ -106,3 +105,35 @@ class Strategy:
         if kappa != 1.0 and bound <= sc.alpha:
             bound = max(bound, criteria.stopping_bound(r_hat, kappa * Sigma_r, sc.waypoint, sc.d))
         return StopDecision(bound <= sc.alpha, bound)
+
+
+def make_strategy(name: str, scenario: Scenario) -> Strategy:
+    """The strategy registered as ``name`` (:data:`momp_opt.registry.STRATEGIES`), bound to ``scenario``.
+
+    A registered :class:`Strategy` subclass is built as ``cls(name, scenario, capped)`` with the cap
+    scope from ``planner.speed_cap_strategies``; any other factory is called as
+    ``factory(name, scenario)`` and must return an object with the methods of :class:`Strategy`.
+
+    Raises
+    ------
+    ValueError
+        For a name that is not registered.
+    """
+    factory = STRATEGIES.get(name)
+    if isinstance(factory, type) and issubclass(factory, Strategy):
+        return factory(name, scenario, name in scenario.planner.speed_cap_strategies)
+    return factory(name, scenario)
+
+
+def register_strategy(name: str, factory=None, *, replace: bool = False):
+    """Register a strategy under ``name`` so that missions, ``momp mc`` and sweeps can fly it.
+
+    Usable as a class decorator on a :class:`Strategy` subclass; a subclass inherits adaptive
+    MOMP's weights and the certificate (42) as its stopping rule unless it overrides them::
+
+        @register_strategy("uncertainty-first")
+        class UncertaintyFirst(Strategy):
+            def weights(self, indicator_value):
+                return (0.0, 1.0) if indicator_value > 0.0 else (1.0, 0.0)
+    """
+    return STRATEGIES.register(name, factory, replace=replace)

@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "momp_opt"
 # Lowest first: the paper's structure, models -> estimator -> objectives and criteria -> planners ->
 # mission loop -> study engine -> figures and report -> command line.
 LAYERS: list[tuple[str, ...]] = [
-    ("process", "io"),
+    ("process", "io", "registry"),
     ("config",),
     ("models",),
     ("estimation",),

@@ -130,6 +130,10 @@ def test_missing_config_file_exit_code_2(tmp_path, capsys):
     ["run", "cfg.toml"],
 ])
 def test_bad_arguments_are_usage_errors(argv):
-    with pytest.raises(SystemExit) as info:
-        main(argv)
-    assert info.value.code == 2
+    # argparse rejects malformed values (SystemExit 2); a strategy name is checked after --plugin
+    # modules load, before the config is read (exit status 2, one line)
+    try:
+        code = main(argv)
+    except SystemExit as info:
+        code = info.code
+    assert code == 2

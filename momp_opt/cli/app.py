@@ -13,8 +13,10 @@ from pathlib import Path
 from momp_opt.cli.types import nonnegative as _nonnegative
 from momp_opt.cli.types import positive as _positive
 from momp_opt.cli.types import strategies as _strategies
+from momp_opt.cli.types import unknown_strategies
 from momp_opt.config import ESTIMATOR_KINDS, MAX_SEED, STRATEGY_NAMES, ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
+from momp_opt.registry import PluginError, load_plugins
 from momp_opt.solvers.base import SOLVER_NAMES
 
 DESCRIPTION = """Multiobjective motion planning for UAV waypoint navigation with signals of opportunity:
@@ -80,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="one mission and its per-step record",
                          description="Fly one mission; with --out, write mission.json and steps.csv there.")
     run.add_argument("config", help="scenario TOML, e.g. configs/paper_sim.toml")
-    run.add_argument("--strategy", required=True, choices=list(STRATEGY_NAMES), help="which strategy flies")
+    run.add_argument("--strategy", required=True,
+                     help=f"which strategy flies: {', '.join(STRATEGY_NAMES)} or one a --plugin registers")
     run.add_argument("--seed", type=_nonnegative, default=0, help="mission seed (run i of a Monte Carlo: seed+i)")
     _planning_options(run)
     run.add_argument("--out", default=None,
@@ -100,6 +103,9 @@ def _planning_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (1 = greedy)")
     p.add_argument("--estimator", default=None, choices=list(ESTIMATOR_KINDS),
                    help="estimator (default: the config's estimator.kind); same as --set estimator.kind=NAME")
+    p.add_argument("--plugin", dest="plugins", action="append", default=[], metavar="MODULE",
+                   help="import MODULE first (repeatable): it may register strategies or planners "
+                   "(momp_opt.registry); workers import it too")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.FIELD=VALUE",
                    help="override one scenario field, validated like the file (repeatable), e.g. "
                    "--set planner.n_accel=10 --set 'sop[0].measurement_variance=200'")
@@ -110,6 +116,14 @@ def _with_scenario(command):
     ``--estimator`` and ``--set`` applied) first."""
 
     def run(args) -> int:
+        try:
+            load_plugins(args.plugins)
+        except PluginError as exc:
+            return fail(str(exc))
+        names = args.strategies if hasattr(args, "strategies") else [args.strategy]
+        problem = unknown_strategies(names, "--strategies" if hasattr(args, "strategies") else "--strategy")
+        if problem:
+            return fail(problem)
         overrides = list(args.overrides)
         if args.estimator:
             overrides.insert(0, f"estimator.kind={args.estimator}")
@@ -182,7 +196,7 @@ def _cmd_mc(args, scenario) -> int:
     try:
         res = run_monte_carlo(scenario, args.strategies, runs=args.runs, seed=args.seed, jobs=args.jobs,
                               solver=args.solver, progress=not args.no_progress, horizon=args.horizon, db=args.db,
-                              executor=args.executor, scheduler=args.scheduler)
+                              executor=args.executor, scheduler=args.scheduler, plugins=args.plugins)
     except StoreError as exc:
         return fail(f"--db: {exc}")
     except SchedulerUnreachable as exc:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 from momp_opt.config import ConfigError
 from momp_opt.io import dumps_json
+from momp_opt.registry import PluginError, load_plugins
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +24,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     help="local process pool (default) or a Dask cluster (LocalCluster unless --scheduler)")
     sw.add_argument("--scheduler", default=None, help="address of a running Dask scheduler, tcp://HOST:PORT")
     sw.add_argument("--db", default=None, help="results database (default results/<sweep name>.sqlite)")
+    sw.add_argument("--plugin", dest="plugins", action="append", default=[], metavar="MODULE",
+                    help="import MODULE first and in every worker (repeatable); adds to the sweep file's plugins")
     sw.add_argument("--dry-run", action="store_true", help="validate and print the cells and counts, run nothing")
     sw.add_argument("--no-progress", action="store_true", help="no progress bar")
     sw.set_defaults(func=cmd_sweep)
@@ -41,10 +45,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from momp_opt.study import ResultStore, SchedulerUnreachable, StoreError, SweepInterrupted, load_sweep, run_sweep
 
     try:
+        load_plugins(args.plugins)
         spec = load_sweep(args.sweep)
+    except PluginError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         print(f"momp: {exc.line(args.sweep)}", file=sys.stderr)
         return 2
+    if args.plugins:
+        spec = dataclasses.replace(spec, plugins=tuple(dict.fromkeys([*spec.plugins, *args.plugins])))
     db_path = Path(args.db) if args.db else Path("results") / f"{spec.name}.sqlite"
     print(f"sweep {spec.name}: {len(spec.cells)} cells x {len(spec.strategies)} strategies x {len(spec.seeds)} "
           f"seeds = {spec.n_missions} missions -> {db_path}", file=sys.stderr)

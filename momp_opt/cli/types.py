@@ -5,18 +5,28 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 
-from momp_opt.config import STRATEGY_NAMES
+from momp_opt.registry import STRATEGIES
 
 
 def strategies(text: str) -> list[str]:
-    """``--strategies``: a comma-separated, non-empty subset of the strategy names."""
+    """``--strategies``: a comma-separated, non-empty list of names, without repeats.
+
+    Whether each is registered is checked by :func:`unknown_strategies` after ``--plugin``
+    modules are loaded (a plugin may register one).
+    """
     names = [s.strip() for s in text.split(",") if s.strip()]
-    bad = [s for s in names if s not in STRATEGY_NAMES]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(
-            f"--strategies: unknown {bad or text!r}; choose from {','.join(STRATEGY_NAMES)}"
-        )
+    if not names or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"--strategies: expected a comma-separated list of distinct names, got "
+                                         f"{text!r}")
     return names
+
+
+def unknown_strategies(names: list[str], option: str = "--strategies") -> str | None:
+    """The error line for names that are not registered strategies, or None."""
+    bad = [s for s in names if s not in STRATEGIES]
+    if bad:
+        return f"{option}: unknown {', '.join(bad)}; registered: {', '.join(STRATEGIES.names())}"
+    return None
 
 
 def integer_at_least(minimum: int) -> Callable[[str], int]:

@@ -17,6 +17,7 @@ from momp_opt.config import (
     STRATEGY_NAMES,
     Scenario,
 )
+from momp_opt.registry import STRATEGIES, load_plugins
 from momp_opt.study.engine import run_sweep
 from momp_opt.study.metrics import summarize
 from momp_opt.study.results import MonteCarloResult
@@ -36,6 +37,7 @@ def run_monte_carlo(
     db: str | Path | None = None,
     executor: str = "local",
     scheduler: str | None = None,
+    plugins: Sequence[str] = (),
 ) -> MonteCarloResult:
     """Run ``runs`` missions per strategy on common random numbers: a one-cell sweep.
 
@@ -60,15 +62,19 @@ def run_monte_carlo(
         Results database (:mod:`momp_opt.store`): every mission is stored as it finishes, and
         missions already in it are not rerun, so an interrupted Monte Carlo resumes.
     executor, scheduler : str
-        As for :func:`momp_opt.sweep.run_sweep` (``"local"`` or ``"dask"``).
+        As for :func:`momp_opt.study.run_sweep` (``"local"`` or ``"dask"``).
+    plugins : sequence of str
+        Modules to import here and in every worker first (they register strategies or planners).
 
     Returns
     -------
     MonteCarloResult
         Rows sorted by (seed, strategy) — the stored ones included when ``db`` is given.
     """
+    load_plugins(plugins)
     _validate_run_args(strategies, runs, seed, jobs)
-    spec = single_cell_sweep(scenario, strategies, range(seed, seed + runs), solver=solver, horizon=horizon)
+    spec = single_cell_sweep(scenario, strategies, range(seed, seed + runs), solver=solver, horizon=horizon,
+                             plugins=plugins)
     started = time.perf_counter()
     outcome = run_sweep(spec, store=db, jobs=jobs, executor=executor, scheduler=scheduler, progress=progress)
     if db is None:
@@ -84,9 +90,9 @@ def run_monte_carlo(
 
 
 def _validate_run_args(strategies: Sequence[str], runs: int, seed: int, jobs: int | None) -> None:
-    bad = [s for s in strategies if s not in STRATEGY_NAMES]
+    bad = [s for s in strategies if s not in STRATEGIES]
     if bad or not strategies:
-        raise ValueError(f"strategies: unknown or empty {list(strategies)!r} (choose from {list(STRATEGY_NAMES)})")
+        raise ValueError(f"strategies: unknown or empty {list(strategies)!r} (registered: {list(STRATEGIES.names())})")
     if len(set(strategies)) != len(strategies):
         raise ValueError(f"strategies: duplicates in {list(strategies)!r}")
     if not isinstance(runs, int) or runs < 1:

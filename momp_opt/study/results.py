@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 
 from momp_opt.config import (
-    STRATEGY_NAMES,
     scenario_from_dict,
 )
 from momp_opt.io import dumps_json, write_csv
+from momp_opt.registry import STRATEGIES
 from momp_opt.study.metrics import consistency_series, summarize
 from momp_opt.study.spec import safe_name
 from momp_opt.study.store import MISSION_COLUMNS
@@ -135,7 +135,7 @@ def cell_summaries(store: Any, seeds: Sequence[int] | None = None) -> list[CellR
                 if wanted is None or r["seed"] in wanted]
         if not rows:
             continue
-        strategies = sorted(dict.fromkeys(r["strategy"] for r in rows), key=STRATEGY_NAMES.index)
+        strategies = sorted(dict.fromkeys(r["strategy"] for r in rows), key=_strategy_order)
         rows.sort(key=lambda r: (r["seed"], strategies.index(r["strategy"])))
         scenario = scenario_from_dict(cell["raw_config"], source=cell["source"] or "")
         seed_values = sorted({r["seed"] for r in rows})
@@ -159,3 +159,9 @@ def export_cells(store: Any, out_dir: str | Path) -> list[Path]:
         MonteCarloResult(res.rows, res.summary, float("nan")).write(d)
         paths.append(d)
     return paths
+
+
+def _strategy_order(name: str) -> tuple[int, str]:
+    """Registered strategies in registry order, then any other stored name alphabetically."""
+    names = STRATEGIES.names()
+    return (names.index(name), "") if name in names else (len(names), name)

@@ -31,6 +31,7 @@ from momp_opt.config import (
     scenario_to_dict,
     set_field,
 )
+from momp_opt.registry import STRATEGIES, PluginError, load_plugins
 from momp_opt.solvers.base import SOLVER_NAMES, make_planner
 from momp_opt.study.families import family_from_dict
 
@@ -112,6 +113,9 @@ class SweepSpec:
     skipped : tuple of str
         Combinations dropped as meaningless (the grid solver is greedy: horizon 1 only).
     source : str
+    plugins : tuple of str
+        Modules imported before validation and in every worker (they register strategies or
+        planners, :mod:`momp_opt.registry`).
     """
 
     name: str
@@ -122,6 +126,7 @@ class SweepSpec:
     trajectories: bool = False
     skipped: tuple[str, ...] = ()
     source: str = ""
+    plugins: tuple[str, ...] = ()
 
     @property
     def n_missions(self) -> int:
@@ -149,17 +154,19 @@ def _short(v: Any) -> str:
 
 
 def single_cell_sweep(scenario: Scenario, strategies: Sequence[str], seeds: Sequence[int], solver: str = "grid",
-                      horizon: int = 1, name: str = "mc", batch_size: int = DEFAULT_BATCH_SIZE) -> SweepSpec:
+                      horizon: int = 1, name: str = "mc", batch_size: int = DEFAULT_BATCH_SIZE,
+                      plugins: Sequence[str] = ()) -> SweepSpec:
     """The sweep of a plain Monte Carlo (``momp mc``): one cell."""
-    _string_list(list(strategies), "strategies", STRATEGY_NAMES)
+    load_plugins(plugins)
+    _string_list(list(strategies), "strategies", STRATEGIES.names())
     make_planner(solver, scenario, horizon)  # fails on a bad solver/horizon before any work
     cell = Cell(scenario, solver, horizon, cell_label(scenario, solver, horizon, {}, None))
     return SweepSpec(name=name, cells=(cell,), strategies=tuple(strategies), seeds=tuple(int(s) for s in seeds),
-                     batch_size=batch_size, source=scenario.source)
+                     batch_size=batch_size, source=scenario.source, plugins=tuple(plugins))
 
 
 _SWEEP_KEYS = {"name", "scenario", "strategies", "solvers", "horizons", "estimators", "seeds", "batch_size",
-               "trajectories", "vary"}
+               "trajectories", "vary", "plugins"}
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -201,7 +208,14 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
     except ConfigError as exc:
         raise ConfigError(f"sweep.scenario ({sw['scenario']}): {exc.field_path}", exc.reason, exc.value) from exc
 
-    strategies = _string_list(sw.get("strategies", list(STRATEGY_NAMES)), "sweep.strategies", STRATEGY_NAMES)
+    plugins = sw.get("plugins", [])
+    if not isinstance(plugins, list) or not all(isinstance(m, str) and m for m in plugins):
+        raise ConfigError("sweep.plugins", "must be a list of module names", plugins)
+    try:
+        load_plugins(plugins)
+    except PluginError as exc:
+        raise ConfigError("sweep.plugins", str(exc)) from exc
+    strategies = _string_list(sw.get("strategies", list(STRATEGY_NAMES)), "sweep.strategies", STRATEGIES.names())
     solvers = _string_list(sw.get("solvers", ["grid"]), "sweep.solvers", SOLVER_NAMES)
     horizons = _int_list(sw.get("horizons", [1]), "sweep.horizons", 1)
     estimators = _string_list(sw.get("estimators", [base.estimator.kind]), "sweep.estimators", ESTIMATOR_KINDS)
@@ -265,7 +279,7 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
         raise ConfigError("sweep.vary", "two cells are identical (a varied value repeats the base or another)")
     return SweepSpec(name=name, cells=tuple(cells), strategies=tuple(strategies), seeds=tuple(seeds),
                      batch_size=batch_size, trajectories=trajectories, skipped=tuple(dict.fromkeys(skipped)),
-                     source=source)
+                     source=source, plugins=tuple(plugins))
 
 
 def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

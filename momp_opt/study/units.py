@@ -18,6 +18,7 @@ import numpy as np
 from momp_opt.config import (
     Scenario,
 )
+from momp_opt.registry import load_plugins
 from momp_opt.solvers.base import make_planner
 from momp_opt.study.spec import SERIES_KEYS, SERIES_STRIDE, Cell, SweepSpec, mission_key
 
@@ -32,6 +33,7 @@ class WorkUnit:
     missions: tuple[tuple[str, str, int], ...]  # (key, strategy, seed)
     trajectories: bool = False
     lockstep: bool = False
+    plugins: tuple[str, ...] = ()
 
 
 @dataclass
@@ -64,6 +66,7 @@ def execute_unit(unit: WorkUnit) -> list[MissionOutput]:
     """Fly the unit's missions; never raises for a failing mission (it is returned with status ``error``)."""
     from momp_opt.simulation import run_mission
 
+    load_plugins(unit.plugins)  # a spawned worker (Dask) has not imported them yet
     if unit.lockstep and len(unit.missions) > 1:
         from momp_opt import lockstep
 
@@ -118,5 +121,5 @@ def make_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]], worker
             chunk = tasks[i : i + size]
             units.append(WorkUnit(cell.scenario, cell.solver, cell.horizon,
                                   tuple((mission_key(c.config_hash, s, seed), s, seed) for c, s, seed in chunk),
-                                  trajectories=spec.trajectories, lockstep=batched))
+                                  trajectories=spec.trajectories, lockstep=batched, plugins=spec.plugins))
     return units

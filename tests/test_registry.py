@@ -1,0 +1,93 @@
+"""User code plugs a strategy into the registry and flies it through missions, momp mc and sweeps."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import PAPER_SIM
+
+from momp_opt.cli import main
+from momp_opt.registry import STRATEGIES, Registry
+from momp_opt.study import read_summary, run_monte_carlo
+
+PLUGINS = Path(__file__).parent / "plugins"
+
+
+@pytest.fixture
+def plugin_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(PLUGINS))
+    monkeypatch.setenv("PYTHONPATH", str(PLUGINS))  # for worker processes started fresh
+    yield
+    STRATEGIES.unregister("uncertainty-first")
+    sys.modules.pop("uncertainty_first", None)
+
+
+def test_registry_rules():
+    reg = Registry("thing", {"a": "math:sqrt"})
+    assert reg.get("a")(4.0) == 2.0  # built-ins resolve lazily from "module:attribute"
+    with pytest.raises(ValueError, match="already registered"):
+        reg.register("a", print)
+    reg.register("b", print)
+    assert reg.names() == ("a", "b") and "b" in reg
+    with pytest.raises(ValueError, match="unknown name 'c'.*registered: a, b"):
+        reg.get("c")
+    with pytest.raises(ValueError, match="cannot be removed"):
+        reg.unregister("a")
+    with pytest.raises(ValueError, match="name must be"):
+        reg.register("../x", print)
+
+
+def test_a_registered_strategy_flies_through_monte_carlo(plugin_path, short_sc):
+    sc = short_sc.replace(timeout=3.0)
+    res = run_monte_carlo(sc, ["uncertainty-first", "adaptive"], runs=3, seed=0, jobs=2, progress=False,
+                          plugins=["uncertainty_first"])
+    assert set(res.summary["strategies"]) == {"uncertainty-first", "adaptive"}
+    mine = [r for r in res.rows if r["strategy"] == "uncertainty-first"]
+    assert len(mine) == 3 and all(r["status"] in ("declared", "timeout") for r in mine)
+    # its weights differ from adaptive MOMP's only where (48) holds, which needs a narrow covariance:
+    # early on both fly J2 only, so the same seeds start identically
+    from momp_opt.simulation import run_mission
+
+    a = run_mission(sc, "adaptive", 0)
+    u = run_mission(sc, "uncertainty-first", 0)
+    ind = a.record.indicator
+    first_switch = int(np.argmax(ind <= 0.0)) if (ind <= 0.0).any() else len(ind)
+    n = min(first_switch, len(u.record.t), len(a.record.t))
+    assert n > 0
+    assert np.array_equal(a.record.input[:n - 1], u.record.input[:n - 1])
+
+
+def test_a_registered_strategy_runs_through_the_command_line(plugin_path, tmp_path, capsys):
+    out = tmp_path / "mc"
+    code = main(["mc", str(PAPER_SIM), "--plugin", "uncertainty_first", "--strategies", "uncertainty-first,naive",
+                 "--runs", "2", "--jobs", "2", "--no-progress", "--set", "scenario.timeout=2.0",
+                 "--set", "planner.n_accel=4", "--set", "planner.n_heading=12", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    assert set(read_summary(out)["strategies"]) == {"uncertainty-first", "naive"}
+
+
+def test_an_unknown_strategy_or_plugin_is_one_line(capsys):
+    assert main(["mc", str(PAPER_SIM), "--strategies", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope" in err[0] and "registered: naive, momp, adaptive" in err[0]
+    assert main(["mc", str(PAPER_SIM), "--plugin", "no_such_module_xyz"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plugin no_such_module_xyz" in err[0]
+
+
+def test_a_sweep_file_names_its_plugins(plugin_path, tmp_path, capsys):
+    sweep = tmp_path / "mine.toml"
+    sweep.write_text(f'[sweep]\nname = "mine"\nscenario = "{PAPER_SIM}"\nplugins = ["uncertainty_first"]\n'
+                     'strategies = ["uncertainty-first"]\nseeds = {start = 0, count = 2}\n'
+                     '[sweep.vary]\n"scenario.timeout" = [2.0]\n"planner.n_accel" = [4]\n"planner.n_heading" = [12]\n')
+    db = tmp_path / "mine.sqlite"
+    assert main(["sweep", str(sweep), "--db", str(db), "--jobs", "2", "--no-progress"]) == 0
+    from momp_opt.study import ResultStore
+
+    with ResultStore(db, create=False) as st:
+        rows = st.missions()
+    assert len(rows) == 2 and {r["strategy"] for r in rows} == {"uncertainty-first"}
+    assert all(r["status"] != "error" for r in rows)
