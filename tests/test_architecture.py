@@ -28,6 +28,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("study", "montecarlo", "sweep"),
     ("plots",),
     ("report",),
+    ("studies",),
     ("cli",),
 ]
 RANK = {unit: i for i, units in enumerate(LAYERS) for unit in units}

@@ -243,16 +243,9 @@ _BLOCKED = NLPPlanner(_SC, "sqp", 4, move_block=2)
 
 
 def _horizon_study():
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from momp_opt.studies import horizon_length
 
-    path = Path(__file__).resolve().parents[1] / "studies" / "horizon_length.py"
-    spec = importlib.util.spec_from_file_location("study_horizon_length_mb", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses resolve their module through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
+    return horizon_length
 
 
 def test_horizon_study_setting_specs():

@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,18 +17,8 @@ CONFIG = str(REPO / "configs" / "paper_sim.toml")
 
 
 def _load(name: str):
-    """Import a script of studies/ by path (studies/ stays a folder of scripts, not a package)."""
-    path = REPO / "studies" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"study_{name}", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses resolve annotations through sys.modules
-    env = dict(os.environ)
-    try:
-        spec.loader.exec_module(mod)
-    finally:  # solver_comparison pins OPENBLAS_NUM_THREADS at import; keep other tests' environment
-        os.environ.clear()
-        os.environ.update(env)
-    return mod
+    """The study module behind ``momp study NAME``."""
+    return importlib.import_module(f"momp_opt.studies.{name}")
 
 
 @pytest.fixture(scope="module")

@@ -47,7 +47,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 # Modules that contribute subcommands: each has ``add_commands(subparsers)``, which adds its parsers
 # and sets ``func`` (``args -> exit code``) on each.
-COMMAND_MODULES: tuple[str, ...] = ("momp_opt.cli.study", "momp_opt.plots.cli")
+COMMAND_MODULES: tuple[str, ...] = ("momp_opt.cli.study", "momp_opt.plots.cli", "momp_opt.cli.studies")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,14 @@
+"""The studies behind the README's tables and figures, as ``momp study NAME``.
+
+Each module has ``main(argv) -> int`` with its own options (``momp study NAME --help``); the
+scripts in the repository's ``studies/`` folder forward to them.
+"""
+
+STUDIES: dict[str, str] = {
+    "estimator-consistency": "momp_opt.studies.estimator_consistency",
+    "solver-comparison": "momp_opt.studies.solver_comparison",
+    "horizon-length": "momp_opt.studies.horizon_length",
+    "benchmark-mc": "momp_opt.studies.benchmark_mc",
+    "benchmark-executors": "momp_opt.studies.benchmark_executors",
+}
+"""``momp study`` names -> modules."""
