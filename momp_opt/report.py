@@ -2,10 +2,12 @@
 
 :func:`write_report` reads one Monte Carlo results directory (``summary.json``, ``runs.csv``,
 ``consistency.npz``) or a parent directory whose subdirectories are such directories (the cells of a
-sweep, e.g. ``momp results DB --export DIR``), and writes ``report.html``: the cells' settings, the
-Table II metrics per cell and strategy (success and declared precision with 95 % Wilson intervals),
-the paired exact McNemar tests, and the study figures of :mod:`momp_opt.plots.study` embedded as
-base64 PNG. The page loads nothing from the network (inline CSS, no scripts, data: URIs only).
+sweep, e.g. ``momp results DB --export DIR``), and writes one HTML page (``report.html`` by default):
+the cells' settings, the Table II metrics per cell and strategy (success and declared precision with
+95 % Wilson intervals), the paired exact McNemar tests, and the study figures of
+:mod:`momp_opt.plots.study` embedded as base64 PNG; data the page lacks (an absent ``runs.csv`` or
+``consistency.npz``, an unrecorded scenario) is listed at its top.
+The page loads nothing from the network (inline CSS, no scripts, data: URIs only).
 """
 
 from __future__ import annotations
@@ -14,12 +16,22 @@ import base64
 import datetime as _dt
 import html
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from momp_opt.plots._common import ResultsCell, figure_png_bytes, load_results, strategy_label
+from momp_opt.plots._common import (
+    MissingDataWarning,
+    ResultsCell,
+    figure_png_bytes,
+    load_results,
+    missing_file_notes,
+    strategy_label,
+    warn_missing,
+)
 from momp_opt.plots.study import (
+    alpha_targets,
     declared_precision_figure,
     declared_precision_interval,
     frmsd_figure,
@@ -133,23 +145,19 @@ def _figure_html(fig_id: str, png: bytes, caption: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
-def _alpha_target(cells: Sequence[ResultsCell]) -> float | None:
-    alphas = set()
-    for c in cells:
-        sc = c.scenario()
-        if sc is not None:
-            alphas.add(float(sc.alpha))
-    return 1.0 - alphas.pop() if len(alphas) == 1 else None
-
-
 def report_figures(
     cells: Sequence[ResultsCell], solver_rows: Sequence[dict] | None = None
 ) -> list[tuple[str, bytes, str]]:
-    """(id, PNG bytes, caption) of every figure the report embeds; figures whose data is absent are skipped."""
+    """(id, PNG bytes, caption) of every figure the report embeds.
+
+    The mission-time and NEES figures need ``runs.csv`` / ``consistency.npz``: without them in any cell
+    they are left out, which :func:`momp_opt.plots._common.missing_file_notes` reports (and
+    :func:`render_report` shows on the page).
+    """
     specs: list[tuple[str, Callable[[], Any], str]] = [
         ("fig-success", lambda: success_figure(cells),
          "Success (true final position within d) per cell and strategy, with 95 % Wilson intervals."),
-        ("fig-declared-precision", lambda: declared_precision_figure(cells, _alpha_target(cells)),
+        ("fig-declared-precision", lambda: declared_precision_figure(cells, alpha_targets(cells)),
          "Declared precision: share of declared missions truly within d (Theorem IV.2 promises at least "
          "1 - alpha), with 95 % Wilson intervals."),
         ("fig-frmsd", lambda: frmsd_figure(cells),
@@ -169,11 +177,27 @@ def report_figures(
     return [(fid, figure_png_bytes(make()), caption) for fid, make, caption in specs]
 
 
+def _notes_html(notes: Sequence[str]) -> list[str]:
+    items = "".join(f"<li>{html.escape(n)}</li>" for n in notes)
+    return ['<div class="notes" id="missing-data"><p><strong>Incomplete data:</strong> this report lacks what '
+            f"the following files would have given.</p><ul>{items}</ul></div>"]
+
+
 def render_report(cells: Sequence[ResultsCell], title: str, source: str,
                   solver_rows: Sequence[dict] | None = None) -> str:
     """The report as an HTML string (see :func:`write_report`)."""
     if not cells:
         raise ValueError("cells: no results to report")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", MissingDataWarning)
+        figures = report_figures(cells, solver_rows)
+    notes = list(dict.fromkeys(missing_file_notes(cells) + [str(w.message) for w in caught
+                                                             if issubclass(w.category, MissingDataWarning)]))
+    for w in caught:
+        if not issubclass(w.category, MissingDataWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for note in notes:  # the caller (momp report) prints them
+        warn_missing(note)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     runs = sum(int(c.summary.get("runs", 0)) * len(c.strategies) for c in cells)
     parts = [
@@ -190,6 +214,7 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         f'<p class="meta">Source: {html.escape(source)} &middot; {len(cells)} '
         f"{'cell' if len(cells) == 1 else 'cells'} &middot; {runs} missions &middot; generated {stamp} "
         "by <code>momp report</code>.</p>",
+        *(_notes_html(notes) if notes else []),
         "<h2>Cells</h2>",
         cells_table(cells),
         "<h2>Results</h2>",
@@ -204,18 +229,41 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         paired_table(cells),
         "<h2>Figures</h2>",
     ]
-    parts += [_figure_html(fid, png, caption) for fid, png, caption in report_figures(cells, solver_rows)]
+    parts += [_figure_html(fid, png, caption) for fid, png, caption in figures]
     parts += ["</body>", "</html>", ""]
     return "\n".join(parts)
 
 
+def report_path(out: str | Path) -> Path:
+    """Where ``momp report --out OUT`` writes the page.
+
+    An existing directory, or a path ending in a separator, receives ``report.html``; a path whose name
+    ends in ``.html`` or ``.htm`` is the page itself; any other path is a directory (created) that
+    receives ``report.html``.
+
+    Raises
+    ------
+    ValueError
+        If ``out`` names an existing file that is not ``.html``/``.htm`` (nothing is overwritten).
+    """
+    text = str(out)
+    path = Path(out)
+    if path.is_dir() or text.endswith(("/", "\\")):
+        return path / REPORT_NAME
+    if path.suffix.lower() in (".html", ".htm"):
+        return path
+    if path.exists():
+        raise ValueError(f"--out {text!r}: an existing file that is not .html; give a directory or a .html name")
+    return path / REPORT_NAME
+
+
 def write_report(
     source_dir: str | Path,
-    out_dir: str | Path,
+    out: str | Path,
     title: str | None = None,
     solver_csv: str | Path | None = None,
 ) -> Path:
-    """Write ``out_dir/report.html`` for a Monte Carlo directory or a parent of several (a sweep export).
+    """Write the report of a Monte Carlo directory or a parent of several (a sweep export).
 
     Parameters
     ----------
@@ -223,29 +271,37 @@ def write_report(
         A directory with ``summary.json`` (and ``runs.csv``, ``consistency.npz``), or one whose
         subdirectories are such directories; each becomes a cell, labelled by ``summary["label"]`` or
         its directory name.
-    out_dir : path
-        Created if needed.
+    out : path
+        The page (``*.html``) or a directory for ``report.html``, see :func:`report_path`; parent
+        directories are created.
     title : str, optional
     solver_csv : path, optional
         ``results.csv`` of ``studies/solver_comparison.py``, adds the gap-vs-time figure.
 
     Returns
     -------
-    Path of the written ``report.html``.
+    Path of the written page.
 
     Raises
     ------
     FileNotFoundError
         If ``source_dir`` holds no Monte Carlo results.
+    ValueError
+        If a results file is damaged (:class:`~momp_opt.plots._common.ResultsError`) or ``out`` is unusable.
+
+    Warns
+    -----
+    MissingDataWarning
+        Per datum the page lacks (an absent ``runs.csv`` or ``consistency.npz``, an unrecorded scenario);
+        the page lists them too.
     """
     cells = load_results(source_dir)
+    path = report_path(out)
     solver_rows = read_solver_comparison(solver_csv) if solver_csv is not None else None
     if title is None:
         names = sorted({str(c.summary.get("scenario", "")) for c in cells} - {""})
         title = f"momp study report: {', '.join(names) or Path(source_dir).name}"
     text = render_report(cells, title, str(source_dir), solver_rows)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / REPORT_NAME
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text, encoding="utf-8")
     return path

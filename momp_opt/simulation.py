@@ -235,6 +235,9 @@ class StepRecord:
         for j in range(self.sop_estimate.shape[1]):
             cols[f"sop{j + 1}_est_x"] = self.sop_estimate[:, j, 0]
             cols[f"sop{j + 1}_est_y"] = self.sop_estimate[:, j, 1]
+        for j in range(self.sop_position_cov.shape[1]):  # the SOP ellipses of a mission plot
+            for e, (a, b) in (("xx", (0, 0)), ("xy", (0, 1)), ("yy", (1, 1))):
+                cols[f"sop{j + 1}_cov_{e}"] = self.sop_position_cov[:, j, a, b]
         return cols
 
 

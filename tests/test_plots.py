@@ -8,6 +8,7 @@ Theorem IV.1 bounds against the sampled cost differences.
 
 from __future__ import annotations
 
+import csv
 import math
 
 import matplotlib
@@ -25,11 +26,18 @@ from scipy import stats  # noqa: E402
 from momp_opt.cli import main  # noqa: E402
 from momp_opt.config import load_scenario  # noqa: E402
 from momp_opt.montecarlo import run_monte_carlo  # noqa: E402
-from momp_opt.plots._common import ellipse_axes, load_results  # noqa: E402
+from momp_opt.plots._common import MissingDataWarning, ellipse_axes, load_results  # noqa: E402
 from momp_opt.plots.bounds import cost_bound_samples, cost_bounds_figure, sample_bounded_covariances  # noqa: E402
 from momp_opt.plots.experiment import experiment_figure, experiment_table, mission_row, trajectory_rmse  # noqa: E402
 from momp_opt.plots.indicator import indicator_figure  # noqa: E402
-from momp_opt.plots.mission import fly_missions, mission_figure, modal_seed, record_from_steps_csv  # noqa: E402
+from momp_opt.plots.mission import (  # noqa: E402
+    fly_missions,
+    load_runs,
+    mission_figure,
+    mission_title,
+    modal_seed,
+    record_from_steps_csv,
+)
 from momp_opt.plots.study import (  # noqa: E402
     declared_precision_figure,
     mission_time_figure,
@@ -155,20 +163,49 @@ def test_mission_figure_holds_the_runs(short_sc, missions):
                                                                  "adaptive": "Adaptive MOMP"}[name])
 
 
-def test_mission_figure_from_stored_steps_csv(tmp_path, short_sc, missions):
+def test_mission_figure_from_a_stored_run(tmp_path, short_sc, missions):
+    """A 'momp run --out' directory is drawn as the flown mission: strategy name, outcome title, strategy
+    colour in Fig. 8 and the SOP ellipses from the stored SOP covariances."""
     cfg = tmp_path / "short.toml"
     text = PAPER_SIM.read_text().replace("timeout = 200.0", "timeout = 5.0")
     cfg.write_text(text.replace("n_accel = 20", "n_accel = 5").replace("n_heading = 72", "n_heading = 12"))
     assert main(["run", str(cfg), "--strategy", "adaptive", "--seed", "3", "--out", str(tmp_path / "run")]) == 0
+    ref = missions["adaptive"]
     rec = record_from_steps_csv(tmp_path / "run" / "steps.csv")
-    ref = missions["adaptive"].record
-    np.testing.assert_allclose(rec.truth, ref.truth, rtol=1e-12)
-    np.testing.assert_allclose(rec.position_cov, ref.position_cov, rtol=1e-12)
-    np.testing.assert_allclose(rec.sop_estimate, ref.sop_estimate, rtol=1e-12)
-    fig = mission_figure(short_sc, {"adaptive": rec})
+    np.testing.assert_allclose(rec.truth, ref.record.truth, rtol=1e-12)
+    np.testing.assert_allclose(rec.position_cov, ref.record.position_cov, rtol=1e-12)
+    np.testing.assert_allclose(rec.sop_estimate, ref.record.sop_estimate, rtol=1e-12)
+    np.testing.assert_allclose(rec.sop_position_cov, ref.record.sop_position_cov, rtol=1e-12)
+    runs = load_runs([tmp_path / "run"])
+    assert list(runs) == ["adaptive"]
+    stored = runs["adaptive"]
+    assert (stored.strategy, stored.seed, stored.status, stored.end_time) == (ref.strategy, 3, ref.status,
+                                                                                ref.end_time)
+    fig = mission_figure(short_sc, runs)
     ax = fig.axes[0]
-    np.testing.assert_allclose(_lines(ax, "est_uav")[0].get_xydata(), ref.estimate[:, :2], rtol=1e-12)
-    assert not _patches(ax, "sop_ellipse_1")  # steps.csv holds no SOP covariances
+    assert ax.get_title() == mission_title(ref)
+    np.testing.assert_allclose(_lines(ax, "est_uav")[0].get_xydata(), ref.record.estimate[:, :2], rtol=1e-12)
+    eta = stats.chi2.ppf(1 - short_sc.alpha, 2)
+    for j in range(short_sc.n_sops):
+        (e,) = _patches(ax, f"sop_ellipse_{j + 1}")
+        lam = np.linalg.eigvalsh(ref.record.sop_position_cov[-1, j])
+        assert e.width == pytest.approx(2 * math.sqrt(eta * lam[1]), rel=1e-9)
+    ind = indicator_figure(runs, d=short_sc.d).axes[0]
+    (line,) = _lines(ind, "indicator_adaptive")
+    assert line.get_label() == "Adaptive MOMP"
+    assert matplotlib.colors.same_color(line.get_color(), "tab:green")
+    # A steps.csv written before the SOP covariances were recorded: drawn without them, and said so.
+    old = tmp_path / "old.csv"
+    with open(tmp_path / "run" / "steps.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    keep = [k for k in rows[0] if "_cov_" not in k or not k.startswith("sop")]
+    with open(old, "w", newline="") as fh:
+        w = csv.DictWriter(fh, keep, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.warns(MissingDataWarning, match="old.csv: no SOP covariance columns"):
+        bare = record_from_steps_csv(old)
+    assert not _patches(mission_figure(short_sc, {"adaptive": bare}).axes[0], "sop_ellipse_1")
     with pytest.raises(ValueError, match="column 'cov_xy' missing"):
         bad = tmp_path / "bad.csv"
         bad.write_text("t,cov_xx\n0,1\n")

@@ -6,6 +6,10 @@ import csv
 import io
 import json
 import math
+import warnings
+import zipfile
+import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.legend import Legend  # noqa: E402
 from matplotlib.patches import Circle, Ellipse  # noqa: E402
 from scipy import stats  # noqa: E402
 
@@ -86,6 +91,31 @@ def new_figure(width: float, height: float) -> Figure:
     return plt.figure(figsize=(width, height), layout="constrained")
 
 
+def fit_legend(
+    fig: Figure,
+    handles: Sequence[Any],
+    labels: Sequence[str],
+    fontsize: float = 8,
+    max_cols: int = 9,
+    loc: str = "outside lower center",
+) -> Legend | None:
+    """A figure legend (below the axes by default) with as many columns as fit within the figure's width.
+
+    Returns
+    -------
+    The Legend, or None when there is nothing to show.
+    """
+    if not labels:
+        return None
+    renderer = fig.canvas.get_renderer()
+    for ncol in range(min(len(labels), max_cols), 0, -1):
+        leg = fig.legend(handles, labels, loc=loc, ncol=ncol, fontsize=fontsize, frameon=False)
+        if ncol == 1 or leg.get_window_extent(renderer).width <= 0.98 * fig.bbox.width:
+            return leg
+        leg.remove()
+    return None
+
+
 def save_figure(fig: Figure, path: str | Path, dpi: int = 130) -> Path:
     """Write ``fig`` to ``path`` (format from the suffix), creating the directory, and close it."""
     path = Path(path)
@@ -110,6 +140,29 @@ def figure_png_bytes(fig: Figure, dpi: int = 110) -> bytes:
 _BOOL = {"True": True, "False": False, "true": True, "false": False, "1": True, "0": False}
 _BOOL_COLUMNS = ("success", "declared")
 _TEXT_COLUMNS = ("strategy", "solver", "status", "error")
+RUNS_CSV = "runs.csv"
+CONSISTENCY_NPZ = "consistency.npz"
+RUNS_CSV_REQUIRED = ("seed", "strategy", "status", "success")
+"""Columns of ``runs.csv`` every reader of it needs."""
+SUMMARY_STRATEGY_REQUIRED = ("success_rate",)
+"""Fields of ``summary["strategies"][name]`` every study figure needs."""
+
+
+class ResultsError(ValueError):
+    """A results file is missing, truncated or malformed; the message names the file (and field)."""
+
+
+class MissingDataWarning(UserWarning):
+    """A datum a figure needs is absent from the results directory, so the figure is drawn without it.
+
+    The message names the file and what the figure lacks. ``momp plot`` and ``momp report`` print each
+    as one ``momp: warning: ...`` line on stderr; the report also lists them on the page.
+    """
+
+
+def warn_missing(message: str) -> None:
+    """Issue a :class:`MissingDataWarning` (see there)."""
+    warnings.warn(message, MissingDataWarning, stacklevel=2)
 
 
 @dataclass
@@ -127,6 +180,8 @@ class ResultsCell:
         Rows of ``runs.csv`` with numbers as float, ``success``/``declared`` as bool; empty if absent.
     consistency : dict of arrays
         ``"<strategy>/<stat>"`` -> (runs, time) arrays of ``consistency.npz`` (empty if absent).
+    missing : list of str
+        Names of the optional files (``runs.csv``, ``consistency.npz``) absent from the directory.
     """
 
     label: str
@@ -134,6 +189,10 @@ class ResultsCell:
     summary: dict[str, Any]
     runs: list[dict[str, Any]] = field(default_factory=list)
     consistency: dict[str, np.ndarray] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+    _scenario: Any = field(default=None, init=False, repr=False, compare=False)
+    _scenario_problem: str | None = field(default=None, init=False, repr=False, compare=False)
+    _scenario_read: bool = field(default=False, init=False, repr=False, compare=False)
 
     @property
     def strategies(self) -> list[str]:
@@ -150,10 +209,11 @@ class ResultsCell:
                          if r.get("status") != "error" and r.get(name) not in (None, "")], dtype=float)
 
     @property
-    def stride_steps(self) -> int:
-        """Steps between two samples of the consistency series (``SERIES_STRIDE`` of montecarlo)."""
+    def stride_steps(self) -> int | None:
+        """Steps between two samples of the consistency series (``SERIES_STRIDE`` of montecarlo), or None
+        if ``consistency.npz`` does not record it."""
         s = self.consistency.get("stride_steps")
-        return int(s) if s is not None else 1
+        return int(s) if s is not None else None
 
     def scenario(self) -> Any:
         """The Scenario the missions were flown with, or None for a summary that does not record it.
@@ -161,26 +221,44 @@ class ResultsCell:
         Read from the summary's embedded ``scenario_config`` (written since summaries describe
         themselves), so the answer does not depend on the folder a later command runs from. Older
         summaries that only name a ``config`` file are read from that file when its path is
-        absolute; a relative path is not guessed at.
+        absolute; a relative path is not guessed at. When None, :attr:`scenario_problem` says why.
         """
+        if not self._scenario_read:
+            self._scenario, self._scenario_problem = self._read_scenario()
+            self._scenario_read = True
+        return self._scenario
+
+    @property
+    def scenario_problem(self) -> str | None:
+        """Why :meth:`scenario` is None (one line naming ``summary.json`` and the field), else None."""
+        self.scenario()
+        return self._scenario_problem
+
+    def _read_scenario(self) -> tuple[Any, str | None]:
         from momp_opt.config import ConfigError, load_scenario, scenario_from_dict
 
+        where = self.path / "summary.json"
         doc = self.summary.get("scenario_config")
+        cfg = self.summary.get("config")
         if isinstance(doc, dict):
             try:
-                return scenario_from_dict(doc, source=str(self.summary.get("config") or ""))
-            except ConfigError:
-                return None
-        cfg = self.summary.get("config")
-        if cfg and Path(cfg).is_absolute() and Path(cfg).is_file():
-            try:
-                return load_scenario(cfg)
-            except (ConfigError, OSError):
-                return None
-        return None
+                return scenario_from_dict(doc, source=str(cfg or "")), None
+            except ConfigError as exc:
+                return None, f"{where}: field 'scenario_config' is not a valid scenario ({exc})"
+        if doc is not None:
+            return None, f"{where}: field 'scenario_config' is not a table (got {type(doc).__name__})"
+        if not cfg:
+            return None, f"{where}: records no scenario (no field 'scenario_config' or 'config')"
+        if not Path(cfg).is_absolute():
+            return None, (f"{where}: records no 'scenario_config', and its 'config' {cfg!r} is a relative path "
+                          "(not resolved against the current folder)")
+        try:
+            return load_scenario(cfg), None
+        except (ConfigError, OSError) as exc:
+            return None, f"{where}: records no 'scenario_config', and its 'config' {cfg!r} is unreadable ({exc})"
 
     def time_step(self) -> float | None:
-        """The scenario's T (s), or None if the config is not readable."""
+        """The scenario's T (s), or None if the summary does not record the scenario."""
         sc = self.scenario()
         return None if sc is None else float(sc.T)
 
@@ -196,35 +274,127 @@ def _parse_value(key: str, text: str) -> Any:
         return _BOOL.get(text, text)
 
 
-def read_runs_csv(path: str | Path) -> list[dict[str, Any]]:
-    """Rows of a ``runs.csv`` with typed values (see :class:`ResultsCell`)."""
-    with open(path, newline="") as fh:
-        return [{k: _parse_value(k, v) for k, v in row.items()} for row in csv.DictReader(fh)]
+def read_runs_csv(path: str | Path, required: Sequence[str] = RUNS_CSV_REQUIRED) -> list[dict[str, Any]]:
+    """Rows of a ``runs.csv`` with typed values (see :class:`ResultsCell`).
+
+    Raises
+    ------
+    ResultsError
+        If the file has no header, lacks a ``required`` column, or a row has more or fewer fields than
+        the header (a truncated or damaged file); the message names the file and the line.
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            if not reader.fieldnames:
+                raise ResultsError(f"{path}: empty (no header line)")
+            absent = [c for c in required if c not in reader.fieldnames]
+            if absent:
+                raise ResultsError(f"{path}: column {absent[0]!r} missing")
+            rows = []
+            for row in reader:
+                if None in row or any(v is None for v in row.values()):
+                    raise ResultsError(f"{path}: line {reader.line_num}: {len(row) - (None in row)} fields "
+                                       f"where the header has {len(reader.fieldnames)} (truncated?)")
+                rows.append({k: _parse_value(k, v) for k, v in row.items()})
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ResultsError(f"{path}: unreadable ({exc})") from exc
+    return rows
+
+
+def read_summary_json(path: str | Path) -> dict[str, Any]:
+    """A Monte Carlo ``summary.json`` document, checked for the fields the figures use.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the file does not exist.
+    ResultsError
+        If it is not valid JSON (e.g. truncated), not a table, or lacks ``strategies`` or a strategy's
+        ``success_rate``; the message names the file and the field.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"results directory {str(path.parent)!r}: no summary.json")
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ResultsError(f"{path}: unreadable ({exc})") from exc
+    except json.JSONDecodeError as exc:
+        raise ResultsError(f"{path}: not valid JSON, truncated? ({exc})") from exc
+    if not isinstance(summary, dict) or not isinstance(summary.get("strategies"), dict):
+        raise ResultsError(f"{path}: field 'strategies' missing or not a table")
+    for name, m in summary["strategies"].items():
+        if not isinstance(m, dict):
+            raise ResultsError(f"{path}: field 'strategies.{name}' is not a table")
+        for key in SUMMARY_STRATEGY_REQUIRED:
+            if key not in m:
+                raise ResultsError(f"{path}: field 'strategies.{name}.{key}' missing")
+    return summary
+
+
+def read_consistency_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Arrays of a ``consistency.npz``.
+
+    Raises
+    ------
+    ResultsError
+        If the archive is truncated or damaged (the message names the file).
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise ResultsError(f"{path}: unreadable, truncated? ({exc})") from exc
 
 
 def load_cell(path: str | Path, label: str | None = None) -> ResultsCell:
     """Load one Monte Carlo results directory.
 
+    ``runs.csv`` and ``consistency.npz`` are optional: an absent one is listed in
+    :attr:`ResultsCell.missing` (see :func:`missing_file_notes`); a present but damaged one is an error.
+
     Raises
     ------
     FileNotFoundError
         If ``path/summary.json`` does not exist.
-    ValueError
-        If summary.json is not a Monte Carlo summary (no ``strategies`` table).
+    ResultsError
+        If a file is truncated or malformed (see :func:`read_summary_json`, :func:`read_runs_csv`,
+        :func:`read_consistency_npz`).
     """
     path = Path(path)
-    summary_path = path / "summary.json"
-    if not summary_path.is_file():
-        raise FileNotFoundError(f"results directory {str(path)!r}: no summary.json")
-    summary = json.loads(summary_path.read_text())
-    if not isinstance(summary, dict) or not isinstance(summary.get("strategies"), dict):
-        raise ValueError(f"{summary_path}: field 'strategies' missing or not a table")
-    runs = read_runs_csv(path / "runs.csv") if (path / "runs.csv").is_file() else []
+    summary = read_summary_json(path / "summary.json")
+    missing = []
+    runs: list[dict[str, Any]] = []
+    if (path / RUNS_CSV).is_file():
+        runs = read_runs_csv(path / RUNS_CSV)
+    else:
+        missing.append(RUNS_CSV)
     consistency: dict[str, np.ndarray] = {}
-    if (path / "consistency.npz").is_file():
-        with np.load(path / "consistency.npz") as z:
-            consistency = {k: z[k] for k in z.files}
-    return ResultsCell(label or str(summary.get("label") or path.name), path, summary, runs, consistency)
+    if (path / CONSISTENCY_NPZ).is_file():
+        consistency = read_consistency_npz(path / CONSISTENCY_NPZ)
+    else:
+        missing.append(CONSISTENCY_NPZ)
+    return ResultsCell(label or str(summary.get("label") or path.name), path, summary, runs, consistency, missing)
+
+
+
+def missing_file_notes(cells: Sequence[ResultsCell]) -> list[str]:
+    """One line per optional results file absent from a cell, naming it and what the study figures lack.
+
+    ``runs.csv`` carries the per-mission rows (mission times; the declared-precision Wilson interval is
+    then rebuilt from the summary's counts), ``consistency.npz`` the NEES/NIS series.
+    """
+    notes = []
+    for kind, what in ((RUNS_CSV, "mission-time figure"), (CONSISTENCY_NPZ, "NEES figure")):
+        lacking = [c for c in cells if kind in c.missing]
+        none_left = len(lacking) == len(cells)
+        for c in lacking:
+            notes.append(f"{c.path / kind}: missing; " + (f"no {what}" if none_left else f"{what} without cell "
+                                                                                         f"{c.label!r}"))
+    return notes
 
 
 def load_results(source: str | Path) -> list[ResultsCell]:
@@ -245,6 +415,8 @@ def load_results(source: str | Path) -> list[ResultsCell]:
     ------
     FileNotFoundError
         If ``source`` is not a directory or holds no Monte Carlo results.
+    ResultsError
+        If a results file is truncated or malformed (the message names it).
     """
     source = Path(source)
     if not source.is_dir():

@@ -16,11 +16,32 @@ Subcommands of ``momp plot``:
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
+import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from momp_opt.cli import _nonnegative, _positive, _strategies
 from momp_opt.config import ConfigError, load_scenario
+
+DEFAULT_DPI = 130
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Help showing every option's default: ``(default: X)`` appended unless the help states it, ``(required)``
+    for required options, nothing for flags."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if not action.option_strings or "(default" in text or action.default is argparse.SUPPRESS:
+            return text
+        if action.required:
+            return f"{text} (required)"
+        if isinstance(action, argparse._StoreTrueAction | argparse._StoreFalseAction):
+            return f"{text} (default: off)" if action.default is False else text
+        return f"{text} (default: %(default)s)"
 
 
 def _positive_float(text: str) -> float:
@@ -33,31 +54,85 @@ def _positive_float(text: str) -> float:
     return v
 
 
+class _Strict(Exception):
+    """--strict and some data missing: exit 2 after the warnings."""
+
+
+def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
+    """Run a subcommand: each :class:`~momp_opt.plots._common.MissingDataWarning` becomes one
+    ``momp: warning: ...`` line on stderr; damaged input (a ResultsError, ConfigError or missing file)
+    one ``momp: ...`` line and exit status 2; with ``--strict`` any warning also gives exit status 2."""
+    from momp_opt.plots._common import MissingDataWarning, ResultsError
+
+    @functools.wraps(func)
+    def run(args: Any) -> int:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", MissingDataWarning)
+            try:
+                code, error = func(args), None
+            except (ResultsError, ConfigError, FileNotFoundError) as exc:
+                code, error = 2, exc
+        seen = set()
+        for w in caught:
+            if issubclass(w.category, MissingDataWarning):
+                if str(w.message) not in seen:
+                    seen.add(str(w.message))
+                    print(f"momp: warning: {w.message}", file=sys.stderr)
+            else:
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        if error is not None:
+            print(f"momp: {error}", file=sys.stderr)
+            return code
+        if seen and getattr(args, "strict", False):
+            print(f"momp: --strict: {len(seen)} data {'problem' if len(seen) == 1 else 'problems'} above; "
+                  "exit status 2", file=sys.stderr)
+            return 2
+        return code
+
+    return run
+
+
 def _scenario(args):
-    try:
-        return load_scenario(args.config)
-    except ConfigError as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return None
+    return load_scenario(args.config)
 
 
 def _say(path: Path) -> None:
     print(f"wrote {path}", file=sys.stderr)
 
 
+def _seed_from(source: str, strategies: list[str], scenario) -> int:
+    """The seed ``--seed-from`` picks (see :func:`~momp_opt.plots.mission.modal_seed`)."""
+    from momp_opt.montecarlo import scenario_sha256
+    from momp_opt.plots._common import RUNS_CSV, ResultsError, load_cell
+    from momp_opt.plots.mission import modal_seed
+
+    cell = load_cell(source)
+    runs_csv = cell.path / RUNS_CSV
+    if RUNS_CSV in cell.missing:
+        raise ResultsError(f"{runs_csv}: missing; --seed-from picks the seed from its per-mission rows")
+    recorded = cell.summary.get("config_sha256")
+    if recorded and recorded != scenario_sha256(scenario):
+        from momp_opt.plots._common import warn_missing
+
+        warn_missing(f"{cell.path / 'summary.json'}: config_sha256 {str(recorded)[:12]}... is not the scenario "
+                     "given; the seed is picked from missions of another scenario")
+    try:
+        seed = modal_seed(cell.runs, strategies)
+    except ValueError as exc:
+        raise ResultsError(f"{runs_csv}: {str(exc).removeprefix('runs: ')}") from exc
+    print(f"seed {seed}: the first on which every strategy had its most common outcome in {source}",
+          file=sys.stderr)
+    return seed
+
+
 def _missions(args, scenario) -> dict:
-    from momp_opt.plots.mission import fly_missions, modal_seed, record_from_steps_csv
+    from momp_opt.plots.mission import fly_missions, load_runs
 
     if getattr(args, "steps", None):
-        return {Path(p).name: record_from_steps_csv(Path(p) / "steps.csv" if Path(p).is_dir() else p)
-                for p in args.steps}
+        return load_runs(args.steps)
     seed = args.seed
     if getattr(args, "seed_from", None):
-        from momp_opt.plots._common import load_cell
-
-        seed = modal_seed(load_cell(args.seed_from).runs, args.strategies)
-        print(f"seed {seed}: the first on which every strategy had its most common outcome in {args.seed_from}",
-              file=sys.stderr)
+        seed = _seed_from(args.seed_from, args.strategies, scenario)
     return fly_missions(scenario, args.strategies, seed)
 
 
@@ -66,8 +141,6 @@ def _cmd_mission(args) -> int:
     from momp_opt.plots.mission import mission_figure
 
     sc = _scenario(args)
-    if sc is None:
-        return 2
     _say(save_figure(mission_figure(sc, _missions(args, sc), inset=not args.no_inset), args.out, dpi=args.dpi))
     return 0
 
@@ -77,8 +150,6 @@ def _cmd_indicator(args) -> int:
     from momp_opt.plots.indicator import indicator_figure
 
     sc = _scenario(args)
-    if sc is None:
-        return 2
     _say(save_figure(indicator_figure(_missions(args, sc), d=sc.d), args.out, dpi=args.dpi))
     return 0
 
@@ -95,8 +166,6 @@ def _cmd_bounds(args) -> int:
     from momp_opt.plots._common import save_figure
 
     sc = _scenario(args)
-    if sc is None:
-        return 2
     _say(save_figure(_bounds_figure(args, sc), args.out, dpi=args.dpi))
     return 0
 
@@ -107,8 +176,6 @@ def _cmd_figures(args) -> int:
     from momp_opt.plots.mission import mission_figure
 
     sc = _scenario(args)
-    if sc is None:
-        return 2
     out = Path(args.out)
     missions = _missions(args, sc)
     _say(save_figure(mission_figure(sc, missions), out / "fig5-7_missions.png", dpi=args.dpi))
@@ -117,33 +184,23 @@ def _cmd_figures(args) -> int:
     return 0
 
 
-def _cells(args):
-    from momp_opt.plots._common import load_results
-
-    try:
-        return load_results(args.source)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return None
-
-
 def _cmd_study(args) -> int:
-    from momp_opt.plots._common import save_figure
+    from momp_opt.plots._common import load_results, missing_file_notes, save_figure, warn_missing
     from momp_opt.plots.study import (
+        alpha_targets,
         declared_precision_figure,
         frmsd_figure,
         mission_time_figure,
         nees_figure,
         success_figure,
     )
-    from momp_opt.report import _alpha_target
 
-    cells = _cells(args)
-    if cells is None:
-        return 2
+    cells = load_results(args.source)
+    for note in missing_file_notes(cells):
+        warn_missing(note)
     out = Path(args.out)
     _say(save_figure(success_figure(cells), out / "success.png", dpi=args.dpi))
-    _say(save_figure(declared_precision_figure(cells, _alpha_target(cells)), out / "declared_precision.png",
+    _say(save_figure(declared_precision_figure(cells, alpha_targets(cells)), out / "declared_precision.png",
                      dpi=args.dpi))
     _say(save_figure(frmsd_figure(cells), out / "frmsd.png", dpi=args.dpi))
     if any(c.runs for c in cells):
@@ -154,31 +211,23 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_nees(args) -> int:
-    from momp_opt.plots._common import save_figure
+    from momp_opt.plots._common import load_results, save_figure
     from momp_opt.plots.study import nees_figure
 
-    cells = _cells(args)
-    if cells is None:
-        return 2
-    try:
-        fig = nees_figure(cells, stat=args.stat, dof=args.dof)
-    except ValueError as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
-    _say(save_figure(fig, args.out, dpi=args.dpi))
+    cells = load_results(args.source)
+    _say(save_figure(nees_figure(cells, stat=args.stat, dof=args.dof), args.out, dpi=args.dpi))
     return 0
 
 
 def _cmd_solvers(args) -> int:
-    from momp_opt.plots._common import save_figure
+    from momp_opt.plots._common import ResultsError, save_figure
     from momp_opt.plots.study import read_solver_comparison, solver_gap_figure
 
     try:
         rows = read_solver_comparison(args.csv)
         fig = solver_gap_figure(rows)
     except (OSError, ValueError) as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
+        raise ResultsError(str(exc)) from exc
     _say(save_figure(fig, args.out, dpi=args.dpi))
     return 0
 
@@ -190,8 +239,6 @@ def _cmd_experiment(args) -> int:
     from momp_opt.plots.mission import fly_missions
 
     sc = _scenario(args)
-    if sc is None:
-        return 2
     missions = fly_missions(sc, args.strategies, args.seed)
     single = [mission_row(m) for m in missions.values()]
     _say(save_figure(experiment_figure(sc, missions), args.figure, dpi=args.dpi))
@@ -215,20 +262,20 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from momp_opt.report import write_report
+    from momp_opt.plots._common import ResultsError
+    from momp_opt.report import report_path, write_report
 
     src = Path(args.source)
+    try:
+        report_path(args.out)
+    except ValueError as exc:
+        raise ResultsError(str(exc)) from exc
     if src.is_file():
         return _report_from_database(src, args)
     if not src.is_dir():
-        print(f"momp: report source {str(src)!r}: expected a results database (momp sweep / momp mc --db) or a "
-              "results directory (one Monte Carlo, or a parent of several)", file=sys.stderr)
-        return 2
-    try:
-        path = write_report(src, args.out, title=args.title, solver_csv=args.solver_csv)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
+        raise ResultsError(f"report source {str(src)!r}: expected a results database (momp sweep / momp mc --db) "
+                           "or a results directory (one Monte Carlo, or a parent of several)")
+    path = write_report(src, args.out, title=args.title, solver_csv=args.solver_csv)
     print(f"wrote {path}")
     return 0
 
@@ -237,6 +284,7 @@ def _report_from_database(db: Path, args) -> int:
     """``momp report DB``: export every cell to a temporary results tree, then report on it."""
     import tempfile
 
+    from momp_opt.plots._common import ResultsError
     from momp_opt.report import write_report
     from momp_opt.store import ResultStore, StoreError
     from momp_opt.sweep import export_cells
@@ -244,24 +292,25 @@ def _report_from_database(db: Path, args) -> int:
     try:
         store = ResultStore(db, create=False)
     except StoreError as exc:
-        print(f"momp: {exc}", file=sys.stderr)
-        return 2
+        raise ResultsError(str(exc)) from exc
     with store, tempfile.TemporaryDirectory(prefix="momp-report-") as tmp:
         cells = export_cells(store, tmp)
         if not cells:
-            print(f"momp: {str(db)!r} holds no missions yet", file=sys.stderr)
-            return 2
+            raise ResultsError(f"{str(db)!r} holds no missions yet")
         source = cells[0] if len(cells) == 1 else Path(tmp)
-        try:
-            path = write_report(source, args.out, title=args.title or f"momp-opt results: {db.name}",
-                                solver_csv=args.solver_csv)
-        except (FileNotFoundError, ValueError) as exc:
-            print(f"momp: {exc}", file=sys.stderr)
-            return 2
+        path = write_report(source, args.out, title=args.title or f"momp-opt results: {db.name}",
+                            solver_csv=args.solver_csv)
         # The page names its source: the database, not the temporary export.
         path.write_text(path.read_text().replace(str(source), str(db)))
     print(f"wrote {path}")
     return 0
+
+
+def _dpi(p: argparse.ArgumentParser) -> None:
+    """``--dpi`` after the figure type too (``momp plot study DIR --dpi 90``); it overrides one given before."""
+    p.add_argument("--dpi", type=_positive, default=argparse.SUPPRESS,
+                   help=f"image resolution, dots per inch (default: {DEFAULT_DPI}, or the value given before "
+                        "the figure type)")
 
 
 def _mission_source(p: argparse.ArgumentParser, default_strategies: str = "naive,momp,adaptive") -> None:
@@ -269,83 +318,112 @@ def _mission_source(p: argparse.ArgumentParser, default_strategies: str = "naive
     p.add_argument("--seed", type=_nonnegative, default=0, help="mission seed, the same for every strategy")
     p.add_argument("--seed-from", default=None, metavar="MC_DIR",
                    help="instead of --seed: the first seed on which every strategy had its most common outcome "
-                        "in this Monte Carlo directory's runs.csv")
+                        "in this Monte Carlo directory's runs.csv (default: off, use --seed)")
     p.add_argument("--strategies", type=_strategies, default=_strategies(default_strategies),
-                   help=f"comma-separated (default {default_strategies})")
+                   help=f"comma-separated (default: {default_strategies})")
     p.add_argument("--steps", nargs="+", default=None, metavar="RUN_DIR",
-                   help="draw stored 'momp run --out' directories (steps.csv) instead of flying missions")
+                   help="draw stored 'momp run --out' directories (steps.csv, mission.json) instead of flying "
+                        "missions (default: off, fly them)")
 
 
 def _bounds_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eps", type=_positive_float, default=1e-4,
-                   help="epsilon of the target N(r_t, eps^2 I), eq. (19) (default 1e-4, Section IV-B)")
+                   help="epsilon of the target N(r_t, eps^2 I), eq. (19), as in Section IV-B")
     p.add_argument("--p-lower", type=_positive_float, default=1e-4,
-                   help="p of (29), the covariance floor (default 1e-4, Section IV-B)")
-    p.add_argument("--samples", type=_positive, default=20, help="covariances per step (default 20)")
-    p.add_argument("--stride", type=_positive, default=10, help="evaluate every N steps (default 10)")
+                   help="p of (29), the covariance floor, as in Section IV-B")
+    p.add_argument("--samples", type=_positive, default=20, help="covariances per step")
+    p.add_argument("--stride", type=_positive, default=10, help="evaluate every N steps")
     p.add_argument("--bounds-seed", type=_nonnegative, default=0, help="seed of the covariance samples")
+
+
+def _strict(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--strict", action="store_true",
+                   help="exit status 2 if any datum is missing (runs.csv, consistency.npz, the recorded "
+                        "scenario); without it each is one warning line and the rest is drawn")
+
+
+def _sub(sub, name: str, help_text: str, func: Callable[[Any], int]) -> argparse.ArgumentParser:
+    p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=HelpFormatter)
+    p.set_defaults(func=_command(func))
+    return p
 
 
 def add_commands(subparsers) -> None:
     """Add ``momp plot`` (with its subcommands) and ``momp report`` to the ``momp`` parser."""
-    plot = subparsers.add_parser("plot", help="figures of the paper and of the studies (PNG)")
-    plot.add_argument("--dpi", type=_positive, default=130, help="image resolution (default 130)")
-    sub = plot.add_subparsers(dest="figure", required=True)
+    plot = subparsers.add_parser("plot", help="figures of the paper and of the studies (PNG)",
+                                 description="Figures of the paper and of the studies. 'momp plot FIGURE -h' "
+                                             "lists a figure's options.", formatter_class=HelpFormatter)
+    plot.add_argument("--dpi", type=_positive, default=DEFAULT_DPI, help="image resolution, dots per inch")
+    sub = plot.add_subparsers(dest="figure", required=True, metavar="FIGURE")
 
-    p = sub.add_parser("mission", help="Figs. 5-7: one seed, strategies side by side")
+    p = _sub(sub, "mission", "Figs. 5-7: one seed, strategies side by side", _cmd_mission)
     _mission_source(p)
     p.add_argument("--no-inset", action="store_true", help="no zoomed inset at the waypoint")
     p.add_argument("--out", required=True, help="output image (PNG, SVG, PDF by suffix)")
-    p.set_defaults(func=_cmd_mission)
+    _dpi(p)
 
-    p = sub.add_parser("indicator", help="Fig. 8: indicator condition (48) over time per strategy")
+    p = _sub(sub, "indicator", "Fig. 8: indicator condition (48) over time per strategy", _cmd_indicator)
     _mission_source(p)
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_cmd_indicator)
+    p.add_argument("--out", required=True, help="output image (PNG, SVG, PDF by suffix)")
+    _dpi(p)
 
-    p = sub.add_parser("bounds", help="Fig. 3: J_KL, J_W minus J_Markov with the bounds of Theorem IV.1")
-    p.add_argument("config")
+    p = _sub(sub, "bounds", "Fig. 3: J_KL, J_W minus J_Markov with the bounds of Theorem IV.1", _cmd_bounds)
+    p.add_argument("config", help="scenario TOML, e.g. configs/paper_sim.toml")
     _bounds_options(p)
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_cmd_bounds)
+    p.add_argument("--out", required=True, help="output image (PNG, SVG, PDF by suffix)")
+    _dpi(p)
 
-    p = sub.add_parser("figures", help="the Table II figure set: Figs. 3, 5-7 and 8 into a directory")
+    p = _sub(sub, "figures", "the Table II figure set: Figs. 3, 5-7 and 8 into a directory", _cmd_figures)
     _mission_source(p)
     _bounds_options(p)
     p.add_argument("--out", required=True, help="output directory")
-    p.set_defaults(func=_cmd_figures)
+    _dpi(p)
 
-    p = sub.add_parser("study", help="study plots of a Monte Carlo directory or a parent of several")
+    p = _sub(sub, "study", "study plots of a Monte Carlo directory or a parent of several", _cmd_study)
     p.add_argument("source", help="results directory (summary.json) or a parent of several")
     p.add_argument("--out", required=True, help="output directory")
-    p.set_defaults(func=_cmd_study)
+    _strict(p)
+    _dpi(p)
 
-    p = sub.add_parser("nees", help="run-averaged NEES (or NIS) over time with its chi-square band")
-    p.add_argument("source")
-    p.add_argument("--stat", default="nees_position", choices=["nees_position", "nees_state", "nis"])
-    p.add_argument("--dof", type=_positive, default=2, help="degrees of freedom of one run (default 2)")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_cmd_nees)
+    p = _sub(sub, "nees", "run-averaged NEES (or NIS) over time with its chi-square band", _cmd_nees)
+    p.add_argument("source", help="results directory (summary.json, consistency.npz) or a parent of several")
+    p.add_argument("--stat", default="nees_position", choices=["nees_position", "nees_state", "nis"],
+                   help="statistic")
+    p.add_argument("--dof", type=_positive, default=None,
+                   help="degrees of freedom of one run's statistic (default: as summary.json records it: 2 for "
+                        "nees_position, state_dof for nees_state, nis_dof for nis)")
+    p.add_argument("--out", required=True, help="output image (PNG, SVG, PDF by suffix)")
+    _strict(p)
+    _dpi(p)
 
-    p = sub.add_parser("solvers", help="solver cost gap against solve time (studies/solver_comparison.py)")
+    p = _sub(sub, "solvers", "solver cost gap against solve time (studies/solver_comparison.py)", _cmd_solvers)
     p.add_argument("csv", help="results.csv of studies/solver_comparison.py")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_cmd_solvers)
+    p.add_argument("--out", required=True, help="output image (PNG, SVG, PDF by suffix)")
+    _dpi(p)
 
-    p = sub.add_parser("experiment", help="Table III experiment simulated: Table IV and Fig. 10 equivalents")
+    p = _sub(sub, "experiment", "Table III experiment simulated: Table IV and Fig. 10 equivalents", _cmd_experiment)
     p.add_argument("config", help="e.g. configs/paper_experiment.toml")
     p.add_argument("--seed", type=_nonnegative, default=0, help="seed of the mission drawn in the figure")
-    p.add_argument("--strategies", type=_strategies, default=_strategies("naive,adaptive"))
+    p.add_argument("--strategies", type=_strategies, default=_strategies("naive,adaptive"),
+                   help="comma-separated (default: naive,adaptive)")
     p.add_argument("--runs", type=_nonnegative, default=0, help="also a Monte Carlo over this many seeds")
-    p.add_argument("--mc-seed", type=_nonnegative, default=0, help="first Monte Carlo seed (default 0)")
-    p.add_argument("--figure", default="results/experiment/fig10_experiment.png")
-    p.add_argument("--table", default=None, help="also write the markdown table here")
-    p.add_argument("--csv", default="results/experiment/runs.csv", help="per-mission rows of the Monte Carlo")
-    p.set_defaults(func=_cmd_experiment)
+    p.add_argument("--mc-seed", type=_nonnegative, default=0, help="first Monte Carlo seed")
+    p.add_argument("--figure", default="results/experiment/fig10_experiment.png", help="output image")
+    p.add_argument("--table", default=None, help="also write the markdown table here (default: stdout only)")
+    p.add_argument("--csv", default="results/experiment/runs.csv",
+                   help="per-mission rows of the Monte Carlo (with --runs)")
+    _dpi(p)
 
-    p = subparsers.add_parser("report", help="self-contained HTML report of a Monte Carlo or sweep")
+    p = subparsers.add_parser(
+        "report", help="self-contained HTML report of a Monte Carlo or sweep", formatter_class=HelpFormatter,
+        description="One self-contained HTML page (tables, embedded figures, no network) of a results database, a "
+                    "Monte Carlo directory or a parent of several.")
     p.add_argument("source", help="results database, results directory (summary.json) or a parent of several")
-    p.add_argument("--out", required=True, help="output directory (report.html)")
-    p.add_argument("--title", default=None)
-    p.add_argument("--solver-csv", default=None, help="studies/solver_comparison.py results.csv to include")
-    p.set_defaults(func=_cmd_report)
+    p.add_argument("--out", required=True,
+                   help="the page if it ends in .html or .htm; otherwise a directory (existing, or created) that "
+                        "receives report.html")
+    p.add_argument("--title", default=None, help="page title (default: from the scenario names)")
+    p.add_argument("--solver-csv", default=None,
+                   help="studies/solver_comparison.py results.csv to include (default: none)")
+    _strict(p)
+    p.set_defaults(func=_command(_cmd_report))

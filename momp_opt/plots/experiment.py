@@ -17,7 +17,14 @@ from matplotlib.figure import Figure
 
 from momp_opt.config import Scenario
 from momp_opt.montecarlo import wilson_interval
-from momp_opt.plots._common import confidence_ellipse, d_circle, new_figure, strategy_color, strategy_label
+from momp_opt.plots._common import (
+    confidence_ellipse,
+    d_circle,
+    fit_legend,
+    new_figure,
+    strategy_color,
+    strategy_label,
+)
 from momp_opt.simulation import MissionResult, StepRecord, run_mission
 
 EXPERIMENT_STRATEGIES = ("naive", "adaptive")
@@ -129,11 +136,20 @@ def experiment_table(
     return "\n".join(lines) + "\n"
 
 
+def outcome_text(result: MissionResult) -> str:
+    """How a mission ended, for a legend: e.g. ``timeout at 400 s, 1965 m from the waypoint (failure)``."""
+    verdict = "success" if result.success else "failure"
+    return f"{result.status} at {result.end_time:.0f} s, {result.final_distance:.0f} m from the waypoint ({verdict})"
+
+
 def experiment_figure(scenario: Scenario, missions: Mapping[str, MissionResult]) -> Figure:
     """Fig. 10 equivalent: true (prescribed) and estimated trajectories of each strategy, SOPs and waypoint.
 
     Panel (a) is the whole environment (the transmitters are kilometres away); panel (b) zooms on the
     trajectories with the d-circle and each strategy's final 1 - alpha position ellipse.
+
+    Each strategy's legend entry states how its mission ended (:func:`outcome_text`): a mission that timed
+    out far from the waypoint is not mistaken for one that arrived.
 
     Returns
     -------
@@ -153,7 +169,7 @@ def experiment_figure(scenario: Scenario, missions: Mapping[str, MissionResult])
                 raise ValueError(f"missions[{name!r}]: no per-step record")
             c = strategy_color(name, i)
             ax.plot(rec.truth[:, 0], rec.truth[:, 1], "-", color=c, lw=1.6,
-                    label=f"{strategy_label(name)}: true (prescribed)", gid=f"true_{name}")
+                    label=f"{strategy_label(name)}: true (prescribed); {outcome_text(m)}", gid=f"true_{name}")
             ax.plot(rec.estimate[:, 0], rec.estimate[:, 1], "--", color=c, lw=1.0, alpha=0.8,
                     label=f"{strategy_label(name)}: estimated", gid=f"est_{name}")
             if k == 1:
@@ -173,13 +189,13 @@ def experiment_figure(scenario: Scenario, missions: Mapping[str, MissionResult])
                 ax.annotate(s.name, sops[j], textcoords="offset points", xytext=(6, 4), fontsize=8)
             ax.set_title("(a) environment (Table III)", fontsize=10)
         else:
-            ax.set_title("(b) trajectories near the start and the waypoint", fontsize=10)
+            ax.set_title("(b) the trajectories; dot: where each mission ended", fontsize=10)
         ax.set_aspect("equal", adjustable="datalim" if k == 0 else "box")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.grid(True, alpha=0.3)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=5, fontsize=8, frameon=False)
+    fit_legend(fig, handles, labels, fontsize=8, max_cols=4)
     # Panel (b): the trajectories' extent only (the SOPs set panel (a)'s).
     pts = np.concatenate([np.concatenate([m.record.truth[:, :2], m.record.estimate[:, :2]]) for m in missions.values()]
                          + [scenario.waypoint[None, :] + scenario.d * np.array([[1, 1], [-1, -1]])])

@@ -6,6 +6,7 @@ zoomed inset at the waypoint; several strategies of the same seed side by side (
 from __future__ import annotations
 
 import csv
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -17,11 +18,14 @@ from momp_opt.config import Scenario
 from momp_opt.plots._common import (
     EST_COLOR,
     TRUE_COLOR,
+    ResultsError,
     confidence_ellipse,
     d_circle,
     ellipse_axes,
+    fit_legend,
     new_figure,
     strategy_label,
+    warn_missing,
 )
 from momp_opt.simulation import MissionResult, StepRecord, run_mission
 
@@ -46,45 +50,148 @@ def fly_missions(scenario: Scenario, strategies: Sequence[str], seed: int) -> di
     return {s: run_mission(scenario, s, seed, record=True) for s in strategies}
 
 
+STEPS_CSV = "steps.csv"
+MISSION_JSON = "mission.json"
+_UAV_COLUMNS = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
+
+
 def record_from_steps_csv(path: str | Path) -> StepRecord:
     """Rebuild a :class:`StepRecord` from a ``steps.csv`` written by ``momp run --out``.
 
-    ``steps.csv`` holds no SOP covariances, so ``sop_position_cov`` is NaN (no SOP ellipses are drawn)
-    and the velocity/clock columns are read back as written.
+    The SOP position covariances are read from the ``sop<j>_cov_xx/xy/yy`` columns; a ``steps.csv``
+    written before they were recorded gives NaN covariances (no SOP ellipses) and a
+    :class:`~momp_opt.plots._common.MissingDataWarning`.
 
     Raises
     ------
-    ValueError
-        If a required column is missing (the error names it).
+    ResultsError
+        If the file is unreadable, empty, truncated (a row shorter than the header) or lacks a
+        required column; the message names the file (and the column or line).
     """
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ResultsError(f"{path}: unreadable ({exc})") from exc
     if not rows:
-        raise ValueError(f"{path}: no rows")
-    cols = {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
-    names = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
-    for key in ["t", "cov_xx", "cov_xy", "cov_yy", "indicator"] + [f"{p}_{n}" for p in ("true", "est") for n in names]:
+        raise ResultsError(f"{path}: no rows")
+    for i, r in enumerate(rows):
+        if None in r or any(v is None for v in r.values()):
+            raise ResultsError(f"{path}: line {i + 2}: row has {len(r) - (None in r)} fields where the header has "
+                               f"{len(rows[0])} (truncated?)")
+    try:
+        cols = {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
+    except ValueError as exc:
+        raise ResultsError(f"{path}: not a number ({exc})") from exc
+    for key in ["t", "cov_xx", "cov_xy", "cov_yy", "indicator"] + [f"{p}_{n}" for p in ("true", "est")
+                                                                   for n in _UAV_COLUMNS]:
         if key not in cols:
-            raise ValueError(f"{path}: column {key!r} missing")
+            raise ResultsError(f"{path}: column {key!r} missing")
     m = sum(1 for k in cols if k.startswith("sop") and k.endswith("_est_x"))
     K = len(rows)
-    cov = np.stack([np.stack([cols["cov_xx"], cols["cov_xy"]], -1), np.stack([cols["cov_xy"], cols["cov_yy"]], -1)], -2)
+
+    def sym(xx: np.ndarray, xy: np.ndarray, yy: np.ndarray) -> np.ndarray:
+        return np.stack([np.stack([xx, xy], -1), np.stack([xy, yy], -1)], -2)
+
+    cov = sym(cols["cov_xx"], cols["cov_xy"], cols["cov_yy"])
     sop = np.stack([np.stack([cols[f"sop{j + 1}_est_x"], cols[f"sop{j + 1}_est_y"]], -1) for j in range(m)], 1) \
         if m else np.zeros((K, 0, 2))
     nan = np.full(K, np.nan)
+    sop_cov = np.full((K, m, 2, 2), np.nan)
+    for j in range(m):
+        names = [f"sop{j + 1}_cov_{e}" for e in ("xx", "xy", "yy")]
+        if all(n in cols for n in names):
+            sop_cov[:, j] = sym(*(cols[n] for n in names))
+    if m and not np.isfinite(sop_cov).any():
+        warn_missing(f"{path}: no SOP covariance columns (sop1_cov_xx, ...); SOP ellipses not drawn")
     return StepRecord(
         t=cols["t"],
-        truth=np.stack([cols[f"true_{n}"] for n in names], -1),
-        estimate=np.stack([cols[f"est_{n}"] for n in names], -1),
+        truth=np.stack([cols[f"true_{n}"] for n in _UAV_COLUMNS], -1),
+        estimate=np.stack([cols[f"est_{n}"] for n in _UAV_COLUMNS], -1),
         position_cov=cov,
         sop_estimate=sop,
-        sop_position_cov=np.full((K, m, 2, 2), np.nan),
+        sop_position_cov=sop_cov,
         input=np.stack([cols.get("a", nan), cols.get("theta", nan)], -1),
         indicator=cols["indicator"],
         stopping_bound=cols.get("stopping_bound", nan),
         nis=cols.get("nis", nan),
         feasible=cols.get("feasible", np.ones(K)).astype(bool),
     )
+
+
+_MISSION_FIELDS = ("seed", "strategy", "solver", "status", "success", "end_time", "final_true_x", "final_true_y",
+                   "final_est_x", "final_est_y", "final_error", "final_distance", "final_nees",
+                   "infeasible_steps", "fallback_steps", "steps", "wall_time")
+
+
+def load_run(path: str | Path) -> MissionResult | StepRecord:
+    """A stored ``momp run --out`` mission: its ``mission.json`` and ``steps.csv``.
+
+    Parameters
+    ----------
+    path : path
+        The run directory, or its ``steps.csv``.
+
+    Returns
+    -------
+    MissionResult
+        With ``record`` from ``steps.csv`` and the outcome (strategy, seed, status, ...) from
+        ``mission.json``, so figures name and colour it as a freshly flown mission. A run without
+        ``mission.json`` gives the bare StepRecord and a MissingDataWarning.
+
+    Raises
+    ------
+    ResultsError
+        If ``steps.csv`` is missing or damaged, or ``mission.json`` is truncated or lacks a field.
+    """
+    path = Path(path)
+    steps = path / STEPS_CSV if path.is_dir() else path
+    if not steps.is_file():
+        raise ResultsError(f"{steps}: missing (expected a 'momp run --out' directory or its steps.csv)")
+    record = record_from_steps_csv(steps)
+    meta = steps.parent / MISSION_JSON
+    if not meta.is_file():
+        warn_missing(f"{meta}: missing; the mission is labelled by its directory name, without strategy or outcome")
+        return record
+    try:
+        row = json.loads(meta.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ResultsError(f"{meta}: unreadable ({exc})") from exc
+    except json.JSONDecodeError as exc:
+        raise ResultsError(f"{meta}: not valid JSON, truncated? ({exc})") from exc
+    if not isinstance(row, dict):
+        raise ResultsError(f"{meta}: not a table")
+    absent = [k for k in _MISSION_FIELDS if k not in row]
+    if absent:
+        raise ResultsError(f"{meta}: field {absent[0]!r} missing")
+    return MissionResult(
+        seed=int(row["seed"]), strategy=str(row["strategy"]), solver=str(row["solver"]), status=str(row["status"]),
+        success=bool(row["success"]), end_time=float(row["end_time"]),
+        final_true_position=np.array([row["final_true_x"], row["final_true_y"]], dtype=float),
+        final_estimated_position=np.array([row["final_est_x"], row["final_est_y"]], dtype=float),
+        final_error=float(row["final_error"]), final_distance=float(row["final_distance"]),
+        final_nees=float(row["final_nees"]), infeasible_steps=int(row["infeasible_steps"]),
+        fallback_steps=int(row["fallback_steps"]), steps=int(row["steps"]), wall_time=float(row["wall_time"]),
+        record=record,
+    )
+
+
+def load_runs(paths: Sequence[str | Path]) -> dict[str, MissionResult | StepRecord]:
+    """Several stored runs (:func:`load_run`) keyed for :func:`mission_figure`: by strategy, with the seed
+    added when two runs share a strategy, by directory name for runs without ``mission.json``."""
+    runs = [(Path(p), load_run(p)) for p in paths]
+    names = [m.strategy if isinstance(m, MissionResult) else (p if p.is_dir() else p.parent).name for p, m in runs]
+    out: dict[str, MissionResult | StepRecord] = {}
+    for (_, m), name in zip(runs, names, strict=True):
+        key = name
+        if names.count(name) > 1 and isinstance(m, MissionResult):
+            key = f"{name} (seed {m.seed})"
+        while key in out:
+            key += "'"
+        out[key] = m
+    return out
 
 
 def _draw_scene(ax: Axes, scenario: Scenario, record: StepRecord, probability: float, zoom: bool) -> None:
@@ -260,8 +367,12 @@ def mission_figure(
         else:
             rec, title = m, strategy_label(name)
         draw_mission(ax, scenario, rec, title=title, inset=inset, legend=False)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 9), fontsize=8, frameon=False)
+    # One legend for all panels: the union of their entries (a panel may lack SOP estimates).
+    entries: dict[str, object] = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(lab, h)
+    fit_legend(fig, list(entries.values()), list(entries), fontsize=8)
     return fig
 
 

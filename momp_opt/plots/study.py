@@ -22,9 +22,18 @@ from matplotlib.figure import Figure
 
 from momp_opt.estimation.consistency import average_nees_band
 from momp_opt.montecarlo import wilson_interval
-from momp_opt.plots._common import ResultsCell, new_figure, strategy_color, strategy_label
+from momp_opt.plots._common import (
+    CONSISTENCY_NPZ,
+    ResultsCell,
+    ResultsError,
+    new_figure,
+    strategy_color,
+    strategy_label,
+    warn_missing,
+)
 
 _DESCRIPTORS = ("solver", "horizon", "estimator", "scenario")
+_ORDER = ("scenario", "solver", "horizon", "estimator")  # order in a tick label
 
 
 LABEL_SEPARATOR = "|"  # sweep cell labels are "scenario|solver|N<h>|estimator[|field=value ...]"
@@ -46,19 +55,36 @@ def short_label(cell: ResultsCell, common: Sequence[str]) -> str:
     return "\n".join(rest) or cell.label
 
 
+def _label_mentions(cell: ResultsCell, key: str, value: str) -> bool:
+    parts = cell.label.split(LABEL_SEPARATOR)
+    return value in parts or (key == "horizon" and f"N{value}" in parts)
+
+
 def cell_tick_labels(cells: Sequence[ResultsCell]) -> list[str]:
-    """Tick label per cell: its label without the parts all cells share, plus the descriptors (solver, horizon,
-    estimator, scenario) that differ between the cells that state them and are not already in the label."""
+    """Tick label per cell: its label without the parts all cells share, plus the descriptors (scenario,
+    solver, horizon, estimator) that tell the cells apart and are not already in the label.
+
+    A single cell is described in full (its label is often just a directory name such as ``mc``), e.g.
+    ``table2`` over ``paper_sim, grid, N = 1, ekf``.
+    """
     def known(c: ResultsCell, k: str) -> str | None:
         v = c.summary.get(k)
         return None if v is None else str(v)
 
-    varying = [k for k in _DESCRIPTORS if len({known(c, k) for c in cells} - {None}) > 1]
+    if len(cells) == 1:
+        varying = list(_DESCRIPTORS)
+    else:
+        varying = [k for k in _DESCRIPTORS if len({known(c, k) for c in cells} - {None}) > 1]
     common = common_label_parts(cells)
     out = []
     for c in cells:
-        extra = [f"{k} {known(c, k)}" for k in varying if known(c, k) is not None and known(c, k) not in c.label]
-        out.append("\n".join([short_label(c, common)] + extra))
+        extra = []
+        for k in _ORDER:
+            v = known(c, k)
+            if k in varying and v is not None and not _label_mentions(c, k, v):
+                extra.append(f"N = {v}" if k == "horizon" else v if len(cells) == 1 else f"{k} {v}")
+        sep = ", " if len(cells) == 1 else "\n"
+        out.append("\n".join([short_label(c, common)] + ([sep.join(extra)] if extra else [])))
     return out
 
 
@@ -92,21 +118,53 @@ def all_strategies(cells: Sequence[ResultsCell]) -> list[str]:
     return list(dict.fromkeys(s for c in cells for s in c.strategies))
 
 
+def declared_counts(cell: ResultsCell, strategy: str) -> tuple[int, int] | None:
+    """(successes, declared missions) of one strategy: from ``runs.csv``, else rebuilt from the summary's
+    ``declared_rate``, ``declared_precision``, ``runs`` and ``errors``; None if neither records them."""
+    if cell.runs:
+        rows = [r for r in cell.rows(strategy) if r.get("status") == "declared"]
+        return sum(bool(r.get("success")) for r in rows), len(rows)
+    m = cell.summary["strategies"][strategy]
+    try:
+        n_ok = int(m["runs"]) - int(m.get("errors", 0))
+        n = round(float(m["declared_rate"]) * n_ok)
+        k = round(float(m["declared_precision"]) * n) if n else 0
+    except (KeyError, TypeError, ValueError):
+        return None
+    return k, n
+
+
 def declared_precision_interval(cell: ResultsCell, strategy: str) -> tuple[float, float, float, int]:
-    """Declared precision and its 95 % Wilson interval from ``runs.csv``.
+    """Declared precision and its 95 % Wilson interval.
+
+    Counts from :func:`declared_counts` (``runs.csv``, or the summary's rates and run counts).
 
     Returns
     -------
-    (rate, lo, hi, n_declared); NaNs (and the summary's rate, if any) when runs.csv is absent or
-    nothing was declared.
+    (rate, lo, hi, n_declared); NaN rate and interval when nothing was declared or nothing is recorded.
     """
-    rows = [r for r in cell.rows(strategy) if r.get("status") == "declared"]
-    if not rows:
-        rate = float(cell.summary["strategies"][strategy].get("declared_precision", float("nan")))
-        return rate, float("nan"), float("nan"), 0
-    k = sum(bool(r.get("success")) for r in rows)
-    lo, hi = wilson_interval(k, len(rows))
-    return k / len(rows), lo, hi, len(rows)
+    counts = declared_counts(cell, strategy)
+    if counts is None or counts[1] == 0:
+        return float("nan"), float("nan"), float("nan"), 0 if counts is None else counts[1]
+    k, n = counts
+    lo, hi = wilson_interval(k, n)
+    return k / n, lo, hi, n
+
+
+def alpha_targets(cells: Sequence[ResultsCell]) -> list[float | None]:
+    """1 - alpha of each cell's scenario (the promise of Theorem IV.2), read from its summary.
+
+    A cell whose summary does not record its scenario gets None and a :class:`MissingDataWarning`
+    naming the summary (the declared-precision figure then draws no 1 - alpha line for it).
+    """
+    out: list[float | None] = []
+    for c in cells:
+        sc = c.scenario()
+        if sc is None:
+            warn_missing(f"{c.scenario_problem}; no 1 - alpha line for cell {c.label!r} in the declared-precision "
+                         "figure")
+        out.append(None if sc is None else 1.0 - float(sc.alpha))
+    return out
 
 
 def _grouped_bars(
@@ -167,23 +225,52 @@ def success_figure(cells: Sequence[ResultsCell]) -> Figure:
     return fig
 
 
-def declared_precision_figure(cells: Sequence[ResultsCell], target: float | None = None) -> Figure:
-    """Declared precision (share of declared missions truly within d) with 95 % Wilson intervals.
+def declared_precision_figure(
+    cells: Sequence[ResultsCell], target: float | Sequence[float | None] | None = None
+) -> Figure:
+    """Declared precision (share of declared missions truly within d) with 95 % Wilson intervals and the
+    number n of declared missions on every bar.
 
     Parameters
     ----------
     cells : results cells
-    target : float, optional
-        1 - alpha, drawn as the promise of Theorem IV.2.
+    target : float or sequence of (float or None), optional
+        1 - alpha, drawn as the promise of Theorem IV.2: one value for every cell, or one per cell
+        (e.g. :func:`alpha_targets`); a line across the axes when all cells share it, else a segment
+        over each cell's bars.
+
+    Returns
+    -------
+    Figure; bar containers labelled by strategy, texts ``n = ...`` with gid ``n_<strategy>``, the
+    target line(s) with gid ``target``.
     """
     fig = new_figure(_width(cells), 4.3)
     ax = fig.subplots()
     _grouped_bars(ax, cells, lambda c, s: declared_precision_interval(c, s)[:3],
                   "declared precision [%] (95 % Wilson interval)", percent=True)
-    if target is not None:
-        ax.axhline(100 * target, color="black", ls=":", lw=1.2, label=f"1 - alpha = {100 * target:.0f} %")
-    ax.set_ylim(0, 100)
-    ax.set_title("Declared precision: of the missions declared complete, the share truly within d", fontsize=10)
+    positions, _ = bar_positions(cells)
+    for s, where in positions.items():
+        for j, xpos in where:
+            rate, _, hi, n = declared_precision_interval(cells[j], s)
+            top = hi if np.isfinite(hi) else rate if np.isfinite(rate) else 0.0
+            ax.annotate(f"n = {n}", (xpos, 100 * top), xytext=(0, 3), textcoords="offset points", ha="center",
+                        va="bottom", fontsize=7, gid=f"n_{s}")
+    targets = [target] * len(cells) if target is None or isinstance(target, int | float) else list(target)
+    if len(targets) != len(cells):
+        raise ValueError(f"target: {len(targets)} values for {len(cells)} cells")
+    known = {t for t in targets if t is not None}
+    if len(known) == 1 and None not in targets:
+        t = known.pop()
+        ax.axhline(100 * t, color="black", ls=":", lw=1.2, label=f"1 - alpha = {100 * t:.0f} %", gid="target")
+    else:
+        for j, t in enumerate(targets):
+            if t is not None:
+                ax.hlines(100 * t, j - 0.45, j + 0.45, color="black", ls=":", lw=1.2, gid="target",
+                          label="1 - alpha of the cell" if j == targets.index(t) else None)
+    ax.set_ylim(0, 105)
+    ax.set_yticks(np.arange(0, 101, 20))
+    ax.set_title("Declared precision: of the missions declared complete, the share truly within d\n"
+                 "(n = missions declared)", fontsize=10)
     _common_note(ax, cells)
     ax.legend(fontsize=8)
     return fig
@@ -265,10 +352,41 @@ def run_average(series: np.ndarray, min_runs: int = 1) -> tuple[np.ndarray, np.n
     return mean, n
 
 
+DOF_FIELDS = {"nees_position": None, "nees_state": "state_dof", "nis": "nis_dof"}
+"""Per statistic, the ``summary["strategies"][name]`` field recording one run's degrees of freedom (None:
+the 2-D position NEES, 2 by definition)."""
+
+
+def recorded_dof(cell: ResultsCell, strategy: str, stat: str) -> int:
+    """Degrees of freedom of one run's ``stat`` as the results record them.
+
+    2 for ``nees_position``; ``state_dof`` / ``nis_dof`` of the strategy's summary for ``nees_state`` /
+    ``nis``, else from the recorded scenario (state dimension; unknown SOPs + 1 pseudoranges).
+
+    Raises
+    ------
+    ResultsError
+        If neither the summary nor its scenario records it (the message names summary.json).
+    """
+    if stat not in DOF_FIELDS:
+        raise ValueError(f"stat: expected one of {sorted(DOF_FIELDS)}, got {stat!r}")
+    key = DOF_FIELDS[stat]
+    if key is None:
+        return 2
+    value = cell.summary["strategies"].get(strategy, {}).get(key)
+    if value is not None:
+        return int(value)
+    sc = cell.scenario()
+    if sc is not None:
+        return int(sc.state_dim if stat == "nees_state" else sc.n_sops + 1)
+    raise ResultsError(f"{cell.path / 'summary.json'}: field 'strategies.{strategy}.{key}' missing and no "
+                       "'scenario_config' to derive it from; give the degrees of freedom (--dof)")
+
+
 def nees_figure(
     cells: Sequence[ResultsCell],
     stat: str = "nees_position",
-    dof: int = 2,
+    dof: int | None = None,
     min_runs: int = 10,
     confidence: float = 0.95,
 ) -> Figure:
@@ -283,31 +401,62 @@ def nees_figure(
     Parameters
     ----------
     cells : results cells with ``consistency.npz``
-    stat : ``nees_position`` (dof 2), ``nees_state`` or ``nis``
-    dof : degrees of freedom of one run's statistic
+    stat : ``nees_position``, ``nees_state`` or ``nis``
+    dof : int, optional
+        Degrees of freedom of one run's statistic; by default the recorded one (:func:`recorded_dof`).
+        A value differing from the recorded one is used, with a :class:`MissingDataWarning`.
     min_runs : time points with fewer active runs are not drawn (all runs, if the Monte Carlo is smaller)
     confidence : band probability
 
+    Returns
+    -------
+    Figure; per cell an Axes with lines ``nees_<strategy>`` / ``nees_median_<strategy>``, bands
+    ``band_<strategy>`` and the expectation line(s) ``expectation`` at the degrees of freedom. The time
+    axis is in seconds from the recorded scenario's T and the series' stride; if either is not recorded
+    it is in samples, with a :class:`MissingDataWarning`.
+
     Raises
     ------
-    ValueError
-        If no cell has the series ``<strategy>/<stat>``.
+    ResultsError
+        If no cell has the series ``<strategy>/<stat>`` (the message names the cells' consistency.npz),
+        or ``dof`` is None and a cell does not record it.
     """
     usable = [c for c in cells if any(f"{s}/{stat}" in c.consistency for s in c.strategies)]
     if not usable:
-        raise ValueError(f"cells: no consistency.npz holds '<strategy>/{stat}'")
+        where = ", ".join(str(c.path / CONSISTENCY_NPZ) + (" (missing)" if CONSISTENCY_NPZ in c.missing else "")
+                          for c in cells)
+        raise ResultsError(f"{where}: no series '<strategy>/{stat}'")
     ncol = min(len(usable), 3)
     nrow = math.ceil(len(usable) / ncol)
     fig = new_figure(5.2 * ncol, 3.6 * nrow + 0.3)
     axes = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).ravel()
     common = common_label_parts(usable)
     for ax, c in zip(axes, usable, strict=False):
-        T = c.time_step()
-        step = c.stride_steps * (T if T is not None else 1.0)
+        T, stride = c.time_step(), c.stride_steps
+        if T is None:
+            warn_missing(f"{c.scenario_problem}; NEES time axis of cell {c.label!r} in samples, not seconds")
+        elif stride is None:
+            warn_missing(f"{c.path / CONSISTENCY_NPZ}: records no 'stride_steps'; NEES time axis of cell "
+                         f"{c.label!r} in samples, not seconds")
+        seconds = T is not None and stride is not None
+        step = stride * T if seconds else 1.0
+        dofs = []
         for i, s in enumerate(c.strategies):
             key = f"{s}/{stat}"
             if key not in c.consistency:
                 continue
+            if dof is None:
+                k = recorded_dof(c, s, stat)
+            else:
+                k = dof
+                try:
+                    rec = recorded_dof(c, s, stat)
+                except ResultsError:
+                    rec = None
+                if rec is not None and rec != dof:
+                    warn_missing(f"{c.path / 'summary.json'}: {stat} of {s} has {rec} degrees of freedom; "
+                                 f"drawn with the {dof} asked for")
+            dofs.append(k)
             need = min(min_runs, c.consistency[key].shape[0])  # a Monte Carlo smaller than min_runs: all runs
             mean, n = run_average(c.consistency[key], need)
             t = np.arange(mean.size) * step
@@ -318,16 +467,19 @@ def nees_figure(
                 median = np.where(n >= need, np.nanmedian(c.consistency[key], axis=0), np.nan)
             ax.plot(t, median, color=color, lw=1.0, ls="--", alpha=0.8, label=f"{strategy_label(s)}: median",
                     gid=f"nees_median_{s}")
-            lo, hi = average_nees_band(np.maximum(n, 1), dof, confidence)
+            lo, hi = average_nees_band(np.maximum(n, 1), k, confidence)
             show = n >= need
             ax.fill_between(t, np.where(show, lo, np.nan), np.where(show, hi, np.nan), color=color, alpha=0.18,
                             lw=0, gid=f"band_{s}")
-        ax.axhline(dof, color="black", ls=":", lw=1.0)
+        for k in dict.fromkeys(dofs):
+            ax.axhline(k, color="black", ls=":", lw=1.0, gid="expectation")
         ax.set_yscale("log")
-        ax.set_xlabel("time [s]" if T is not None else f"sample (every {c.stride_steps} steps)")
+        ax.set_xlabel("time [s]" if seconds else "sample (time not recorded)" if T is None
+                      else "sample (stride not recorded)")
         ax.set_ylabel(f"average {stat.replace('_', ' ')}")
         name = short_label(c, common).replace("\n", " | ")
-        ax.set_title(f"{name}: {100 * confidence:.0f} % band, expectation {dof}", fontsize=10)
+        expect = ", ".join(str(k) for k in dict.fromkeys(dofs))
+        ax.set_title(f"{name}: {100 * confidence:.0f} % band, expectation {expect} (dof)", fontsize=10)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
     for ax in axes[len(usable):]:
