@@ -16,6 +16,7 @@ import base64
 import datetime as _dt
 import html
 import math
+import re
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -46,18 +47,23 @@ REPORT_NAME = "report.html"
 
 _CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto; max-width: 1300px;
-       color: #222; line-height: 1.45; padding: 0 1em; }
+       color: #222; line-height: 1.45; padding: 0 1em; overflow-wrap: break-word; }
 h1 { font-size: 1.6em; margin-bottom: 0.2em; } h2 { font-size: 1.25em; margin-top: 1.8em;
      border-bottom: 1px solid #ddd; padding-bottom: 0.2em; }
 p.meta { color: #666; margin-top: 0; }
-table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.88em; }
-th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: right; }
-td { white-space: nowrap; } div.scroll { overflow-x: auto; }
-th { background: #f2f2f2; } td.text, th.text { text-align: left; }
+div.scroll { overflow-x: auto; max-width: 100%; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.85em; }
+th, td { border: 1px solid #ccc; padding: 0.25em 0.45em; text-align: right; vertical-align: top; }
+td { white-space: nowrap; } td.text { white-space: normal; overflow-wrap: anywhere; min-width: 5em; }
+span.ci { display: block; font-size: 0.85em; color: #555; }
+th { background: #f2f2f2; font-weight: 600; } td.text, th.text { text-align: left; }
 tbody tr:nth-child(even) { background: #fafafa; }
+div.notes { border: 1px solid #d9a400; background: #fff8e1; padding: 0.4em 1em; margin: 1em 0; }
+div.notes p { margin: 0.3em 0; } div.notes ul { margin: 0.3em 0; padding-left: 1.4em; }
 figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
 figcaption { color: #555; font-size: 0.9em; }
 """
+_INTERVAL = re.compile(r"(.+?) (\[[^\]]*\])")
 
 
 def _fmt(x: Any, digits: int = 2) -> str:
@@ -83,16 +89,30 @@ def _pct(x: float, lo: float | None = None, hi: float | None = None) -> str:
     return text
 
 
+def _cell_html(value: Any, text: bool) -> str:
+    """One escaped table cell: text may wrap after each ``|`` of a sweep label; a number's trailing
+    ``[lo, hi]`` interval goes on its own line, so the numeric columns stay narrow."""
+    escaped = html.escape(str(value))
+    if text:
+        return escaped.replace("|", "|<wbr>")
+    m = _INTERVAL.fullmatch(escaped)
+    return f'{m[1]} <span class="ci">{m[2]}</span>' if m else escaped
+
+
 def _table(table_id: str, header: Sequence[str], rows: Sequence[Sequence[str]], text_cols: int = 1,
            text_last: bool = False) -> str:
-    """An HTML table (in a horizontally scrolling box); the first ``text_cols`` columns (and the last, if
-    ``text_last``) are left-aligned text. Every cell is escaped."""
+    """An HTML table sized to the page width (a horizontally scrolling box if it still does not fit); the
+    first ``text_cols`` columns (and the last, if ``text_last``) are left-aligned, wrapping text. Every
+    cell is escaped (:func:`_cell_html`)."""
+    def is_text(i: int) -> bool:
+        return i < text_cols or (text_last and i == len(header) - 1)
+
     def cls(i: int) -> str:
-        return ' class="text"' if i < text_cols or (text_last and i == len(header) - 1) else ""
+        return ' class="text"' if is_text(i) else ""
 
     head = "".join(f"<th{cls(i)}>{html.escape(h)}</th>" for i, h in enumerate(header))
-    body = "\n".join("<tr>" + "".join(f"<td{cls(i)}>{html.escape(str(c))}</td>" for i, c in enumerate(r)) + "</tr>"
-                     for r in rows)
+    body = "\n".join("<tr>" + "".join(f"<td{cls(i)}>{_cell_html(c, is_text(i))}</td>" for i, c in enumerate(r))
+                     + "</tr>" for r in rows)
     return (f'<div class="scroll"><table id="{table_id}">\n<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n'
             "</tbody>\n</table></div>")
 

@@ -169,9 +169,9 @@ def experiment_figure(scenario: Scenario, missions: Mapping[str, MissionResult])
                 raise ValueError(f"missions[{name!r}]: no per-step record")
             c = strategy_color(name, i)
             ax.plot(rec.truth[:, 0], rec.truth[:, 1], "-", color=c, lw=1.6,
-                    label=f"{strategy_label(name)}: true (prescribed); {outcome_text(m)}", gid=f"true_{name}")
+                    label=f"{strategy_label(name)}: {outcome_text(m)}", gid=f"true_{name}")
             ax.plot(rec.estimate[:, 0], rec.estimate[:, 1], "--", color=c, lw=1.0, alpha=0.8,
-                    label=f"{strategy_label(name)}: estimated", gid=f"est_{name}")
+                    label="_estimated", gid=f"est_{name}")
             if k == 1:
                 ax.add_patch(confidence_ellipse(rec.estimate[-1, :2], rec.position_cov[-1], probability, color=c,
                                                 lw=1.2, gid=f"ellipse_{name}"))
@@ -183,6 +183,7 @@ def experiment_figure(scenario: Scenario, missions: Mapping[str, MissionResult])
         ax.plot([scenario.uav_state[0]], [scenario.uav_state[1]], "s", color="black", ms=5, ls="none",
                 label="start")
         if k == 0:
+            ax.plot([], [], "--", color="0.3", lw=1.0, label="estimated (dashed; solid: true, prescribed)")
             ax.plot([a[0]], [a[1]], "^", color="black", mfc="white", ms=9, ls="none", label="anchor SOP")
             ax.plot(sops[:, 0], sops[:, 1], "^", color="black", ms=8, ls="none", label="unknown SOPs")
             for j, s in enumerate(scenario.sops):

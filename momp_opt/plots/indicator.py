@@ -18,9 +18,10 @@ from momp_opt.simulation import MissionResult, StepRecord
 THRESHOLD = 0.0  # (53): the indicator is 1 when eta_alpha lambda_max - d^2 <= 0
 
 
-def near_misses(indicator: np.ndarray, window: float) -> np.ndarray:
-    """Indices of the local minima of the indicator above the threshold by at most ``window``: steps where
-    the condition (48) came close to holding and did not.
+def closest_approach(indicator: np.ndarray, window: float) -> int | None:
+    """The step where the indicator came closest to the threshold without reaching it, before it first
+    holds (over the whole mission if it never does): the lowest local minimum above the threshold, if it
+    is within ``window`` of it.
 
     Parameters
     ----------
@@ -29,14 +30,20 @@ def near_misses(indicator: np.ndarray, window: float) -> np.ndarray:
 
     Returns
     -------
-    (n,) int array, ascending.
+    The step index, or None (no such local minimum, or none within the window).
     """
     y = np.asarray(indicator, dtype=float)
-    if y.size < 3:
-        return np.zeros(0, dtype=int)
-    mid = y[1:-1]
-    local = (mid <= y[:-2]) & (mid < y[2:]) & (mid > THRESHOLD) & (mid <= THRESHOLD + window)
-    return np.flatnonzero(local) + 1
+    below = np.flatnonzero(y <= THRESHOLD)
+    end = int(below[0]) if below.size else y.size
+    if end < 3:
+        return None
+    seg = y[:end]
+    mid = seg[1:-1]
+    local = np.flatnonzero((mid <= seg[:-2]) & (mid < seg[2:]) & (mid > THRESHOLD)) + 1
+    if not local.size:
+        return None
+    j = int(local[np.argmin(seg[local])])
+    return j if seg[j] <= THRESHOLD + window else None
 
 
 def indicator_figure(
@@ -47,10 +54,9 @@ def indicator_figure(
 ) -> Figure:
     """Indicator condition (48) over time, one line per strategy, with the threshold of (53).
 
-    Where the condition first holds a filled dot is drawn. Near misses (local minima above the threshold
-    by at most d^2, see :func:`near_misses`) get a hollow marker, and each strategy's closest one is
-    labelled with its value: on a symmetric-log axis a few m^2 above zero is otherwise hard to tell from
-    zero.
+    Where the condition first holds a filled dot is drawn. A strategy's closest approach before that
+    (within d^2 of the threshold, see :func:`closest_approach`) gets a hollow marker labelled with its
+    value: a near miss of a few m^2 is otherwise easily read as the condition holding.
 
     Parameters
     ----------
@@ -58,7 +64,7 @@ def indicator_figure(
         ``record.indicator`` is eta_alpha lambda_max - d^2 at every step, ``record.t`` the time. A
         MissionResult is named and coloured by its ``strategy``, a StepRecord by its key.
     d : float, optional
-        Distance tolerance; the near-miss window is d^2 (no near misses are marked without it).
+        Distance tolerance; closest approaches within d^2 of the threshold are marked (none without it).
     symlog : bool
         Symmetric-log y axis: logarithmic beyond +-``linthresh``, linear within, so both the initial
         1e4-scale values and values of a few m^2 either side of the threshold are resolved.
@@ -68,7 +74,7 @@ def indicator_figure(
     Returns
     -------
     Figure with one Axes: a line per strategy (gid ``indicator_<strategy>``), the threshold (gid
-    ``threshold``), first-holds dots (``holds_<strategy>``), near-miss markers (``near_miss_<strategy>``)
+    ``threshold``), first-holds dots (``holds_<strategy>``), closest-approach markers (``near_miss_<strategy>``)
     and their labels (``near_miss_label_<strategy>``).
     """
     if not missions:
@@ -84,25 +90,26 @@ def indicator_figure(
         name = m.strategy if isinstance(m, MissionResult) else key
         color = strategy_color(name, i)
         label = strategy_label(name) if name == key else f"{strategy_label(name)}{key[len(name):]}"
-        ax.plot(rec.t, rec.indicator, color=color, lw=1.4, label=label, gid=f"indicator_{key}")
+        # Shorter missions on top: a mission that ended early is not hidden under a longer one.
+        z = 2.0 + 1.0 / (1.0 + rec.t.size)
+        ax.plot(rec.t, rec.indicator, color=color, lw=1.4, label=label, gid=f"indicator_{key}", zorder=z)
         below = np.flatnonzero(rec.indicator <= THRESHOLD)
         if below.size:
             ax.plot([rec.t[below[0]]], [rec.indicator[below[0]]], "o", color=color, ms=5, gid=f"holds_{key}")
-        near = near_misses(rec.indicator, d**2) if d is not None else np.zeros(0, dtype=int)
-        if near.size:
-            ax.plot(rec.t[near], rec.indicator[near], "o", mfc="white", mec=color, ms=6, mew=1.3, ls="none",
+        j = closest_approach(rec.indicator, d**2) if d is not None else None
+        if j is not None:
+            ax.plot([rec.t[j]], [rec.indicator[j]], "o", mfc="white", mec=color, ms=6, mew=1.3, ls="none",
                     gid=f"near_miss_{key}")
-            j = near[np.argmin(rec.indicator[near])]
             ax.annotate(f"+{rec.indicator[j]:.1f} m$^2$ at {rec.t[j]:.1f} s: not met", (rec.t[j], rec.indicator[j]),
-                        xytext=(8, -14), textcoords="offset points", fontsize=7, color=color,
+                        xytext=(10, -16), textcoords="offset points", fontsize=8, color=color,
                         arrowprops={"arrowstyle": "-", "color": color, "lw": 0.6}, gid=f"near_miss_label_{key}")
     ax.axhline(THRESHOLD, color="black", ls=":", lw=1.2, label="threshold (53)", gid="threshold")
     if symlog:
         ax.set_yscale("symlog", linthresh=linthresh)
     ax.set_xlabel("time [s]")
     ax.set_ylabel(r"$\eta_\alpha \lambda_{max}(\Sigma_r) - d^2$ [m$^2$]")
-    near_note = f"; o: closest approaches within d$^2$ = {d**2:g} m$^2$" if d is not None else ""
-    ax.set_title(f"Indicator condition (48); \u25cf where it first holds{near_note}", fontsize=10)
+    near_note = f"; \u25cb closest approach before it (within d$^2$ = {d**2:g} m$^2$)" if d is not None else ""
+    ax.set_title(f"Indicator condition (48): \u25cf where it first holds{near_note}", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     return fig
