@@ -45,6 +45,7 @@ from momp_opt.plots.study import (  # noqa: E402
     solver_gap_figure,
     success_figure,
 )
+from momp_opt.simulation import StepRecord  # noqa: E402
 
 STRATEGIES = ["naive", "momp", "adaptive"]
 RUNS = 4  # missions per strategy and cell of the small Monte Carlo behind the study plots
@@ -163,6 +164,18 @@ def test_mission_figure_holds_the_runs(short_sc, missions):
                                                                  "adaptive": "Adaptive MOMP"}[name])
 
 
+@pytest.mark.parametrize("names", [["adaptive"], ["naive", "momp", "adaptive"]])
+def test_mission_legend_fits_in_the_figure(short_sc, missions, names):
+    fig = mission_figure(short_sc, {n: missions[n] for n in names})
+    fig.canvas.draw()
+    (legend,) = fig.legends
+    box = legend.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y0 >= 0
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert {"true UAV", "estimated UAV", "waypoint", "true SOPs", "estimated SOPs", "anchor SOP"} <= set(texts)
+    assert f"final {100 * (1 - short_sc.alpha):.0f} % ellipse" in texts
+
+
 def test_mission_figure_from_a_stored_run(tmp_path, short_sc, missions):
     """A 'momp run --out' directory is drawn as the flown mission: strategy name, outcome title, strategy
     colour in Fig. 8 and the SOP ellipses from the stored SOP covariances."""
@@ -241,6 +254,44 @@ def test_indicator_figure_shows_condition_48(short_sc, missions):
     assert ax.get_yscale() == "symlog"
     with pytest.raises(ValueError, match="empty"):
         indicator_figure({})
+
+
+def _record_with_indicator(values: np.ndarray, T: float = 0.1) -> StepRecord:
+    K = values.size
+    z = np.zeros((K, 6))
+    return StepRecord(t=np.arange(K) * T, truth=z, estimate=z, position_cov=np.tile(np.eye(2), (K, 1, 1)),
+                      sop_estimate=np.zeros((K, 0, 2)), sop_position_cov=np.zeros((K, 0, 2, 2)),
+                      input=np.zeros((K, 2)), indicator=values, stopping_bound=np.zeros(K), nis=np.zeros(K),
+                      feasible=np.ones(K, dtype=bool))
+
+
+def test_indicator_near_miss_is_labelled_and_resolved(short_sc):
+    """A dip to +2.6 m^2 that does not reach the threshold is marked with its value, and drawn visibly
+    apart from zero (issue 13: on the old symlog axis it looked like zero)."""
+    d2 = short_sc.d**2
+    dip = 2.6
+    values = np.concatenate([np.geomspace(1e4, dip, 40), np.linspace(dip, 300.0, 20)[1:],
+                             np.linspace(300.0, -400.0, 30)])
+    j = 39
+    assert values[j] == pytest.approx(dip) and values[j] > 0
+    fig = indicator_figure({"adaptive": _record_with_indicator(values)}, d=short_sc.d)
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    (mark,) = _lines(ax, "near_miss_adaptive")
+    np.testing.assert_allclose(mark.get_xydata(), [[j * 0.1, dip]])
+    (label,) = [t for t in ax.texts if t.get_gid() == "near_miss_label_adaptive"]
+    assert label.get_text().startswith(f"+{dip:.1f} m$^2$ at {j * 0.1:.1f} s")
+    (holds,) = _lines(ax, "holds_adaptive")
+    first = int(np.flatnonzero(values <= 0)[0])
+    np.testing.assert_allclose(holds.get_xydata(), [[first * 0.1, values[first]]])
+    # On screen, +2.6 m^2 is at least 5 % of the axes height above the threshold.
+    y0, y1 = ax.transData.transform([[0.0, 0.0], [0.0, dip]])[:, 1]
+    assert (y1 - y0) > 0.05 * ax.bbox.height
+    # A dip wider than d^2 above the threshold is not a near miss; nor is the approach to a crossing.
+    far = values.copy()
+    far[: 60] = np.maximum(far[: 60], 2 * d2)
+    ax = indicator_figure({"adaptive": _record_with_indicator(far)}, d=short_sc.d).axes[0]
+    assert not _lines(ax, "near_miss_adaptive")
 
 
 # ----------------------------------------------------------------------------- Fig. 3
@@ -334,6 +385,19 @@ def test_declared_precision_and_mission_time_figures(study_dir):
             decl = [r for r in c.rows(name) if r["status"] == "declared"]
             expect.append(100 * sum(r["success"] for r in decl) / len(decl) if decl else math.nan)
         np.testing.assert_allclose([r.get_height() for r in bars[label]], expect)
+        # n on every bar, at the bar's x; the Wilson interval of (k, n).
+        texts = [t for t in ax.texts if t.get_gid() == f"n_{name}"]
+        centres = [r.get_x() + r.get_width() / 2 for r in bars[label]]
+        assert [t.xy[0] for t in texts] == pytest.approx(centres)
+        decl = [[r for r in c.rows(name) if r["status"] == "declared"] for c in cells]
+        assert [t.get_text() for t in texts] == [f"n = {len(d)}" for d in decl]
+        err = [c for c in ax.containers if c.get_label() == f"_wilson_{name}"]
+        if err:
+            segs = err[0].lines[2][0].get_segments()
+            for seg, d in zip(segs, [d for d in decl if d], strict=True):
+                lo, hi = _wilson(sum(r["success"] for r in d), len(d))
+                assert sorted(seg[:, 1]) == pytest.approx([100 * lo, 100 * hi], abs=1e-9)
+    assert [ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label().startswith("1 - alpha")] == [95.0]
     ax = mission_time_figure(cells).axes[0]
     for name in ("naive", "adaptive"):
         (means,) = _lines(ax, f"mean_{name}")
@@ -404,6 +468,16 @@ def test_experiment_rows_table_and_figure():
             np.testing.assert_array_equal(_lines(ax, f"est_{name}")[0].get_xydata(), m.record.estimate[:, :2])
     (a, b) = fig.axes
     fig.canvas.draw()
+    # The legend says how each mission ended (issue 13: a timed-out adaptive MOMP looked like an arrival).
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    for name, m in ms.items():
+        (entry,) = [t for t in texts if t.startswith({"naive": "Naive", "adaptive": "Adaptive MOMP"}[name] + ":")]
+        assert f"{m.status} at {m.end_time:.0f} s" in entry
+        assert f"{m.final_distance:.0f} m from the waypoint" in entry
+        assert ("success" if m.success else "failure") in entry
+    box = legend.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width
     sops = np.array([s.state[:2] for s in sc.sops])
     x0, x1 = a.get_xlim()
     assert x0 <= sops[:, 0].min() and x1 >= sops[:, 0].max()

@@ -4,7 +4,9 @@ every table and figure of a Monte Carlo directory or of a sweep's cells."""
 from __future__ import annotations
 
 import base64
+import html
 import io
+import re
 from html.parser import HTMLParser
 
 import matplotlib
@@ -163,3 +165,25 @@ def test_report_of_one_directory_and_the_command(sweep_dir, tmp_path, capsys):
     assert "no summary.json" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no summary.json"):
         write_report(tmp_path / "empty", tmp_path / "x")
+
+
+def test_report_tables_fit_the_page(sweep_dir):
+    """Numeric cells stay narrow (their 95 % interval on a line of its own) and sweep labels may wrap after
+    each '|', so the metrics table fits a 1,400 px page instead of overflowing it."""
+    from momp_opt.plots._common import load_results
+    from momp_opt.report import _CSS, metrics_table
+
+    cells = load_results(sweep_dir)
+    cells[0].label = "paper_sim|grid|N1|ekf|planner.stop_inflation=1.0"
+    text = metrics_table(cells)
+    numbers = re.findall(r"<td>(.*?)</td>", text)
+    assert len(numbers) == 12 * sum(len(c.strategies) for c in cells)  # 14 columns, 2 of them text
+    intervals = 0
+    for cell in numbers:
+        own, n = re.subn(r' <span class="ci">\[[0-9.]+, [0-9.]+\]</span>', "", cell)
+        intervals += n
+        assert len(html.unescape(own)) <= 10, cell
+    assert intervals >= sum(len(c.strategies) for c in cells)  # every success, most declared precisions
+    assert '<td class="text">paper_sim|<wbr>grid|<wbr>N1|<wbr>ekf|<wbr>planner.stop_inflation=1.0</td>' in text
+    assert re.search(r"span\.ci \{ display: block;", _CSS)
+    assert re.search(r"td\.text \{ white-space: normal;", _CSS)

@@ -61,7 +61,8 @@ class _Strict(Exception):
 def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
     """Run a subcommand: each :class:`~momp_opt.plots._common.MissingDataWarning` becomes one
     ``momp: warning: ...`` line on stderr; damaged input (a ResultsError, ConfigError or missing file)
-    one ``momp: ...`` line and exit status 2; with ``--strict`` any warning also gives exit status 2."""
+    exactly one ``momp: ...`` line and exit status 2; with ``--strict`` any warning also gives exit
+    status 2."""
     from momp_opt.plots._common import MissingDataWarning, ResultsError
 
     @functools.wraps(func)
@@ -72,6 +73,9 @@ def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
                 code, error = func(args), None
             except (ResultsError, ConfigError, FileNotFoundError) as exc:
                 code, error = 2, exc
+        if error is not None:  # the one line that matters; what would have been drawn without is moot
+            print(f"momp: {error}", file=sys.stderr)
+            return code
         seen = set()
         for w in caught:
             if issubclass(w.category, MissingDataWarning):
@@ -80,9 +84,6 @@ def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
                     print(f"momp: warning: {w.message}", file=sys.stderr)
             else:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        if error is not None:
-            print(f"momp: {error}", file=sys.stderr)
-            return code
         if seen and getattr(args, "strict", False):
             print(f"momp: --strict: {len(seen)} data {'problem' if len(seen) == 1 else 'problems'} above; "
                   "exit status 2", file=sys.stderr)
