@@ -26,6 +26,7 @@ from momp_opt.plots._common import (
     CONSISTENCY_NPZ,
     ResultsCell,
     ResultsError,
+    fit_legend,
     new_figure,
     strategy_color,
     strategy_label,
@@ -197,6 +198,12 @@ def _grouped_bars(
     ax.grid(True, axis="y", alpha=0.3)
 
 
+def _legend_below(fig: Figure, ax: Axes) -> None:
+    """The strategies' legend under the axes, where it cannot cover a bar."""
+    handles, labels = ax.get_legend_handles_labels()
+    fit_legend(fig, handles, labels, fontsize=8)
+
+
 def _width(cells: Sequence[ResultsCell]) -> float:
     bars = sum(len(c.strategies) for c in cells)
     return min(5.0 + 0.5 * bars + 0.5 * len(cells), 20.0)
@@ -221,7 +228,7 @@ def success_figure(cells: Sequence[ResultsCell]) -> Figure:
     ax.set_ylim(0, 100)
     ax.set_title("Success: true final position within d", fontsize=10)
     _common_note(ax, cells)
-    ax.legend(fontsize=8)
+    _legend_below(fig, ax)
     return fig
 
 
@@ -272,7 +279,7 @@ def declared_precision_figure(
     ax.set_title("Declared precision: of the missions declared complete, the share truly within d\n"
                  "(n = missions declared)", fontsize=10)
     _common_note(ax, cells)
-    ax.legend(fontsize=8)
+    _legend_below(fig, ax)
     return fig
 
 
@@ -282,12 +289,12 @@ def frmsd_figure(cells: Sequence[ResultsCell]) -> Figure:
     fig = new_figure(_width(cells), 4.3)
     axes = fig.subplots(1, 2, sharey=True)
     for ax, key, title in ((axes[0], "frmsd_m", "FRMSD, all missions"),
-                           (axes[1], "frmsd_m_excl_lost", "FRMSD without missions ending > 1 km off")):
+                           (axes[1], "frmsd_m_excl_lost", "FRMSD without the missions\nending > 1 km off")):
         _grouped_bars(ax, cells, lambda c, s, key=key: (float(c.summary["strategies"][s].get(key, math.nan)),
                                                         math.nan, math.nan), "FRMSD [m]", percent=False)
         ax.set_yscale("log")
         ax.set_title(title, fontsize=10)
-    axes[0].legend(fontsize=8)
+    _legend_below(fig, axes[0])
     _common_note(axes[0], cells)
     return fig
 
@@ -323,15 +330,15 @@ def mission_time_figure(cells: Sequence[ResultsCell]) -> Figure:
             box.set_gid(f"box_{s}")
         for med in bp["medians"]:
             med.set_color("black")
-        ax.plot(pos, [float(np.mean(d)) for d in data], "D", color="white", mec="black", ms=4, ls="none",
+        ax.plot(pos, [float(np.mean(d)) for d in data], "D", color=strategy_color(s, i), mec="black", ms=5, ls="none",
                 gid=f"mean_{s}")
         ax.plot([], [], "s", color=strategy_color(s, i), label=strategy_label(s), ms=8)
     ax.set_xticks(np.arange(len(cells)), cell_tick_labels(cells), fontsize=8)
     ax.set_ylabel("mission time [s]")
-    ax.set_title("Mission time: box = quartiles, whiskers = 5-95 %, diamond = mean (timeouts at the timeout)",
-                 fontsize=10)
+    ax.set_title("Mission time: box = quartiles, whiskers = 5-95 %, diamond = mean\n"
+                 "(a timed-out mission counts at the timeout)", fontsize=10)
     ax.grid(True, axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
+    _legend_below(fig, ax)
     _common_note(ax, cells)
     return fig
 
@@ -352,6 +359,7 @@ def run_average(series: np.ndarray, min_runs: int = 1) -> tuple[np.ndarray, np.n
     return mean, n
 
 
+STAT_NAMES = {"nees_position": "position NEES", "nees_state": "state NEES", "nis": "NIS"}
 DOF_FIELDS = {"nees_position": None, "nees_state": "state_dof", "nis": "nis_dof"}
 """Per statistic, the ``summary["strategies"][name]`` field recording one run's degrees of freedom (None:
 the 2-D position NEES, 2 by definition)."""
@@ -476,7 +484,7 @@ def nees_figure(
         ax.set_yscale("log")
         ax.set_xlabel("time [s]" if seconds else "sample (time not recorded)" if T is None
                       else "sample (stride not recorded)")
-        ax.set_ylabel(f"average {stat.replace('_', ' ')}")
+        ax.set_ylabel(f"average {STAT_NAMES[stat]}")
         name = short_label(c, common).replace("\n", " | ")
         expect = ", ".join(str(k) for k in dict.fromkeys(dofs))
         ax.set_title(f"{name}: {100 * confidence:.0f} % band, expectation {expect} (dof)", fontsize=10)
