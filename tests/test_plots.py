@@ -159,6 +159,8 @@ def test_mission_figure_holds_the_runs(short_sc, missions):
         wp, d = short_sc.waypoint, short_sc.d
         assert ix0 <= wp[0] - d and ix1 >= wp[0] + d and iy0 <= wp[1] - d and iy1 >= wp[1] + d
         assert (ix1 - ix0) < (x1 - x0)
+        # ... and lies within the main view, so its outline on the main axes is not clipped.
+        assert x0 <= ix0 and ix1 <= x1 and y0 <= iy0 and iy1 <= y1
         assert _patches(inset, "d_circle") and _patches(inset, "final_ellipse")
         assert m.strategy in name and ax.get_title().startswith({"naive": "Naive", "momp": "MOMP",
                                                                  "adaptive": "Adaptive MOMP"}[name])
@@ -207,6 +209,15 @@ def test_mission_figure_from_a_stored_run(tmp_path, short_sc, missions):
     (line,) = _lines(ind, "indicator_adaptive")
     assert line.get_label() == "Adaptive MOMP"
     assert matplotlib.colors.same_color(line.get_color(), "tab:green")
+    # Two runs of one strategy: keyed and labelled by seed, same colour, told apart by line style.
+    assert main(["run", str(cfg), "--strategy", "adaptive", "--seed", "4", "--out", str(tmp_path / "run4")]) == 0
+    two = load_runs([tmp_path / "run", tmp_path / "run4"])
+    assert list(two) == ["adaptive (seed 3)", "adaptive (seed 4)"]
+    ind = indicator_figure(two, d=short_sc.d).axes[0]
+    lines = [_lines(ind, f"indicator_{k}")[0] for k in two]
+    assert [ln.get_label() for ln in lines] == ["Adaptive MOMP (seed 3)", "Adaptive MOMP (seed 4)"]
+    assert all(matplotlib.colors.same_color(ln.get_color(), "tab:green") for ln in lines)
+    assert lines[0].get_linestyle() != lines[1].get_linestyle()
     # A steps.csv written before the SOP covariances were recorded: drawn without them, and said so.
     old = tmp_path / "old.csv"
     with open(tmp_path / "run" / "steps.csv") as fh:

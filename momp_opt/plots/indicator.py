@@ -16,6 +16,7 @@ from momp_opt.plots._common import new_figure, strategy_color, strategy_label
 from momp_opt.simulation import MissionResult, StepRecord
 
 THRESHOLD = 0.0  # (53): the indicator is 1 when eta_alpha lambda_max - d^2 <= 0
+_LINE_STYLES = ("-", "--", "-.", ":")
 
 
 def closest_approach(indicator: np.ndarray, window: float) -> int | None:
@@ -83,6 +84,7 @@ def indicator_figure(
         raise ValueError(f"linthresh: must be positive, got {linthresh!r}")
     fig = new_figure(7.5, 4.2)
     ax = fig.subplots()
+    seen: list[str] = []
     for i, (key, m) in enumerate(missions.items()):
         rec = m.record if isinstance(m, MissionResult) else m
         if rec is None:
@@ -92,7 +94,10 @@ def indicator_figure(
         label = strategy_label(name) if name == key else f"{strategy_label(name)}{key[len(name):]}"
         # Shorter missions on top: a mission that ended early is not hidden under a longer one.
         z = 2.0 + 1.0 / (1.0 + rec.t.size)
-        ax.plot(rec.t, rec.indicator, color=color, lw=1.4, label=label, gid=f"indicator_{key}", zorder=z)
+        repeat = seen.count(name)  # a second run of the same strategy: same colour, another line style
+        seen.append(name)
+        ax.plot(rec.t, rec.indicator, color=color, lw=1.4, ls=_LINE_STYLES[repeat % len(_LINE_STYLES)], label=label,
+                gid=f"indicator_{key}", zorder=z)
         below = np.flatnonzero(rec.indicator <= THRESHOLD)
         if below.size:
             ax.plot([rec.t[below[0]]], [rec.indicator[below[0]]], "o", color=color, ms=5, gid=f"holds_{key}")

@@ -313,10 +313,13 @@ def draw_mission(
         ax.legend(loc="upper left", fontsize=7, framealpha=0.85)
     if not inset:
         return None
-    ins = ax.inset_axes(_emptiest_corner(ax, record, scenario))
-    _draw_scene(ins, scenario, record, probability, zoom=True)
     h = _inset_half_width(scenario, record, probability)
     wp = scenario.waypoint
+    # The zoomed region lies within the main view, so its outline (indicate_inset_zoom) is not clipped.
+    ax.update_datalim(np.array([[wp[0] - h, wp[1] - h], [wp[0] + h, wp[1] + h]]))
+    ax.autoscale_view()
+    ins = ax.inset_axes(_emptiest_corner(ax, record, scenario))
+    _draw_scene(ins, scenario, record, probability, zoom=True)
     ins.set_xlim(wp[0] - h, wp[0] + h)
     ins.set_ylim(wp[1] - h, wp[1] + h)
     ins.set_aspect("equal", adjustable="box")
