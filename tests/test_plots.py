@@ -409,6 +409,11 @@ def test_declared_precision_and_mission_time_figures(study_dir):
                 lo, hi = _wilson(sum(r["success"] for r in d), len(d))
                 assert sorted(seg[:, 1]) == pytest.approx([100 * lo, 100 * hi], abs=1e-9)
     assert [ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label().startswith("1 - alpha")] == [95.0]
+    # Cells promising different 1 - alpha: one segment over each cell's bars; none for an unknown one.
+    ax = declared_precision_figure(cells, target=[0.9, None]).axes[0]
+    (seg,) = [c for c in ax.collections if c.get_gid() == "target"]
+    np.testing.assert_allclose(seg.get_segments()[0], [[-0.45, 90.0], [0.45, 90.0]])
+    assert len(seg.get_segments()) == 1
     ax = mission_time_figure(cells).axes[0]
     for name in ("naive", "adaptive"):
         (means,) = _lines(ax, f"mean_{name}")
