@@ -2,10 +2,12 @@
 
 :func:`write_report` reads one Monte Carlo results directory (``summary.json``, ``runs.csv``,
 ``consistency.npz``) or a parent directory whose subdirectories are such directories (the cells of a
-sweep, e.g. ``momp results DB --export DIR``), and writes ``report.html``: the cells' settings, the
-Table II metrics per cell and strategy (success and declared precision with 95 % Wilson intervals),
-the paired exact McNemar tests, and the study figures of :mod:`momp_opt.plots.study` embedded as
-base64 PNG. The page loads nothing from the network (inline CSS, no scripts, data: URIs only).
+sweep, e.g. ``momp results DB --export DIR``), and writes one HTML page (``report.html`` by default):
+the cells' settings, the Table II metrics per cell and strategy (success and declared precision with
+95 % Wilson intervals), the paired exact McNemar tests, and the study figures of
+:mod:`momp_opt.plots.study` embedded as base64 PNG; data the page lacks (an absent ``runs.csv`` or
+``consistency.npz``, an unrecorded scenario) is listed at its top.
+The page loads nothing from the network (inline CSS, no scripts, data: URIs only).
 """
 
 from __future__ import annotations
@@ -14,12 +16,23 @@ import base64
 import datetime as _dt
 import html
 import math
+import re
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from momp_opt.plots._common import ResultsCell, figure_png_bytes, load_results, strategy_label
+from momp_opt.plots._common import (
+    MissingDataWarning,
+    ResultsCell,
+    figure_png_bytes,
+    load_results,
+    missing_file_notes,
+    strategy_label,
+    warn_missing,
+)
 from momp_opt.plots.study import (
+    alpha_targets,
     declared_precision_figure,
     declared_precision_interval,
     frmsd_figure,
@@ -34,18 +47,23 @@ REPORT_NAME = "report.html"
 
 _CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto; max-width: 1300px;
-       color: #222; line-height: 1.45; padding: 0 1em; }
+       color: #222; line-height: 1.45; padding: 0 1em; overflow-wrap: break-word; }
 h1 { font-size: 1.6em; margin-bottom: 0.2em; } h2 { font-size: 1.25em; margin-top: 1.8em;
      border-bottom: 1px solid #ddd; padding-bottom: 0.2em; }
 p.meta { color: #666; margin-top: 0; }
-table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.88em; }
-th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: right; }
-td { white-space: nowrap; } div.scroll { overflow-x: auto; }
-th { background: #f2f2f2; } td.text, th.text { text-align: left; }
+div.scroll { overflow-x: auto; max-width: 100%; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.85em; }
+th, td { border: 1px solid #ccc; padding: 0.25em 0.45em; text-align: right; vertical-align: top; }
+td { white-space: nowrap; } td.text { white-space: normal; overflow-wrap: anywhere; min-width: 5em; }
+span.ci { display: block; font-size: 0.85em; color: #555; }
+th { background: #f2f2f2; font-weight: 600; } td.text, th.text { text-align: left; }
 tbody tr:nth-child(even) { background: #fafafa; }
+div.notes { border: 1px solid #d9a400; background: #fff8e1; padding: 0.4em 1em; margin: 1em 0; }
+div.notes p { margin: 0.3em 0; } div.notes ul { margin: 0.3em 0; padding-left: 1.4em; }
 figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
 figcaption { color: #555; font-size: 0.9em; }
 """
+_INTERVAL = re.compile(r"(.+?) (\[[^\]]*\])")
 
 
 def _fmt(x: Any, digits: int = 2) -> str:
@@ -71,16 +89,30 @@ def _pct(x: float, lo: float | None = None, hi: float | None = None) -> str:
     return text
 
 
+def _cell_html(value: Any, text: bool) -> str:
+    """One escaped table cell: text may wrap after each ``|`` of a sweep label; a number's trailing
+    ``[lo, hi]`` interval goes on its own line, so the numeric columns stay narrow."""
+    escaped = html.escape(str(value))
+    if text:
+        return escaped.replace("|", "|<wbr>")
+    m = _INTERVAL.fullmatch(escaped)
+    return f'{m[1]} <span class="ci">{m[2]}</span>' if m else escaped
+
+
 def _table(table_id: str, header: Sequence[str], rows: Sequence[Sequence[str]], text_cols: int = 1,
            text_last: bool = False) -> str:
-    """An HTML table (in a horizontally scrolling box); the first ``text_cols`` columns (and the last, if
-    ``text_last``) are left-aligned text. Every cell is escaped."""
+    """An HTML table sized to the page width (a horizontally scrolling box if it still does not fit); the
+    first ``text_cols`` columns (and the last, if ``text_last``) are left-aligned, wrapping text. Every
+    cell is escaped (:func:`_cell_html`)."""
+    def is_text(i: int) -> bool:
+        return i < text_cols or (text_last and i == len(header) - 1)
+
     def cls(i: int) -> str:
-        return ' class="text"' if i < text_cols or (text_last and i == len(header) - 1) else ""
+        return ' class="text"' if is_text(i) else ""
 
     head = "".join(f"<th{cls(i)}>{html.escape(h)}</th>" for i, h in enumerate(header))
-    body = "\n".join("<tr>" + "".join(f"<td{cls(i)}>{html.escape(str(c))}</td>" for i, c in enumerate(r)) + "</tr>"
-                     for r in rows)
+    body = "\n".join("<tr>" + "".join(f"<td{cls(i)}>{_cell_html(c, is_text(i))}</td>" for i, c in enumerate(r))
+                     + "</tr>" for r in rows)
     return (f'<div class="scroll"><table id="{table_id}">\n<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n'
             "</tbody>\n</table></div>")
 
@@ -133,23 +165,19 @@ def _figure_html(fig_id: str, png: bytes, caption: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
-def _alpha_target(cells: Sequence[ResultsCell]) -> float | None:
-    alphas = set()
-    for c in cells:
-        sc = c.scenario()
-        if sc is not None:
-            alphas.add(float(sc.alpha))
-    return 1.0 - alphas.pop() if len(alphas) == 1 else None
-
-
 def report_figures(
     cells: Sequence[ResultsCell], solver_rows: Sequence[dict] | None = None
 ) -> list[tuple[str, bytes, str]]:
-    """(id, PNG bytes, caption) of every figure the report embeds; figures whose data is absent are skipped."""
+    """(id, PNG bytes, caption) of every figure the report embeds.
+
+    The mission-time and NEES figures need ``runs.csv`` / ``consistency.npz``: without them in any cell
+    they are left out, which :func:`momp_opt.plots._common.missing_file_notes` reports (and
+    :func:`render_report` shows on the page).
+    """
     specs: list[tuple[str, Callable[[], Any], str]] = [
         ("fig-success", lambda: success_figure(cells),
          "Success (true final position within d) per cell and strategy, with 95 % Wilson intervals."),
-        ("fig-declared-precision", lambda: declared_precision_figure(cells, _alpha_target(cells)),
+        ("fig-declared-precision", lambda: declared_precision_figure(cells, alpha_targets(cells)),
          "Declared precision: share of declared missions truly within d (Theorem IV.2 promises at least "
          "1 - alpha), with 95 % Wilson intervals."),
         ("fig-frmsd", lambda: frmsd_figure(cells),
@@ -169,11 +197,27 @@ def report_figures(
     return [(fid, figure_png_bytes(make()), caption) for fid, make, caption in specs]
 
 
+def _notes_html(notes: Sequence[str]) -> list[str]:
+    items = "".join(f"<li>{html.escape(n)}</li>" for n in notes)
+    return ['<div class="notes" id="missing-data"><p><strong>Incomplete data:</strong> this report lacks what '
+            f"the following files would have given.</p><ul>{items}</ul></div>"]
+
+
 def render_report(cells: Sequence[ResultsCell], title: str, source: str,
                   solver_rows: Sequence[dict] | None = None) -> str:
     """The report as an HTML string (see :func:`write_report`)."""
     if not cells:
         raise ValueError("cells: no results to report")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", MissingDataWarning)
+        figures = report_figures(cells, solver_rows)
+    notes = list(dict.fromkeys(missing_file_notes(cells) + [str(w.message) for w in caught
+                                                             if issubclass(w.category, MissingDataWarning)]))
+    for w in caught:
+        if not issubclass(w.category, MissingDataWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for note in notes:  # the caller (momp report) prints them
+        warn_missing(note)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     runs = sum(int(c.summary.get("runs", 0)) * len(c.strategies) for c in cells)
     parts = [
@@ -190,6 +234,7 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         f'<p class="meta">Source: {html.escape(source)} &middot; {len(cells)} '
         f"{'cell' if len(cells) == 1 else 'cells'} &middot; {runs} missions &middot; generated {stamp} "
         "by <code>momp report</code>.</p>",
+        *(_notes_html(notes) if notes else []),
         "<h2>Cells</h2>",
         cells_table(cells),
         "<h2>Results</h2>",
@@ -204,18 +249,41 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         paired_table(cells),
         "<h2>Figures</h2>",
     ]
-    parts += [_figure_html(fid, png, caption) for fid, png, caption in report_figures(cells, solver_rows)]
+    parts += [_figure_html(fid, png, caption) for fid, png, caption in figures]
     parts += ["</body>", "</html>", ""]
     return "\n".join(parts)
 
 
+def report_path(out: str | Path) -> Path:
+    """Where ``momp report --out OUT`` writes the page.
+
+    An existing directory, or a path ending in a separator, receives ``report.html``; a path whose name
+    ends in ``.html`` or ``.htm`` is the page itself; any other path is a directory (created) that
+    receives ``report.html``.
+
+    Raises
+    ------
+    ValueError
+        If ``out`` names an existing file that is not ``.html``/``.htm`` (nothing is overwritten).
+    """
+    text = str(out)
+    path = Path(out)
+    if path.is_dir() or text.endswith(("/", "\\")):
+        return path / REPORT_NAME
+    if path.suffix.lower() in (".html", ".htm"):
+        return path
+    if path.exists():
+        raise ValueError(f"--out {text!r}: an existing file that is not .html; give a directory or a .html name")
+    return path / REPORT_NAME
+
+
 def write_report(
     source_dir: str | Path,
-    out_dir: str | Path,
+    out: str | Path,
     title: str | None = None,
     solver_csv: str | Path | None = None,
 ) -> Path:
-    """Write ``out_dir/report.html`` for a Monte Carlo directory or a parent of several (a sweep export).
+    """Write the report of a Monte Carlo directory or a parent of several (a sweep export).
 
     Parameters
     ----------
@@ -223,29 +291,37 @@ def write_report(
         A directory with ``summary.json`` (and ``runs.csv``, ``consistency.npz``), or one whose
         subdirectories are such directories; each becomes a cell, labelled by ``summary["label"]`` or
         its directory name.
-    out_dir : path
-        Created if needed.
+    out : path
+        The page (``*.html``) or a directory for ``report.html``, see :func:`report_path`; parent
+        directories are created.
     title : str, optional
     solver_csv : path, optional
         ``results.csv`` of ``studies/solver_comparison.py``, adds the gap-vs-time figure.
 
     Returns
     -------
-    Path of the written ``report.html``.
+    Path of the written page.
 
     Raises
     ------
     FileNotFoundError
         If ``source_dir`` holds no Monte Carlo results.
+    ValueError
+        If a results file is damaged (:class:`~momp_opt.plots._common.ResultsError`) or ``out`` is unusable.
+
+    Warns
+    -----
+    MissingDataWarning
+        Per datum the page lacks (an absent ``runs.csv`` or ``consistency.npz``, an unrecorded scenario);
+        the page lists them too.
     """
     cells = load_results(source_dir)
+    path = report_path(out)
     solver_rows = read_solver_comparison(solver_csv) if solver_csv is not None else None
     if title is None:
         names = sorted({str(c.summary.get("scenario", "")) for c in cells} - {""})
         title = f"momp study report: {', '.join(names) or Path(source_dir).name}"
     text = render_report(cells, title, str(source_dir), solver_rows)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / REPORT_NAME
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text, encoding="utf-8")
     return path

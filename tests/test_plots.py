@@ -8,6 +8,7 @@ Theorem IV.1 bounds against the sampled cost differences.
 
 from __future__ import annotations
 
+import csv
 import math
 
 import matplotlib
@@ -24,11 +25,18 @@ from scipy import stats  # noqa: E402
 
 from momp_opt.cli import main  # noqa: E402
 from momp_opt.config import load_scenario  # noqa: E402
-from momp_opt.plots._common import ellipse_axes, load_results  # noqa: E402
+from momp_opt.plots._common import MissingDataWarning, ellipse_axes, load_results  # noqa: E402
 from momp_opt.plots.bounds import cost_bound_samples, cost_bounds_figure, sample_bounded_covariances  # noqa: E402
 from momp_opt.plots.experiment import experiment_figure, experiment_table, mission_row, trajectory_rmse  # noqa: E402
 from momp_opt.plots.indicator import indicator_figure  # noqa: E402
-from momp_opt.plots.mission import fly_missions, mission_figure, modal_seed, record_from_steps_csv  # noqa: E402
+from momp_opt.plots.mission import (  # noqa: E402
+    fly_missions,
+    load_runs,
+    mission_figure,
+    mission_title,
+    modal_seed,
+    record_from_steps_csv,
+)
 from momp_opt.plots.study import (  # noqa: E402
     declared_precision_figure,
     mission_time_figure,
@@ -36,6 +44,7 @@ from momp_opt.plots.study import (  # noqa: E402
     solver_gap_figure,
     success_figure,
 )
+from momp_opt.simulation import StepRecord  # noqa: E402
 from momp_opt.study import run_monte_carlo  # noqa: E402
 
 STRATEGIES = ["naive", "momp", "adaptive"]
@@ -150,25 +159,77 @@ def test_mission_figure_holds_the_runs(short_sc, missions):
         wp, d = short_sc.waypoint, short_sc.d
         assert ix0 <= wp[0] - d and ix1 >= wp[0] + d and iy0 <= wp[1] - d and iy1 >= wp[1] + d
         assert (ix1 - ix0) < (x1 - x0)
+        # ... and lies within the main view, so its outline on the main axes is not clipped.
+        assert x0 <= ix0 and ix1 <= x1 and y0 <= iy0 and iy1 <= y1
         assert _patches(inset, "d_circle") and _patches(inset, "final_ellipse")
         assert m.strategy in name and ax.get_title().startswith({"naive": "Naive", "momp": "MOMP",
                                                                  "adaptive": "Adaptive MOMP"}[name])
 
 
-def test_mission_figure_from_stored_steps_csv(tmp_path, short_sc, missions):
+@pytest.mark.parametrize("names", [["adaptive"], ["naive", "momp", "adaptive"]])
+def test_mission_legend_fits_in_the_figure(short_sc, missions, names):
+    fig = mission_figure(short_sc, {n: missions[n] for n in names})
+    fig.canvas.draw()
+    (legend,) = fig.legends
+    box = legend.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width and box.y0 >= 0
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert {"true UAV", "estimated UAV", "waypoint", "true SOPs", "estimated SOPs", "anchor SOP"} <= set(texts)
+    assert f"final {100 * (1 - short_sc.alpha):.0f} % ellipse" in texts
+
+
+def test_mission_figure_from_a_stored_run(tmp_path, short_sc, missions):
+    """A 'momp run --out' directory is drawn as the flown mission: strategy name, outcome title, strategy
+    colour in Fig. 8 and the SOP ellipses from the stored SOP covariances."""
     cfg = tmp_path / "short.toml"
     text = PAPER_SIM.read_text().replace("timeout = 200.0", "timeout = 5.0")
     cfg.write_text(text.replace("n_accel = 20", "n_accel = 5").replace("n_heading = 72", "n_heading = 12"))
     assert main(["run", str(cfg), "--strategy", "adaptive", "--seed", "3", "--out", str(tmp_path / "run")]) == 0
+    ref = missions["adaptive"]
     rec = record_from_steps_csv(tmp_path / "run" / "steps.csv")
-    ref = missions["adaptive"].record
-    np.testing.assert_allclose(rec.truth, ref.truth, rtol=1e-12)
-    np.testing.assert_allclose(rec.position_cov, ref.position_cov, rtol=1e-12)
-    np.testing.assert_allclose(rec.sop_estimate, ref.sop_estimate, rtol=1e-12)
-    fig = mission_figure(short_sc, {"adaptive": rec})
+    np.testing.assert_allclose(rec.truth, ref.record.truth, rtol=1e-12)
+    np.testing.assert_allclose(rec.position_cov, ref.record.position_cov, rtol=1e-12)
+    np.testing.assert_allclose(rec.sop_estimate, ref.record.sop_estimate, rtol=1e-12)
+    np.testing.assert_allclose(rec.sop_position_cov, ref.record.sop_position_cov, rtol=1e-12)
+    runs = load_runs([tmp_path / "run"])
+    assert list(runs) == ["adaptive"]
+    stored = runs["adaptive"]
+    assert (stored.strategy, stored.seed, stored.status, stored.end_time) == (ref.strategy, 3, ref.status,
+                                                                                ref.end_time)
+    fig = mission_figure(short_sc, runs)
     ax = fig.axes[0]
-    np.testing.assert_allclose(_lines(ax, "est_uav")[0].get_xydata(), ref.estimate[:, :2], rtol=1e-12)
-    assert not _patches(ax, "sop_ellipse_1")  # steps.csv holds no SOP covariances
+    assert ax.get_title() == mission_title(ref)
+    np.testing.assert_allclose(_lines(ax, "est_uav")[0].get_xydata(), ref.record.estimate[:, :2], rtol=1e-12)
+    eta = stats.chi2.ppf(1 - short_sc.alpha, 2)
+    for j in range(short_sc.n_sops):
+        (e,) = _patches(ax, f"sop_ellipse_{j + 1}")
+        lam = np.linalg.eigvalsh(ref.record.sop_position_cov[-1, j])
+        assert e.width == pytest.approx(2 * math.sqrt(eta * lam[1]), rel=1e-9)
+    ind = indicator_figure(runs, d=short_sc.d).axes[0]
+    (line,) = _lines(ind, "indicator_adaptive")
+    assert line.get_label() == "Adaptive MOMP"
+    assert matplotlib.colors.same_color(line.get_color(), "tab:green")
+    # Two runs of one strategy: keyed and labelled by seed, same colour, told apart by line style.
+    assert main(["run", str(cfg), "--strategy", "adaptive", "--seed", "4", "--out", str(tmp_path / "run4")]) == 0
+    two = load_runs([tmp_path / "run", tmp_path / "run4"])
+    assert list(two) == ["adaptive (seed 3)", "adaptive (seed 4)"]
+    ind = indicator_figure(two, d=short_sc.d).axes[0]
+    lines = [_lines(ind, f"indicator_{k}")[0] for k in two]
+    assert [ln.get_label() for ln in lines] == ["Adaptive MOMP (seed 3)", "Adaptive MOMP (seed 4)"]
+    assert all(matplotlib.colors.same_color(ln.get_color(), "tab:green") for ln in lines)
+    assert lines[0].get_linestyle() != lines[1].get_linestyle()
+    # A steps.csv written before the SOP covariances were recorded: drawn without them, and said so.
+    old = tmp_path / "old.csv"
+    with open(tmp_path / "run" / "steps.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    keep = [k for k in rows[0] if "_cov_" not in k or not k.startswith("sop")]
+    with open(old, "w", newline="") as fh:
+        w = csv.DictWriter(fh, keep, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    with pytest.warns(MissingDataWarning, match="old.csv: no SOP covariance columns"):
+        bare = record_from_steps_csv(old)
+    assert not _patches(mission_figure(short_sc, {"adaptive": bare}).axes[0], "sop_ellipse_1")
     with pytest.raises(ValueError, match="column 'cov_xy' missing"):
         bad = tmp_path / "bad.csv"
         bad.write_text("t,cov_xx\n0,1\n")
@@ -204,6 +265,44 @@ def test_indicator_figure_shows_condition_48(short_sc, missions):
     assert ax.get_yscale() == "symlog"
     with pytest.raises(ValueError, match="empty"):
         indicator_figure({})
+
+
+def _record_with_indicator(values: np.ndarray, T: float = 0.1) -> StepRecord:
+    K = values.size
+    z = np.zeros((K, 6))
+    return StepRecord(t=np.arange(K) * T, truth=z, estimate=z, position_cov=np.tile(np.eye(2), (K, 1, 1)),
+                      sop_estimate=np.zeros((K, 0, 2)), sop_position_cov=np.zeros((K, 0, 2, 2)),
+                      input=np.zeros((K, 2)), indicator=values, stopping_bound=np.zeros(K), nis=np.zeros(K),
+                      feasible=np.ones(K, dtype=bool))
+
+
+def test_indicator_near_miss_is_labelled_and_resolved(short_sc):
+    """A dip to +2.6 m^2 that does not reach the threshold is marked with its value, and drawn visibly
+    apart from zero (issue 13: on the old symlog axis it looked like zero)."""
+    d2 = short_sc.d**2
+    dip = 2.6
+    values = np.concatenate([np.geomspace(1e4, dip, 40), np.linspace(dip, 300.0, 20)[1:],
+                             np.linspace(300.0, -400.0, 30)])
+    j = 39
+    assert values[j] == pytest.approx(dip) and values[j] > 0
+    fig = indicator_figure({"adaptive": _record_with_indicator(values)}, d=short_sc.d)
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    (mark,) = _lines(ax, "near_miss_adaptive")
+    np.testing.assert_allclose(mark.get_xydata(), [[j * 0.1, dip]])
+    (label,) = [t for t in ax.texts if t.get_gid() == "near_miss_label_adaptive"]
+    assert label.get_text().startswith(f"+{dip:.1f} m$^2$ at {j * 0.1:.1f} s")
+    (holds,) = _lines(ax, "holds_adaptive")
+    first = int(np.flatnonzero(values <= 0)[0])
+    np.testing.assert_allclose(holds.get_xydata(), [[first * 0.1, values[first]]])
+    # On screen, +2.6 m^2 is at least 5 % of the axes height above the threshold.
+    y0, y1 = ax.transData.transform([[0.0, 0.0], [0.0, dip]])[:, 1]
+    assert (y1 - y0) > 0.05 * ax.bbox.height
+    # A dip wider than d^2 above the threshold is not a near miss; nor is the approach to a crossing.
+    far = values.copy()
+    far[: 60] = np.maximum(far[: 60], 2 * d2)
+    ax = indicator_figure({"adaptive": _record_with_indicator(far)}, d=short_sc.d).axes[0]
+    assert not _lines(ax, "near_miss_adaptive")
 
 
 # ----------------------------------------------------------------------------- Fig. 3
@@ -297,6 +396,24 @@ def test_declared_precision_and_mission_time_figures(study_dir):
             decl = [r for r in c.rows(name) if r["status"] == "declared"]
             expect.append(100 * sum(r["success"] for r in decl) / len(decl) if decl else math.nan)
         np.testing.assert_allclose([r.get_height() for r in bars[label]], expect)
+        # n on every bar, at the bar's x; the Wilson interval of (k, n).
+        texts = [t for t in ax.texts if t.get_gid() == f"n_{name}"]
+        centres = [r.get_x() + r.get_width() / 2 for r in bars[label]]
+        assert [t.xy[0] for t in texts] == pytest.approx(centres)
+        decl = [[r for r in c.rows(name) if r["status"] == "declared"] for c in cells]
+        assert [t.get_text() for t in texts] == [f"n = {len(d)}" for d in decl]
+        err = [c for c in ax.containers if c.get_label() == f"_wilson_{name}"]
+        if err:
+            segs = err[0].lines[2][0].get_segments()
+            for seg, d in zip(segs, [d for d in decl if d], strict=True):
+                lo, hi = _wilson(sum(r["success"] for r in d), len(d))
+                assert sorted(seg[:, 1]) == pytest.approx([100 * lo, 100 * hi], abs=1e-9)
+    assert [ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label().startswith("1 - alpha")] == [95.0]
+    # Cells promising different 1 - alpha: one segment over each cell's bars; none for an unknown one.
+    ax = declared_precision_figure(cells, target=[0.9, None]).axes[0]
+    (seg,) = [c for c in ax.collections if c.get_gid() == "target"]
+    np.testing.assert_allclose(seg.get_segments()[0], [[-0.45, 90.0], [0.45, 90.0]])
+    assert len(seg.get_segments()) == 1
     ax = mission_time_figure(cells).axes[0]
     for name in ("naive", "adaptive"):
         (means,) = _lines(ax, f"mean_{name}")
@@ -367,6 +484,16 @@ def test_experiment_rows_table_and_figure():
             np.testing.assert_array_equal(_lines(ax, f"est_{name}")[0].get_xydata(), m.record.estimate[:, :2])
     (a, b) = fig.axes
     fig.canvas.draw()
+    # The legend says how each mission ended (issue 13: a timed-out adaptive MOMP looked like an arrival).
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    for name, m in ms.items():
+        (entry,) = [t for t in texts if t.startswith({"naive": "Naive", "adaptive": "Adaptive MOMP"}[name] + ":")]
+        assert f"{m.status} at {m.end_time:.0f} s" in entry
+        assert f"{m.final_distance:.0f} m from the waypoint" in entry
+        assert ("success" if m.success else "failure") in entry
+    box = legend.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width
     sops = np.array([s.state[:2] for s in sc.sops])
     x0, x1 = a.get_xlim()
     assert x0 <= sops[:, 0].min() and x1 >= sops[:, 0].max()
