@@ -86,3 +86,37 @@ def one_sop_sc(paper_raw):
     d = copy.deepcopy(paper_raw)
     d["sop"] = d["sop"][:1]
     return scenario_from_dict(d)
+
+
+def assert_plan_satisfies_eq8(sc, planner, problem, res, tol: float | None = None) -> None:
+    """The whole open-loop plan an N-step planner stored satisfies (8) at every horizon step.
+
+    ``planner._prev`` (block inputs) expanded over the horizon, each input converted to the (a, theta)
+    the UAV applies and back through g_r of (1), rolled out along the open-loop velocity of (3):
+    |u_j| <= a_max and ||v_j + T u_j|| <= v_limit for every j, to ``tol`` (default the planner's
+    guarantee ``EQ8_TOL``). The plan must be constant over each block of ``move_block`` steps and
+    start with the returned input. Without a stored plan (braking) only the returned input is checked;
+    an infeasible result must be one where no input can satisfy (8).
+    """
+    from momp_opt.models import VEL, accel_vector
+    from momp_opt.solvers.nlp import EQ8_TOL
+
+    tol = EQ8_TOL if tol is None else tol
+    v = np.asarray(problem.mean[VEL], dtype=float).copy()
+    if not res.feasible:
+        assert np.linalg.norm(v) - sc.T * sc.a_max > problem.v_limit
+        return
+    assert res.a <= sc.a_max + tol
+    if planner._prev is None:
+        assert np.linalg.norm(v + sc.T * accel_vector(res.a, res.theta)) <= problem.v_limit + tol
+        return
+    U = planner._expand(planner._prev)
+    K = planner.move_block
+    assert U.shape == (2, planner.horizon)
+    assert np.allclose(U[:, 0], accel_vector(res.a, res.theta), rtol=0, atol=1e-12)
+    for j in range(planner.horizon):
+        assert np.array_equal(U[:, j], U[:, (j // K) * K])  # constant over each block
+        u = accel_vector(float(np.hypot(U[0, j], U[1, j])), float(np.arctan2(U[1, j], U[0, j])))
+        assert np.linalg.norm(u) <= sc.a_max + tol, (j, np.linalg.norm(u))
+        v = v + sc.T * u
+        assert np.linalg.norm(v) <= problem.v_limit + tol, (j, np.linalg.norm(v), problem.v_limit)

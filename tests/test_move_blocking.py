@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from conftest import PAPER_SIM
-from hypothesis import given, settings
+from conftest import PAPER_SIM, assert_plan_satisfies_eq8
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.special import expit
 
@@ -209,34 +209,42 @@ def test_nlp_blocks_shape_the_plan():
     assert np.array_equal(hold[0], [3.0, 3.0, 0.0, 0.0, 0.0])  # 19.3, 19.6 | the second block would reach 20.2
 
 
-@settings(max_examples=12, deadline=None)
-@given(
+_BLOCKED = {"sqp-N4-K2": NLPPlanner(_SC, "sqp", 4, move_block=2),
+            "ipopt-N5-K3": NLPPlanner(_SC, "ipopt", 5, move_block=3)}
+_EQ8_CASES = dict(
     x=st.floats(-100.0, 500.0), y=st.floats(-100.0, 400.0), speed_frac=st.floats(0.0, 1.0),
     heading=st.floats(-np.pi, np.pi), weights=st.sampled_from([(1.0, 0.0), (0.0, 1.0), (0.3, 0.7)]),
-    capped=st.booleans(),
+    capped=st.booleans(), planner=st.sampled_from(sorted(_BLOCKED)),
 )
-def test_blocked_horizon_output_satisfies_eq8_over_the_horizon(x, y, speed_frac, heading, weights, capped):
-    planner = _BLOCKED
+
+
+def _blocked_plan_satisfies_eq8(x, y, speed_frac, heading, weights, capped, planner):
+    planner = _BLOCKED[planner]
     planner.reset()
     vel = speed_frac * _SC.v_max * np.array([np.cos(heading), np.sin(heading)])
     pos = np.array([x, y])
     v_limit = criteria.speed_cap(pos, _SC.waypoint, _SC.a_max, _SC.v_max) if capped else _SC.v_max
     problem = _problem(pos, vel, weights, v_limit)
     res = planner.plan(problem)
-    if not res.feasible:
-        assert np.linalg.norm(vel) - _SC.T * _SC.a_max > v_limit
-        return
-    assert res.a <= _SC.a_max + 1e-6
-    # the whole open-loop plan satisfies (8) at every horizon step
-    v = vel.copy()
-    for j in range(planner.horizon):
-        u = planner._expand(planner._prev)[:, j] if planner._prev is not None else accel_vector(res.a, res.theta)
-        assert np.linalg.norm(u) <= _SC.a_max + 1e-6
-        v = v + _SC.T * u
-        assert np.linalg.norm(v) <= v_limit + 1e-6
+    # the whole open-loop plan satisfies (8) at every horizon step, as held block by block and applied
+    assert_plan_satisfies_eq8(_SC, planner, problem, res)
 
 
-_BLOCKED = NLPPlanner(_SC, "sqp", 4, move_block=2)
+# the two reported cases of issue 13: an NLP solution projected step by step and then stored by its
+# blocks' first steps (20.0002 m/s), and a grid candidate held over a block unchecked (20.247 m/s)
+@example(x=195.0, y=0.0, speed_frac=1.0, heading=0.0, weights=(0.0, 1.0), capped=False, planner="sqp-N4-K2")
+@example(x=0.0, y=0.0, speed_frac=0.96875, heading=0.0, weights=(1.0, 0.0), capped=False, planner="sqp-N4-K2")
+@settings(max_examples=16, deadline=None)
+@given(**_EQ8_CASES)
+def test_blocked_horizon_output_satisfies_eq8_over_the_horizon(x, y, speed_frac, heading, weights, capped, planner):
+    _blocked_plan_satisfies_eq8(x, y, speed_frac, heading, weights, capped, planner)
+
+
+@pytest.mark.slow
+@settings(max_examples=400, deadline=None)
+@given(**_EQ8_CASES)
+def test_blocked_horizon_output_satisfies_eq8_broad(x, y, speed_frac, heading, weights, capped, planner):
+    _blocked_plan_satisfies_eq8(x, y, speed_frac, heading, weights, capped, planner)
 
 
 # ---------------------------------------------------------------------------- study settings

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import PAPER_SIM, planning_problem
+from conftest import PAPER_SIM, assert_plan_satisfies_eq8, planning_problem
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -13,7 +13,7 @@ from momp_opt.config import load_scenario
 from momp_opt.models import POS, SystemModel, accel_vector
 from momp_opt.simulation import run_mission
 from momp_opt.solvers.grid import GridPlanner
-from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner
+from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner, project_onto_discs
 
 _SC = load_scenario(PAPER_SIM)
 _MODEL = SystemModel.from_scenario(_SC)
@@ -71,6 +71,96 @@ def test_output_satisfies_eq8_and_beats_coarse_grid(x, y, speed_frac, heading, s
         assert res.cost <= grid.cost + 1e-9
     if res.feasible:  # the reported cost is the cost of the returned input
         assert res.cost == pytest.approx(_cost_of(problem, res.a, res.theta), rel=1e-9)
+
+
+
+# ---------------------------------------------------------------------------- N-step plans and (8)
+
+_HORIZON = {"ipopt-N3": NLPPlanner(_SC, "ipopt", 3), "sqp-N4": NLPPlanner(_SC, "sqp", 4)}
+_PLAN_CASES = dict(
+    x=st.floats(-100.0, 500.0), y=st.floats(-100.0, 400.0), speed_frac=st.floats(0.0, 1.05),
+    heading=st.floats(-np.pi, np.pi), shrink=st.sampled_from([1.0, 0.01]), weights=st.sampled_from(WEIGHTS),
+    capped=st.booleans(), planner=st.sampled_from(sorted(_HORIZON)), warm=st.booleans(),
+)
+
+
+def _horizon_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, planner, warm):
+    vel = speed_frac * _SC.v_max * np.array([np.cos(heading), np.sin(heading)])
+    problem = _problem(np.array([x, y]), vel, shrink, weights, capped)
+    planner = _HORIZON[planner]
+    if not warm:
+        planner.reset()  # otherwise the previous example's plan is a (generally infeasible) warm start
+    res = planner.plan(problem)
+    assert_plan_satisfies_eq8(_SC, planner, problem, res)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(**_PLAN_CASES)
+def test_horizon_plan_satisfies_eq8_at_every_step(x, y, speed_frac, heading, shrink, weights, capped, planner, warm):
+    """The stored N-step plan, not only u_0, satisfies (8) along its open-loop velocity (rounding only)."""
+    _horizon_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, planner, warm)
+
+
+@pytest.mark.slow
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(**_PLAN_CASES)
+def test_horizon_plan_satisfies_eq8_broad(x, y, speed_frac, heading, shrink, weights, capped, planner, warm):
+    _horizon_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, planner, warm)
+
+
+def test_projection_repairs_a_solver_output_at_the_constraint():
+    """A solver iterate a hair outside (8) (a feasibility tolerance) is moved inside, not accepted as is."""
+    planner = _HORIZON["sqp-N4"]
+    v0 = np.array([19.0, 0.0])
+    # u = (a_max (1 + 1e-9), 0) then a last step that would end at 20 + 1e-8 m/s
+    U = np.array([[_SC.a_max * (1 + 1e-9), 0.0, 0.0, (20.0 + 1e-8 - 19.0 - _SC.T * _SC.a_max * (1 + 1e-9)) / _SC.T],
+                  [0.0, 0.0, 0.0, 0.0]])
+    P, worst = planner._project(U, v0, 20.0)
+    v = v0 + _SC.T * np.cumsum(P, axis=1).T
+    assert worst <= 0.0 and np.all(np.hypot(P[0], P[1]) <= _SC.a_max) and np.all(np.hypot(v[:, 0], v[:, 1]) <= 20.0)
+    assert np.allclose(P, U, atol=1e-6)  # a projection: the plan barely moves
+    assert np.array_equal(P[:, 1:3], U[:, 1:3])  # inputs that satisfy (8) are kept bit for bit
+
+
+_DISC_CASES = dict(
+    u=st.tuples(st.floats(-20, 20), st.floats(-20, 20)),
+    discs=st.lists(st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(0.0, 12.0)), min_size=1, max_size=3),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(**_DISC_CASES)
+def test_project_onto_discs_is_the_euclidean_projection(u, discs):
+    """Against an independent conic solve (cvxpy + Clarabel) of min ||p - u|| s.t. p in every disc."""
+    _check_disc_projection(u, discs)
+
+
+@pytest.mark.slow
+@settings(max_examples=2000, deadline=None)
+@given(**_DISC_CASES)
+def test_project_onto_discs_broad(u, discs):
+    _check_disc_projection(u, discs)
+
+
+def _check_disc_projection(u, discs):
+    import cvxpy as cp
+
+    u = np.array(u)
+    centres, radii = [np.array(d[:2]) for d in discs], [d[2] for d in discs]
+    p = project_onto_discs(u, centres, radii)
+    q = cp.Variable(2)
+    prob = cp.Problem(cp.Minimize(cp.norm(q - u)), [cp.norm(q - c) <= r for c, r in zip(centres, radii, strict=True)])
+    prob.solve(solver=cp.CLARABEL)
+    if p is None:
+        # empty intersection (up to the conic solver's tolerance on tangent discs)
+        assert prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE) or min(
+            r1 + r2 - np.linalg.norm(c1 - c2) for c1, r1 in zip(centres, radii, strict=True)
+            for c2, r2 in zip(centres, radii, strict=True)) < 1e-6
+        return
+    for c, r in zip(centres, radii, strict=True):  # to rounding: 1e-12 relative to the magnitudes involved
+        assert np.linalg.norm(p - c) <= r + 1e-11 * (r + np.linalg.norm(c) + np.linalg.norm(p))
+    assert prob.status == cp.OPTIMAL
+    assert np.linalg.norm(p - u) <= prob.value + 1e-6  # in every disc and no farther than the optimum
 
 
 @pytest.mark.parametrize("solver", ["ipopt", "sqp"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import PAPER_SIM, planning_problem
+from conftest import PAPER_SIM, assert_plan_satisfies_eq8, planning_problem
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -90,6 +90,38 @@ def test_output_satisfies_eq8_and_beats_coarse_grid(x, y, speed_frac, heading, s
         assert res.feasible and res.cost <= grid.cost + 1e-9
     if res.feasible:  # the reported cost is the cost of the returned input
         assert res.cost == pytest.approx(_cost_of(problem, res.a, res.theta), rel=1e-9)
+
+
+
+_SCP_N3 = SCPPlanner(_SC, horizon=3)
+_PLAN_CASES = dict(
+    x=st.floats(-100.0, 500.0), y=st.floats(-100.0, 400.0), speed_frac=st.floats(0.0, 1.05),
+    heading=st.floats(-np.pi, np.pi), shrink=st.sampled_from([1.0, 0.01]), weights=st.sampled_from(WEIGHTS),
+    capped=st.booleans(), warm=st.booleans(),
+)
+
+
+def _scp_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, warm):
+    vel = speed_frac * _SC.v_max * np.array([np.cos(heading), np.sin(heading)])
+    problem = _problem(np.array([x, y]), vel, shrink, weights, capped)
+    if not warm:
+        _SCP_N3.reset()
+    res = _SCP_N3.plan(problem)
+    assert_plan_satisfies_eq8(_SC, _SCP_N3, problem, res)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(**_PLAN_CASES)
+def test_horizon_plan_satisfies_eq8_at_every_step(x, y, speed_frac, heading, shrink, weights, capped, warm):
+    """The stored N-step SCP plan satisfies (8) at every step to rounding, not to Clarabel's tolerance."""
+    _scp_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, warm)
+
+
+@pytest.mark.slow
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(**_PLAN_CASES)
+def test_horizon_plan_satisfies_eq8_broad(x, y, speed_frac, heading, shrink, weights, capped, warm):
+    _scp_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, warm)
 
 
 @pytest.mark.parametrize("horizon", [1, 3])

@@ -32,8 +32,10 @@ Each step (:meth:`NLPPlanner.plan`):
 2. starts the NLP from the previous step's solution (shifted by one block) if there is one, else
    from the best few feasible grid candidates (for N > 1 each is held over the horizon while (8)
    allows it, then the UAV coasts);
-3. projects each solution onto (8) (speed first, then |u|) and rejects it if a violation above
-   1e-6 remains;
+3. projects each solution, and each grid candidate held over its first block, onto (8) at every
+   horizon step, block by block (:meth:`NLPPlanner._project`), and rejects it if a violation
+   above :data:`EQ8_TOL` (rounding) remains, so the stored open-loop plan satisfies (8) at every
+   step as it is held and applied (a solver's own feasibility tolerance is no such guarantee);
 4. returns the best surviving solution unless the best grid candidate is at least as good, so the
    planner never does worse than the coarse grid (for N = 1 both costs are evaluated by the same
    numpy code, so the comparison is exact).
@@ -70,7 +72,17 @@ from momp_opt.solvers.grid import GridPlanner
 from momp_opt.symbolic import SMOOTH_EPS, _cache_key, build_belief_function
 
 SOLVERS = ("ipopt", "sqp")
+#: Tolerance to which external checks (tests, studies/solver_comparison.py) compare (8); the planner's
+#: own guarantee on every plan it stores and returns is the tighter :data:`EQ8_TOL`.
 FEAS_TOL = 1e-6
+#: Every stored plan (``NLPPlanner._prev``, expanded over the horizon, as applied in (a, theta))
+#: satisfies (8) at every horizon step to within this (m/s, m/s^2): float rounding of the rollout.
+#: A solver's own feasibility tolerance (IPOPT's relaxed bounds, constr_viol_tol 1e-4; SQP's
+#: tol_pr; an iterate stopped by the real-time budget) is no such guarantee, hence the projection.
+EQ8_TOL = 1e-12
+#: Relative margin by which the projection tightens the discs of (8) (a_max and v_limit scaled by
+#: 1 - margin), so that a projected input satisfies (8) after rounding.
+PROJECTION_MARGIN = 1e-9
 #: Default iteration budget of the N > 1 solves (a real-time iteration scheme: the solve is warm
 #: started from the shifted previous plan, so a few iterations per step track the optimum;
 #: studies/nlp_timing.py measures the cost it leaves on the table).
@@ -163,6 +175,81 @@ def _sqp_options(hessian: str, max_iter: int) -> dict:
     }
 
 
+def _as_applied(u: np.ndarray) -> np.ndarray:
+    """The acceleration vector the UAV applies for the input u: g_r(a, theta) of (1) at a = |u|, theta = atan2."""
+    a, th = math.hypot(u[0], u[1]), math.atan2(u[1], u[0])
+    return np.array([a * math.cos(th), a * math.sin(th)])
+
+
+def _block_violation(u: np.ndarray, v: np.ndarray, T: float, steps: int, a_max: float, v_limit: float) -> float:
+    """Largest violation of (8) when u is held ``steps`` steps from velocity v (open loop, (3)).
+
+    max(|u| - a_max, max_m ||v + m T u|| - v_limit), m = 1..steps, with the velocity rolled out
+    step by step (v <- v + T u) as the plan is applied; <= 0 when (8) holds at every step.
+    """
+    worst = math.hypot(u[0], u[1]) - a_max
+    for _ in range(steps):
+        v = v + T * u
+        worst = max(worst, math.hypot(v[0], v[1]) - v_limit)
+    return worst
+
+
+def project_onto_discs(u: np.ndarray, centres: list[np.ndarray], radii: list[float]) -> np.ndarray | None:
+    """Euclidean projection of a point of the plane onto an intersection of closed discs.
+
+    Used for the input constraints (8) of one (block of) step(s), each of which is a disc in the
+    acceleration plane: |u| <= a_max and ||v + m T u|| <= v_limit, i.e. ||u + v / (m T)|| <=
+    v_limit / (m T). The projection p of u onto the (convex) intersection C is u itself if u is
+    in C; otherwise p lies on the boundary of C, where either one constraint is active (p is the
+    projection of u onto that disc) or at least two are (p is an intersection point of two of the
+    circles). The nearest of those candidates that lies in every disc is therefore p.
+
+    Parameters
+    ----------
+    u : (2,) ndarray
+    centres : list of (2,) ndarray
+    radii : list of float
+        Non-negative.
+
+    Returns
+    -------
+    (2,) ndarray or None
+        The projection, None if the discs have no common point. "In a disc" is decided to the
+        rounding of the arithmetic, ||p - c|| <= r + 1e-12 (r + |p| + |c|); callers that need a
+        strict guarantee shrink the radii (:data:`PROJECTION_MARGIN`) and check the result.
+    """
+    u = np.asarray(u, dtype=float)
+    cs = [np.asarray(c, dtype=float) for c in centres]
+    rs = [float(r) for r in radii]
+
+    def inside(p: np.ndarray) -> bool:  # to the rounding of p - c (relative to the magnitudes involved)
+        s = math.hypot(p[0], p[1])
+        return all(math.hypot(*(p - c)) <= r + 1e-12 * (r + s + math.hypot(c[0], c[1]))
+                   for c, r in zip(cs, rs, strict=True))
+
+    if inside(u):
+        return u.copy()
+    cands: list[np.ndarray] = []
+    for c, r in zip(cs, rs, strict=True):
+        d = u - c
+        n = math.hypot(d[0], d[1])
+        cands.append(c + (r / n) * d if n > 0.0 else c.copy())
+    for i in range(len(cs)):
+        for j in range(i + 1, len(cs)):
+            e = cs[j] - cs[i]
+            d = math.hypot(e[0], e[1])
+            if d == 0.0 or d > rs[i] + rs[j] or d < abs(rs[i] - rs[j]):
+                continue  # concentric, disjoint or nested circles: no intersection point
+            a = (d * d + rs[i] ** 2 - rs[j] ** 2) / (2.0 * d)
+            h = math.sqrt(max(rs[i] ** 2 - a * a, 0.0))
+            m, perp = cs[i] + (a / d) * e, np.array([-e[1], e[0]]) / d
+            cands += [m + h * perp, m - h * perp]
+    feasible = [p for p in cands if inside(p)]
+    if not feasible:
+        return None
+    return min(feasible, key=lambda p: math.hypot(*(p - u)))
+
+
 @dataclass
 class NLPStats:
     """Counters over the planner's lifetime.
@@ -174,7 +261,7 @@ class NLPStats:
     failures : solves that raised, returned non-finite values or did not report success
     capped : solves stopped by the iteration budget ``max_iter`` whose iterate was used (only with
         ``accept_capped=True``; not failures)
-    rejected : successful solves whose projected solution still violated (8) by more than 1e-6
+    rejected : successful solves whose projected solution still violated (8) by more than EQ8_TOL
     grid_wins : steps where the coarse-grid candidate was returned because no NLP solution beat it
     fallbacks : steps where every solve failed and the grid planned (``fallback=True``)
     """
@@ -384,30 +471,61 @@ class NLPPlanner:
         return U[:, :: self.move_block].copy()
 
     def _project(self, U: np.ndarray, v0: np.ndarray, v_limit: float) -> tuple[np.ndarray, float]:
-        """Project each u_j onto (8) (speed disc, then |u| <= a_max) along the open-loop velocity.
+        """Project a block-structured plan onto (8) at every horizon step, block by block.
 
-        Returns the projected (2, N) inputs and the largest remaining violation of (8).
+        Block b (steps j0..j0+L-1, L <= K) holds one input u along the open-loop velocity of (3),
+        v_{j+1} = v_j + T u, from the block's start velocity v. Constraint (8) over the block,
+        |u| <= a_max and ||v + m T u|| <= v_limit for m = 1..L, is the intersection of three discs
+        in the u plane (the speed discs of m = 1 and m = L imply those of 1 < m < L by convexity,
+        v + m T u being a convex combination of v + T u and v + L T u). An input violating it at all
+        (even by rounding: a held input at |u| = a_max (1 + 1e-16) would fail the exact check of
+        :class:`momp_opt.solvers.blocking.MoveBlocking`) is replaced by its Euclidean projection
+        (:func:`project_onto_discs`) onto those discs tightened by the relative margin
+        :data:`PROJECTION_MARGIN` (so that rounding cannot push it back out), stored as the UAV
+        applies it, g_r(a, theta) of (1) with a = |u|, theta = atan2(u_y, u_x); an input that
+        satisfies (8) is kept bit for bit. (8) is then re-evaluated on the rollout of the stored
+        plan (the (a, theta) round trip moves an input by a few ulp, far below :data:`EQ8_TOL`).
+
+        Parameters
+        ----------
+        U : (2, N) ndarray
+            Per-step inputs, constant over each block of ``move_block`` steps (block b's input is
+            taken at its first step).
+        v0 : (2,) ndarray
+            Velocity estimate at step k.
+        v_limit : float
+            v_max or v'_max of (41).
+
+        Returns
+        -------
+        U : (2, N) ndarray
+            The projected plan, block structured (``_expand(_blocks(U)) == U``).
+        worst : float
+            Largest violation of (8) along the projected plan's rollout (m/s or m/s^2, 0 if none);
+            beyond :data:`EQ8_TOL` only when the block's discs do not intersect (no held input
+            satisfies (8), e.g. a first block starting above the speed limit).
         """
         sc = self.scenario
-        U = U.copy()
+        T, a_max, K = sc.T, sc.a_max, self.move_block
+        U = np.asarray(U, dtype=float)
+        out = np.empty_like(U)
         v = np.asarray(v0, dtype=float).copy()
         worst = 0.0
-        for j in range(U.shape[1]):
-            u = U[:, j]
-            vn = v + sc.T * u
-            s = math.hypot(vn[0], vn[1])
-            if s > v_limit:
-                u = (vn * (v_limit / s) - v) / sc.T
-            a = math.hypot(u[0], u[1])
-            if a > sc.a_max:
-                u = u * (sc.a_max / a)
-            # (a, theta) is what the UAV applies: evaluate (8) on exactly that representation
-            a, th = math.hypot(u[0], u[1]), math.atan2(u[1], u[0])
-            u = np.array([a * math.cos(th), a * math.sin(th)])
-            v = v + sc.T * u
-            worst = max(worst, a - sc.a_max, math.hypot(v[0], v[1]) - v_limit)
-            U[:, j] = u
-        return U, worst
+        shrink = 1.0 - PROJECTION_MARGIN
+        for j0 in range(0, U.shape[1], K):
+            L = min(K, U.shape[1] - j0)
+            u = U[:, j0].copy()
+            if _block_violation(u, v, T, L, a_max, v_limit) > 0.0:
+                centres = [np.zeros(2), -v / T, -v / (L * T)]
+                radii = [shrink * a_max, shrink * v_limit / T, shrink * v_limit / (L * T)]
+                p = project_onto_discs(u, centres[: 3 if L > 1 else 2], radii[: 3 if L > 1 else 2])
+                if p is not None:
+                    u = _as_applied(p)
+            worst = max(worst, _block_violation(u, v, T, L, a_max, v_limit))
+            for j in range(j0, j0 + L):
+                out[:, j] = u
+                v = v + T * u
+        return out, float(worst)
 
     def _hold_sequence(self, u0: np.ndarray, v0: np.ndarray, v_limit: float) -> np.ndarray:
         """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards (feasible if u0 is).
@@ -516,8 +634,20 @@ class NLPPlanner:
         if idx.size:
             greedy = self.coarse.costs(problem, idx)
             order = np.argsort(greedy, kind="stable")[: max(self.n_starts, 1)]
-            grid_seqs = [self._hold_sequence(self.coarse.accel[idx[i]], v0, problem.v_limit) for i in order]
-            grid_costs = greedy[order] if self.horizon == 1 else self._costs(problem, params, grid_seqs)
+            # each candidate held over its first block (and further blocks while (8) allows): with
+            # K > 1 the hold of the first block is projected onto (8) at each of its K steps
+            held = [self._project(self._hold_sequence(self.coarse.accel[idx[i]], v0, problem.v_limit), v0,
+                                  problem.v_limit) for i in order]
+            keep = [i for i, (_, viol) in enumerate(held) if viol <= EQ8_TOL]
+            grid_seqs = [held[i][0] for i in keep]
+            if self.horizon == 1:  # the greedy costs hold for the inputs the projection kept bit for bit
+                moved = [i for i, k in enumerate(keep) if not np.array_equal(grid_seqs[i][:, 0],
+                                                                              self.coarse.accel[idx[order[k]]])]
+                grid_costs = greedy[order][keep]
+                if moved:
+                    grid_costs[moved] = self._costs(problem, params, [grid_seqs[i] for i in moved])
+            else:
+                grid_costs = self._costs(problem, params, grid_seqs)
 
         # 2. starts: the previous solution (shifted by one block) and the best grid candidates (or the brake)
         if not grid_seqs and not self._brake_feasible(problem):
@@ -540,7 +670,7 @@ class NLPPlanner:
                 continue
             n_ok += 1
             U, viol = self._project(U, v0, problem.v_limit)
-            if viol > FEAS_TOL:
+            if viol > EQ8_TOL:
                 self.stats.rejected += 1
                 continue
             sols.append(U)
@@ -550,7 +680,9 @@ class NLPPlanner:
             fb = self.fallback.plan(problem)
             if fb.feasible:
                 u = np.array([fb.a * math.cos(fb.theta), fb.a * math.sin(fb.theta)])
-                sols.append(self._hold_sequence(u, v0, problem.v_limit))
+                U, viol = self._project(self._hold_sequence(u, v0, problem.v_limit), v0, problem.v_limit)
+                if viol <= EQ8_TOL:
+                    sols.append(U)
         costs = self._costs(problem, params, sols)
 
         # 4. the best solution unless the best grid candidate is at least as good
@@ -583,9 +715,17 @@ class NLPPlanner:
         return PlanResult(a, theta, cost, feasible=ok, fallback=failed)
 
     def _result(self, U: np.ndarray, cost: float, fallback: bool) -> PlanResult:
+        """Store the plan U (2, N), projected onto (8) by :meth:`_project`, and return its u_0.
+
+        U is block structured, so the stored block inputs expand back to exactly U: the plan
+        that was checked against (8) is the one held, shifted into the next warm start and applied.
+        """
         self._prev = self._blocks(U)
         ux, uy = float(U[0, 0]), float(U[1, 0])
         return PlanResult(math.hypot(ux, uy), math.atan2(uy, ux), cost, feasible=True, fallback=fallback)
 
 
-__all__ = ["JIT_ENV", "NLPPlanner", "NLPStats", "RTI_MAX_ITER", "SOLVERS", "compiled_function", "jit_cache_dir"]
+__all__ = [
+    "EQ8_TOL", "FEAS_TOL", "JIT_ENV", "NLPPlanner", "NLPStats", "PROJECTION_MARGIN", "RTI_MAX_ITER", "SOLVERS",
+    "compiled_function", "jit_cache_dir", "project_onto_discs",
+]

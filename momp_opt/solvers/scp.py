@@ -48,7 +48,8 @@ N = 10, for the same costs.
 
 The planner (:class:`SCPPlanner`) is a drop-in peer of :class:`momp_opt.solvers.nlp.NLPPlanner` and
 reuses its step logic: coarse-grid candidates and the shifted previous solution as starts, projection
-onto (8) with the 1e-6 acceptance test, never worse than the coarse grid, grid fallback (counted in
+onto (8) at every horizon step (its stored plans satisfy (8) to :data:`momp_opt.solvers.nlp.EQ8_TOL`,
+float rounding, whatever Clarabel's feasibility tolerance), never worse than the coarse grid, grid fallback (counted in
 ``stats.fallbacks``) when every start fails, braking when no input satisfies (8). A start *fails*
 when a subproblem is not solved to optimality (Clarabel status not ``Solved`` at the tolerances of
 :data:`CLARABEL_DEFAULTS`, nor with the :data:`RETRY_SETTINGS` after an "almost solved", or a non-finite
@@ -78,7 +79,7 @@ from scipy import sparse
 from momp_opt.config import Scenario
 from momp_opt.models import VEL
 from momp_opt.solvers.base import PlanningProblem
-from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner, NLPStats
+from momp_opt.solvers.nlp import EQ8_TOL, NLPPlanner, NLPStats
 from momp_opt.symbolic import build_belief_function
 
 BACKENDS = ("direct", "cvxpy")
@@ -553,7 +554,7 @@ class SCPPlanner(NLPPlanner):
         def fail(status: str, cost0: float = float("nan")) -> SCPRun:
             return SCPRun(None, cost0, float("nan"), iters, accepted, status)
 
-        if viol > FEAS_TOL:  # restoration: the subproblem over all of (8)
+        if viol > EQ8_TOL:  # restoration: the subproblem over all of (8)
             q = lin1 + w2 * g2
             x, _ = self._subproblem(ConvexSubproblem.theta(q, w1, v0, vlim, w, self.max_radius))
             iters += 1
