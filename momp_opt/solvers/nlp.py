@@ -528,10 +528,12 @@ class NLPPlanner:
         return out, float(worst)
 
     def _hold_sequence(self, u0: np.ndarray, v0: np.ndarray, v_limit: float) -> np.ndarray:
-        """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards (feasible if u0 is).
+        """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards.
 
         With move blocking the sequence switches to coasting at a block boundary, so it is block
-        structured too (the first block always holds u0).
+        structured too. The first block always holds u0: for K = 1 the sequence satisfies (8) if
+        u0 does at the first step; for K > 1 u0 may violate (8) within the first block, and
+        :meth:`plan` projects the sequence (:meth:`_project`) before using it.
         """
         N, K, T = self.horizon, self.move_block, self.scenario.T
         U = np.zeros((2, N))
