@@ -1,16 +1,57 @@
-"""Shared fixtures: the shipped scenarios, short/coarse variants and small random-matrix helpers."""
+"""Shared fixtures: the shipped scenarios, short/coarse variants and small random-matrix helpers.
+
+Hypothesis profiles (loaded here, before the test modules are imported, so that every test's
+``@settings`` inherits from the loaded profile):
+
+- ``ci``, loaded when the environment variable ``CI`` is set (to anything but ``""``, ``0``,
+  ``false`` or ``no``): derandomized (examples drawn from a seed derived from each test, so every
+  run tests the same examples), no example database, a fixed ``max_examples`` of
+  :data:`CI_MAX_EXAMPLES` for tests that do not set their own, and the reproduction blob printed
+  on failure;
+- ``dev`` otherwise: random examples (``--hypothesis-seed=N`` makes a run reproducible), the local
+  example database replaying earlier failures, blob printed.
+
+``--hypothesis-profile=NAME`` overrides either. Neither has a deadline or the too_slow health
+check: the planner tests solve NLPs whose time depends on the machine's load, and a timing is no
+property of the planner. Both are registered from hypothesis' ``default`` profile (hypothesis
+itself loads a built-in ``ci`` profile when ``CI`` is set, which the one here replaces). The
+broader property runs (the same properties with many more examples) are the tests marked
+``slow``, run with ``-m slow``.
+"""
 
 from __future__ import annotations
 
 import copy
+import os
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, settings
 
 from momp_opt.config import load_scenario, scenario_from_dict
 from momp_opt.models import SystemModel
+
+#: max_examples of the ci profile (hypothesis' default) for tests without their own setting.
+CI_MAX_EXAMPLES = 100
+
+
+def ci_requested(environ=os.environ) -> bool:
+    """Whether the environment asks for the deterministic ``ci`` profile (``CI`` set, not 0/false)."""
+    return environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+# both from hypothesis' own defaults: with CI set hypothesis has already loaded its built-in "ci"
+# profile (which this one replaces), and a profile inherits from the loaded one unless told otherwise
+# HealthCheck.too_slow (data generation timed against the wall clock) is suppressed as hypothesis'
+# own ci profile does: like the deadline, it would make a run's outcome depend on the machine's load
+_BASE = settings.get_profile("default")
+_UNTIMED = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
+settings.register_profile("ci", _BASE, derandomize=True, database=None, max_examples=CI_MAX_EXAMPLES,
+                          print_blob=True, **_UNTIMED)
+settings.register_profile("dev", _BASE, print_blob=True, **_UNTIMED)
+settings.load_profile("ci" if ci_requested() else "dev")
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
