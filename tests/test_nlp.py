@@ -356,3 +356,26 @@ def test_compiled_objective_matches_sx(tmp_path, monkeypatch):
         assert a.a == pytest.approx(b.a, abs=1e-6) and a.theta == pytest.approx(b.theta, abs=1e-6)
     again = NLPPlanner(_SC, "sqp", horizon=1, jit=True)  # loaded from the cache, nothing recompiled
     assert list(tmp_path.glob("*.so")) == libs and again.jit
+
+
+def test_compiled_objective_with_exact_hessian(tmp_path, monkeypatch):
+    """MOMP_NLP_JIT=1 with greedy IPOPT (exact Hessian by default): the compiled library carries the
+    second derivatives the Hessian of the Lagrangian needs, and the plans are those of the SX solver."""
+    monkeypatch.setenv("MOMP_JIT_CACHE", str(tmp_path))
+    monkeypatch.setenv("MOMP_NLP_JIT", "1")
+    jit = NLPPlanner(_SC, "ipopt")
+    assert jit.jit and jit.hessian == "exact"
+    libs = sorted(tmp_path.glob("*.so"))
+    assert len(libs) == 1
+    sx = NLPPlanner(_SC, "ipopt", jit=False)
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        problem = _problem(rng.uniform(-50, 450, 2), rng.uniform(-10, 10, 2), 0.1, (0.0, 1.0), False)
+        a, b = jit.plan(problem), sx.plan(problem)
+        assert a.cost == pytest.approx(b.cost, rel=1e-9)
+        assert a.a == pytest.approx(b.a, abs=1e-6) and a.theta == pytest.approx(b.theta, abs=1e-6)
+    assert jit.stats.failures == 0 and jit.stats.solves >= 3 and jit.stats.grid_wins < 3  # the NLP did solve
+    # the first-order library (limited-memory Hessian) is a separate file; the second-order one is reused
+    NLPPlanner(_SC, "sqp", jit=True)
+    NLPPlanner(_SC, "ipopt", jit=True)
+    assert len(list(tmp_path.glob("*.so"))) == 2 and set(libs) <= set(tmp_path.glob("*.so"))

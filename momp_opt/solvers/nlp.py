@@ -119,7 +119,7 @@ def jit_cache_dir() -> Path:
     return Path(os.environ.get(JIT_CACHE_ENV, Path.home() / ".cache" / "momp_opt" / "jit"))
 
 
-def compiled_function(fn: ca.Function, key: str) -> ca.Function:
+def compiled_function(fn: ca.Function, key: str, second_order: bool = False) -> ca.Function:
     """``fn`` (SX, scalar output) as compiled C with its Jacobian and reverse derivative, cached on disk.
 
     The library is ``jit_cache_dir() / <name>_<hash>.so`` with the hash of ``key`` (which must
@@ -128,16 +128,25 @@ def compiled_function(fn: ca.Function, key: str) -> ca.Function:
     loaded with :func:`casadi.external` afterwards, also by other processes. Compiling writes to a
     temporary directory and renames atomically, so concurrent processes do not see partial files.
 
+    A :func:`casadi.external` function has only the derivatives compiled into its library. With
+    ``second_order`` the library also holds the forward derivative of the reverse derivative
+    (``fwd1_adj1_<name>``, forward-over-reverse), which CasADi differentiates the gradient with to
+    build the exact Hessian of the Lagrangian (IPOPT / SQP with ``hessian="exact"``); a separate
+    library (its own hash), so first-order users do not compile it.
+
     Parameters
     ----------
     fn : casadi.Function
     key : str
+    second_order : bool, optional
+        Also compile the second derivatives (default False).
 
     Returns
     -------
     casadi.Function (external)
     """
-    h = hashlib.sha256("|".join([key, ca.__version__, " ".join(JIT_FLAGS), _JIT_VERSION]).encode()).hexdigest()[:16]
+    parts = [key, ca.__version__, " ".join(JIT_FLAGS), _JIT_VERSION] + (["fwd1_adj1"] if second_order else [])
+    h = hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
     name = fn.name()
     lib = jit_cache_dir() / f"{name}_{h}.so"
     if str(lib) in _EXTERNALS:
@@ -148,7 +157,10 @@ def compiled_function(fn: ca.Function, key: str) -> ca.Function:
             cg = ca.CodeGenerator(f"{name}.c")
             cg.add(fn)
             cg.add(fn.jacobian())
-            cg.add(fn.reverse(1))
+            adj = fn.reverse(1)
+            cg.add(adj)
+            if second_order:
+                cg.add(adj.forward(1))
             cg.generate(tmp + os.sep)
             out = Path(tmp) / f"{name}.so"
             gcc = shutil.which("gcc") or "gcc"
@@ -317,11 +329,14 @@ class NLPPlanner:
         grid, so the planner's guarantees hold. Counted in ``stats.capped``. Default: True for
         N > 1, False for N = 1.
     jit : bool, optional
-        Evaluate the objective (and its gradient) of the general solver as compiled C
-        (:func:`compiled_function`, cached on disk; the first build per scenario shape, N and K
-        compiles for minutes). Same mathematics, 4-5 times less time per SQP iteration at N = 10
-        (studies/nlp_timing.py). Default: the environment variable ``MOMP_NLP_JIT`` (``1`` = on),
-        else off. The w2 = 0 solver is not compiled (its objective is a small quadratic).
+        Evaluate the objective (and its gradient; with ``hessian="exact"`` also its second
+        derivatives, forward-over-reverse, for the Hessian of the Lagrangian) of the general
+        solver as compiled C (:func:`compiled_function`, cached on disk; the first build per
+        scenario shape, N, K and derivative order compiles for minutes, much longer with the
+        second derivatives: 85 s at N = 3 on a loaded 2-core machine). Same mathematics, 4-5 times
+        less time per SQP iteration at N = 10 (studies/nlp_timing.py). Default: the environment
+        variable ``MOMP_NLP_JIT`` (``1`` = on), else off. The w2 = 0 solver is not compiled (its
+        objective is a small quadratic).
     fallback : Planner, optional
         Used when every solve fails; default GridPlanner(scenario).
     solver_options : mapping, optional
@@ -435,7 +450,7 @@ class NLPPlanner:
         if self.jit:
             name = f"momp_cost_m{model.n_sops}_N{N}_K{self.move_block}"
             key = repr((_cache_key(model, self.R, N, SMOOTH_EPS), self.move_block, tuple(sc.waypoint)))
-            cost = compiled_function(ca.Function(name, [w, params], [f_w]), key)
+            cost = compiled_function(ca.Function(name, [w, params], [f_w]), key, second_order=self.hessian == "exact")
             gfun = ca.Function("g", [w, params], [g])
             wm, pm = ca.MX.sym("w", w.numel()), ca.MX.sym("p", params.numel())
             self._solver = ca.nlpsol(base, plugin, {"x": wm, "p": pm, "f": cost(wm, pm), "g": gfun(wm, pm)},
