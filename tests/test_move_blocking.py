@@ -241,7 +241,7 @@ def test_blocked_horizon_output_satisfies_eq8_over_the_horizon(x, y, speed_frac,
 
 
 @pytest.mark.slow
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=1000, deadline=None)
 @given(**_EQ8_CASES)
 def test_blocked_horizon_output_satisfies_eq8_broad(x, y, speed_frac, heading, weights, capped, planner):
     _blocked_plan_satisfies_eq8(x, y, speed_frac, heading, weights, capped, planner)

@@ -102,7 +102,7 @@ def test_horizon_plan_satisfies_eq8_at_every_step(x, y, speed_frac, heading, shr
 
 
 @pytest.mark.slow
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(**_PLAN_CASES)
 def test_horizon_plan_satisfies_eq8_broad(x, y, speed_frac, heading, shrink, weights, capped, planner, warm):
     _horizon_plan_satisfies_eq8(x, y, speed_frac, heading, shrink, weights, capped, planner, warm)
