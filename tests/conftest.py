@@ -1,16 +1,57 @@
-"""Shared fixtures: the shipped scenarios, short/coarse variants and small random-matrix helpers."""
+"""Shared fixtures: the shipped scenarios, short/coarse variants and small random-matrix helpers.
+
+Hypothesis profiles (loaded here, before the test modules are imported, so that every test's
+``@settings`` inherits from the loaded profile):
+
+- ``ci``, loaded when the environment variable ``CI`` is set (to anything but ``""``, ``0``,
+  ``false`` or ``no``): derandomized (examples drawn from a seed derived from each test, so every
+  run tests the same examples), no example database, a fixed ``max_examples`` of
+  :data:`CI_MAX_EXAMPLES` for tests that do not set their own, and the reproduction blob printed
+  on failure;
+- ``dev`` otherwise: random examples (``--hypothesis-seed=N`` makes a run reproducible), the local
+  example database replaying earlier failures, blob printed.
+
+``--hypothesis-profile=NAME`` overrides either. Neither has a deadline or the too_slow health
+check: the planner tests solve NLPs whose time depends on the machine's load, and a timing is no
+property of the planner. Both are registered from hypothesis' ``default`` profile (hypothesis
+itself loads a built-in ``ci`` profile when ``CI`` is set, which the one here replaces). The
+broader property runs (the same properties with many more examples) are the tests marked
+``slow``, run with ``-m slow``.
+"""
 
 from __future__ import annotations
 
 import copy
+import os
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, settings
 
 from momp_opt.config import load_scenario, scenario_from_dict
 from momp_opt.models import SystemModel
+
+#: max_examples of the ci profile (hypothesis' default) for tests without their own setting.
+CI_MAX_EXAMPLES = 100
+
+
+def ci_requested(environ=os.environ) -> bool:
+    """Whether the environment asks for the deterministic ``ci`` profile (``CI`` set, not 0/false)."""
+    return environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+# both from hypothesis' own defaults: with CI set hypothesis has already loaded its built-in "ci"
+# profile (which this one replaces), and a profile inherits from the loaded one unless told otherwise
+# HealthCheck.too_slow (data generation timed against the wall clock) is suppressed as hypothesis'
+# own ci profile does: like the deadline, it would make a run's outcome depend on the machine's load
+_BASE = settings.get_profile("default")
+_UNTIMED = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
+settings.register_profile("ci", _BASE, derandomize=True, database=None, max_examples=CI_MAX_EXAMPLES,
+                          print_blob=True, **_UNTIMED)
+settings.register_profile("dev", _BASE, print_blob=True, **_UNTIMED)
+settings.load_profile("ci" if ci_requested() else "dev")
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -86,3 +127,37 @@ def one_sop_sc(paper_raw):
     d = copy.deepcopy(paper_raw)
     d["sop"] = d["sop"][:1]
     return scenario_from_dict(d)
+
+
+def assert_plan_satisfies_eq8(sc, planner, problem, res, tol: float | None = None) -> None:
+    """The whole open-loop plan an N-step planner stored satisfies (8) at every horizon step.
+
+    ``planner._prev`` (block inputs) expanded over the horizon, each input converted to the (a, theta)
+    the UAV applies and back through g_r of (1), rolled out along the open-loop velocity of (3):
+    |u_j| <= a_max and ||v_j + T u_j|| <= v_limit for every j, to ``tol`` (default the planner's
+    guarantee ``EQ8_TOL``). The plan must be constant over each block of ``move_block`` steps and
+    start with the returned input. Without a stored plan (braking) only the returned input is checked;
+    an infeasible result must be one where no input can satisfy (8).
+    """
+    from momp_opt.models import VEL, accel_vector
+    from momp_opt.solvers.nlp import EQ8_TOL
+
+    tol = EQ8_TOL if tol is None else tol
+    v = np.asarray(problem.mean[VEL], dtype=float).copy()
+    if not res.feasible:
+        assert np.linalg.norm(v) - sc.T * sc.a_max > problem.v_limit
+        return
+    assert res.a <= sc.a_max + tol
+    if planner._prev is None:
+        assert np.linalg.norm(v + sc.T * accel_vector(res.a, res.theta)) <= problem.v_limit + tol
+        return
+    U = planner._expand(planner._prev)
+    K = planner.move_block
+    assert U.shape == (2, planner.horizon)
+    assert np.allclose(U[:, 0], accel_vector(res.a, res.theta), rtol=0, atol=1e-12)
+    for j in range(planner.horizon):
+        assert np.array_equal(U[:, j], U[:, (j // K) * K])  # constant over each block
+        u = accel_vector(float(np.hypot(U[0, j], U[1, j])), float(np.arctan2(U[1, j], U[0, j])))
+        assert np.linalg.norm(u) <= sc.a_max + tol, (j, np.linalg.norm(u))
+        v = v + sc.T * u
+        assert np.linalg.norm(v) <= problem.v_limit + tol, (j, np.linalg.norm(v), problem.v_limit)
