@@ -85,7 +85,6 @@ def test_every_module_has_a_layer():
     assert units <= set(RANK), f"modules without a layer: {sorted(units - set(RANK))}"
 
 
-@pytest.mark.xfail(strict=True, reason="plots/cli.py moves into cli/ (in progress)")
 def test_no_module_imports_a_layer_above_its_own():
     upward = []
     for name, deps in graph().items():

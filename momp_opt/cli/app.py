@@ -10,6 +10,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from momp_opt.cli import plots, studies, study
 from momp_opt.cli.types import nonnegative as _nonnegative
 from momp_opt.cli.types import positive as _positive
 from momp_opt.cli.types import strategies as _strategies
@@ -45,15 +46,10 @@ class ArgumentParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
-# Modules that contribute subcommands: each has ``add_commands(subparsers)``, which adds its parsers
-# and sets ``func`` (``args -> exit code``) on each.
-COMMAND_MODULES: tuple[str, ...] = ("momp_opt.cli.study", "momp_opt.plots.cli", "momp_opt.cli.studies")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of the ``momp`` command."""
-    import importlib
-
     from momp_opt import __version__
 
     p = ArgumentParser(prog="momp", description=DESCRIPTION)
@@ -92,8 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="store_true", help="replace the mission already in --out")
     mc.set_defaults(func=_with_scenario(_cmd_mc))
     run.set_defaults(func=_with_scenario(_cmd_run))
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).add_commands(sub)
+    # each adds its parsers and sets ``func`` (``args -> exit code``) on each
+    study.add_commands(sub)
+    plots.add_commands(sub)
+    studies.add_commands(sub)
     return p
 
 

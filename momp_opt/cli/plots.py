@@ -23,7 +23,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from momp_opt.cli import _nonnegative, _positive, _strategies
+from momp_opt.cli.types import nonnegative as _nonnegative
+from momp_opt.cli.types import positive as _positive
+from momp_opt.cli.types import strategies as _strategies
 from momp_opt.config import ConfigError, load_scenario
 
 DEFAULT_DPI = 130
