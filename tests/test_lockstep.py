@@ -14,20 +14,22 @@ from conftest import PAPER_EXPERIMENT, random_spd
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from momp_opt import belief, load_scenario, lockstep
+from momp_opt import belief, load_scenario
 from momp_opt.estimation import ekf as ekf_module
 from momp_opt.estimation.ekf import ExtendedKalmanFilter, ekf_predict_stacked, ekf_update_stacked
-from momp_opt.lockstep import run_lockstep, supports
-from momp_opt.models import SystemModel
-from momp_opt.simulation import (
+from momp_opt.mission import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
     STATUS_TIMEOUT,
     MissionNoise,
     TruthSimulator,
     initial_belief,
+    lockstep,
+    run_lockstep,
     run_mission,
+    supports,
 )
+from momp_opt.models import SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 

@@ -10,8 +10,7 @@ from scipy import stats
 
 from momp_opt import criteria
 from momp_opt.config import STRATEGY_NAMES
-from momp_opt.models import SystemModel
-from momp_opt.simulation import (
+from momp_opt.mission import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
     STATUS_TIMEOUT,
@@ -22,6 +21,7 @@ from momp_opt.simulation import (
     prior_covariance,
     run_mission,
 )
+from momp_opt.models import SystemModel
 from momp_opt.solvers import PlanResult
 
 

@@ -1,0 +1,260 @@
+"""Lockstep batched Monte Carlo: many missions flown together as stacked numpy arrays.
+
+Missions of a Monte Carlo are independent and all start at k = 0, so they can advance in lockstep:
+at step k every still-active mission runs the stopping test, plans, moves its truth and updates its
+EKF, and all of that is done with one set of stacked array operations over the active missions
+(finished missions drop out). Most of the cost of one mission step is fixed numpy call overhead on
+small arrays; stacking B missions pays it once for all of them.
+
+Exactness. :func:`run_lockstep` returns for each mission exactly what
+:func:`momp_opt.mission.loop.run_mission` ``(scenario, strategy, seed, record=False)`` returns (every
+field but ``wall_time``), bit for bit, whatever the batch. This holds by construction: the
+one-mission path uses the same stacked kernels with a batch of one —
+:func:`momp_opt.estimation.ekf.ekf_predict_stacked` / :func:`~momp_opt.estimation.ekf.ekf_update_stacked`
+(the EKF, Section III-F), :meth:`momp_opt.solvers.grid.GridPlanner.plan_stacked` (the grid search of
+(40), with :func:`momp_opt.belief.posterior_position_terms_stacked` for J2 of (39)),
+:meth:`momp_opt.mission.truth.TruthSimulator.step_stacked` and ``measure_stacked`` (the truth of (1)-(12))
+and :func:`momp_opt.mission.record.nees_stacked` — and those kernels are batch-invariant: they use only
+elementwise operations across missions and numpy's per-matrix BLAS/LAPACK loops, never a reduction
+across the batch axis. The scalar rules of a strategy (indicator (48)/(53), speed cap (41),
+stopping test (42)) are evaluated per mission with the very functions run_mission calls
+(:func:`momp_opt.mission.step.stop_test` and :func:`~momp_opt.mission.step.planning_terms`), and
+the anchor's next state is :func:`~momp_opt.mission.step.next_anchor_state` of the stacked
+anchors. ``tests/test_lockstep.py`` checks the equality.
+
+``wall_time`` of each result is its share of the batch's wall time, in proportion to its number of
+filter updates (steps + 1), so the shares add up to the batch's wall time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from momp_opt.config import STRATEGY_NAMES, Scenario
+from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
+from momp_opt.mission.record import (
+    STATUS_DECLARED,
+    STATUS_DIVERGED,
+    STATUS_TIMEOUT,
+    MissionResult,
+    mission_result,
+    nees_stacked,
+)
+from momp_opt.mission.step import next_anchor_state, planning_terms, stop_test
+from momp_opt.mission.truth import MissionNoise, TruthSimulator, initial_belief, initial_truth
+from momp_opt.models import POS, SystemModel
+from momp_opt.solvers.grid import GridPlanner
+from momp_opt.strategies import Strategy
+
+SOLVER = "grid"
+
+
+def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool:
+    """Whether :func:`run_lockstep` handles these settings (else fly each mission with run_mission).
+
+    Supported: the paper's grid search (``solver = "grid"``, greedy ``horizon = 1``, no move
+    blocking, braking when (8) is infeasible) with the paper's EKF (``estimator.kind = "ekf"``), for
+    all strategies and any weight mode or stopping inflation.
+    """
+    planner = scenario.planner
+    return (
+        solver == SOLVER
+        and horizon == 1
+        and scenario.estimator.kind == "ekf"
+        and getattr(planner, "move_block", 1) == 1
+        and planner.infeasible_policy == "brake"
+    )
+
+
+def _check_missions(missions: Sequence[tuple[str, int]]) -> list[tuple[str, int]]:
+    out = []
+    for i, item in enumerate(missions):
+        try:
+            strategy, seed = item
+        except (TypeError, ValueError):
+            raise ValueError(f"missions[{i}]: expected a (strategy, seed) pair, got {item!r}") from None
+        if strategy not in STRATEGY_NAMES:
+            raise ValueError(f"missions[{i}]: unknown strategy {strategy!r} (choose from {', '.join(STRATEGY_NAMES)})")
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"missions[{i}]: seed must be a non-negative integer, got {seed!r}")
+        out.append((strategy, int(seed)))
+    return out
+
+
+def _valid_rows(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Per row: finite mean and finite positive definite covariance (as ``covariance_is_valid``)."""
+    ok = np.isfinite(cov).all(axis=(1, 2)) & np.isfinite(mean).all(axis=1)
+    rows = np.flatnonzero(ok)
+    try:
+        np.linalg.cholesky(cov[rows])
+    except np.linalg.LinAlgError:  # some factorisation failed: find which, one matrix at a time
+        for r in rows:
+            try:
+                np.linalg.cholesky(cov[r])
+            except np.linalg.LinAlgError:
+                ok[r] = False
+    return ok
+
+
+def _update_rows(model, R, mean, cov, z, anchor):
+    """Stacked EKF update; rows whose innovation covariance is singular come back with ``failed`` set."""
+    try:
+        new_mean, new_cov, nis = ekf_update_stacked(model, R, mean, cov, z, anchor)
+        return new_mean, new_cov, nis, np.zeros(mean.shape[0], dtype=bool)
+    except np.linalg.LinAlgError:
+        pass
+    new_mean, new_cov = mean.copy(), cov.copy()
+    nis = np.full(mean.shape[0], np.nan)
+    failed = np.zeros(mean.shape[0], dtype=bool)
+    for r in range(mean.shape[0]):  # the same kernel, one row at a time (identical bits)
+        try:
+            m, c, v = ekf_update_stacked(model, R, mean[r : r + 1], cov[r : r + 1], z[r : r + 1], anchor[r : r + 1])
+        except np.linalg.LinAlgError:
+            failed[r] = True
+            continue
+        new_mean[r], new_cov[r], nis[r] = m[0], c[0], v[0]
+    return new_mean, new_cov, nis, failed
+
+
+def run_lockstep(
+    scenario: Scenario,
+    missions: Sequence[tuple[str, int]],
+    solver: str = "grid",
+    horizon: int = 1,
+    model: SystemModel | None = None,
+) -> list[MissionResult]:
+    """Fly many (strategy, seed) missions in lockstep and return their results in input order.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    missions : sequence of (strategy, seed)
+        ``strategy`` in ``naive``, ``momp``, ``adaptive``; ``seed`` fixes the mission's common random
+        numbers exactly as in run_mission. Strategies may be mixed in one batch.
+    solver, horizon : str, int
+        Must satisfy :func:`supports` (the grid search, greedy).
+    model : SystemModel, optional
+        ``SystemModel.from_scenario(scenario)`` if the caller has it (built here otherwise).
+
+    Returns
+    -------
+    list of MissionResult
+        Element i equals ``run_mission(scenario, *missions[i], record=False)`` in every field except
+        ``wall_time``, which is the mission's share of the batch's wall time (proportional to
+        steps + 1). ``record`` is None.
+
+    Notes
+    -----
+    Memory is about 0.3 MB per mission for the pre-drawn noise (paper scenario, 2000 steps) plus
+    the stacked beliefs; the grid planner evaluates J2 in chunks (see
+    :meth:`~momp_opt.solvers.grid.GridPlanner.plan_stacked`), so a batch of a few dozen to a few
+    hundred missions is fine. A mission whose filter diverges ends with status ``diverged`` exactly
+    as in run_mission; the others are unaffected.
+    """
+    if not supports(scenario, solver, horizon):
+        raise ValueError(
+            f"run_lockstep: unsupported settings (solver={solver!r}, horizon={horizon!r}, "
+            f"estimator.kind={scenario.estimator.kind!r}); use run_mission per mission"
+        )
+    missions = _check_missions(missions)
+    started = time.perf_counter()
+    sc = scenario
+    n_total = len(missions)
+    if n_total == 0:
+        return []
+    if model is None:
+        model = SystemModel.from_scenario(sc)
+    planner = GridPlanner(sc)
+    R = np.diag(np.asarray(sc.measurement_variances, dtype=float))
+    strategies = {name: Strategy.from_name(name, sc) for name in {s for s, _ in missions}}
+    noises = [MissionNoise.from_seed(seed, sc) for _, seed in missions]
+    truth = TruthSimulator(sc, model, noises[0])  # its constants drive the stacked truth of every mission
+    process = np.stack([nz.process for nz in noises])
+    measurement = np.stack([nz.measurement for nz in noises])
+    K = sc.n_steps
+    T = sc.T
+
+    # State of the active missions (compacted as missions finish); ids index the input order.
+    ids = np.arange(n_total)
+    X = np.tile(initial_truth(sc), (n_total, 1))
+    anchor = np.tile(np.asarray(sc.anchor.state, dtype=float), (n_total, 1))
+    beliefs = [initial_belief(sc, nz) for nz in noises]
+    mean = np.stack([b.mean for b in beliefs])
+    cov = np.stack([b.cov for b in beliefs])
+    z = truth.measure_stacked(X, anchor, measurement[:, 0])
+    mean, cov, nis, failed = _update_rows(model, R, mean, cov, z, anchor)
+    if failed.any():  # run_mission lets this first update raise; so does the lockstep path
+        raise np.linalg.LinAlgError(f"initial update failed for missions {ids[failed].tolist()}")
+
+    nees_pos = np.full((n_total, K + 1), np.nan)
+    nees_full = np.full((n_total, K + 1), np.nan)
+    nis_series = np.full((n_total, K + 1), np.nan)
+    infeasible = np.zeros(n_total, dtype=np.int64)
+    results: list[MissionResult | None] = [None] * n_total
+    finish_args: dict[int, tuple] = {}
+
+    def finish(rows: np.ndarray, status: str, k: int, X_, mean_, cov_) -> None:
+        for r in rows:
+            i = int(ids[r])
+            finish_args[i] = (status, k, X_[r].copy(), mean_[r].copy(), cov_[r].copy())
+
+    k = 0
+    while ids.size:
+        ok = _valid_rows(mean, cov)
+        if not ok.all():
+            finish(np.flatnonzero(~ok), STATUS_DIVERGED, k, X, mean, cov)
+        keep = ok.copy()
+        rows = np.flatnonzero(ok)
+        if rows.size:
+            err = X[rows] - mean[rows]
+            nees_full[ids[rows], k] = nees_stacked(err, cov[rows])
+            nees_pos[ids[rows], k] = nees_stacked(err[:, POS], cov[rows][:, POS, POS])
+            nis_series[ids[rows], k] = nis[rows]
+        w1 = np.zeros(ids.size)
+        w2 = np.zeros(ids.size)
+        v_limit = np.zeros(ids.size)
+        for r in rows:
+            strat = strategies[missions[ids[r]][0]]
+            r_hat = mean[r, POS]
+            ind, decision = stop_test(strat, r_hat, cov[r, POS, POS])
+            if decision.done:
+                keep[r] = False
+                finish(np.array([r]), STATUS_DECLARED, k, X, mean, cov)
+                continue
+            if k >= K:
+                keep[r] = False
+                finish(np.array([r]), STATUS_TIMEOUT, k, X, mean, cov)
+                continue
+            w1[r], w2[r], v_limit[r] = planning_terms(strat, r_hat, ind)
+        if not keep.all():
+            ids, X, anchor, mean, cov = ids[keep], X[keep], anchor[keep], mean[keep], cov[keep]
+            w1, w2, v_limit = w1[keep], w2[keep], v_limit[keep]
+        if not ids.size:
+            break
+        # The anchor is known: the planner uses its deterministic next clock state.
+        plan = planner.plan_stacked(mean, cov, next_anchor_state(anchor, T), w1, w2, v_limit)
+        infeasible[ids] += ~plan.feasible
+        X, anchor = truth.step_stacked(X, anchor, process[ids, k], plan.a, plan.cos_t, plan.sin_t)
+        mean, cov = ekf_predict_stacked(model, mean, cov, plan.a, plan.cos_t, plan.sin_t)
+        z = truth.measure_stacked(X, anchor, measurement[ids, k + 1])
+        new_mean, new_cov, nis, failed = _update_rows(model, R, mean, cov, z, anchor)
+        k += 1
+        if failed.any():  # run_mission: LinAlgError in the update -> diverged after k + 1 steps
+            finish(np.flatnonzero(failed), STATUS_DIVERGED, k, X, mean, cov)
+            keep = ~failed
+            ids, X, anchor = ids[keep], X[keep], anchor[keep]
+            new_mean, new_cov, nis = new_mean[keep], new_cov[keep], nis[keep]
+        mean, cov = new_mean, new_cov
+
+    wall = time.perf_counter() - started
+    total_updates = sum(args[1] + 1 for args in finish_args.values())
+    for i, (strategy, seed) in enumerate(missions):
+        status, k_i, x_i, m_i, c_i = finish_args[i]
+        results[i] = mission_result(
+            sc, strategy, seed, planner.name, status, k_i, x_i, m_i, c_i, int(infeasible[i]), 0,
+            wall * (k_i + 1) / total_updates, nees_pos[i], nees_full[i], nis_series[i],
+        )
+    return results  # type: ignore[return-value]

@@ -1,0 +1,281 @@
+"""What a mission leaves behind: its per-step record, its result and the consistency metrics.
+
+:class:`StepRecord` is the per-step history (row k after the update at t = k T), :class:`MissionResult`
+the outcome, assembled by :func:`mission_result` for both the one-mission loop and the lockstep
+engine. :func:`nees_stacked` is the NEES / NIS quadratic form of the consistency checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from momp_opt import criteria
+from momp_opt.config import Scenario
+from momp_opt.estimation.ekf import Gaussian
+from momp_opt.models import POS, SOP_DIM, UAV_DIM
+
+STATUS_DECLARED = "declared"
+STATUS_TIMEOUT = "timeout"
+STATUS_DIVERGED = "diverged"
+
+
+def nees_stacked(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """e^T P^-1 e per row for err (B, k) and cov (B, k, k) (LAPACK solve per matrix). Shape (B,)."""
+    sol = np.linalg.solve(cov, err[:, :, None])
+    return (err[:, None, :] @ sol)[:, 0, 0]
+
+
+@dataclass
+class StepRecord:
+    """Per-step history of a mission (row k = after the update at t = k T).
+
+    Attributes
+    ----------
+    t : (K,) s
+    truth : (K, 6) true UAV state
+    estimate : (K, 6) estimated UAV state
+    position_cov : (K, 2, 2) Sigma_r(k|k)
+    sop_estimate : (K, m, 2) estimated unknown-SOP positions
+    sop_position_cov : (K, m, 2, 2)
+    input : (K, 2) the (a, theta) applied after this step (NaN on the last row)
+    indicator : (K,) eta_alpha lambda_max - d^2 of (48)
+    stopping_bound : (K,) 1 - F(...) of (42)
+    nis : (K,) normalised innovation squared of the update
+    feasible : (K,) bool, whether the planned input satisfied (8)
+    """
+
+    t: np.ndarray
+    truth: np.ndarray
+    estimate: np.ndarray
+    position_cov: np.ndarray
+    sop_estimate: np.ndarray
+    sop_position_cov: np.ndarray
+    input: np.ndarray
+    indicator: np.ndarray
+    stopping_bound: np.ndarray
+    nis: np.ndarray
+    feasible: np.ndarray
+
+    def as_columns(self) -> dict[str, np.ndarray]:
+        """Flat named columns for CSV export."""
+        cols = {
+            "t": self.t,
+            **{f"true_{n}": self.truth[:, i] for i, n in enumerate(_UAV_NAMES)},
+            **{f"est_{n}": self.estimate[:, i] for i, n in enumerate(_UAV_NAMES)},
+            "cov_xx": self.position_cov[:, 0, 0],
+            "cov_xy": self.position_cov[:, 0, 1],
+            "cov_yy": self.position_cov[:, 1, 1],
+            "a": self.input[:, 0],
+            "theta": self.input[:, 1],
+            "indicator": self.indicator,
+            "stopping_bound": self.stopping_bound,
+            "nis": self.nis,
+            "feasible": self.feasible.astype(int),
+        }
+        for j in range(self.sop_estimate.shape[1]):
+            cols[f"sop{j + 1}_est_x"] = self.sop_estimate[:, j, 0]
+            cols[f"sop{j + 1}_est_y"] = self.sop_estimate[:, j, 1]
+        return cols
+
+
+_UAV_NAMES = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
+
+
+@dataclass
+class MissionResult:
+    """Outcome of one mission.
+
+    Attributes
+    ----------
+    seed, strategy, solver : identification
+    status : ``declared``, ``timeout`` or ``diverged``
+    success : bool, true final position within d of the waypoint
+    end_time : float, s (the declaration time, the timeout, or the divergence time)
+    final_error : ||r_hat - r|| at the end (m)
+    final_distance : ||r - r_t|| at the end (m)
+    final_nees : (r_hat - r)^T Sigma_r^-1 (r_hat - r) at the end (2 expected)
+    infeasible_steps : steps where no input satisfied (8) and the planner braked
+    fallback_steps : steps where a solver failed and its fallback planned
+    steps : number of planning steps taken
+    wall_time : s
+    nees_position : (steps + 1,) position NEES after each update (chi-square, 2 dof, if consistent)
+    nees_state : (steps + 1,) full joint-state NEES (chi-square, n dof)
+    nis : (steps + 1,) pseudorange NIS (chi-square, m + 1 dof)
+    record : StepRecord or None
+    """
+
+    seed: int
+    strategy: str
+    solver: str
+    status: str
+    success: bool
+    end_time: float
+    final_true_position: np.ndarray
+    final_estimated_position: np.ndarray
+    final_error: float
+    final_distance: float
+    final_nees: float
+    infeasible_steps: int
+    fallback_steps: int
+    steps: int
+    wall_time: float
+    nees_position: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    nees_state: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    nis: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    record: StepRecord | None = field(default=None, repr=False)
+
+    @property
+    def declared(self) -> bool:
+        """Whether the planner declared the mission complete."""
+        return self.status == STATUS_DECLARED
+
+    def summary_row(self) -> dict:
+        """Scalar fields, for tables."""
+        return {
+            "seed": self.seed,
+            "strategy": self.strategy,
+            "solver": self.solver,
+            "status": self.status,
+            "declared": self.declared,
+            "success": self.success,
+            "end_time": self.end_time,
+            "final_true_x": float(self.final_true_position[0]),
+            "final_true_y": float(self.final_true_position[1]),
+            "final_est_x": float(self.final_estimated_position[0]),
+            "final_est_y": float(self.final_estimated_position[1]),
+            "final_error": self.final_error,
+            "final_distance": self.final_distance,
+            "final_nees": self.final_nees,
+            "infeasible_steps": self.infeasible_steps,
+            "fallback_steps": self.fallback_steps,
+            "steps": self.steps,
+            "wall_time": self.wall_time,
+        }
+
+
+def mission_result(
+    sc: Scenario,
+    strategy: str,
+    seed: int,
+    solver: str,
+    status: str,
+    k: int,
+    x_true: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    infeasible: int,
+    fallback: int,
+    wall_time: float,
+    nees_pos: np.ndarray,
+    nees_full: np.ndarray,
+    nis_series: np.ndarray,
+    record: StepRecord | None = None,
+) -> MissionResult:
+    """Assemble the :class:`MissionResult` of a finished mission (shared by run_mission and the lockstep engine).
+
+    ``k`` is the number of steps taken; ``x_true``, ``mean`` and ``cov`` are the final truth and
+    belief; the per-step series are cut to their first k + 1 entries (copied).
+    """
+    r_true = x_true[POS].copy()
+    r_hat = mean[POS].copy()
+    err = r_hat - r_true
+    if status == STATUS_DIVERGED:
+        nees = float("nan")
+    else:
+        nees = float(err @ np.linalg.solve(cov[POS, POS], err))
+    final_distance = float(np.linalg.norm(r_true - sc.waypoint))
+    return MissionResult(
+        seed=seed,
+        strategy=strategy,
+        solver=solver,
+        status=status,
+        success=bool(final_distance <= sc.d),
+        end_time=sc.T * k,
+        final_true_position=r_true,
+        final_estimated_position=r_hat,
+        final_error=float(np.linalg.norm(err)) if np.all(np.isfinite(err)) else float("nan"),
+        final_distance=final_distance,
+        final_nees=nees,
+        infeasible_steps=int(infeasible),
+        fallback_steps=int(fallback),
+        steps=int(k),
+        wall_time=wall_time,
+        nees_position=nees_pos[: k + 1].copy(),
+        nees_state=nees_full[: k + 1].copy(),
+        nis=nis_series[: k + 1].copy(),
+        record=record,
+    )
+
+
+def sop_position_index(m: int) -> np.ndarray:
+    """Indices of the m unknown SOPs' positions in the joint state (13). Shape (m, 2)."""
+    return np.array([[UAV_DIM + SOP_DIM * j, UAV_DIM + SOP_DIM * j + 1] for j in range(m)])
+
+
+def allocate_record(rows: int, m: int) -> StepRecord:
+    """A :class:`StepRecord` of ``rows`` rows for m unknown SOPs, NaN-filled (``feasible`` True)."""
+    nan = np.nan
+    return StepRecord(
+        t=np.full(rows, nan),
+        truth=np.full((rows, 6), nan),
+        estimate=np.full((rows, 6), nan),
+        position_cov=np.full((rows, 2, 2), nan),
+        sop_estimate=np.full((rows, m, 2), nan),
+        sop_position_cov=np.full((rows, m, 2, 2), nan),
+        input=np.full((rows, 2), nan),
+        indicator=np.full(rows, nan),
+        stopping_bound=np.full(rows, nan),
+        nis=np.full(rows, nan),
+        feasible=np.ones(rows, dtype=bool),
+    )
+
+
+def store_step(
+    rec: StepRecord, k: int, t: float, x_true: np.ndarray, bel: Gaussian, indicator: float, bound: float,
+    nis: float, sop_pos_idx: np.ndarray,
+) -> None:
+    """Fill row k of ``rec`` after the update at t = k T (the input columns are set once planned).
+
+    Parameters
+    ----------
+    rec : StepRecord
+    k : int
+    t : float
+    x_true : (n,) true joint state x(k)
+    bel : Gaussian
+        The posterior x_hat(k|k), Sigma(k|k) of the estimator (13)-(14).
+    indicator, bound : float
+        The indicator of (48) and the certificate of (42) (NaN where not evaluated).
+    nis : float
+        Normalised innovation squared of the update at k.
+    sop_pos_idx : (m, 2) int
+        :func:`sop_position_index` of the scenario.
+    """
+    rec.t[k] = t
+    rec.truth[k] = x_true[:UAV_DIM]
+    rec.estimate[k] = bel.mean[:UAV_DIM]
+    rec.position_cov[k] = bel.cov[POS, POS]
+    rec.sop_estimate[k] = bel.mean[sop_pos_idx]
+    rec.sop_position_cov[k] = bel.cov[sop_pos_idx[:, :, None], sop_pos_idx[:, None, :]]
+    rec.indicator[k] = indicator
+    rec.stopping_bound[k] = bound
+    rec.nis[k] = nis
+
+
+def trim_record(rec: StepRecord, rows: int) -> StepRecord:
+    """The first ``rows`` rows of ``rec`` (views)."""
+    return StepRecord(**{name: getattr(rec, name)[:rows] for name in rec.__dataclass_fields__})
+
+
+def fill_stopping_bounds(rec: StepRecord, sc: Scenario) -> None:
+    """Evaluate (42) for every recorded step in one vectorised call.
+
+    Online it was skipped where the indicator (48) proved it above alpha, and for naive, whose
+    rule does not use it; rows with a non-finite covariance are left NaN.
+    """
+    ok = np.isfinite(rec.position_cov).all(axis=(1, 2))
+    if ok.any():
+        rec.stopping_bound[ok] = criteria.stopping_bound(rec.estimate[ok, :2], rec.position_cov[ok], sc.waypoint,
+                                                         sc.d)

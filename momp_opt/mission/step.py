@@ -1,0 +1,81 @@
+"""The pieces of one closed-loop step (Fig. 4) shared by the one-mission loop and the lockstep engine.
+
+:func:`next_anchor_state` is the known anchor's clock mean one interval ahead, :func:`stop_test`
+the strategy's stopping test on the current posterior (the necessary condition (48), then the
+certificate (42)), and :func:`planning_terms` the weights of the cost w1 J1 + w2 J2 of (40) and
+the speed limit of (8)/(41) the planner is given. :func:`momp_opt.mission.loop.run_mission` and
+:func:`momp_opt.mission.lockstep.run_lockstep` both call these, so the two paths cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from momp_opt.strategies import StopDecision, Strategy
+
+
+def next_anchor_state(anchor: np.ndarray, T: float) -> np.ndarray:
+    """The anchor's deterministic state one interval T later: clock bias + T clock drift.
+
+    The mean of the anchor's clock model (11) (its position is fixed). The planner is given it as
+    the anchor state at k + 1 (the anchor is known at all times), and the truth adds the clock
+    noise to it.
+
+    Parameters
+    ----------
+    anchor : (..., 4) ndarray
+        Anchor state(s) [r_x, r_y, c dt, c dt_dot] at step k; one mission (4,) or stacked (B, 4).
+    T : float
+        Sampling interval, s.
+
+    Returns
+    -------
+    ndarray
+        A new array of the same shape (``anchor`` is not modified).
+    """
+    out = anchor.copy()
+    out[..., 2] += T * out[..., 3]
+    return out
+
+
+def stop_test(strategy: Strategy, r_hat: np.ndarray, Sigma_r: np.ndarray) -> tuple[float, StopDecision]:
+    """The strategy's stopping test at the posterior x_hat(k|k), Sigma(k|k) (top of the loop of Fig. 4).
+
+    Parameters
+    ----------
+    strategy : Strategy
+    r_hat : (2,) estimated position
+    Sigma_r : (2, 2) its covariance Sigma_r(k|k)
+
+    Returns
+    -------
+    indicator : float
+        s = eta_alpha kappa lambda_max(Sigma_r) - d^2, the condition (48) (s <= 0 is necessary for (42)).
+    decision : StopDecision
+        ``done`` when the rule fires: the certificate 1 - F(...) <= alpha of (42) (MOMP, adaptive
+        MOMP), or ||r_hat - r_t|| <= the declare radius (naive); ``bound`` is (42) where evaluated.
+    """
+    indicator = strategy.indicator_value(Sigma_r)
+    return indicator, strategy.stop(r_hat, Sigma_r, indicator)
+
+
+def planning_terms(strategy: Strategy, r_hat: np.ndarray, indicator: float) -> tuple[float, float, float]:
+    """Weights and speed limit of the planning problem of a step that did not stop.
+
+    Parameters
+    ----------
+    strategy : Strategy
+    r_hat : (2,) estimated position
+    indicator : float
+        The indicator of (48) returned by :func:`stop_test`.
+
+    Returns
+    -------
+    w1, w2 : float
+        Weights of w1 J1 + w2 J2 in (40): (1, 0) naive, (1, 1) MOMP, (1(Sigma), 1 - 1(Sigma)) of (53)
+        for adaptive MOMP.
+    v_limit : float
+        The speed limit of (8): v_max, or v'_max of (41) for a capped strategy.
+    """
+    w1, w2 = strategy.weights(indicator)
+    return w1, w2, strategy.velocity_limit(r_hat)
