@@ -6,9 +6,9 @@ Usage (from the repository root)::
                                                [--budget SECONDS] [--json PATH]
 
 ``CONFIG`` defaults to ``configs/paper_sim.toml``. The script first flies one adaptive-MOMP
-mission in closed loop (the same loop as :func:`momp_opt.simulation.run_mission`: grid planner of
-the scenario, the paper's EKF whatever ``estimator.kind`` says, truth simulator,
-common-random-number noise of ``--seed``) and keeps about
+mission with :func:`momp_opt.mission.run_mission` (grid planner of the scenario, the paper's EKF
+whatever ``estimator.kind`` says, truth simulator, common-random-number noise of ``--seed``),
+subscribing to its steps with ``on_step``, and keeps about
 ``--beliefs`` evenly spaced snapshots of the full belief (mean, covariance), the anchor state, the
 speed limit, the applied input and the measurement. Every benchmark then replays those realistic
 states, cycling through the snapshots:
@@ -47,8 +47,8 @@ import scipy
 from momp_opt import criteria
 from momp_opt.config import Scenario, load_scenario
 from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian
+from momp_opt.mission import MissionNoise, StepEvent, TruthSimulator, run_mission
 from momp_opt.models import POS, SystemModel
-from momp_opt.simulation import MissionNoise, TruthSimulator, initial_belief
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.strategies import Strategy
@@ -72,52 +72,35 @@ class Snapshot:
     anchor_meas: np.ndarray  # anchor state at k+1 (truth) used by the update
 
 
-def record_mission(sc: Scenario, seed: int, n_keep: int) -> tuple[list[Snapshot], dict]:
-    """Fly one adaptive mission as run_mission does and keep ~n_keep evenly spaced snapshots."""
-    strat = Strategy.from_name("adaptive", sc)
-    planner = GridPlanner(sc)
-    model = SystemModel.from_scenario(sc)
-    ekf = ExtendedKalmanFilter(model, sc.measurement_variances)
-    noise = MissionNoise.from_seed(seed, sc)
-    truth = TruthSimulator(sc, model, noise)
-    eta = criteria.eta_alpha(sc.alpha)
+def record_mission(
+    sc: Scenario, seed: int, n_keep: int, model: SystemModel | None = None
+) -> tuple[list[Snapshot], dict]:
+    """Fly one adaptive mission with run_mission and keep ~n_keep evenly spaced snapshots.
 
-    bel = initial_belief(sc, noise)
-    bel, _ = ekf.update(bel, truth.measure(), truth.anchor)
+    The loop is :func:`momp_opt.mission.run_mission` (grid planner of the scenario, the paper's EKF);
+    its ``on_step`` observer collects one :class:`Snapshot` per planning step.
+    """
     steps: list[Snapshot] = []
-    status = "timeout"
-    for k in range(sc.n_steps):
-        Sigma_r = bel.cov[POS, POS]
-        if hasattr(strat, "indicator_value"):  # includes planner.stop_inflation where supported
-            ind = float(strat.indicator_value(Sigma_r))
-        else:
-            ind = eta * float(np.linalg.eigvalsh(Sigma_r)[-1]) - sc.d**2
-        if strat.stop(bel.mean[POS], Sigma_r, ind).done:
-            status = "declared"
-            break
-        w1, w2 = strat.weights(ind)
-        anchor_next = truth.anchor.copy()
-        anchor_next[2] += sc.T * anchor_next[3]
-        v_limit = strat.velocity_limit(bel.mean[POS])
-        plan = planner.plan(PlanningProblem(bel.mean, bel.cov, anchor_next, w1, w2, v_limit))
-        truth.step(plan.a, plan.theta)
-        z = truth.measure()
-        steps.append(Snapshot(k, bel, anchor_next, v_limit, ind, plan.a, plan.theta, z, truth.anchor.copy()))
-        bel = ekf.predict(bel, plan.a, plan.theta)
-        bel, _ = ekf.update(bel, z, truth.anchor)
+
+    def keep(ev: StepEvent) -> None:
+        steps.append(Snapshot(ev.k, ev.belief, ev.problem.anchor_state, ev.problem.v_limit, float(ev.indicator),
+                              ev.plan.a, ev.plan.theta, ev.next_measurement, ev.next_anchor.copy()))
+
+    res = run_mission(sc.with_estimator(kind="ekf"), "adaptive", seed, planner=GridPlanner(sc), record=False,
+                      on_step=keep, model=model)
     if not steps:
         raise SystemExit("benchmark_step: the mission ended before the first planning step")
-    keep = np.unique(np.linspace(0, len(steps) - 1, min(n_keep, len(steps))).round().astype(int))
+    keep_idx = np.unique(np.linspace(0, len(steps) - 1, min(n_keep, len(steps))).round().astype(int))
     info = {
         "strategy": "adaptive",
         "seed": seed,
-        "status": status,
+        "status": res.status,
         "mission_steps": len(steps),
         "mission_time_s": sc.T * len(steps),
-        "snapshot_steps": [int(steps[i].k) for i in keep],
-        "snapshots_with_w2_positive": int(sum(steps[i].indicator > 0.0 for i in keep)),
+        "snapshot_steps": [int(steps[i].k) for i in keep_idx],
+        "snapshots_with_w2_positive": int(sum(steps[i].indicator > 0.0 for i in keep_idx)),
     }
-    return [steps[i] for i in keep], info
+    return [steps[i] for i in keep_idx], info
 
 
 def time_calls(
@@ -201,8 +184,8 @@ def _problem(s: Snapshot, w1: float, w2: float) -> PlanningProblem:
     return PlanningProblem(s.belief.mean, s.belief.cov, s.anchor_next, w1, w2, s.v_limit)
 
 
-def bench_ekf(sc: Scenario, snaps: list[Snapshot], budget: float) -> list[dict]:
-    ekf = ExtendedKalmanFilter(SystemModel.from_scenario(sc), sc.measurement_variances)
+def bench_ekf(sc: Scenario, snaps: list[Snapshot], budget: float, model: SystemModel | None = None) -> list[dict]:
+    ekf = ExtendedKalmanFilter(model or SystemModel.from_scenario(sc), sc.measurement_variances)
     predicted = [ekf.predict(s.belief, s.a, s.theta) for s in snaps]
     cap = 200 * len(snaps)
 
@@ -240,8 +223,10 @@ def bench_stopping(sc: Scenario, snaps: list[Snapshot], budget: float) -> list[d
     ]
 
 
-def bench_truth(sc: Scenario, snaps: list[Snapshot], seed: int, budget: float) -> list[dict]:
-    model = SystemModel.from_scenario(sc)
+def bench_truth(
+    sc: Scenario, snaps: list[Snapshot], seed: int, budget: float, model: SystemModel | None = None
+) -> list[dict]:
+    model = model or SystemModel.from_scenario(sc)
     noise = MissionNoise.from_seed(seed, sc)
     sim: list[TruthSimulator] = []
 
@@ -281,13 +266,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     started = time.perf_counter()
     sc = load_scenario(args.config)
-    snaps, mission = record_mission(sc, args.seed, args.beliefs)
+    model = SystemModel.from_scenario(sc)
+    snaps, mission = record_mission(sc, args.seed, args.beliefs, model)
     record_s = time.perf_counter() - started
 
     rows = bench_planner(sc, snaps, args.budget)
-    rows += bench_ekf(sc, snaps, args.budget)
+    rows += bench_ekf(sc, snaps, args.budget, model)
     rows += bench_stopping(sc, snaps, args.budget)
-    rows += bench_truth(sc, snaps, args.seed, args.budget)
+    rows += bench_truth(sc, snaps, args.seed, args.budget, model)
     total_s = time.perf_counter() - started
 
     env = {

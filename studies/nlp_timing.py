@@ -7,9 +7,9 @@ Usage (from the repository root)::
                                            [--out docs/results/nlp_timing.md]
 
 The script first flies one mission of ``--strategy`` in closed loop with the scenario's grid planner
-(the loop of :func:`momp_opt.simulation.run_mission`: paper EKF, truth simulator, common-random-number
-noise of ``--seed``) and keeps ``--snapshots`` consecutive planning problems (belief mean and
-covariance, next anchor state, weights and speed limit of (8)/(41)) starting at step ``--start``
+(:func:`momp_opt.mission.run_mission` with an ``on_step`` observer: paper EKF, truth simulator,
+common-random-number noise of ``--seed``) and keeps ``--snapshots`` consecutive planning problems
+(belief mean and covariance, next anchor state, weights and speed limit of (8)/(41)) starting at step ``--start``
 (default: adaptive MOMP from step 10, i.e. its J2 phase, w = (0, 1), where a mission spends most of
 its steps and the covariance rollout makes the NLP expensive). Each planner variant is built once
 (build time reported; compiled variants load their cached library, see below), warmed up on the first
@@ -41,6 +41,7 @@ exact Hessian costs about 4 N objective evaluations per iteration.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import os
 import platform
@@ -53,13 +54,11 @@ import casadi
 import numpy as np
 
 from momp_opt.config import Scenario, load_scenario
-from momp_opt.estimation.ekf import ExtendedKalmanFilter
-from momp_opt.models import POS, SystemModel
-from momp_opt.simulation import MissionNoise, TruthSimulator, initial_belief
+from momp_opt.mission import StepEvent, run_mission
+from momp_opt.models import SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import NLPPlanner, NLPStats
-from momp_opt.strategies import Strategy
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 
@@ -121,43 +120,47 @@ VARIANTS = (
 )
 
 
-def record_problems(sc: Scenario, strategy: str, seed: int, start: int, count: int) -> list[PlanningProblem]:
-    """Fly a grid-planned mission as run_mission does; keep ``count`` consecutive planning problems.
+class _Enough(Exception):
+    """Raised by the observer of :func:`record_problems` once it has its snapshots: ends the mission."""
+
+
+def record_problems(
+    sc: Scenario, strategy: str, seed: int, start: int, count: int, model: SystemModel | None = None
+) -> list[PlanningProblem]:
+    """Fly a grid-planned mission with run_mission; keep ``count`` consecutive planning problems.
+
+    The loop is :func:`momp_opt.mission.run_mission` (the scenario's grid planner, the paper's EKF);
+    its ``on_step`` observer keeps the problems of steps ``start`` .. ``start + count - 1`` (copies)
+    and ends the mission once it has them. Fewer are returned if the mission ends (declares or
+    times out) before.
 
     Parameters
     ----------
     sc : Scenario
     strategy : str
     seed, start, count : int
+    model : SystemModel, optional
+        ``SystemModel.from_scenario(sc)`` if the caller has it.
 
     Returns
     -------
     list of PlanningProblem
     """
-    strat = Strategy.from_name(strategy, sc)
-    planner = GridPlanner(sc)
-    model = SystemModel.from_scenario(sc)
-    ekf = ExtendedKalmanFilter(model, sc.measurement_variances)
-    noise = MissionNoise.from_seed(seed, sc)
-    truth = TruthSimulator(sc, model, noise)
-    bel, _ = ekf.update(initial_belief(sc, noise), truth.measure(), truth.anchor)
     out: list[PlanningProblem] = []
-    for k in range(sc.n_steps):
-        Sigma_r = bel.cov[POS, POS]
-        ind = strat.indicator_value(Sigma_r)
-        w1, w2 = strat.weights(ind)
-        anchor_next = truth.anchor.copy()
-        anchor_next[2] += sc.T * anchor_next[3]
-        problem = PlanningProblem(bel.mean.copy(), bel.cov.copy(), anchor_next, w1, w2,
-                                  strat.velocity_limit(bel.mean[POS]))
-        if k >= start:
-            out.append(problem)
-            if len(out) == count:
-                break
-        plan = planner.plan(problem)
-        truth.step(plan.a, plan.theta)
-        bel = ekf.predict(bel, plan.a, plan.theta)
-        bel, _ = ekf.update(bel, truth.measure(), truth.anchor)
+
+    def keep(ev: StepEvent) -> None:
+        if ev.k >= start:
+            p = ev.problem
+            out.append(dataclasses.replace(p, mean=p.mean.copy(), cov=p.cov.copy(), anchor_state=p.anchor_state.copy()))
+        if len(out) >= count:
+            raise _Enough
+
+    if count > 0:
+        try:
+            run_mission(sc.with_estimator(kind="ekf"), strategy, seed, planner=GridPlanner(sc), record=False,
+                        on_step=keep, model=model)
+        except _Enough:
+            pass
     return out
 
 
