@@ -10,14 +10,17 @@ from scipy import stats
 
 from momp_opt import criteria
 from momp_opt.config import STRATEGY_NAMES
+from momp_opt.estimation.ekf import ExtendedKalmanFilter
 from momp_opt.mission import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
     STATUS_TIMEOUT,
     MissionNoise,
+    StepEvent,
     TruthSimulator,
     initial_belief,
     initial_truth,
+    next_anchor_state,
     prior_covariance,
     run_mission,
 )
@@ -245,3 +248,86 @@ def test_constant_planner_mission_solver_name(short_sc):
 def test_system_model_matches_scenario(short_sc):
     m = SystemModel.from_scenario(short_sc)
     assert m.n_sops == short_sc.n_sops and m.T == short_sc.T
+
+
+@pytest.fixture(scope="module")
+def near_sc(paper_sc):
+    """A near waypoint with a wide tolerance on a coarse grid: missions declare within seconds."""
+    return paper_sc.replace(timeout=12.0, waypoint=np.array([30.0, 20.0]), d=100.0).with_planner(
+        n_accel=5, n_heading=16
+    )
+
+
+@pytest.mark.parametrize("strategy,seed", [(s, seed) for s in STRATEGY_NAMES for seed in (0, 3)])
+def test_on_step_observer_sees_every_step(near_sc, strategy, seed):
+    """on_step gets one StepEvent per planning step, k = 0 .. steps - 1 in order, consistent with the
+    record: the recorded input is the plan's (a, theta), the belief and truth are row k's, and the
+    paper's EKF update with the event's next measurement gives row k + 1's estimate bit for bit."""
+    sc = near_sc
+    events: list[StepEvent] = []
+    res = run_mission(sc, strategy, seed, on_step=events.append)
+    rec = res.record
+    assert [e.k for e in events] == list(range(res.steps))
+    ekf = ExtendedKalmanFilter(SystemModel.from_scenario(sc), sc.measurement_variances)
+    first_w = {"naive": (1.0, 0.0), "momp": (1.0, 1.0)}
+    for e in events:
+        k = e.k
+        assert isinstance(e, StepEvent) and e.t == sc.T * k
+        assert (rec.input[k, 0], rec.input[k, 1]) == (e.plan.a, e.plan.theta)
+        assert rec.feasible[k] == e.plan.feasible
+        np.testing.assert_array_equal(rec.truth[k], e.truth[:6])
+        np.testing.assert_array_equal(rec.estimate[k], e.belief.mean[:6])
+        np.testing.assert_array_equal(rec.position_cov[k], e.belief.cov[:2, :2])
+        assert rec.indicator[k] == e.indicator
+        assert not e.stop.done
+        # the problem posed is the belief, the anchor's next state, the weights and the speed limit
+        assert e.problem.mean is e.belief.mean and e.problem.cov is e.belief.cov
+        assert e.weights == (e.problem.w1, e.problem.w2)
+        if strategy in first_w:
+            assert e.weights == first_w[strategy]
+        assert 0.0 < e.problem.v_limit <= sc.v_max
+        np.testing.assert_array_equal(e.next_anchor[:2], sc.anchor.state[:2])
+        upd, _ = ekf.update(ekf.predict(e.belief, e.plan.a, e.plan.theta), e.next_measurement, e.next_anchor)
+        np.testing.assert_array_equal(upd.mean[:6], rec.estimate[k + 1])
+        if k + 1 < len(events):
+            np.testing.assert_array_equal(events[k + 1].problem.anchor_state, next_anchor_state(e.next_anchor, sc.T))
+    # observing changes nothing
+    plain = run_mission(sc, strategy, seed)
+    assert _rows_equal(res.summary_row(), plain.summary_row())
+    for name in rec.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(rec, name), getattr(plain.record, name))
+
+
+def test_on_step_observer_statuses(near_sc, short_sc):
+    """Declared and timed-out missions both report exactly their planning steps; an exception raised
+    by the observer ends the mission and propagates."""
+    ks = []
+    declared = run_mission(near_sc, "naive", 0, on_step=lambda e: ks.append(e.k))
+    assert declared.status == STATUS_DECLARED and ks == list(range(declared.steps))
+    ks.clear()
+    timeout = run_mission(short_sc, "momp", 0, record=False, on_step=lambda e: ks.append(e.k))
+    assert timeout.status == STATUS_TIMEOUT and ks == list(range(short_sc.n_steps))
+
+    class Enough(Exception):
+        pass
+
+    def stop_at_3(e):
+        if e.k == 3:
+            raise Enough
+
+    with pytest.raises(Enough):
+        run_mission(short_sc, "momp", 0, on_step=stop_at_3)
+
+
+@pytest.mark.parametrize("strategy", STRATEGY_NAMES)
+def test_prebuilt_model_gives_identical_mission(near_sc, strategy):
+    model = SystemModel.from_scenario(near_sc)
+    ref = run_mission(near_sc, strategy, 2)
+    got = run_mission(near_sc, strategy, 2, model=model)
+    assert _rows_equal(ref.summary_row(), got.summary_row())
+    for f in ("nees_position", "nees_state", "nis"):
+        np.testing.assert_array_equal(getattr(ref, f), getattr(got, f))
+    for name in ref.record.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(ref.record, name), getattr(got.record, name))
+    with pytest.raises(ValueError, match="model"):
+        run_mission(near_sc, strategy, 2, model=SystemModel.from_scenario(near_sc.replace(sops=near_sc.sops[:1])))
