@@ -331,3 +331,19 @@ def test_prebuilt_model_gives_identical_mission(near_sc, strategy):
         np.testing.assert_array_equal(getattr(ref.record, name), getattr(got.record, name))
     with pytest.raises(ValueError, match="model"):
         run_mission(near_sc, strategy, 2, model=SystemModel.from_scenario(near_sc.replace(sops=near_sc.sops[:1])))
+
+
+def test_prebuilt_model_is_not_rebuilt(short_sc, monkeypatch):
+    """With ``model`` given, the loop builds no SystemModel of its own (estimator and truth share it)."""
+    model = SystemModel.from_scenario(short_sc)
+    planner = ConstantPlanner(1.0, 0.3)
+    ref = run_mission(short_sc, "momp", 4, planner=planner)
+
+    def no_rebuild(sc):
+        raise AssertionError("SystemModel.from_scenario called")
+
+    monkeypatch.setattr(SystemModel, "from_scenario", staticmethod(no_rebuild))
+    got = run_mission(short_sc, "momp", 4, planner=planner, model=model)
+    assert _rows_equal(ref.summary_row(), got.summary_row())
+    with pytest.raises(AssertionError, match="from_scenario"):
+        run_mission(short_sc, "momp", 4, planner=planner)
