@@ -10,5 +10,7 @@ STUDIES: dict[str, str] = {
     "horizon-length": "momp_opt.studies.horizon_length",
     "benchmark-mc": "momp_opt.studies.benchmark_mc",
     "benchmark-executors": "momp_opt.studies.benchmark_executors",
+    "nlp-timing": "momp_opt.studies.nlp_timing",
+    "benchmark-step": "momp_opt.studies.benchmark_step",
 }
 """``momp study`` names -> modules."""
