@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 
@@ -105,15 +106,46 @@ class PluginError(ImportError):
 
 
 def load_plugins(modules: Sequence[str]) -> None:
-    """Import each module (which registers its strategies or planners); idempotent.
+    """Import each plugin (which registers its strategies or planners); idempotent.
+
+    A plugin is a module name on ``sys.path`` (``mypkg.strategies``) or the path of a Python file
+    (``./mystrategies.py``, made absolute by the command line so workers find it too).
 
     Raises
     ------
     PluginError
-        Naming the module and why it failed to import.
+        Naming the plugin and why it failed to import.
     """
     for name in modules:
         try:
-            importlib.import_module(name)
+            if name.endswith(".py") or "/" in name:
+                _import_file(Path(name))
+            else:
+                importlib.import_module(name)
         except Exception as exc:  # any failure of user code must become one clear line
             raise PluginError(f"--plugin {name}: cannot import it ({type(exc).__name__}: {exc})") from exc
+
+
+def absolute_plugins(plugins: Sequence[str]) -> list[str]:
+    """File plugins made absolute (workers may run elsewhere); module names unchanged."""
+    return [str(Path(p).resolve()) if p.endswith(".py") or "/" in p else p for p in plugins]
+
+
+def _import_file(path: Path) -> None:
+    import importlib.util
+    import sys
+
+    path = path.resolve()
+    key = f"momp_plugin_{abs(hash(str(path)))}"
+    if key in sys.modules:
+        return
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file {str(path)!r}")
+    spec = importlib.util.spec_from_file_location(key, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[key] = module  # dataclasses and pickling resolve classes through sys.modules
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[key]
+        raise

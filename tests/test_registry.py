@@ -22,7 +22,8 @@ def plugin_path(monkeypatch):
     monkeypatch.setenv("PYTHONPATH", str(PLUGINS))  # for worker processes started fresh
     yield
     STRATEGIES.unregister("uncertainty-first")
-    sys.modules.pop("uncertainty_first", None)
+    for name in [m for m in sys.modules if m == "uncertainty_first" or m.startswith("momp_plugin_")]:
+        del sys.modules[name]
 
 
 def test_registry_rules():
@@ -62,7 +63,9 @@ def test_a_registered_strategy_flies_through_monte_carlo(plugin_path, short_sc):
 
 def test_a_registered_strategy_runs_through_the_command_line(plugin_path, tmp_path, capsys):
     out = tmp_path / "mc"
-    code = main(["mc", str(PAPER_SIM), "--plugin", "uncertainty_first", "--strategies", "uncertainty-first,naive",
+    # a plugin given as a file, as a user would (a module name needs PYTHONPATH)
+    code = main(["mc", str(PAPER_SIM), "--plugin", str(PLUGINS / "uncertainty_first.py"), "--strategies",
+                 "uncertainty-first,naive",
                  "--runs", "2", "--jobs", "2", "--no-progress", "--set", "scenario.timeout=2.0",
                  "--set", "planner.n_accel=4", "--set", "planner.n_heading=12", "--out", str(out)])
     assert code == 0, capsys.readouterr().err

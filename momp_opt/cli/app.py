@@ -17,7 +17,7 @@ from momp_opt.cli.types import strategies as _strategies
 from momp_opt.cli.types import unknown_strategies
 from momp_opt.config import ESTIMATOR_KINDS, MAX_SEED, STRATEGY_NAMES, ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
-from momp_opt.registry import PluginError, load_plugins
+from momp_opt.registry import PluginError, absolute_plugins, load_plugins
 from momp_opt.solvers.base import SOLVER_NAMES
 
 DESCRIPTION = """Multiobjective motion planning for UAV waypoint navigation with signals of opportunity:
@@ -115,6 +115,7 @@ def _with_scenario(command):
 
     def run(args) -> int:
         try:
+            args.plugins = absolute_plugins(args.plugins)
             load_plugins(args.plugins)
         except PluginError as exc:
             return fail(str(exc))

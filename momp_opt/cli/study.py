@@ -9,7 +9,7 @@ from pathlib import Path
 
 from momp_opt.config import ConfigError
 from momp_opt.io import dumps_json
-from momp_opt.registry import PluginError, load_plugins
+from momp_opt.registry import PluginError, absolute_plugins, load_plugins
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -45,6 +45,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from momp_opt.study import ResultStore, SchedulerUnreachable, StoreError, SweepInterrupted, load_sweep, run_sweep
 
     try:
+        args.plugins = absolute_plugins(args.plugins)
         load_plugins(args.plugins)
         spec = load_sweep(args.sweep)
     except PluginError as exc:
