@@ -32,6 +32,12 @@ ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
 WEIGHT_MODES = ("indicator", "sigmoid")
+#: Hessians of the Lagrangian the NLP planners accept (``planner.nlp.hessian``); "auto" picks per solver.
+NLP_HESSIANS = ("auto", "exact", "limited-memory")
+#: How the SCP planner solves its convex subproblem (``planner.scp.backend``).
+SCP_BACKENDS = ("direct", "cvxpy")
+#: Sub-tables of ``[planner]``: one settings table per local solver.
+PLANNER_SUBTABLES = ("nlp", "scp")
 
 # Stated limits, checked on load so that a typo fails in one line instead of exhausting memory.
 # The grid search evaluates every candidate of every mission of a lockstep batch at once; 50,000
@@ -114,6 +120,83 @@ class SOPSpec:
 
 
 @dataclass(frozen=True)
+class NLPSettings:
+    """Settings of the NLP planners ``ipopt`` / ``sqp`` (``[planner.nlp]``; :mod:`momp_opt.solvers.nlp`).
+
+    The defaults are those of :class:`momp_opt.solvers.nlp.NLPPlanner`; ``None`` picks the
+    horizon-dependent default. Every step is started from the coarse grid (or the shifted previous
+    plan) and never does worse than it (:mod:`momp_opt.solvers.multistart`).
+
+    Attributes
+    ----------
+    n_starts : int
+        Best feasible coarse-grid candidates the NLP is started from on a cold start.
+    warm_grid_starts : int
+        Grid candidates started from besides the shifted previous solution on a warm start.
+    coarse_grid : (int, int)
+        (n_accel, n_heading) of the coarse grid of the starts and of the safety net.
+    hessian : str
+        ``"auto"`` (exact for greedy IPOPT, limited-memory BFGS otherwise), ``"exact"`` or
+        ``"limited-memory"``.
+    warm_start : bool
+        Also start from the previous step's solution, shifted by one block.
+    max_iter : int or None
+        Iteration cap of IPOPT / SQP; None: 200 / 100 at N = 1, ``RTI_MAX_ITER`` = 10 at N > 1.
+    accept_capped : bool or None
+        Use the iterate of a solve stopped by ``max_iter``; None: True for N > 1, False for N = 1.
+    jit : bool
+        Evaluate the objective of (39) and its derivatives as compiled C (gcc, cached on disk). The
+        environment variable ``MOMP_NLP_JIT`` (``1`` on, anything else off), when set, overrides it.
+    """
+
+    n_starts: int = 2
+    warm_grid_starts: int = 0
+    coarse_grid: tuple[int, int] = (5, 24)
+    hessian: str = "auto"
+    warm_start: bool = True
+    max_iter: int | None = None
+    accept_capped: bool | None = None
+    jit: bool = False
+
+
+@dataclass(frozen=True)
+class SCPSettings:
+    """Settings of the SCP planner ``scp`` (``[planner.scp]``; :mod:`momp_opt.solvers.scp`).
+
+    The defaults are those of :class:`momp_opt.solvers.scp.SCPPlanner`.
+
+    Attributes
+    ----------
+    n_starts : int
+        Best feasible coarse-grid candidates the SCP is started from on a cold start.
+    coarse_grid : (int, int)
+        (n_accel, n_heading) of the coarse grid of the starts and of the safety net.
+    warm_start : bool
+        Also start from the previous step's solution, shifted by one step.
+    backend : str
+        ``"direct"`` (Clarabel on the precomputed conic data) or ``"cvxpy"`` (``problem.solve``).
+    max_iter : int
+        Convex subproblems per SCP run.
+    init_radius : float or None
+        Initial trust-region radius (m/s^2, 2-norm over the stacked inputs); None: a_max.
+    min_radius : float
+        A run stops when the trust region falls below this.
+    ftol_abs, ftol_rel : float
+        Convergence when the predicted decrease is at most ftol_abs + ftol_rel |f|.
+    """
+
+    n_starts: int = 1
+    coarse_grid: tuple[int, int] = (5, 24)
+    warm_start: bool = True
+    backend: str = "direct"
+    max_iter: int = 30
+    init_radius: float | None = None
+    min_radius: float = 1e-9
+    ftol_abs: float = 1e-9
+    ftol_rel: float = 1e-13
+
+
+@dataclass(frozen=True)
 class PlannerSettings:
     """Settings of the greedy planners (Section IV-C).
 
@@ -152,6 +235,10 @@ class PlannerSettings:
         the indicator value of (48). The stopping rule is unchanged.
     weight_width : float
         Width of the sigmoid weight in m^2 (only read when ``weight_mode = "sigmoid"``).
+    nlp : NLPSettings
+        ``[planner.nlp]``: the IPOPT / SQP planners.
+    scp : SCPSettings
+        ``[planner.scp]``: the SCP planner.
     """
 
     n_accel: int = 20
@@ -163,6 +250,8 @@ class PlannerSettings:
     move_block: int = 1
     weight_mode: str = "indicator"
     weight_width: float = 10.0
+    nlp: NLPSettings = field(default_factory=NLPSettings)
+    scp: SCPSettings = field(default_factory=SCPSettings)
 
 
 @dataclass(frozen=True)
@@ -274,8 +363,17 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
     def with_planner(self, **changes: Any) -> Scenario:
-        """Return a copy with some planner settings replaced (validated)."""
+        """Return a copy with some planner settings replaced (validated).
+
+        ``nlp=`` / ``scp=`` take a settings object (replacing the table) or a mapping of some of
+        its fields (merged into it), e.g. ``with_planner(nlp={"max_iter": 20})``.
+        """
         raw = dataclasses.asdict(self.planner)
+        for key in PLANNER_SUBTABLES:
+            if key in changes:
+                value = changes.pop(key)
+                raw[key] = (dataclasses.asdict(value) if dataclasses.is_dataclass(value)
+                            else {**raw[key], **value} if isinstance(value, Mapping) else value)
         raw.update(changes)
         raw["speed_cap_strategies"] = list(raw["speed_cap_strategies"])
         return self.replace(planner=_parse_planner(raw, "planner"))
@@ -331,6 +429,27 @@ def _integer(value: Any, path: str, minimum: int) -> int:
     if value < minimum:
         raise ConfigError(path, f"must be >= {minimum}", value)
     return int(value)
+
+
+def _boolean(value: Any, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(path, "must be true or false", value)
+    return value
+
+
+def _choice(value: Any, path: str, choices: Sequence[str]) -> str:
+    if value not in choices:
+        raise ConfigError(path, f"must be one of {list(choices)}", value)
+    return value
+
+
+def _grid_size(n_accel: int, n_heading: int, accel_path: str, heading_path: str) -> None:
+    """The grid (n_accel - 1) x n_heading + 1 stays within :data:`MAX_GRID_CANDIDATES` (error on the larger factor)."""
+    candidates = (n_accel - 1) * n_heading + 1
+    if candidates > MAX_GRID_CANDIDATES:
+        where, value = (accel_path, n_accel) if n_accel - 1 > n_heading else (heading_path, n_heading)
+        raise ConfigError(where, f"the grid (n_accel - 1) x n_heading + 1 = {candidates:,} candidates exceeds "
+                          f"the limit of {MAX_GRID_CANDIDATES:,}", value)
 
 
 def _vector(value: Any, path: str, length: int) -> np.ndarray:
@@ -419,12 +538,7 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
         raise ConfigError(f"{path}.weight_mode", f"must be one of {list(WEIGHT_MODES)}", weight_mode)
     n_accel = _integer(_take(table, "n_accel", path, defaults.n_accel), f"{path}.n_accel", 2)
     n_heading = _integer(_take(table, "n_heading", path, defaults.n_heading), f"{path}.n_heading", 3)
-    candidates = (n_accel - 1) * n_heading + 1
-    if candidates > MAX_GRID_CANDIDATES:
-        field_name = "n_accel" if n_accel - 1 > n_heading else "n_heading"
-        raise ConfigError(f"{path}.{field_name}", f"the grid (n_accel - 1) x n_heading + 1 = {candidates:,} "
-                          f"candidates exceeds the limit of {MAX_GRID_CANDIDATES:,}",
-                          n_accel if field_name == "n_accel" else n_heading)
+    _grid_size(n_accel, n_heading, f"{path}.n_accel", f"{path}.n_heading")
     return PlannerSettings(
         n_accel=n_accel,
         n_heading=n_heading,
@@ -443,6 +557,53 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
         weight_width=_real(
             _take(table, "weight_width", path, defaults.weight_width), f"{path}.weight_width", positive=True
         ),
+        nlp=_parse_nlp(table.get("nlp", {}), f"{path}.nlp"),
+        scp=_parse_scp(table.get("scp", {}), f"{path}.scp"),
+    )
+
+
+def _coarse_grid(value: Any, path: str) -> tuple[int, int]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+        raise ConfigError(path, "must be a list [n_accel, n_heading] of two integers", value)
+    n_accel = _integer(value[0], f"{path}[0]", 2)
+    n_heading = _integer(value[1], f"{path}[1]", 3)
+    _grid_size(n_accel, n_heading, f"{path}[0]", f"{path}[1]")
+    return n_accel, n_heading
+
+
+def _parse_nlp(table: Any, path: str) -> NLPSettings:
+    """``[planner.nlp]``: :class:`NLPSettings`, every field checked, errors naming ``planner.nlp.<field>``."""
+    d = NLPSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(NLPSettings)}, path)
+    max_iter, capped = table.get("max_iter"), table.get("accept_capped")  # None (asdict): the default
+    return NLPSettings(
+        n_starts=_integer(_take(table, "n_starts", path, d.n_starts), f"{path}.n_starts", 1),
+        warm_grid_starts=_integer(_take(table, "warm_grid_starts", path, d.warm_grid_starts),
+                                  f"{path}.warm_grid_starts", 0),
+        coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
+        hessian=_choice(_take(table, "hessian", path, d.hessian), f"{path}.hessian", NLP_HESSIANS),
+        warm_start=_boolean(_take(table, "warm_start", path, d.warm_start), f"{path}.warm_start"),
+        max_iter=None if max_iter is None else _integer(max_iter, f"{path}.max_iter", 1),
+        accept_capped=None if capped is None else _boolean(capped, f"{path}.accept_capped"),
+        jit=_boolean(_take(table, "jit", path, d.jit), f"{path}.jit"),
+    )
+
+
+def _parse_scp(table: Any, path: str) -> SCPSettings:
+    """``[planner.scp]``: :class:`SCPSettings`, every field checked, errors naming ``planner.scp.<field>``."""
+    d = SCPSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(SCPSettings)}, path)
+    radius = table.get("init_radius")  # None (asdict): the default
+    return SCPSettings(
+        n_starts=_integer(_take(table, "n_starts", path, d.n_starts), f"{path}.n_starts", 1),
+        coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
+        warm_start=_boolean(_take(table, "warm_start", path, d.warm_start), f"{path}.warm_start"),
+        backend=_choice(_take(table, "backend", path, d.backend), f"{path}.backend", SCP_BACKENDS),
+        max_iter=_integer(_take(table, "max_iter", path, d.max_iter), f"{path}.max_iter", 1),
+        init_radius=None if radius is None else _real(radius, f"{path}.init_radius", positive=True),
+        min_radius=_real(_take(table, "min_radius", path, d.min_radius), f"{path}.min_radius", nonnegative=True),
+        ftol_abs=_real(_take(table, "ftol_abs", path, d.ftol_abs), f"{path}.ftol_abs", nonnegative=True),
+        ftol_rel=_real(_take(table, "ftol_rel", path, d.ftol_rel), f"{path}.ftol_rel", nonnegative=True),
     )
 
 
@@ -598,13 +759,17 @@ def set_field(doc: dict[str, Any], dotted: str, value: Any, where: str | None = 
     doc : dict
         A parsed scenario TOML document, modified in place.
     dotted : str
-        E.g. ``planner.stop_inflation``, ``sop[0].measurement_variance``.
+        E.g. ``planner.stop_inflation``, ``planner.nlp.max_iter``, ``sop[0].measurement_variance``.
     value : Any
     where : str, optional
         Field path to name in errors (default ``dotted``).
     """
     where = where or dotted
     head, _, key = dotted.partition(".")
+    sub, _, leaf = key.partition(".")
+    if head == "planner" and sub in PLANNER_SUBTABLES and leaf and "." not in leaf:  # planner.nlp.max_iter
+        doc.setdefault("planner", {}).setdefault(sub, {})[leaf] = value
+        return
     if not key or "." in key:
         raise ConfigError(where, "must be <table>.<field>, e.g. planner.stop_inflation")
     if head == "sop" or head.startswith("sop["):
@@ -666,7 +831,10 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     """The TOML document of a scenario: ``scenario_from_dict(scenario_to_dict(s))`` rebuilds ``s``.
 
     Plain Python types only (lists and floats), so the result can be written as JSON or TOML and
-    hashed (:func:`momp_opt.study.spec.config_hash`). Covariances are written in full.
+    hashed (:func:`momp_opt.study.spec.config_hash`). Covariances are written in full. The solver
+    tables ``planner.nlp`` / ``planner.scp`` hold only the fields that differ from their defaults
+    (and are left out when none does), so the document, hence the config hash, of a scenario on the
+    default solver settings is the one it had before those tables existed.
     """
 
     def sop(s: SOPSpec) -> dict[str, Any]:
@@ -678,6 +846,13 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
 
     planner = dataclasses.asdict(scenario.planner)
     planner["speed_cap_strategies"] = list(planner["speed_cap_strategies"])
+    for key in PLANNER_SUBTABLES:  # only the fields set away from their defaults (see the docstring)
+        planner.pop(key)
+        sub = getattr(scenario.planner, key)
+        changed = {f.name: list(v) if isinstance(v, tuple) else v
+                   for f in dataclasses.fields(sub) if (v := getattr(sub, f.name)) != getattr(type(sub)(), f.name)}
+        if changed:
+            planner[key] = changed
     return {
         "scenario": {"name": scenario.name, "T": scenario.T, "timeout": scenario.timeout,
                      "speed_of_light": scenario.speed_of_light, "pv_noise_model": scenario.pv_noise_model},

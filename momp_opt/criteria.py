@@ -4,13 +4,26 @@
   Theorem IV.2;
 - :func:`eta_alpha`, :func:`indicator_condition`, :func:`indicator` — Lemma IV.2, eqs. (48), (53);
 - :func:`speed_cap` — the adaptive velocity limit v'_max of eq. (41);
-- :func:`satisfies_constraints` — the acceleration/speed constraints (7)/(8);
+- :func:`next_speed`, :func:`open_loop_velocities`, :func:`satisfies_constraints`,
+  :func:`constraint_violation` — the acceleration/speed constraints (7)/(8), for one step or along an
+  open-loop N-step plan: the one implementation of (8) that every planner's feasibility check calls
+  (grid mask, NLP/SCP plan checks, move-blocking hold checks);
 - :func:`braking_input` — what the planner applies when no input satisfies (8).
+
+Constraint (8) in the form used throughout: with the acceleration magnitude a = e^T u and the
+velocity estimate v,
+
+    (e^T u)^2 <= a_max^2   and   ||g_r(u) + v / T||^2 <= (v_limit / T)^2
+    <=>   0 <= a <= a_max    and   ||v + T g_r(u)|| <= v_limit    (a >= 0 a magnitude),
+
+v_limit = v_max of (7) or v'_max of (41). Along an N-step plan u_0 .. u_{N-1} it holds at every step
+j with v_j the open-loop velocity of (3), v_{j+1} = v_j + T g_r(u_j), v_0 = v.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from scipy import special, stats
@@ -121,9 +134,74 @@ def speed_cap(r_hat: np.ndarray, r_t: np.ndarray, a_max: float, v_max: float) ->
     return min(np.sqrt(dist * a_max), v_max)
 
 
-def next_speed(v_hat: np.ndarray, accel: np.ndarray, T: float) -> np.ndarray:
-    """||v + T g_r(u)||, the left side of the speed constraint in (8) times T. Shape (...,)."""
-    return np.linalg.norm(v_hat + T * np.asarray(accel), axis=-1)
+#: How :func:`next_speed` and friends round ||v||: ``"sqrt"`` is sqrt(v_x^2 + v_y^2) (the bits of
+#: ``np.linalg.norm``), ``"hypot"`` is :func:`math.hypot` (correctly rounded in nearly all cases). The two
+#: differ by at most one ulp, so (8) decided by one or the other differs only when the speed is within
+#: an ulp of v_limit — which does happen for a local solver's output on an active speed constraint.
+#: The grid mask and the move-blocking hold checks have always used "sqrt", the NLP / SCP plan checks
+#: "hypot"; each keeps its rounding so that no result changes.
+NORMS = ("sqrt", "hypot")
+_HYPOT = np.frompyfunc(math.hypot, 2, 1)
+
+
+def _norm(vx: np.ndarray, vy: np.ndarray, norm: str) -> np.ndarray:
+    """||(v_x, v_y)|| elementwise, rounded as :data:`NORMS` says."""
+    if norm == "sqrt":
+        return np.sqrt(vx * vx + vy * vy)
+    if norm == "hypot":
+        return np.asarray(_HYPOT(vx, vy), dtype=float)
+    raise ValueError(f"norm: must be one of {list(NORMS)}, got {norm!r}")
+
+
+def next_speed(v_hat: np.ndarray, accel: np.ndarray, T: float | np.ndarray, norm: str = "sqrt") -> np.ndarray:
+    """||v + T g_r(u)||, the left side of the speed constraint in (8) times T.
+
+    Parameters
+    ----------
+    v_hat : (..., 2) velocity estimate(s)
+    accel : (..., 2) acceleration vector(s) g_r(u)
+    T : float, or an array broadcasting against the leading dimensions of ``accel`` (e.g. m T for an
+        input held m steps)
+    norm : {"sqrt", "hypot"}
+        Rounding of the norm (:data:`NORMS`); "sqrt" gives the bits of
+        ``np.linalg.norm(v_hat + T * accel, axis=-1)``.
+
+    Returns
+    -------
+    ndarray of the broadcast leading shape (...,)
+
+    Computed per component, v = v_hat + T g_r(u), without interleaved (..., 2) temporaries.
+    """
+    v = np.asarray(v_hat, dtype=float)
+    g = np.asarray(accel, dtype=float)
+    return _norm(v[..., 0] + T * g[..., 0], v[..., 1] + T * g[..., 1], norm)
+
+
+def open_loop_velocities(v_hat: np.ndarray, accel: np.ndarray, T: float) -> np.ndarray:
+    """Open-loop velocities of (3) along plans: v_{j+1} = v_j + T g_r(u_j), v_0 = ``v_hat``.
+
+    Accumulated step by step, in the order the plan is applied (so the rounding is that of the
+    rollout v <- v + T u, not of v + T sum_i u_i).
+
+    Parameters
+    ----------
+    v_hat : (..., 2) velocity estimate(s) at step k
+    accel : (..., N, 2) the plans' acceleration vectors g_r(u_j), j = 0..N-1
+    T : float sampling interval
+
+    Returns
+    -------
+    (..., N, 2) ndarray
+        v_1 .. v_N.
+    """
+    v = np.asarray(v_hat, dtype=float)[..., None, :]
+    steps = T * np.asarray(accel, dtype=float)
+    if steps.shape[-2] == 1:
+        return v + steps
+    shape = np.broadcast_shapes(v.shape[:-2], steps.shape[:-2])
+    stacked = np.concatenate([np.broadcast_to(v, (*shape, 1, 2)), np.broadcast_to(steps, (*shape, *steps.shape[-2:]))],
+                             axis=-2)
+    return np.cumsum(stacked, axis=-2)[..., 1:, :]
 
 
 def satisfies_constraints(
@@ -132,21 +210,66 @@ def satisfies_constraints(
     v_hat: np.ndarray,
     T: float,
     a_max: float,
-    v_limit: float,
+    v_limit: float | np.ndarray,
     tol: float = 0.0,
+    norm: str = "sqrt",
 ) -> np.ndarray:
-    """Whether inputs satisfy (8): 0 <= a <= a_max and ||g_r(u) + v/T|| <= v_limit/T.
+    """Whether inputs satisfy (8) at the next step: 0 <= a <= a_max and ||v + T g_r(u)|| <= v_limit.
+
+    Vectorised over candidates and beliefs: the arguments broadcast (e.g. ``a`` (C,), ``accel``
+    (C, 2), ``v_hat`` (B, 1, 2) and ``v_limit`` (B, 1) give the (B, C) feasibility mask of the grid
+    search).
 
     Parameters
     ----------
-    a : (...,) acceleration magnitudes
+    a : (...,) acceleration magnitudes e^T u
     accel : (..., 2) g_r(u)
-    v_hat : (2,) current velocity estimate
-    T, a_max, v_limit : floats; v_limit is v_max or v'_max of (41)
+    v_hat : (..., 2) current velocity estimate(s)
+    T, a_max : floats
+    v_limit : float or array broadcasting against the result: v_max or v'_max of (41)
     tol : float slack allowed on both constraints
+    norm : {"sqrt", "hypot"} rounding of the speed (:data:`NORMS`)
+
+    Returns
+    -------
+    bool ndarray of the broadcast shape (...,)
     """
-    a = np.asarray(a)
-    return (a >= -tol) & (a <= a_max + tol) & (next_speed(v_hat, accel, T) <= v_limit + tol)
+    a = np.asarray(a, dtype=float)
+    return (a >= -tol) & (a <= a_max + tol) & (next_speed(v_hat, accel, T, norm) <= v_limit + tol)
+
+
+def constraint_violation(
+    a: np.ndarray,
+    accel: np.ndarray,
+    v_hat: np.ndarray,
+    T: float,
+    a_max: float,
+    v_limit: float,
+    norm: str = "sqrt",
+) -> np.ndarray | float:
+    """Largest violation of (8) along open-loop plans: max_j max(a_j - a_max, -a_j, ||v_{j+1}|| - v_limit).
+
+    (8) holds at every step of a plan iff its violation is <= 0; the velocities are those of
+    :func:`open_loop_velocities` (the plan as applied).
+
+    Parameters
+    ----------
+    a : (..., N) acceleration magnitudes of the plans' inputs, as applied
+    accel : (..., N, 2) their acceleration vectors g_r(u_j)
+    v_hat : (..., 2) velocity estimate(s) at step k
+    T, a_max : floats
+    v_limit : float v_max or v'_max of (41)
+    norm : {"sqrt", "hypot"} rounding of the speeds (:data:`NORMS`)
+
+    Returns
+    -------
+    float for one plan, else an array of shape (...,) (m/s or m/s^2).
+    """
+    v = open_loop_velocities(v_hat, accel, T)
+    speed = _norm(v[..., 0], v[..., 1], norm)
+    a = np.asarray(a, dtype=float)
+    worst = np.maximum(np.maximum(a - a_max, -a), speed - v_limit).max(axis=-1)
+    return float(worst) if np.ndim(worst) == 0 else worst
 
 
 def braking_input(v_hat: np.ndarray, T: float, a_max: float) -> tuple[float, float]:

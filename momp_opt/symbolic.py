@@ -35,6 +35,8 @@ u = 0 (:class:`momp_opt.solvers.nlp.NLPPlanner` moves such starts off zero).
 
 from __future__ import annotations
 
+import functools
+
 import casadi as ca
 import numpy as np
 
@@ -167,7 +169,12 @@ def belief_rollout(
     return ca.horzcat(*means), ca.horzcat(*covs)
 
 
-def _cache_key(model: SystemModel, R: np.ndarray, horizon: int, eps: float) -> tuple:
+def belief_cache_key(model: SystemModel, R: np.ndarray, horizon: int, eps: float = SMOOTH_EPS) -> tuple:
+    """What identifies the mathematics of the N-step rollout: (m, N, eps, T, q_a, q_theta, M, clock noise, R).
+
+    The key of the :func:`build_belief_function` cache, and part of the key of compiled objectives
+    (:func:`momp_opt.solvers.jit.compiled_function`).
+    """
     return (
         model.n_sops,
         int(horizon),
@@ -181,7 +188,9 @@ def _cache_key(model: SystemModel, R: np.ndarray, horizon: int, eps: float) -> t
     )
 
 
-def build_belief_function(scenario: Scenario, horizon: int, eps: float = SMOOTH_EPS) -> ca.Function:
+def build_belief_function(
+    scenario: Scenario, horizon: int, eps: float = SMOOTH_EPS, model: SystemModel | None = None
+) -> ca.Function:
     """The CasADi function of the N-step belief rollout for scenario ``scenario`` (cached).
 
     Parameters
@@ -191,6 +200,8 @@ def build_belief_function(scenario: Scenario, horizon: int, eps: float = SMOOTH_
         N >= 1.
     eps : float
         Smoothing of Q_c near a = 0 (module docstring).
+    model : SystemModel, optional
+        The scenario's model (13), if already built (else built from ``scenario``).
 
     Returns
     -------
@@ -203,9 +214,9 @@ def build_belief_function(scenario: Scenario, horizon: int, eps: float = SMOOTH_
     """
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1 (got {horizon})")
-    model = SystemModel.from_scenario(scenario)
+    model = model if model is not None else SystemModel.from_scenario(scenario)
     R = np.diag(scenario.measurement_variances)
-    key = _cache_key(model, R, horizon, eps)
+    key = belief_cache_key(model, R, horizon, eps)
     fn = _CACHE.get(key)
     if fn is None:
         n = model.dim
@@ -220,6 +231,31 @@ def build_belief_function(scenario: Scenario, horizon: int, eps: float = SMOOTH_
         )
         _CACHE[key] = fn
     return fn
+
+
+@functools.lru_cache(maxsize=16)
+def lower_triangle(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the nonzeros of ``casadi.Sparsity.lower(n)``, in CasADi's (column-major) order.
+
+    ``P[lower_triangle(n)]`` are the nonzeros of the ``P`` argument of :func:`build_belief_function`
+    as a sparse lower-triangular SX (read-only arrays, shared).
+    """
+    rows, cols = ca.Sparsity.lower(n).get_triplet()
+    out = (np.asarray(rows), np.asarray(cols))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+def planning_parameters(
+    mean: np.ndarray, cov: np.ndarray, anchor_state: np.ndarray, w1: float, w2: float, v_limit: float
+) -> np.ndarray:
+    """The parameter vector p of the symbolic planning functions (NLP and SCP objectives of (39)-(40)).
+
+    p = (x_hat(k|k), the lower triangle of Sigma(k|k) in :func:`lower_triangle` order, the anchor
+    position, w1, w2, v_limit), v_limit = v_max or v'_max of (41).
+    """
+    return np.concatenate([mean, cov[lower_triangle(mean.shape[0])], anchor_state[:2], [w1, w2, v_limit]])
 
 
 def pos_cov_matrices(pos_cov: np.ndarray) -> np.ndarray:

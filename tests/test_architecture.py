@@ -99,7 +99,6 @@ def test_no_module_imports_a_layer_above_its_own():
     assert not upward, "upward imports:\n" + "\n".join(f"  {a} -> {b}" for a, b in sorted(upward))
 
 
-@pytest.mark.xfail(strict=True, reason="solvers/base.py imports every solver (registry in progress)")
 def test_import_graph_has_no_cycles():
     g = graph()
     g.pop("momp_opt", None)

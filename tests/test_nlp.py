@@ -309,8 +309,8 @@ def test_j1_only_solver_matches_general_solver():
     planner = NLPPlanner(_SC, "ipopt", horizon=3, max_iter=200, accept_capped=False, warm_start=False)
     starts = planner._blocks(planner._hold_sequence(np.array([1.0, 1.0]), problem.mean[2:4], problem.v_limit))
     params = planner._params(problem)
-    U1 = planner._solve(starts.ravel(order="F"), params, j1_only=True)
-    U2 = planner._solve(starts.ravel(order="F"), params, j1_only=False)
+    U1 = planner._nlp_solve(starts.ravel(order="F"), params, j1_only=True)
+    U2 = planner._nlp_solve(starts.ravel(order="F"), params, j1_only=False)
     assert U1 is not None and U2 is not None
     c1 = float(planner._cost_fn(params, U1.ravel(order="F")))
     c2 = float(planner._cost_fn(params, U2.ravel(order="F")))

@@ -1,13 +1,31 @@
-"""The planner interface: a new solver is one new module implementing :class:`Planner`."""
+"""The public base of the planners: the problem, the answer, the :class:`Planner` protocol and the factory.
+
+Every solver of the per-step problem (40) — the built-in ``grid`` (:mod:`momp_opt.solvers.grid`),
+``ipopt`` / ``sqp`` (:mod:`momp_opt.solvers.nlp`) and ``scp`` (:mod:`momp_opt.solvers.scp`), or a
+user's — is a peer behind :class:`Planner`, reached by name through the registry
+:data:`momp_opt.registry.PLANNERS`. A registered factory has the signature
+
+    factory(name: str, scenario: Scenario, horizon: int, model: SystemModel | None = None) -> Planner
+
+(``model`` is the scenario's prebuilt :class:`~momp_opt.models.SystemModel`, which a factory may use
+instead of building its own). :func:`make_planner` looks the name up; :func:`register_planner` adds
+one. This module imports no solver, so the solvers import it and nothing imports them but the
+registry, lazily.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from momp_opt.config import Scenario
+from momp_opt.registry import PLANNERS
+
+if TYPE_CHECKING:
+    from momp_opt.models import SystemModel
 
 
 @dataclass(frozen=True)
@@ -19,7 +37,7 @@ class PlanningProblem:
     mean : (n,) x_hat(k|k)
     cov : (n, n) Sigma(k|k)
     anchor_state : (4,) anchor state at k+1 (known)
-    w1, w2 : float cost weights
+    w1, w2 : float cost weights of (39)
     v_limit : float speed limit of (8): v_max or v'_max of (41)
     """
 
@@ -55,7 +73,11 @@ class PlanResult:
 
 
 class Planner(Protocol):
-    """Anything that maps a :class:`PlanningProblem` to a :class:`PlanResult`."""
+    """Anything that maps a :class:`PlanningProblem` to a :class:`PlanResult`.
+
+    Optional members the mission loop and the studies use when present: ``reset()`` (forget any
+    warm start between missions) and ``stats`` (counters).
+    """
 
     name: str
 
@@ -64,50 +86,76 @@ class Planner(Protocol):
         ...
 
 
-SOLVER_NAMES = ("grid", "ipopt", "sqp", "scp")
+PlannerFactory = Callable[..., Planner]
+"""``factory(name, scenario, horizon, model=None) -> Planner`` (module docstring)."""
 
 
-def _with_move_blocking(planner: Planner, scenario: Scenario) -> Planner:
-    """``planner`` wrapped in MoveBlocking when ``planner.move_block`` > 1, else unchanged."""
-    K = scenario.planner.move_block
-    if K == 1:
-        return planner
-    from momp_opt.solvers.blocking import MoveBlocking
-
-    return MoveBlocking(planner, K, scenario.T, scenario.a_max)
+def planner_names() -> tuple[str, ...]:
+    """The registered planner names: the built-ins ``grid``, ``ipopt``, ``sqp``, ``scp``, then user entries."""
+    return PLANNERS.names()
 
 
-def make_planner(solver: str, scenario: Scenario, horizon: int = 1) -> Planner:
-    """Planner factory by solver name.
+def register_planner(name: str, factory: PlannerFactory | None = None, *, replace: bool = False):
+    """Register a planner under ``name`` so that missions, ``momp mc`` and sweeps can fly it.
+
+    Delegates to :meth:`momp_opt.registry.Registry.register` on :data:`momp_opt.registry.PLANNERS`;
+    usable as a decorator on the factory::
+
+        @register_planner("toy")
+        def make(name, scenario, horizon=1, model=None):
+            return ToyPlanner(scenario)
+
+    Raises
+    ------
+    ValueError
+        If the name is malformed or taken (a built-in can never be replaced).
+    """
+    return PLANNERS.register(name, factory, replace=replace)
+
+
+def make_planner(solver: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:
+    """Planner factory by registered name.
 
     Parameters
     ----------
     solver : str
-        ``grid`` (the paper's exhaustive search, greedy only), ``ipopt`` or ``sqp`` (CasADi NLPs of
-        :mod:`momp_opt.solvers.nlp`, greedy or N-step receding horizon) or ``scp`` (trust-region
-        sequential convex programming on cvxpy + Clarabel, :mod:`momp_opt.solvers.scp`).
+        A name of :data:`momp_opt.registry.PLANNERS`: ``grid`` (the paper's exhaustive search, greedy
+        only), ``ipopt`` or ``sqp`` (CasADi NLPs of :mod:`momp_opt.solvers.nlp`, greedy or N-step
+        receding horizon; settings ``[planner.nlp]``), ``scp`` (trust-region sequential convex
+        programming on cvxpy + Clarabel, :mod:`momp_opt.solvers.scp`; settings ``[planner.scp]``),
+        or a name added by :func:`register_planner`.
     scenario : Scenario
     horizon : int
         Look-ahead N; 1 is the paper's greedy planner.
+    model : SystemModel, optional
+        The scenario's model (13) if the caller built it already; handed to the factory.
 
-    With ``planner.move_block`` K > 1 the grid and NLP planners are wrapped in
-    :class:`momp_opt.solvers.blocking.MoveBlocking` (hold each input K steps, re-plan every K steps).
+    Returns
+    -------
+    Planner
+        With ``planner.move_block`` K > 1 the built-in grid and NLP planners come wrapped in
+        :class:`momp_opt.solvers.blocking.MoveBlocking` (hold each input K steps, re-plan every K steps).
+
+    Raises
+    ------
+    ValueError
+        For a horizon that is not a positive integer, an unknown name (naming the registered ones),
+        or what the factory rejects.
     """
     if not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon: must be a positive integer, got {horizon!r}")
-    if solver == "grid":
-        if horizon != 1:
-            raise ValueError(f"horizon: the grid solver is greedy (horizon 1), got {horizon}")
-        from momp_opt.solvers.grid import GridPlanner
+    factory = PLANNERS.get(solver)
+    return factory(solver, scenario, horizon, model=model)
 
-        return _with_move_blocking(GridPlanner(scenario), scenario)
-    if solver in ("ipopt", "sqp"):
-        from momp_opt.solvers.nlp import NLPPlanner
 
-        planner = NLPPlanner(scenario, solver, horizon=horizon, move_block=scenario.planner.move_block)
-        return _with_move_blocking(planner, scenario)
-    if solver == "scp":
-        from momp_opt.solvers.scp import SCPPlanner
+def __getattr__(name: str) -> Any:
+    # SOLVER_NAMES: the registry's names at the time of the look-up (user planners included)
+    if name == "SOLVER_NAMES":
+        return planner_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-        return SCPPlanner(scenario, horizon=horizon)
-    raise ValueError(f"solver: unknown name {solver!r} (available: {', '.join(SOLVER_NAMES)})")
+
+__all__ = [  # noqa: F822 - SOLVER_NAMES comes from __getattr__
+    "SOLVER_NAMES", "PlanResult", "Planner", "PlannerFactory", "PlanningProblem", "make_planner", "planner_names",
+    "register_planner",
+]

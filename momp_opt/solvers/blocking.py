@@ -6,7 +6,7 @@ planning, unless the held input is no longer admissible:
 
 - it would violate (8) under the *current* belief and speed limit (||v_hat + T g_r(u)|| > v_limit,
   e.g. because v'_max of (41) shrinks as the UAV nears the waypoint or the velocity estimate
-  jumped), or
+  jumped; checked by :func:`momp_opt.criteria.satisfies_constraints`), or
 - the cost weights (w1, w2) moved by more than :data:`REPLAN_WEIGHT_CHANGE` since the plan (the
   switch of the indicator (53), or a large move of the sigmoid weight),
 
@@ -25,6 +25,8 @@ import math
 
 import numpy as np
 
+from momp_opt import criteria
+from momp_opt.config import Scenario
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 
 #: Re-plan before the block ends when w1 (hence w2 = 1 - w1) changed by more than this.
@@ -86,7 +88,7 @@ class MoveBlocking:
         if held is None or abs(problem.w1 - self._w1) > REPLAN_WEIGHT_CHANGE:
             return False
         u = np.array([held.a * math.cos(held.theta), held.a * math.sin(held.theta)])
-        return held.a <= self.a_max and float(np.linalg.norm(problem.mean[2:4] + self.T * u)) <= problem.v_limit
+        return bool(criteria.satisfies_constraints(held.a, u, problem.mean[2:4], self.T, self.a_max, problem.v_limit))
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
         """The held input while admissible and the block lasts, else a new plan (module docstring).
@@ -110,4 +112,16 @@ class MoveBlocking:
         return res
 
 
-__all__ = ["MoveBlocking", "REPLAN_WEIGHT_CHANGE"]
+def with_move_blocking(planner: Planner, scenario: Scenario) -> Planner:
+    """``planner`` wrapped in :class:`MoveBlocking` when ``planner.move_block`` K > 1, else unchanged.
+
+    Used by the grid and NLP factories (:func:`momp_opt.solvers.grid.make`, :func:`momp_opt.solvers.nlp.make`);
+    a user planner's factory may call it too.
+    """
+    K = scenario.planner.move_block
+    if K == 1:
+        return planner
+    return MoveBlocking(planner, K, scenario.T, scenario.a_max)
+
+
+__all__ = ["MoveBlocking", "REPLAN_WEIGHT_CHANGE", "with_move_blocking"]

@@ -3,7 +3,9 @@
 The candidate set is a in [0, a_max] (n_accel levels, a = 0 once) x theta in [-pi, pi)
 (n_heading levels). Everything that depends only on the candidate (g_r(u), Q_pv(u)) is computed
 once at construction; each step evaluates J1 for the candidates satisfying (8) and, only when
-w2 > 0, their J2 through the batched belief update of :mod:`momp_opt.belief`.
+w2 > 0, their J2 through the batched belief update of :mod:`momp_opt.belief`. The feasibility mask
+of (8) is :func:`momp_opt.criteria.satisfies_constraints`. :func:`make` is the registry factory of
+``grid`` (:func:`momp_opt.solvers.base.make_planner`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked
 from momp_opt.models import SystemModel, accel_vector, jacobian_stacked, pseudorange_stacked
 from momp_opt.objectives import J1, weighted_cost
-from momp_opt.solvers.base import PlanningProblem, PlanResult
+from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
+from momp_opt.solvers.blocking import with_move_blocking
 
 
 def input_grid(a_max: float, n_accel: int, n_heading: int) -> tuple[np.ndarray, np.ndarray]:
@@ -63,13 +66,21 @@ class GridPlanner:
         Supplies T, a_max, the grid resolution and R.
     n_accel, n_heading : int, optional
         Override the scenario's grid resolution.
+    model : SystemModel, optional
+        The scenario's model (13), if already built (else built from ``scenario``).
     """
 
     name = "grid"
 
-    def __init__(self, scenario: Scenario, n_accel: int | None = None, n_heading: int | None = None):
+    def __init__(
+        self,
+        scenario: Scenario,
+        n_accel: int | None = None,
+        n_heading: int | None = None,
+        model: SystemModel | None = None,
+    ):
         self.scenario = scenario
-        self.model = SystemModel.from_scenario(scenario)
+        self.model = model if model is not None else SystemModel.from_scenario(scenario)
         self.R = np.diag(scenario.measurement_variances)
         self.a, self.theta = input_grid(
             scenario.a_max,
@@ -111,7 +122,8 @@ class GridPlanner:
 
     def feasible(self, problem: PlanningProblem) -> np.ndarray:
         """Boolean mask of the candidates satisfying (8) with the problem's speed limit."""
-        return criteria.next_speed(problem.mean[2:4], self.accel, self.scenario.T) <= problem.v_limit
+        sc = self.scenario
+        return criteria.satisfies_constraints(self.a, self.accel, problem.mean[2:4], sc.T, sc.a_max, problem.v_limit)
 
     def plan(self, problem: PlanningProblem) -> PlanResult:
         """Minimise the weighted cost over the feasible grid; brake if nothing is feasible.
@@ -201,20 +213,21 @@ class GridPlanner:
         return StackedPlan(a, theta, cos_t, sin_t, cost, any_feasible, best)
 
     def _feasible_stacked(self, mean: np.ndarray, v_limit: np.ndarray) -> np.ndarray:
-        """(B, C) mask of (8): ||v + T g_r(u)|| <= v_limit, as :meth:`feasible` computes it.
+        """(B, C) mask of (8), :func:`momp_opt.criteria.satisfies_constraints` as :meth:`feasible` calls it.
 
         Rows whose speed is clearly inside (||v|| + T a_max below v_limit by a relative 1e-9, far more
-        than the round-off of the test) are all-feasible without evaluating it per candidate.
+        than the round-off of the test) are all-feasible without evaluating it per candidate (every
+        candidate has 0 <= a <= a_max).
         """
+        sc = self.scenario
         v = mean[:, 2:4]
         speed = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
         inside = (speed + self._T_amax) * (1.0 + 1e-9) < v_limit
         feasible = np.ones((mean.shape[0], self.n_candidates), dtype=bool)
         rows = np.flatnonzero(~inside)
         if rows.size:
-            vx = mean[rows, 2:3] + self._T_g[0]
-            vy = mean[rows, 3:4] + self._T_g[1]
-            feasible[rows] = np.sqrt(vx * vx + vy * vy) <= v_limit[rows, None]
+            feasible[rows] = criteria.satisfies_constraints(self.a, self.accel, mean[rows, None, 2:4], sc.T, sc.a_max,
+                                                            v_limit[rows, None])
         return feasible
 
     def _j2_costs(self, rows, idx, mean, cov, anchor_state, w1, w2, j1, rx, ry) -> np.ndarray:
@@ -296,3 +309,28 @@ class GridPlanner:
         sol = np.linalg.solve(S, np.swapaxes(C, -1, -2))
         gain = (C[:, 0:1] @ sol[:, :, 0:1]) + (C[:, 1:2] @ sol[:, :, 1:2])
         return (P_pred[:, 0, 0] + P_pred[:, 1, 1]) - gain[:, 0, 0]
+
+
+def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:
+    """The registry factory of ``grid``: :class:`GridPlanner` on the scenario's grid.
+
+    Wrapped in :class:`momp_opt.solvers.blocking.MoveBlocking` when ``planner.move_block`` > 1.
+
+    Parameters
+    ----------
+    name : str
+        ``grid``.
+    scenario : Scenario
+    horizon : int
+        Must be 1: the grid search is the paper's greedy planner.
+    model : SystemModel, optional
+        The scenario's model (13), if already built.
+
+    Raises
+    ------
+    ValueError
+        For a horizon other than 1.
+    """
+    if horizon != 1:
+        raise ValueError(f"horizon: the grid solver is greedy (horizon 1), got {horizon}")
+    return with_move_blocking(GridPlanner(scenario, model=model), scenario)

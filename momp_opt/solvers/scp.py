@@ -46,11 +46,13 @@ L in ``sum_squares(L u)``) was tried and dropped: it saves ~20 % of the subprobl
 puts 4 N^2 parameters into the constraint matrix, which made each subproblem 4 times slower at
 N = 10, for the same costs.
 
-The planner (:class:`SCPPlanner`) is a drop-in peer of :class:`momp_opt.solvers.nlp.NLPPlanner` and
-reuses its step logic: coarse-grid candidates and the shifted previous solution as starts, projection
-onto (8) at every horizon step (its stored plans satisfy (8) to :data:`momp_opt.solvers.nlp.EQ8_TOL`,
-float rounding, whatever Clarabel's feasibility tolerance), never worse than the coarse grid, grid fallback (counted in
-``stats.fallbacks``) when every start fails, braking when no input satisfies (8). A start *fails*
+The planner (:class:`SCPPlanner`) is a peer of :class:`momp_opt.solvers.nlp.NLPPlanner`: both are
+subclasses of :class:`momp_opt.solvers.multistart.MultiStartPlanner`, whose step logic they share — coarse-grid
+candidates and the shifted previous solution as starts, projection onto (8) at every horizon step
+(the stored plans satisfy (8) to :data:`momp_opt.solvers.multistart.EQ8_TOL`, float rounding,
+whatever Clarabel's feasibility tolerance), never worse than the coarse grid, grid fallback (counted
+in ``stats.fallbacks``) when every start fails, braking when no input satisfies (8) — and differ
+only in the local solve (:meth:`SCPPlanner.solve_local`, one SCP run). A start *fails*
 when a subproblem is not solved to optimality (Clarabel status not ``Solved`` at the tolerances of
 :data:`CLARABEL_DEFAULTS`, nor with the :data:`RETRY_SETTINGS` after an "almost solved", or a non-finite
 output) or when the run makes no progress (no step accepted before the trust region collapsed or the
@@ -76,13 +78,13 @@ import numpy as np
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 from scipy import sparse
 
-from momp_opt.config import Scenario
-from momp_opt.models import VEL
-from momp_opt.solvers.base import PlanningProblem
-from momp_opt.solvers.nlp import EQ8_TOL, NLPPlanner, NLPStats
-from momp_opt.symbolic import build_belief_function
+from momp_opt.config import SCP_BACKENDS, Scenario
+from momp_opt.models import VEL, SystemModel
+from momp_opt.solvers.base import Planner, PlanningProblem
+from momp_opt.solvers.multistart import EQ8_TOL, MultiStartPlanner, StepStats
+from momp_opt.symbolic import build_belief_function, planning_parameters
 
-BACKENDS = ("direct", "cvxpy")
+BACKENDS = SCP_BACKENDS
 #: Acceptance and trust-region update thresholds on rho = actual / predicted decrease.
 ETA_ACCEPT, ETA_GOOD, ETA_BAD = 0.1, 0.75, 0.25
 #: Clarabel tolerances of the subproblem (defaults 1e-8). Measured on 60 random beliefs against
@@ -312,8 +314,9 @@ def convex_subproblem(horizon: int, T: float, a_max: float, A: np.ndarray) -> Co
 
 
 @dataclass
-class SCPStats(NLPStats):
-    """:class:`NLPStats` (``solves`` = SCP runs, ``failures`` = failed runs) plus SCP counters.
+class SCPStats(StepStats):
+    """:class:`momp_opt.solvers.multistart.StepStats` (``solves`` = SCP runs, ``failures`` = failed
+    runs; ``capped`` stays 0) plus SCP counters.
 
     Attributes
     ----------
@@ -366,7 +369,7 @@ class SCPRun:
         return self.U is not None
 
 
-class SCPPlanner(NLPPlanner):
+class SCPPlanner(MultiStartPlanner):
     """Trust-region SCP planner of (40) on cvxpy + Clarabel (module docstring).
 
     Parameters
@@ -395,6 +398,9 @@ class SCPPlanner(NLPPlanner):
     clarabel_settings : mapping, optional
         Clarabel settings (``DefaultSettings`` attribute names) merged over
         :data:`CLARABEL_DEFAULTS`, e.g. ``{"max_iter": 50}``.
+    model : SystemModel, optional
+        The scenario's model (13), shared with the grids and the belief rollout; built from
+        ``scenario`` when not given.
 
     Attributes
     ----------
@@ -413,7 +419,7 @@ class SCPPlanner(NLPPlanner):
         n_starts: int = 1,
         coarse_grid: tuple[int, int] = (5, 24),
         warm_start: bool = True,
-        fallback=None,
+        fallback: Planner | None = None,
         backend: str = "direct",
         max_iter: int = 30,
         init_radius: float | None = None,
@@ -421,6 +427,7 @@ class SCPPlanner(NLPPlanner):
         ftol_abs: float = 1e-9,
         ftol_rel: float = 1e-13,
         clarabel_settings: Mapping | None = None,
+        model: SystemModel | None = None,
     ):
         if backend not in BACKENDS:
             raise ValueError(f"backend: unknown SCP back end {backend!r} (available: {', '.join(BACKENDS)})")
@@ -443,26 +450,22 @@ class SCPPlanner(NLPPlanner):
         self.clarabel_settings = {**CLARABEL_DEFAULTS, **dict(clarabel_settings or {})}
         make_clarabel_settings(self.clarabel_settings)  # fail early on a bad name
         self._retry_settings = [{**self.clarabel_settings, **r} for r in RETRY_SETTINGS]
-        self._problem: PlanningProblem | None = None
-        # NLPPlanner's constructor sets the shared step machinery and calls our _build (no nlpsol)
-        super().__init__(scenario, "sqp", horizon, n_starts=n_starts, coarse_grid=coarse_grid,
-                         warm_start=warm_start, fallback=fallback)
+        super().__init__(scenario, horizon, n_starts=n_starts, coarse_grid=coarse_grid, warm_start=warm_start,
+                         fallback=fallback, model=model)
         self.solver = "scp"
         self.name = "scp" if horizon == 1 else f"scp-N{horizon}"
-        self.max_iter = max_iter  # after NLPPlanner's constructor, which sets its own default
-        self.hessian = "none"
+        self.max_iter = max_iter
         self.stats = SCPStats()
         self.init_radius = float(init_radius) if init_radius is not None else float(scenario.a_max)
         self.max_radius = 2.0 * scenario.a_max * math.sqrt(self.horizon)  # diameter of {|u_j| <= a_max}
+        self._build()
 
     # ------------------------------------------------------------------ construction
 
-    def _build(self, extra: Mapping) -> None:
+    def _build(self) -> None:
+        """The open-loop mean map of J1, the J2 functions and the (cached) convex subproblem."""
         sc, model, N = self.scenario, self.model, self.horizon
         n = model.dim
-        lower = ca.Sparsity.lower(n)
-        rows, cols = lower.get_triplet()
-        self._tril = (np.asarray(rows), np.asarray(cols))
         # open-loop mean (3): r_hat(k+j+1|k) = [F^{j+1} x]_pos + sum_{i<=j} [F^{j-i} Gamma]_pos u_i
         F, G = np.asarray(model.F, dtype=float), np.asarray(model.Gamma, dtype=float)
         Fp = [np.eye(n)]
@@ -475,19 +478,22 @@ class SCPPlanner(NLPPlanner):
                 A[2 * j : 2 * j + 2, 2 * i : 2 * i + 2] = (Fp[j - i] @ G)[0:2]
         self._A = A
         self._rt = np.tile(np.asarray(sc.waypoint, dtype=float), N)
-        self._j2_fn, self._j2_value = _j2_functions(sc, N)
+        self._j2_fn, self._j2_value = _j2_functions(sc, N, model)
         self.subproblem = convex_subproblem(N, sc.T, sc.a_max, A)
-        self._cost_fn = self._horizon_cost
-        self._ubg = self._lbg = self._lbx = self._ubx = None  # no nlpsol
 
     # ------------------------------------------------------------------ objective pieces
+
+    def _params(self, problem: PlanningProblem) -> np.ndarray:
+        """The parameter vector of the J2 functions (:func:`momp_opt.symbolic.planning_parameters`)."""
+        return planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
+                                   problem.v_limit)
 
     def _j1_residual(self, mean: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Stacked r_hat(k+j+1|k) - r_t, j = 0..N-1, for the stacked inputs w (2N,)."""
         return self._Cx @ mean + self._A @ w - self._rt
 
     def _horizon_cost(self, params: np.ndarray, w: np.ndarray) -> float:
-        """w1 J1 + w2 J2 summed over the horizon (39) from the NLPPlanner parameter vector."""
+        """w1 J1 + w2 J2 summed over the horizon (39) from the parameter vector and stacked inputs w (2N,)."""
         n = self.model.dim
         w = np.asarray(w, dtype=float).ravel()
         w1, w2 = float(params[-3]), float(params[-2])
@@ -522,7 +528,7 @@ class SCPPlanner(NLPPlanner):
     def solve_from(self, problem: PlanningProblem, U0: np.ndarray) -> SCPRun:
         """One trust-region SCP run from the start U0 (2, N) on ``problem``.
 
-        The start is first projected onto (8) (:meth:`NLPPlanner._project`); if it still violates
+        The start is first projected onto (8) (:meth:`MultiStartPlanner._project`); if it still violates
         (8) (a warm start under a new speed limit), one subproblem without trust region restores
         feasibility. Accepted steps decrease w1 J1 + w2 J2, so ``cost <= cost0`` for every run that
         did not fail.
@@ -607,41 +613,32 @@ class SCPPlanner(NLPPlanner):
             return fail("no_progress", cost0)
         return SCPRun(w.reshape(2, N, order="F"), cost0, f, iters, accepted, status)
 
-    # ------------------------------------------------------------------ NLPPlanner hooks
+    # ------------------------------------------------------------------ MultiStartPlanner's local solve
 
-    def plan(self, problem: PlanningProblem):
-        """Solve (40) for this step by SCP from each start; never worse than the coarse grid."""
-        self._problem = problem
-        try:
-            return super().plan(problem)
-        finally:
-            self._problem = None
+    def solve_local(self, problem: PlanningProblem, start: np.ndarray) -> np.ndarray | None:
+        """One SCP run (:meth:`solve_from`) from the inputs ``start`` (2, N); its plan, None if it failed.
 
-    def _solve(self, x0: np.ndarray, params: np.ndarray, j1_only: bool = False, **_unused) -> np.ndarray | None:
-        """One SCP run from x0 (stacked start); None on failure (counted as in NLPPlanner).
-
-        ``j1_only`` (w2 = 0) needs no separate solver here: :meth:`solve_from` treats w2 = 0 as the
-        exact convex problem (one subproblem without trust region).
+        w2 = 0 needs no separate solver: :meth:`solve_from` treats it as the exact convex problem
+        (one subproblem without trust region).
         """
-        self.stats.solves += 1
-        try:
-            run = self.solve_from(self._problem, np.asarray(x0, dtype=float).reshape(2, self.horizon, order="F"))
-        except Exception:  # noqa: BLE001 - any solver failure falls back to the grid
-            run = None
-        if run is None or not run.ok:
-            self.stats.failures += 1
-            return None
-        return run.U
+        run = self.solve_from(problem, np.asarray(start, dtype=float).reshape(2, self.horizon))
+        return run.U if run.ok else None
+
+    def horizon_cost(self, problem: PlanningProblem, plan: np.ndarray) -> float:
+        """w1 J1 + w2 J2 of (39) summed over the horizon: J1 from the affine open-loop mean, J2 from CasADi."""
+        return self._horizon_cost(self._params(problem), np.asarray(plan, dtype=float).ravel(order="F"))
 
 
-def _j2_functions(scenario: Scenario, horizon: int) -> tuple[ca.Function, ca.Function]:
+def _j2_functions(
+    scenario: Scenario, horizon: int, model: SystemModel | None = None
+) -> tuple[ca.Function, ca.Function]:
     """CasADi Functions (params, w) -> (J2, grad J2) and (params, w) -> J2 over the horizon (cached).
 
-    ``params`` has the layout of :meth:`NLPPlanner._params` (mean, lower triangle of Sigma, anchor
-    position, w1, w2, v_limit); J2 = sum_j tr Sigma_r(k+j+1|k+j+1) from
+    ``params`` has the layout of :func:`momp_opt.symbolic.planning_parameters` (mean, lower triangle
+    of Sigma, anchor position, w1, w2, v_limit); J2 = sum_j tr Sigma_r(k+j+1|k+j+1) from
     :func:`momp_opt.symbolic.build_belief_function`.
     """
-    belief_fn = build_belief_function(scenario, horizon)
+    belief_fn = build_belief_function(scenario, horizon, model=model)
     key = (id(belief_fn), int(horizon))
     fns = _J2_FUNCTIONS.get(key)
     if fns is None:
@@ -662,7 +659,31 @@ def _j2_functions(scenario: Scenario, horizon: int) -> tuple[ca.Function, ca.Fun
     return fns[1], fns[2]
 
 
+def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:
+    """The registry factory of ``scp``: :class:`SCPPlanner` from ``[planner.scp]``.
+
+    Settings from :class:`momp_opt.config.SCPSettings`.
+
+    Parameters
+    ----------
+    name : str
+        ``scp``.
+    scenario : Scenario
+        ``planner.move_block`` must be 1 (the SCP planner plans every step).
+    horizon : int
+        N >= 1.
+    model : SystemModel, optional
+        The scenario's model (13), if already built.
+    """
+    s = scenario.planner.scp
+    return SCPPlanner(
+        scenario, horizon, n_starts=s.n_starts, coarse_grid=s.coarse_grid, warm_start=s.warm_start,
+        backend=s.backend, max_iter=s.max_iter, init_radius=s.init_radius, min_radius=s.min_radius,
+        ftol_abs=s.ftol_abs, ftol_rel=s.ftol_rel, model=model,
+    )
+
+
 __all__ = [
     "BACKENDS", "CLARABEL_DEFAULTS", "RETRY_SETTINGS", "ConvexSubproblem", "SCPPlanner", "SCPRun", "SCPStats",
-    "convex_subproblem", "make_clarabel_settings",
+    "convex_subproblem", "make", "make_clarabel_settings",
 ]
