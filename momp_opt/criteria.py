@@ -135,11 +135,14 @@ def speed_cap(r_hat: np.ndarray, r_t: np.ndarray, a_max: float, v_max: float) ->
 
 
 #: How :func:`next_speed` and friends round ||v||: ``"sqrt"`` is sqrt(v_x^2 + v_y^2) (the bits of
-#: ``np.linalg.norm``), ``"hypot"`` is :func:`math.hypot` (correctly rounded in nearly all cases). The two
-#: differ by at most one ulp, so (8) decided by one or the other differs only when the speed is within
-#: an ulp of v_limit — which does happen for a local solver's output on an active speed constraint.
-#: The grid mask and the move-blocking hold checks have always used "sqrt", the NLP / SCP plan checks
-#: "hypot"; each keeps its rounding so that no result changes.
+#: ``np.linalg.norm(..., axis=-1)``), ``"hypot"`` is :func:`math.hypot` (correctly rounded in nearly all
+#: cases). The two differ by at most an ulp, so (8) decided by one or the other differs only for a
+#: speed within an ulp of v_limit — which does happen for a local solver's output on an active speed
+#: constraint. The grid mask has always used "sqrt" and the NLP / SCP plan checks "hypot"; each keeps
+#: its rounding, so no result changes. (MoveBlocking's hold test and the multi-start hold sequence
+#: took ``np.linalg.norm`` of a 1-D vector, a BLAS dot that may round the last bit otherwise, and
+#: now use "sqrt": they check a fresh velocity estimate or a grid candidate, never a solver output
+#: on the limit, so an ulp tie is not met there in practice.)
 NORMS = ("sqrt", "hypot")
 _HYPOT = np.frompyfunc(math.hypot, 2, 1)
 

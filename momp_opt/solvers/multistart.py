@@ -62,8 +62,8 @@ EQ8_TOL = 1e-12
 #: 1 - margin), so that a projected input satisfies (8) after rounding.
 PROJECTION_MARGIN = 1e-9
 #: Rounding of the speeds in the plan checks of (8) (:data:`momp_opt.criteria.NORMS`): math.hypot,
-#: as these checks have always been made. "sqrt" (the grid's and MoveBlocking's rounding) differs by
-#: at most an ulp but flips the projection of solver outputs that sit on the speed limit, so it
+#: as these checks have always been made. "sqrt" (the grid mask's rounding) differs by at most an ulp
+#: but flips the projection of solver outputs that sit on the speed limit, so it
 #: changes NLP results (measured: the inputs of 4 adaptive N = 3 SQP missions of paper_sim depart at
 #: step 122 of 1200).
 PLAN_NORM = "hypot"
