@@ -5,7 +5,8 @@
 - :func:`eta_alpha`, :func:`indicator_condition`, :func:`indicator` — Lemma IV.2, eqs. (48), (53);
 - :func:`speed_cap` — the adaptive velocity limit v'_max of eq. (41);
 - :func:`next_speed`, :func:`open_loop_velocities`, :func:`satisfies_constraints`,
-  :func:`constraint_violation` — the acceleration/speed constraints (7)/(8), for one step or along an
+  :func:`violation_per_step`, :func:`constraint_violation` — the acceleration/speed constraints
+  (7)/(8), for one step or along an
   open-loop N-step plan: the one implementation of (8) that every planner's feasibility check calls
   (grid mask, NLP/SCP plan checks, move-blocking hold checks);
 - :func:`braking_input` — what the planner applies when no input satisfies (8).
@@ -147,12 +148,34 @@ NORMS = ("sqrt", "hypot")
 _HYPOT = np.frompyfunc(math.hypot, 2, 1)
 
 
+def _sqrt_norm(vx: float, vy: float) -> float:
+    return math.sqrt(vx * vx + vy * vy)
+
+
+_NORM1 = {"sqrt": _sqrt_norm, "hypot": math.hypot}
+
+
+def _norm1(norm: str):
+    """The float function (v_x, v_y) -> ||v|| with the bits of :func:`_norm` (IEEE sqrt, the same hypot)."""
+    try:
+        return _NORM1[norm]
+    except KeyError:
+        raise ValueError(f"norm: must be one of {list(NORMS)}, got {norm!r}") from None
+
+
+def _ndim(x: object) -> int:
+    """``np.ndim(x)``, quick for arrays and Python numbers (the dispatch of the one-plan paths)."""
+    if isinstance(x, np.ndarray):
+        return x.ndim
+    return 0 if isinstance(x, (float, int)) else np.ndim(x)
+
+
 def _norm(vx: np.ndarray, vy: np.ndarray, norm: str) -> np.ndarray:
     """||(v_x, v_y)|| elementwise, rounded as :data:`NORMS` says."""
     if norm == "sqrt":
         return np.sqrt(vx * vx + vy * vy)
     if norm == "hypot":
-        return np.asarray(_HYPOT(vx, vy), dtype=float)
+        return _HYPOT(vx, vy).astype(float) if np.ndim(vx) else np.float64(math.hypot(vx, vy))
     raise ValueError(f"norm: must be one of {list(NORMS)}, got {norm!r}")
 
 
@@ -171,10 +194,13 @@ def next_speed(v_hat: np.ndarray, accel: np.ndarray, T: float | np.ndarray, norm
 
     Returns
     -------
-    ndarray of the broadcast leading shape (...,)
+    ndarray of the broadcast leading shape (...,); a float for one vector and one T
 
-    Computed per component, v = v_hat + T g_r(u), without interleaved (..., 2) temporaries.
+    Computed per component, v = v_hat + T g_r(u), without interleaved (..., 2) temporaries; one
+    vector is computed in float arithmetic (the same bits, without the array overhead).
     """
+    if _ndim(accel) == 1 and _ndim(v_hat) == 1 and _ndim(T) == 0:
+        return _norm1(norm)(float(v_hat[0]) + T * float(accel[0]), float(v_hat[1]) + T * float(accel[1]))
     v = np.asarray(v_hat, dtype=float)
     g = np.asarray(accel, dtype=float)
     return _norm(v[..., 0] + T * g[..., 0], v[..., 1] + T * g[..., 1], norm)
@@ -196,15 +222,48 @@ def open_loop_velocities(v_hat: np.ndarray, accel: np.ndarray, T: float) -> np.n
     -------
     (..., N, 2) ndarray
         v_1 .. v_N.
+
+    One plan (``accel`` (N, 2), ``v_hat`` (2,)) is rolled out in float arithmetic (the same bits as
+    the array path, without its overhead: the planners check a few short plans per step).
     """
-    v = np.asarray(v_hat, dtype=float)[..., None, :]
-    steps = T * np.asarray(accel, dtype=float)
-    if steps.shape[-2] == 1:
-        return v + steps
-    shape = np.broadcast_shapes(v.shape[:-2], steps.shape[:-2])
-    stacked = np.concatenate([np.broadcast_to(v, (*shape, 1, 2)), np.broadcast_to(steps, (*shape, *steps.shape[-2:]))],
-                             axis=-2)
-    return np.cumsum(stacked, axis=-2)[..., 1:, :]
+    if _ndim(accel) == 2 and _ndim(v_hat) == 1:  # one plan: float arithmetic, the same bits
+        return np.array(_rollout_of_one_plan(accel, v_hat, T)).reshape(-1, 2)
+    v = np.asarray(v_hat, dtype=float)
+    steps = T * np.asarray(accel, dtype=float)  # a new array: accumulated in place below
+    if v.shape[:-1] != steps.shape[:-2]:
+        shape = np.broadcast_shapes(v.shape[:-1], steps.shape[:-2])
+        steps = np.broadcast_to(steps, (*shape, *steps.shape[-2:])).copy()
+    steps[..., 0, :] += v
+    return np.cumsum(steps, axis=-2, out=steps)
+
+
+def violation_per_step(
+    a: np.ndarray, velocities: np.ndarray, a_max: float, v_limit: float, norm: str = "sqrt"
+) -> np.ndarray:
+    """Violation of (8) at each step of open-loop plans: max(a_j - a_max, -a_j, ||v_{j+1}|| - v_limit).
+
+    (8) holds at step j iff the value is <= 0.
+
+    Parameters
+    ----------
+    a : (..., N) acceleration magnitudes of the plans' inputs, as applied
+    velocities : (..., N, 2) the velocities they lead to, :func:`open_loop_velocities`
+    a_max : float
+    v_limit : float v_max or v'_max of (41)
+    norm : {"sqrt", "hypot"} rounding of the speeds (:data:`NORMS`)
+
+    Returns
+    -------
+    (..., N) ndarray (m/s or m/s^2)
+    """
+    if _ndim(velocities) == 2 and _ndim(a) == 1 and _ndim(v_limit) == 0:  # one plan, as floats
+        f = _norm1(norm)
+        return np.array([max(aj - a_max, -aj, f(vx, vy) - v_limit)
+                         for aj, (vx, vy) in zip(np.asarray(a, dtype=float).tolist(), np.asarray(velocities).tolist(),
+                                                 strict=True)])
+    a = np.asarray(a, dtype=float)
+    speed = _norm(velocities[..., 0], velocities[..., 1], norm)
+    return np.maximum(np.maximum(a - a_max, -a), speed - v_limit)
 
 
 def satisfies_constraints(
@@ -252,8 +311,8 @@ def constraint_violation(
 ) -> np.ndarray | float:
     """Largest violation of (8) along open-loop plans: max_j max(a_j - a_max, -a_j, ||v_{j+1}|| - v_limit).
 
-    (8) holds at every step of a plan iff its violation is <= 0; the velocities are those of
-    :func:`open_loop_velocities` (the plan as applied).
+    (8) holds at every step of a plan iff its violation is <= 0: the largest of
+    :func:`violation_per_step` along the velocities of :func:`open_loop_velocities` (the plan as applied).
 
     Parameters
     ----------
@@ -267,12 +326,39 @@ def constraint_violation(
     Returns
     -------
     float for one plan, else an array of shape (...,) (m/s or m/s^2).
+
+    One plan (``a`` (N,), ``accel`` (N, 2), ``v_hat`` (2,)) is rolled out in float arithmetic,
+    with the same bits as the array path (the planners check a few short plans per step).
     """
-    v = open_loop_velocities(v_hat, accel, T)
-    speed = _norm(v[..., 0], v[..., 1], norm)
-    a = np.asarray(a, dtype=float)
-    worst = np.maximum(np.maximum(a - a_max, -a), speed - v_limit).max(axis=-1)
+    if _ndim(accel) == 2 and _ndim(v_hat) == 1 and _ndim(a) == 1 and _ndim(v_limit) == 0:
+        return _violation_of_one_plan(a, accel, v_hat, T, a_max, v_limit, norm)
+    worst = violation_per_step(a, open_loop_velocities(v_hat, accel, T), a_max, v_limit, norm).max(axis=-1)
     return float(worst) if np.ndim(worst) == 0 else worst
+
+
+def _rollout_of_one_plan(accel: np.ndarray, v_hat: np.ndarray, T: float) -> list[tuple[float, float]]:
+    """v_1 .. v_N of one plan in float arithmetic: v <- v + T u per component, as the array path rounds."""
+    vx, vy = float(v_hat[0]), float(v_hat[1])
+    out = []
+    for ux, uy in np.asarray(accel, dtype=float).tolist():
+        vx = vx + T * ux
+        vy = vy + T * uy
+        out.append((vx, vy))
+    return out
+
+
+def _violation_of_one_plan(
+    a: np.ndarray, accel: np.ndarray, v_hat: np.ndarray, T: float, a_max: float, v_limit: float, norm: str
+) -> float:
+    """:func:`constraint_violation` of one plan in float arithmetic (the bits of the array path)."""
+    f = _norm1(norm)
+    vx, vy = float(v_hat[0]), float(v_hat[1])
+    worst = -math.inf
+    for aj, (ux, uy) in zip(np.asarray(a, dtype=float).tolist(), np.asarray(accel, dtype=float).tolist(), strict=True):
+        vx = vx + T * ux  # the rollout of _rollout_of_one_plan, inline
+        vy = vy + T * uy
+        worst = max(worst, aj - a_max, -aj, f(vx, vy) - v_limit)
+    return worst
 
 
 def braking_input(v_hat: np.ndarray, T: float, a_max: float) -> tuple[float, float]:

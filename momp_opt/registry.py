@@ -97,7 +97,7 @@ PLANNERS = Registry("solver", {
     "sqp": "momp_opt.solvers.nlp:make",
     "scp": "momp_opt.solvers.scp:make",
 })
-"""Planners: ``factory(name, scenario, horizon) -> Planner`` (see :mod:`momp_opt.solvers.base`)."""
+"""Planners: ``factory(name, scenario, horizon, model=None) -> Planner`` (see :mod:`momp_opt.solvers.base`)."""
 
 
 class PluginError(ImportError):

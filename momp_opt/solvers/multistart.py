@@ -6,9 +6,9 @@ from a few starts. A local solver is one subclass implementing two methods with 
 - :meth:`MultiStartPlanner.solve_local` ``(problem, start) -> plan or None``: one local solve of
   (40) from block inputs ``start`` (IPOPT / SQP in :mod:`momp_opt.solvers.nlp`, trust-region SCP in
   :mod:`momp_opt.solvers.scp`), and
-- :meth:`MultiStartPlanner.horizon_cost` ``(problem, plan) -> float``: the weighted cost (39) summed
-  over the horizon, used for N > 1 (for N = 1 the base evaluates the greedy cost with the batched
-  numpy belief of :mod:`momp_opt.belief`, the same code as the grid, so comparisons are exact),
+- :meth:`MultiStartPlanner.horizon_costs` ``(problem, plans) -> costs``: the weighted cost (39)
+  summed over the horizon, used for N > 1 (for N = 1 the base evaluates the greedy cost with the
+  batched numpy belief of :mod:`momp_opt.belief`, the same code as the grid, so comparisons are exact),
 
 and everything else is here. Each step (:meth:`MultiStartPlanner.plan`):
 
@@ -77,7 +77,8 @@ def as_applied(u: np.ndarray) -> np.ndarray:
 
 def magnitudes(U: np.ndarray) -> np.ndarray:
     """a_j = |u_j| of the per-step inputs U (2, N), as :class:`PlanResult` reports them (:func:`math.hypot`)."""
-    return np.array([math.hypot(x, y) for x, y in zip(U[0], U[1], strict=True)])
+    ux, uy = U.tolist()
+    return np.array([math.hypot(x, y) for x, y in zip(ux, uy, strict=True)])
 
 
 def project_onto_discs(u: np.ndarray, centres: list[np.ndarray], radii: list[float]) -> np.ndarray | None:
@@ -168,7 +169,7 @@ class StepStats:
 class MultiStartPlanner:
     """Base of the local-solver planners of (40): starts, projection onto (8), safety net, fallback.
 
-    Subclasses implement :meth:`solve_local` and :meth:`horizon_cost` (module docstring) and set
+    Subclasses implement :meth:`solve_local` and :meth:`horizon_costs` (module docstring) and set
     ``name``; they must not override the step logic.
 
     Parameters
@@ -251,13 +252,14 @@ class MultiStartPlanner:
         Returns
         -------
         (2, N) ndarray or None
-            The per-step plan (block structured, before the projection onto (8)), or None when the
-            solve failed. An exception also counts as a failure.
+            The per-step plan (block structured, finite, before the projection onto (8)), or None
+            when the solve failed (including a non-finite result). An exception also counts as a
+            failure.
         """
         raise NotImplementedError
 
-    def horizon_cost(self, problem: PlanningProblem, plan: np.ndarray) -> float:
-        """w1 J1 + w2 J2 of (39) summed over the horizon for the per-step plan (2, N) (used for N > 1)."""
+    def horizon_costs(self, problem: PlanningProblem, plans: list[np.ndarray]) -> np.ndarray:
+        """w1 J1 + w2 J2 of (39) summed over the horizon for each per-step plan (2, N) (used for N > 1)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ shared machinery
@@ -267,12 +269,12 @@ class MultiStartPlanner:
         self._prev = None
 
     def costs(self, problem: PlanningProblem, plans: list[np.ndarray]) -> np.ndarray:
-        """Objective (39) of per-step plans (2, N): numpy greedy cost for N = 1, :meth:`horizon_cost` for N > 1."""
+        """Objective (39) of per-step plans (2, N): numpy greedy cost for N = 1, :meth:`horizon_costs` for N > 1."""
         if not plans:
             return np.empty(0)
         if self.horizon == 1:
             return np.asarray(self._step_costs(problem, np.stack([s[:, 0] for s in plans])), dtype=float)
-        return np.array([float(self.horizon_cost(problem, s)) for s in plans])
+        return np.asarray(self.horizon_costs(problem, plans), dtype=float)
 
     def _expand(self, Ub: np.ndarray) -> np.ndarray:
         """(2, N) per-step inputs of block inputs (2, n_blocks)."""
@@ -297,7 +299,10 @@ class MultiStartPlanner:
         applies it, g_r(a, theta) of (1) with a = |u|, theta = atan2(u_y, u_x); an input that
         satisfies (8) is kept bit for bit. (8) is then re-evaluated on the rollout of the stored
         plan (the (a, theta) round trip moves an input by a few ulp, far below :data:`EQ8_TOL`).
-        Every evaluation of (8) is :func:`momp_opt.criteria.constraint_violation`.
+        (8) is :func:`momp_opt.criteria.constraint_violation` along the whole plan (a plan that
+        satisfies it is returned as it is), then :func:`momp_opt.criteria.violation_per_step` along
+        the velocities of :func:`momp_opt.criteria.open_loop_velocities`, evaluated again from each
+        block that moves.
 
         Parameters
         ----------
@@ -319,46 +324,53 @@ class MultiStartPlanner:
             satisfies (8), e.g. a first block starting above the speed limit).
         """
         sc = self.scenario
-        T, a_max, K = sc.T, sc.a_max, self.move_block
-        out = self._expand(self._blocks(np.asarray(U, dtype=float)))
+        T, a_max, K, N = sc.T, sc.a_max, self.move_block, self.horizon
+        U = np.asarray(U, dtype=float)
+        out = U.copy() if K == 1 else self._expand(self._blocks(U))
         v0 = np.asarray(v0, dtype=float)
-        if criteria.constraint_violation(magnitudes(out), out.T, v0, T, a_max, v_limit, PLAN_NORM) <= 0.0:
+        a = magnitudes(out)
+        worst = criteria.constraint_violation(a, out.T, v0, T, a_max, v_limit, PLAN_NORM)
+        if worst <= 0.0:
             return out, 0.0  # (8) holds along the whole plan: nothing to project
-        v = v0.copy()
+        vel = criteria.open_loop_velocities(v0, out.T, T)
+        viol = criteria.violation_per_step(a, vel, a_max, v_limit, PLAN_NORM)
         shrink = 1.0 - PROJECTION_MARGIN
-        for j0 in range(0, out.shape[1], K):
-            L = min(K, out.shape[1] - j0)
-            u = out[:, j0].copy()
-            held = np.broadcast_to(u, (L, 2))
-            a = np.full(L, math.hypot(u[0], u[1]))
-            if criteria.constraint_violation(a, held, v, T, a_max, v_limit, PLAN_NORM) > 0.0:
-                centres = [np.zeros(2), -v / T, -v / (L * T)]
-                radii = [shrink * a_max, shrink * v_limit / T, shrink * v_limit / (L * T)]
-                p = project_onto_discs(u, centres[: 3 if L > 1 else 2], radii[: 3 if L > 1 else 2])
-                if p is not None:
-                    u = as_applied(p)
-                    out[:, j0 : j0 + L] = u[:, None]
-                    held = np.broadcast_to(u, (L, 2))
-            v = criteria.open_loop_velocities(v, held, T)[-1]
-        worst = criteria.constraint_violation(magnitudes(out), out.T, v0, T, a_max, v_limit, PLAN_NORM)
-        return out, max(0.0, float(worst))
+        bad = np.flatnonzero(viol > 0.0)
+        j = int(bad[0]) if bad.size else N  # the first step violating (8); the blocks before it are kept
+        while j < N:
+            j0 = j - j % K
+            L = min(K, N - j0)
+            v = v0 if j0 == 0 else vel[j0 - 1]
+            centres = [np.zeros(2), -v / T, -v / (L * T)]
+            radii = [shrink * a_max, shrink * v_limit / T, shrink * v_limit / (L * T)]
+            p = project_onto_discs(out[:, j0], centres[: 3 if L > 1 else 2], radii[: 3 if L > 1 else 2])
+            if p is not None:  # the block moves, and with it the rest of the rollout
+                u = as_applied(p)
+                out[:, j0 : j0 + L] = u[:, None]
+                a[j0 : j0 + L] = math.hypot(u[0], u[1])
+                vel[j0:] = criteria.open_loop_velocities(v, out[:, j0:].T, T)
+                viol[j0:] = criteria.violation_per_step(a[j0:], vel[j0:], a_max, v_limit, PLAN_NORM)
+            later = np.flatnonzero(viol[j0 + L :] > 0.0)
+            j = j0 + L + int(later[0]) if later.size else N
+        return out, max(0.0, float(viol.max()))
 
     def _hold_sequence(self, u0: np.ndarray, v0: np.ndarray, v_limit: float) -> np.ndarray:
         """u0 held over the horizon while ||v + T u0|| <= v_limit, coasting afterwards.
 
         With move blocking the sequence switches to coasting at a block boundary, so it is block
-        structured too: a later block holds u0 only if (8)'s speed limit holds at each of its steps,
-        ||v + m T u0|| <= v_limit (:func:`momp_opt.criteria.next_speed` with the step m T). The first
-        block always holds u0: for K = 1 the sequence satisfies (8) if u0 does at the first step;
-        for K > 1 u0 may violate (8) within the first block, and :meth:`plan` projects the sequence
-        (:meth:`_project`) before using it.
+        structured too: block b >= 1 holds u0 only if (8)'s speed limit holds at each of its steps,
+        ||v_b + m T u0|| <= v_limit for m = 1..L (v_b the open-loop velocity at the block's start;
+        :func:`momp_opt.criteria.next_speed` with the step m T). The first block always holds u0:
+        for K = 1 the sequence satisfies (8) if u0 does at the first step; for K > 1 u0 may violate
+        (8) within the first block, and :meth:`plan` projects the sequence (:meth:`_project`)
+        before using it.
         """
         N, K, T = self.horizon, self.move_block, self.scenario.T
         U = np.zeros((2, N))
         v = np.asarray(v0, dtype=float).copy()
         for b in range(self.n_blocks):
             steps = range(b * K, min((b + 1) * K, N))
-            if b > 0 and np.any(criteria.next_speed(v, u0, T * np.arange(1, len(steps) + 1)) > v_limit):
+            if b > 0 and any(criteria.next_speed(v, u0, (i + 1) * T) > v_limit for i in range(len(steps))):
                 break
             for j in steps:
                 U[:, j] = u0
@@ -409,12 +421,10 @@ class MultiStartPlanner:
         return weighted_cost(problem.w1, j1, problem.w2, j2)
 
     def _solve_counted(self, problem: PlanningProblem, start: np.ndarray) -> np.ndarray | None:
-        """:meth:`solve_local`, counted in ``stats``; an exception or a non-finite plan is a failure (None)."""
+        """:meth:`solve_local`, counted in ``stats``; None or an exception is a failure (None)."""
         self.stats.solves += 1
         try:
             U = self.solve_local(problem, start)
-            if U is not None and not np.all(np.isfinite(U)):
-                U = None
         except Exception:  # noqa: BLE001 - any solver failure falls back to the grid
             U = None
         if U is None:

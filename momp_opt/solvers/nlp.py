@@ -212,6 +212,7 @@ class NLPPlanner(MultiStartPlanner):
             hessian = "exact" if solver == "ipopt" and self.horizon == 1 else "limited-memory"
         self.hessian = hessian
         self.stats = NLPStats()
+        self._last_params: tuple[PlanningProblem, np.ndarray] | None = None
         self._build(solver_options or {})
 
     # ------------------------------------------------------------------ construction
@@ -282,9 +283,17 @@ class NLPPlanner(MultiStartPlanner):
     # ------------------------------------------------------------------ the local solve
 
     def _params(self, problem: PlanningProblem) -> np.ndarray:
-        """The parameter vector of the nlpsols (:func:`momp_opt.symbolic.planning_parameters`)."""
-        return planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
-                                   problem.v_limit)
+        """The parameter vector of the nlpsols (:func:`momp_opt.symbolic.planning_parameters`).
+
+        Kept for the last problem (by identity: a step's solves and cost evaluations share it).
+        """
+        last = self._last_params
+        if last is not None and last[0] is problem:
+            return last[1]
+        params = planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
+                                     problem.v_limit)
+        self._last_params = (problem, params)
+        return params
 
     def solve_local(self, problem: PlanningProblem, start: np.ndarray) -> np.ndarray | None:
         """One IPOPT / SQP solve of (40) from the block inputs ``start`` (2, n_blocks).
@@ -311,9 +320,10 @@ class NLPPlanner(MultiStartPlanner):
             self.stats.capped += 1
         return self._expand(w.reshape(2, self.n_blocks, order="F"))
 
-    def horizon_cost(self, problem: PlanningProblem, plan: np.ndarray) -> float:
+    def horizon_costs(self, problem: PlanningProblem, plans: list[np.ndarray]) -> np.ndarray:
         """w1 J1 + w2 J2 of (39) summed over the horizon, from the symbolic rollout (3)-(5), (13)-(14)."""
-        return float(self._cost_fn(self._params(problem), np.asarray(plan, dtype=float).ravel(order="F")))
+        params = self._params(problem)
+        return np.array([float(self._cost_fn(params, s.ravel(order="F"))) for s in plans])
 
 
 def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:

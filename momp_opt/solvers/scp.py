@@ -456,6 +456,7 @@ class SCPPlanner(MultiStartPlanner):
         self.name = "scp" if horizon == 1 else f"scp-N{horizon}"
         self.max_iter = max_iter
         self.stats = SCPStats()
+        self._last_params: tuple[PlanningProblem, np.ndarray] | None = None
         self.init_radius = float(init_radius) if init_radius is not None else float(scenario.a_max)
         self.max_radius = 2.0 * scenario.a_max * math.sqrt(self.horizon)  # diameter of {|u_j| <= a_max}
         self._build()
@@ -484,9 +485,17 @@ class SCPPlanner(MultiStartPlanner):
     # ------------------------------------------------------------------ objective pieces
 
     def _params(self, problem: PlanningProblem) -> np.ndarray:
-        """The parameter vector of the J2 functions (:func:`momp_opt.symbolic.planning_parameters`)."""
-        return planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
-                                   problem.v_limit)
+        """The parameter vector of the J2 functions (:func:`momp_opt.symbolic.planning_parameters`).
+
+        Kept for the last problem (by identity: a step's solves and cost evaluations share it).
+        """
+        last = self._last_params
+        if last is not None and last[0] is problem:
+            return last[1]
+        params = planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
+                                     problem.v_limit)
+        self._last_params = (problem, params)
+        return params
 
     def _j1_residual(self, mean: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Stacked r_hat(k+j+1|k) - r_t, j = 0..N-1, for the stacked inputs w (2N,)."""
@@ -624,9 +633,10 @@ class SCPPlanner(MultiStartPlanner):
         run = self.solve_from(problem, np.asarray(start, dtype=float).reshape(2, self.horizon))
         return run.U if run.ok else None
 
-    def horizon_cost(self, problem: PlanningProblem, plan: np.ndarray) -> float:
+    def horizon_costs(self, problem: PlanningProblem, plans: list[np.ndarray]) -> np.ndarray:
         """w1 J1 + w2 J2 of (39) summed over the horizon: J1 from the affine open-loop mean, J2 from CasADi."""
-        return self._horizon_cost(self._params(problem), np.asarray(plan, dtype=float).ravel(order="F"))
+        params = self._params(problem)
+        return np.array([self._horizon_cost(params, s.ravel(order="F")) for s in plans])
 
 
 def _j2_functions(
