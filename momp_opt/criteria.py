@@ -4,13 +4,27 @@
   Theorem IV.2;
 - :func:`eta_alpha`, :func:`indicator_condition`, :func:`indicator` — Lemma IV.2, eqs. (48), (53);
 - :func:`speed_cap` — the adaptive velocity limit v'_max of eq. (41);
-- :func:`satisfies_constraints` — the acceleration/speed constraints (7)/(8);
+- :func:`next_speed`, :func:`open_loop_velocities`, :func:`satisfies_constraints`,
+  :func:`violation_per_step`, :func:`constraint_violation` — the acceleration/speed constraints
+  (7)/(8), for one step or along an
+  open-loop N-step plan: the one implementation of (8) that every planner's feasibility check calls
+  (grid mask, NLP/SCP plan checks, move-blocking hold checks);
 - :func:`braking_input` — what the planner applies when no input satisfies (8).
+
+Constraint (8) in the form used throughout: with the acceleration magnitude a = e^T u and the
+velocity estimate v,
+
+    (e^T u)^2 <= a_max^2   and   ||g_r(u) + v / T||^2 <= (v_limit / T)^2
+    <=>   0 <= a <= a_max    and   ||v + T g_r(u)|| <= v_limit    (a >= 0 a magnitude),
+
+v_limit = v_max of (7) or v'_max of (41). Along an N-step plan u_0 .. u_{N-1} it holds at every step
+j with v_j the open-loop velocity of (3), v_{j+1} = v_j + T g_r(u_j), v_0 = v.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from scipy import special, stats
@@ -121,9 +135,135 @@ def speed_cap(r_hat: np.ndarray, r_t: np.ndarray, a_max: float, v_max: float) ->
     return min(np.sqrt(dist * a_max), v_max)
 
 
-def next_speed(v_hat: np.ndarray, accel: np.ndarray, T: float) -> np.ndarray:
-    """||v + T g_r(u)||, the left side of the speed constraint in (8) times T. Shape (...,)."""
-    return np.linalg.norm(v_hat + T * np.asarray(accel), axis=-1)
+#: How :func:`next_speed` and friends round ||v||: ``"sqrt"`` is sqrt(v_x^2 + v_y^2) (the bits of
+#: ``np.linalg.norm(..., axis=-1)``), ``"hypot"`` is :func:`math.hypot` (correctly rounded in nearly all
+#: cases). The two differ by at most an ulp, so (8) decided by one or the other differs only for a
+#: speed within an ulp of v_limit — which does happen for a local solver's output on an active speed
+#: constraint. The grid mask has always used "sqrt" and the NLP / SCP plan checks "hypot"; each keeps
+#: its rounding, so no result changes. (MoveBlocking's hold test and the multi-start hold sequence
+#: took ``np.linalg.norm`` of a 1-D vector, a BLAS dot that may round the last bit otherwise, and
+#: now use "sqrt": they check a fresh velocity estimate or a grid candidate, never a solver output
+#: on the limit, so an ulp tie is not met there in practice.)
+NORMS = ("sqrt", "hypot")
+_HYPOT = np.frompyfunc(math.hypot, 2, 1)
+
+
+def _sqrt_norm(vx: float, vy: float) -> float:
+    return math.sqrt(vx * vx + vy * vy)
+
+
+_NORM1 = {"sqrt": _sqrt_norm, "hypot": math.hypot}
+
+
+def _norm1(norm: str):
+    """The float function (v_x, v_y) -> ||v|| with the bits of :func:`_norm` (IEEE sqrt, the same hypot)."""
+    try:
+        return _NORM1[norm]
+    except KeyError:
+        raise ValueError(f"norm: must be one of {list(NORMS)}, got {norm!r}") from None
+
+
+def _ndim(x: object) -> int:
+    """``np.ndim(x)``, quick for arrays and Python numbers (the dispatch of the one-plan paths)."""
+    if isinstance(x, np.ndarray):
+        return x.ndim
+    return 0 if isinstance(x, (float, int)) else np.ndim(x)
+
+
+def _norm(vx: np.ndarray, vy: np.ndarray, norm: str) -> np.ndarray:
+    """||(v_x, v_y)|| elementwise, rounded as :data:`NORMS` says."""
+    if norm == "sqrt":
+        return np.sqrt(vx * vx + vy * vy)
+    if norm == "hypot":
+        return _HYPOT(vx, vy).astype(float) if np.ndim(vx) else np.float64(math.hypot(vx, vy))
+    raise ValueError(f"norm: must be one of {list(NORMS)}, got {norm!r}")
+
+
+def next_speed(v_hat: np.ndarray, accel: np.ndarray, T: float | np.ndarray, norm: str = "sqrt") -> np.ndarray:
+    """||v + T g_r(u)||, the left side of the speed constraint in (8) times T.
+
+    Parameters
+    ----------
+    v_hat : (..., 2) velocity estimate(s)
+    accel : (..., 2) acceleration vector(s) g_r(u)
+    T : float, or an array broadcasting against the leading dimensions of ``accel`` (e.g. m T for an
+        input held m steps)
+    norm : {"sqrt", "hypot"}
+        Rounding of the norm (:data:`NORMS`); "sqrt" gives the bits of
+        ``np.linalg.norm(v_hat + T * accel, axis=-1)``.
+
+    Returns
+    -------
+    ndarray of the broadcast leading shape (...,); a float for one vector and one T
+
+    Computed per component, v = v_hat + T g_r(u), without interleaved (..., 2) temporaries; one
+    vector is computed in float arithmetic (the same bits, without the array overhead).
+    """
+    if _ndim(accel) == 1 and _ndim(v_hat) == 1 and _ndim(T) == 0:
+        return _norm1(norm)(float(v_hat[0]) + T * float(accel[0]), float(v_hat[1]) + T * float(accel[1]))
+    v = np.asarray(v_hat, dtype=float)
+    g = np.asarray(accel, dtype=float)
+    return _norm(v[..., 0] + T * g[..., 0], v[..., 1] + T * g[..., 1], norm)
+
+
+def open_loop_velocities(v_hat: np.ndarray, accel: np.ndarray, T: float) -> np.ndarray:
+    """Open-loop velocities of (3) along plans: v_{j+1} = v_j + T g_r(u_j), v_0 = ``v_hat``.
+
+    Accumulated step by step, in the order the plan is applied (so the rounding is that of the
+    rollout v <- v + T u, not of v + T sum_i u_i).
+
+    Parameters
+    ----------
+    v_hat : (..., 2) velocity estimate(s) at step k
+    accel : (..., N, 2) the plans' acceleration vectors g_r(u_j), j = 0..N-1
+    T : float sampling interval
+
+    Returns
+    -------
+    (..., N, 2) ndarray
+        v_1 .. v_N.
+
+    One plan (``accel`` (N, 2), ``v_hat`` (2,)) is rolled out in float arithmetic (the same bits as
+    the array path, without its overhead: the planners check a few short plans per step).
+    """
+    if _ndim(accel) == 2 and _ndim(v_hat) == 1:  # one plan: float arithmetic, the same bits
+        return np.array(_rollout_of_one_plan(accel, v_hat, T)).reshape(-1, 2)
+    v = np.asarray(v_hat, dtype=float)
+    steps = T * np.asarray(accel, dtype=float)  # a new array: accumulated in place below
+    if v.shape[:-1] != steps.shape[:-2]:
+        shape = np.broadcast_shapes(v.shape[:-1], steps.shape[:-2])
+        steps = np.broadcast_to(steps, (*shape, *steps.shape[-2:])).copy()
+    steps[..., 0, :] += v
+    return np.cumsum(steps, axis=-2, out=steps)
+
+
+def violation_per_step(
+    a: np.ndarray, velocities: np.ndarray, a_max: float, v_limit: float, norm: str = "sqrt"
+) -> np.ndarray:
+    """Violation of (8) at each step of open-loop plans: max(a_j - a_max, -a_j, ||v_{j+1}|| - v_limit).
+
+    (8) holds at step j iff the value is <= 0.
+
+    Parameters
+    ----------
+    a : (..., N) acceleration magnitudes of the plans' inputs, as applied
+    velocities : (..., N, 2) the velocities they lead to, :func:`open_loop_velocities`
+    a_max : float
+    v_limit : float v_max or v'_max of (41)
+    norm : {"sqrt", "hypot"} rounding of the speeds (:data:`NORMS`)
+
+    Returns
+    -------
+    (..., N) ndarray (m/s or m/s^2)
+    """
+    if _ndim(velocities) == 2 and _ndim(a) == 1 and _ndim(v_limit) == 0:  # one plan, as floats
+        f = _norm1(norm)
+        return np.array([max(aj - a_max, -aj, f(vx, vy) - v_limit)
+                         for aj, (vx, vy) in zip(np.asarray(a, dtype=float).tolist(), np.asarray(velocities).tolist(),
+                                                 strict=True)])
+    a = np.asarray(a, dtype=float)
+    speed = _norm(velocities[..., 0], velocities[..., 1], norm)
+    return np.maximum(np.maximum(a - a_max, -a), speed - v_limit)
 
 
 def satisfies_constraints(
@@ -132,21 +272,93 @@ def satisfies_constraints(
     v_hat: np.ndarray,
     T: float,
     a_max: float,
-    v_limit: float,
+    v_limit: float | np.ndarray,
     tol: float = 0.0,
+    norm: str = "sqrt",
 ) -> np.ndarray:
-    """Whether inputs satisfy (8): 0 <= a <= a_max and ||g_r(u) + v/T|| <= v_limit/T.
+    """Whether inputs satisfy (8) at the next step: 0 <= a <= a_max and ||v + T g_r(u)|| <= v_limit.
+
+    Vectorised over candidates and beliefs: the arguments broadcast (e.g. ``a`` (C,), ``accel``
+    (C, 2), ``v_hat`` (B, 1, 2) and ``v_limit`` (B, 1) give the (B, C) feasibility mask of the grid
+    search).
 
     Parameters
     ----------
-    a : (...,) acceleration magnitudes
+    a : (...,) acceleration magnitudes e^T u
     accel : (..., 2) g_r(u)
-    v_hat : (2,) current velocity estimate
-    T, a_max, v_limit : floats; v_limit is v_max or v'_max of (41)
+    v_hat : (..., 2) current velocity estimate(s)
+    T, a_max : floats
+    v_limit : float or array broadcasting against the result: v_max or v'_max of (41)
     tol : float slack allowed on both constraints
+    norm : {"sqrt", "hypot"} rounding of the speed (:data:`NORMS`)
+
+    Returns
+    -------
+    bool ndarray of the broadcast shape (...,)
     """
-    a = np.asarray(a)
-    return (a >= -tol) & (a <= a_max + tol) & (next_speed(v_hat, accel, T) <= v_limit + tol)
+    a = np.asarray(a, dtype=float)
+    return (a >= -tol) & (a <= a_max + tol) & (next_speed(v_hat, accel, T, norm) <= v_limit + tol)
+
+
+def constraint_violation(
+    a: np.ndarray,
+    accel: np.ndarray,
+    v_hat: np.ndarray,
+    T: float,
+    a_max: float,
+    v_limit: float,
+    norm: str = "sqrt",
+) -> np.ndarray | float:
+    """Largest violation of (8) along open-loop plans: max_j max(a_j - a_max, -a_j, ||v_{j+1}|| - v_limit).
+
+    (8) holds at every step of a plan iff its violation is <= 0: the largest of
+    :func:`violation_per_step` along the velocities of :func:`open_loop_velocities` (the plan as applied).
+
+    Parameters
+    ----------
+    a : (..., N) acceleration magnitudes of the plans' inputs, as applied
+    accel : (..., N, 2) their acceleration vectors g_r(u_j)
+    v_hat : (..., 2) velocity estimate(s) at step k
+    T, a_max : floats
+    v_limit : float v_max or v'_max of (41)
+    norm : {"sqrt", "hypot"} rounding of the speeds (:data:`NORMS`)
+
+    Returns
+    -------
+    float for one plan, else an array of shape (...,) (m/s or m/s^2).
+
+    One plan (``a`` (N,), ``accel`` (N, 2), ``v_hat`` (2,)) is rolled out in float arithmetic,
+    with the same bits as the array path (the planners check a few short plans per step).
+    """
+    if _ndim(accel) == 2 and _ndim(v_hat) == 1 and _ndim(a) == 1 and _ndim(v_limit) == 0:
+        return _violation_of_one_plan(a, accel, v_hat, T, a_max, v_limit, norm)
+    worst = violation_per_step(a, open_loop_velocities(v_hat, accel, T), a_max, v_limit, norm).max(axis=-1)
+    return float(worst) if np.ndim(worst) == 0 else worst
+
+
+def _rollout_of_one_plan(accel: np.ndarray, v_hat: np.ndarray, T: float) -> list[tuple[float, float]]:
+    """v_1 .. v_N of one plan in float arithmetic: v <- v + T u per component, as the array path rounds."""
+    vx, vy = float(v_hat[0]), float(v_hat[1])
+    out = []
+    for ux, uy in np.asarray(accel, dtype=float).tolist():
+        vx = vx + T * ux
+        vy = vy + T * uy
+        out.append((vx, vy))
+    return out
+
+
+def _violation_of_one_plan(
+    a: np.ndarray, accel: np.ndarray, v_hat: np.ndarray, T: float, a_max: float, v_limit: float, norm: str
+) -> float:
+    """:func:`constraint_violation` of one plan in float arithmetic (the bits of the array path)."""
+    f = _norm1(norm)
+    vx, vy = float(v_hat[0]), float(v_hat[1])
+    worst = -math.inf
+    for aj, (ux, uy) in zip(np.asarray(a, dtype=float).tolist(), np.asarray(accel, dtype=float).tolist(), strict=True):
+        vx = vx + T * ux  # the rollout of _rollout_of_one_plan, inline
+        vy = vy + T * uy
+        worst = max(worst, aj - a_max, -aj, f(vx, vy) - v_limit)
+    return worst
 
 
 def braking_input(v_hat: np.ndarray, T: float, a_max: float) -> tuple[float, float]:
