@@ -9,8 +9,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 PACKAGE = Path(__file__).resolve().parents[1] / "momp_opt"
 
 # Lowest first: the paper's structure, models -> estimator -> objectives and criteria -> planners ->

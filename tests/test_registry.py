@@ -94,3 +94,23 @@ def test_a_sweep_file_names_its_plugins(plugin_path, tmp_path, capsys):
         rows = st.missions()
     assert len(rows) == 2 and {r["strategy"] for r in rows} == {"uncertainty-first"}
     assert all(r["status"] != "error" for r in rows)
+
+
+def test_a_registered_planner_runs_through_the_command_line(tmp_path, capsys):
+    from momp_opt.registry import PLANNERS
+
+    out = tmp_path / "mc"
+    try:
+        code = main(["mc", str(PAPER_SIM), "--plugin", str(PLUGINS / "toy_planner.py"), "--solver", "toy",
+                     "--strategies", "naive", "--runs", "2", "--jobs", "2", "--no-progress",
+                     "--set", "scenario.timeout=2.0", "--out", str(out)])
+        assert code == 0, capsys.readouterr().err
+        s = read_summary(out)
+        assert s["solver"] == "toy" and s["strategies"]["naive"]["runs"] == 2
+    finally:
+        if "toy" in PLANNERS:
+            PLANNERS.unregister("toy")
+        for name in [m for m in sys.modules if m.startswith("momp_plugin_") or m == "toy_planner"]:
+            del sys.modules[name]
+    assert main(["mc", str(PAPER_SIM), "--solver", "toy"]) == 2
+    assert "--solver: unknown toy" in capsys.readouterr().err

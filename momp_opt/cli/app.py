@@ -17,8 +17,7 @@ from momp_opt.cli.types import strategies as _strategies
 from momp_opt.cli.types import unknown_strategies
 from momp_opt.config import ESTIMATOR_KINDS, MAX_SEED, STRATEGY_NAMES, ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
-from momp_opt.registry import PluginError, absolute_plugins, load_plugins
-from momp_opt.solvers.base import SOLVER_NAMES
+from momp_opt.registry import PLANNERS, PluginError, absolute_plugins, load_plugins
 
 DESCRIPTION = """Multiobjective motion planning for UAV waypoint navigation with signals of opportunity:
 run the paper's Monte Carlo (mc), one mission (run), sweeps into a results database (sweep, results),
@@ -97,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _planning_options(p: argparse.ArgumentParser) -> None:
     """Options that choose what flies: solver, horizon, estimator and any scenario field."""
-    p.add_argument("--solver", default="grid", choices=list(SOLVER_NAMES), help="planner")
+    p.add_argument("--solver", default="grid",
+                   help="planner: grid, ipopt, sqp, scp or one a --plugin registers (momp_opt.registry.PLANNERS)")
     p.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (1 = greedy)")
     p.add_argument("--estimator", default=None, choices=list(ESTIMATOR_KINDS),
                    help="estimator (default: the config's estimator.kind); same as --set estimator.kind=NAME")
@@ -123,6 +123,8 @@ def _with_scenario(command):
         problem = unknown_strategies(names, "--strategies" if hasattr(args, "strategies") else "--strategy")
         if problem:
             return fail(problem)
+        if args.solver not in PLANNERS:
+            return fail(f"--solver: unknown {args.solver}; registered: {', '.join(PLANNERS.names())}")
         overrides = list(args.overrides)
         if args.estimator:
             overrides.insert(0, f"estimator.kind={args.estimator}")

@@ -53,7 +53,7 @@ def run_monte_carlo(
     jobs : int, optional
         Worker processes (default: all cores). Results are identical for any value.
     solver : str
-        Planner name (:data:`momp_opt.solvers.base.SOLVER_NAMES`).
+        Planner name (registered in :data:`momp_opt.registry.PLANNERS`).
     progress : bool or callable
         Show a progress bar on stderr, or call ``progress(done, total)``.
     horizon : int

@@ -31,8 +31,8 @@ from momp_opt.config import (
     scenario_to_dict,
     set_field,
 )
-from momp_opt.registry import STRATEGIES, PluginError, load_plugins
-from momp_opt.solvers.base import SOLVER_NAMES, make_planner
+from momp_opt.registry import PLANNERS, STRATEGIES, PluginError, load_plugins
+from momp_opt.solvers.base import make_planner
 from momp_opt.study.families import family_from_dict
 
 # Longest missions first keeps every worker busy to the end (plain MOMP mostly times out).
@@ -216,7 +216,7 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
     except PluginError as exc:
         raise ConfigError("sweep.plugins", str(exc)) from exc
     strategies = _string_list(sw.get("strategies", list(STRATEGY_NAMES)), "sweep.strategies", STRATEGIES.names())
-    solvers = _string_list(sw.get("solvers", ["grid"]), "sweep.solvers", SOLVER_NAMES)
+    solvers = _string_list(sw.get("solvers", ["grid"]), "sweep.solvers", PLANNERS.names())
     horizons = _int_list(sw.get("horizons", [1]), "sweep.horizons", 1)
     estimators = _string_list(sw.get("estimators", [base.estimator.kind]), "sweep.estimators", ESTIMATOR_KINDS)
     seeds = _seeds(sw.get("seeds", {"start": 0, "count": 10}), "sweep.seeds")
