@@ -16,8 +16,8 @@ _EXPORTS = {
     "ConfigError": "momp_opt.config",
     "Scenario": "momp_opt.config",
     "load_scenario": "momp_opt.config",
-    "MissionResult": "momp_opt.simulation",
-    "run_mission": "momp_opt.simulation",
+    "MissionResult": "momp_opt.mission",
+    "run_mission": "momp_opt.mission",
 }
 __all__ = sorted(_EXPORTS)
 

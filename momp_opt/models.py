@@ -326,7 +326,7 @@ def measurement_jacobian(
 # Every function below acts on a leading batch axis B (one row per mission) with elementwise
 # numpy operations (and, where noted, numpy's per-matrix BLAS/LAPACK loops), so the value computed
 # for one mission does not depend on which other missions share the batch: the one-mission code
-# paths call them with B = 1 and :mod:`momp_opt.lockstep` with B > 1, and both give identical bits.
+# paths call them with B = 1 and :mod:`momp_opt.mission.lockstep` with B > 1, and both give identical bits.
 
 
 def transition_pairs(model: SystemModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

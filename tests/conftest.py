@@ -68,8 +68,8 @@ def planning_problem(sc, pos, vel, shrink, weights, capped, anchor_shift=(0.0, 0
     """A PlanningProblem of scenario ``sc`` at UAV position/velocity ``pos``/``vel`` with the prior
     covariance scaled by ``shrink``, weights (w1, w2) and the speed cap (41) if ``capped``."""
     from momp_opt import criteria
+    from momp_opt.mission import initial_truth, prior_covariance
     from momp_opt.models import POS
-    from momp_opt.simulation import initial_truth, prior_covariance
     from momp_opt.solvers.base import PlanningProblem
 
     mean = initial_truth(sc).astype(float)

@@ -134,3 +134,18 @@ def test_importing_the_package_has_no_side_effects():
             "from momp_opt import run_mission; assert callable(run_mission)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+
+
+COMPATIBILITY_SHIMS = {"momp_opt.simulation", "momp_opt.lockstep", "momp_opt.montecarlo", "momp_opt.sweep"}
+
+
+def test_the_package_does_not_use_its_compatibility_shims():
+    """The old import paths are kept for user code only; the package and its tests use the new ones."""
+    users = sorted((name, dep) for name, deps in graph().items() for dep in deps
+                   if dep in COMPATIBILITY_SHIMS and name not in COMPATIBILITY_SHIMS)
+    assert not users, users
+    tests = Path(__file__).parent
+    for path in [*tests.rglob("*.py")]:
+        text = path.read_text()
+        for shim in COMPATIBILITY_SHIMS:
+            assert f"from {shim} import" not in text, (path.name, shim)

@@ -8,8 +8,8 @@ from conftest import random_spd
 
 from momp_opt import belief
 from momp_opt.estimation import ExtendedKalmanFilter, Gaussian
+from momp_opt.mission import MissionNoise, initial_belief, prior_covariance
 from momp_opt.models import POS, SystemModel, accel_vector
-from momp_opt.simulation import MissionNoise, initial_belief, prior_covariance
 
 
 def _random_belief(rng, sc):

@@ -12,7 +12,7 @@ from conftest import PAPER_SIM
 
 from momp_opt.cli import main
 from momp_opt.config import load_scenario
-from momp_opt.simulation import run_mission
+from momp_opt.mission import run_mission
 
 SCHEMA_STRATEGY_KEYS = {"success_rate", "success_ci95", "mean_time_s", "frmse_m", "frmsd_m", "declared_rate",
                         "declared_precision", "timeout_rate", "diverged", "mean_final_nees"}

@@ -11,8 +11,8 @@ from scipy import stats
 from momp_opt.config import load_scenario
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.consistency import average_nees_band, in_band_fraction, nees
+from momp_opt.mission import MissionNoise, TruthSimulator, initial_belief
 from momp_opt.models import POS, SystemModel
-from momp_opt.simulation import MissionNoise, TruthSimulator, initial_belief
 
 
 def test_nees_matches_explicit_quadratic_form():

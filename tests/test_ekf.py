@@ -14,7 +14,7 @@ from momp_opt.estimation import (
     joseph_update,
     kalman_predict,
 )
-from momp_opt.simulation import initial_truth, prior_covariance
+from momp_opt.mission import initial_truth, prior_covariance
 
 
 def _plain_kf_update(x, P, z, H, R):

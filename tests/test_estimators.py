@@ -9,7 +9,7 @@ import pytest
 
 from momp_opt.config import ESTIMATOR_KINDS
 from momp_opt.estimation import ExtendedKalmanFilter, Gaussian, make_estimator
-from momp_opt.simulation import initial_truth, prior_covariance, run_mission
+from momp_opt.mission import initial_truth, prior_covariance, run_mission
 
 
 def _belief(sc, scale):

@@ -23,8 +23,8 @@ from momp_opt.estimation.ukf import (
     sigma_points,
     unscented_weights,
 )
+from momp_opt.mission import MissionNoise, TruthSimulator, initial_truth, prior_covariance
 from momp_opt.models import SystemModel
-from momp_opt.simulation import MissionNoise, TruthSimulator, initial_truth, prior_covariance
 
 PAPER_SIM = Path(__file__).resolve().parents[1] / "configs" / "paper_sim.toml"
 

@@ -11,7 +11,7 @@ import pytest
 from scipy import stats
 from test_simulation import _rows_equal, _same
 
-from momp_opt.simulation import run_mission
+from momp_opt.mission import run_mission
 from momp_opt.study import (
     mcnemar_exact,
     read_summary,

@@ -13,8 +13,8 @@ from scipy.special import expit
 
 from momp_opt import criteria
 from momp_opt.config import ConfigError, load_scenario
+from momp_opt.mission import initial_truth, prior_covariance, run_mission
 from momp_opt.models import POS, VEL, accel_vector
-from momp_opt.simulation import initial_truth, prior_covariance, run_mission
 from momp_opt.solvers.base import PlanningProblem, PlanResult, make_planner
 from momp_opt.solvers.blocking import REPLAN_WEIGHT_CHANGE, MoveBlocking
 from momp_opt.solvers.grid import GridPlanner

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from momp_opt import belief, criteria
 from momp_opt.config import STRATEGY_NAMES, load_scenario
 from momp_opt.estimation import ExtendedKalmanFilter
+from momp_opt.mission import MissionNoise, TruthSimulator, initial_belief
 from momp_opt.models import POS, SystemModel
-from momp_opt.simulation import MissionNoise, TruthSimulator, initial_belief
 from momp_opt.solvers import GridPlanner, PlanningProblem, make_planner
 from momp_opt.solvers.grid import input_grid
 from momp_opt.strategies import Strategy

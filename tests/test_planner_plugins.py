@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from momp_opt import criteria
+from momp_opt.mission import run_mission
 from momp_opt.models import SystemModel
 from momp_opt.registry import PLANNERS
-from momp_opt.simulation import run_mission
 from momp_opt.solvers import base
 from momp_opt.solvers.base import make_planner, planner_names, register_planner
 from momp_opt.study import run_monte_carlo

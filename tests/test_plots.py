@@ -25,6 +25,7 @@ from scipy import stats  # noqa: E402
 
 from momp_opt.cli import main  # noqa: E402
 from momp_opt.config import load_scenario  # noqa: E402
+from momp_opt.mission import StepRecord  # noqa: E402
 from momp_opt.plots._common import MissingDataWarning, ellipse_axes, load_results  # noqa: E402
 from momp_opt.plots.bounds import cost_bound_samples, cost_bounds_figure, sample_bounded_covariances  # noqa: E402
 from momp_opt.plots.experiment import experiment_figure, experiment_table, mission_row, trajectory_rmse  # noqa: E402
@@ -44,7 +45,6 @@ from momp_opt.plots.study import (  # noqa: E402
     solver_gap_figure,
     success_figure,
 )
-from momp_opt.simulation import StepRecord  # noqa: E402
 from momp_opt.study import run_monte_carlo  # noqa: E402
 
 STRATEGIES = ["naive", "momp", "adaptive"]

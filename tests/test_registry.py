@@ -50,7 +50,7 @@ def test_a_registered_strategy_flies_through_monte_carlo(plugin_path, short_sc):
     assert len(mine) == 3 and all(r["status"] in ("declared", "timeout") for r in mine)
     # its weights differ from adaptive MOMP's only where (48) holds, which needs a narrow covariance:
     # early on both fly J2 only, so the same seeds start identically
-    from momp_opt.simulation import run_mission
+    from momp_opt.mission import run_mission
 
     a = run_mission(sc, "adaptive", 0)
     u = run_mission(sc, "uncertainty-first", 0)

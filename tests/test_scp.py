@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 
 from momp_opt import belief, criteria
 from momp_opt.config import load_scenario
+from momp_opt.mission import run_mission
 from momp_opt.models import POS, VEL, SystemModel, accel_vector
-from momp_opt.simulation import run_mission
 from momp_opt.solvers.base import make_planner
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import FEAS_TOL

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from momp_opt import simulation
+from momp_opt import mission as simulation
 from momp_opt.config import ConfigError, load_scenario, scenario_from_dict, scenario_to_dict
 from momp_opt.study import (
     FamilySpec,

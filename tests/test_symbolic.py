@@ -9,8 +9,8 @@ from conftest import PAPER_SIM, random_spd
 
 from momp_opt import belief
 from momp_opt.config import load_scenario
+from momp_opt.mission import initial_truth, prior_covariance
 from momp_opt.models import POS, SystemModel, actuation_covariance
-from momp_opt.simulation import initial_truth, prior_covariance
 from momp_opt.symbolic import SMOOTH_EPS, build_belief_function, pos_cov_matrices, smooth_actuation_covariance
 
 _SC = load_scenario(PAPER_SIM)

@@ -222,7 +222,7 @@ def _cmd_mc(args, scenario) -> int:
 
 def _cmd_run(args, scenario) -> int:
     from momp_opt.io import write_csv
-    from momp_opt.simulation import run_mission
+    from momp_opt.mission import run_mission
     from momp_opt.solvers.base import make_planner
 
     try:

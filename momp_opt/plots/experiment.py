@@ -16,6 +16,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from momp_opt.config import Scenario
+from momp_opt.mission import MissionResult, StepRecord, run_mission
 from momp_opt.plots._common import (
     confidence_ellipse,
     d_circle,
@@ -24,7 +25,6 @@ from momp_opt.plots._common import (
     strategy_color,
     strategy_label,
 )
-from momp_opt.simulation import MissionResult, StepRecord, run_mission
 from momp_opt.study import wilson_interval
 
 EXPERIMENT_STRATEGIES = ("naive", "adaptive")

@@ -12,8 +12,8 @@ from collections.abc import Mapping
 import numpy as np
 from matplotlib.figure import Figure
 
+from momp_opt.mission import MissionResult, StepRecord
 from momp_opt.plots._common import new_figure, strategy_color, strategy_label
-from momp_opt.simulation import MissionResult, StepRecord
 
 THRESHOLD = 0.0  # (53): the indicator is 1 when eta_alpha lambda_max - d^2 <= 0
 _LINE_STYLES = ("-", "--", "-.", ":")

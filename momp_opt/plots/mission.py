@@ -15,6 +15,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from momp_opt.config import Scenario
+from momp_opt.mission import MissionResult, StepRecord, run_mission
 from momp_opt.plots._common import (
     EST_COLOR,
     TRUE_COLOR,
@@ -27,7 +28,6 @@ from momp_opt.plots._common import (
     strategy_label,
     warn_missing,
 )
-from momp_opt.simulation import MissionResult, StepRecord, run_mission
 
 SOP_COLOR = "black"
 SOP_EST_COLOR = "tab:brown"

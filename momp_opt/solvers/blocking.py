@@ -11,7 +11,7 @@ planning, unless the held input is no longer admissible:
   switch of the indicator (53), or a large move of the sigmoid weight),
 
 in which case it re-plans at once and starts a new block. Braking results (no feasible input) are
-never held. The closed loop (:func:`momp_opt.simulation.run_mission`) still runs the EKF and the
+never held. The closed loop (:func:`momp_opt.mission.run_mission`) still runs the EKF and the
 stopping test at every step; only the planning is skipped, so K divides the planning cost by up
 to K. With the N-step NLP planners the same K also makes the planned inputs piecewise constant
 over blocks of K steps (:class:`momp_opt.solvers.nlp.NLPPlanner`, ``move_block``), so the held

@@ -10,10 +10,10 @@ It flies the missions of ``momp mc CONFIG --runs N --seed S`` (runs N x strategi
 run i) in each mode and times them with ``time.perf_counter`` (plus the CPU time of this process
 and its workers):
 
-* ``poolJ`` — one task per mission (:func:`momp_opt.simulation.run_mission` with a fresh grid
+* ``poolJ`` — one task per mission (:func:`momp_opt.mission.run_mission` with a fresh grid
   planner, as ``momp mc --jobs J`` does) on a pool of J worker processes;
 * ``lockW`` — the missions split into batches of at most ``--batch`` missions (strategies and seeds
-  interleaved), each batch flown by :func:`momp_opt.lockstep.run_lockstep` in one of W worker
+  interleaved), each batch flown by :func:`momp_opt.mission.run_lockstep` in one of W worker
   processes (W = 1 runs in this process).
 
 Every mode must return the same results: the script checks that each mode's rows (all fields but
@@ -43,8 +43,8 @@ from pathlib import Path
 import numpy as np
 
 from momp_opt.config import STRATEGY_NAMES, Scenario, load_scenario
-from momp_opt.lockstep import run_lockstep
-from momp_opt.simulation import MissionResult, run_mission
+from momp_opt.mission import MissionResult, run_mission
+from momp_opt.mission.lockstep import run_lockstep
 from momp_opt.solvers.base import make_planner
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
@@ -111,7 +111,7 @@ def run_before(src: str, config: str, runs: int, seed: int, strategies: list[str
 import json, sys, time, os
 from concurrent.futures import ProcessPoolExecutor
 from momp_opt.config import load_scenario
-from momp_opt.simulation import run_mission
+from momp_opt.mission import run_mission
 from momp_opt.solvers.base import make_planner
 def one(a):
     sc, s, seed = a

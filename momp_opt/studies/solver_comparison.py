@@ -9,7 +9,7 @@ Usage (from the repository root)::
 Two steps:
 
 (a) **record** — fly closed-loop missions of ``--strategy`` (default adaptive MOMP) with the
-    scenario's grid planner through :func:`momp_opt.simulation.run_mission`, with the planner
+    scenario's grid planner through :func:`momp_opt.mission.run_mission`, with the planner
     wrapped in a :class:`RecordingPlanner` that keeps every :class:`PlanningProblem` the loop
     posed (belief mean and covariance, next anchor state, weights, speed limit of (8)/(41)).
     From those, ``--states`` problems are sampled, half from the J2 phase (w2 > 0, indicator (48)
@@ -63,9 +63,9 @@ import numpy as np
 
 from momp_opt import belief, criteria
 from momp_opt.config import Scenario, load_scenario
+from momp_opt.mission import run_mission
 from momp_opt.models import POS, VEL, SystemModel, accel_vector
 from momp_opt.objectives import J1
-from momp_opt.simulation import run_mission
 from momp_opt.solvers.base import PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner

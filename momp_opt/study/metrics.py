@@ -21,7 +21,7 @@ from momp_opt.config import (
     scenario_to_dict,
 )
 from momp_opt.estimation.consistency import in_band_fraction
-from momp_opt.simulation import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT
+from momp_opt.mission import STATUS_DECLARED, STATUS_DIVERGED, STATUS_TIMEOUT
 from momp_opt.study.spec import SERIES_KEYS, SERIES_STRIDE
 
 LOST_DISTANCE_M = 1000.0  # a mission ending this far from the waypoint is reported as "lost"

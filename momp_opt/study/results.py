@@ -34,7 +34,7 @@ class MonteCarloResult:
     Attributes
     ----------
     rows : list of dict
-        :meth:`momp_opt.simulation.MissionResult.summary_row` per mission, sorted by (seed, strategy);
+        :meth:`momp_opt.mission.MissionResult.summary_row` per mission, sorted by (seed, strategy);
         keys starting with ``_`` hold the consistency time series (every ``SERIES_STRIDE`` steps).
     summary : dict
         The ``summary.json`` document (see :func:`summarize`).
@@ -124,7 +124,7 @@ def cell_summaries(store: Any, seeds: Sequence[int] | None = None) -> list[CellR
     Returns
     -------
     list of CellResult
-        ``summary`` as :func:`momp_opt.montecarlo.summarize` gives it, plus ``label``,
+        ``summary`` as :func:`momp_opt.study.summarize` gives it, plus ``label``,
         ``config_hash``, ``sweep``, ``environment`` and ``missions``. Rows are sorted by (seed,
         strategy), so the summary does not depend on the order the missions finished in.
     """

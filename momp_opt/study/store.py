@@ -1,6 +1,6 @@
 """Embedded results store: one SQLite file, one row per finished mission.
 
-A sweep (:mod:`momp_opt.sweep`) writes each mission's row in its own transaction as soon as the
+A sweep (:mod:`momp_opt.study.engine`) writes each mission's row in its own transaction as soon as the
 mission ends, so an interrupted sweep (Ctrl-C, SIGKILL, a crash) loses at most the missions in
 flight. Every row carries a unique *mission key* — a hash of the scenario content, the strategy,
 the solver, the horizon and the seed — so rerunning the same sweep skips what is done and never
@@ -15,13 +15,13 @@ Tables
     One row per sweep cell (a scenario variant x solver x horizon): its ``config_hash``, ``label``
     and the scenario's raw TOML dict as JSON, so summaries can be rebuilt from the file alone.
 ``missions``
-    The metrics of :meth:`momp_opt.simulation.MissionResult.summary_row`, the identification
+    The metrics of :meth:`momp_opt.mission.MissionResult.summary_row`, the identification
     (sweep, cell, strategy, solver, horizon, estimator, seed, environment), ``code_version``,
     ``wall_time``, ``error`` (the traceback if the mission raised, status ``error``) and
-    ``series``: the NEES/NIS time series (every :data:`momp_opt.sweep.SERIES_STRIDE` steps) as a
+    ``series``: the NEES/NIS time series (every :data:`momp_opt.study.spec.SERIES_STRIDE` steps) as a
     compressed ``.npz`` blob.
 ``trajectories``
-    Optional per-step records (:class:`momp_opt.simulation.StepRecord`) as compressed ``.npz``.
+    Optional per-step records (:class:`momp_opt.mission.StepRecord`) as compressed ``.npz``.
 """
 
 from __future__ import annotations
@@ -239,7 +239,7 @@ class ResultStore:
         Parameters
         ----------
         key : str
-            The mission key (:func:`momp_opt.sweep.mission_key`).
+            The mission key (:func:`momp_opt.study.spec.mission_key`).
         row : mapping
             Column values (:data:`MISSION_COLUMNS`; missing ones are NULL, unknown ones are ignored).
         series : mapping of str to ndarray, optional

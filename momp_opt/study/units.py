@@ -1,6 +1,6 @@
 """Work units: the missions of one cell flown together in a worker (process, Dask worker or in-process).
 
-Missions of a cell are batched and flown in lockstep by :func:`momp_opt.lockstep.run_lockstep`
+Missions of a cell are batched and flown in lockstep by :func:`momp_opt.mission.run_lockstep`
 where it supports the setting (results identical to one mission at a time), else one mission per
 unit. A mission that raises becomes a row with status ``error`` and its traceback.
 """
@@ -64,11 +64,11 @@ def _error_output(key: str, strategy: str, seed: int, solver: str, horizon: int)
 
 def execute_unit(unit: WorkUnit) -> list[MissionOutput]:
     """Fly the unit's missions; never raises for a failing mission (it is returned with status ``error``)."""
-    from momp_opt.simulation import run_mission
+    from momp_opt.mission import run_mission
 
     load_plugins(unit.plugins)  # a spawned worker (Dask) has not imported them yet
     if unit.lockstep and len(unit.missions) > 1:
-        from momp_opt import lockstep
+        from momp_opt.mission import lockstep
 
         try:
             results = lockstep.run_lockstep(unit.scenario, [(s, seed) for _, s, seed in unit.missions],
@@ -93,7 +93,7 @@ def execute_unit(unit: WorkUnit) -> list[MissionOutput]:
 
 def _lockstep_supported(scenario: Scenario, solver: str, horizon: int) -> bool:
     try:
-        from momp_opt import lockstep
+        from momp_opt.mission import lockstep
     except ImportError:
         return False
     return bool(lockstep.supports(scenario, solver, horizon))
@@ -104,7 +104,7 @@ def make_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]], worker
 
     A group of n missions becomes a multiple of ``workers`` batches of equal size (at most
     ``spec.batch_size``), so that the workers finish each group together instead of one worker
-    flying the last batch alone. Batching never changes a result (:mod:`momp_opt.lockstep`).
+    flying the last batch alone. Batching never changes a result (:mod:`momp_opt.mission.lockstep`).
     """
     units: list[WorkUnit] = []
     by_group: dict[tuple[str, str], list[tuple[Cell, str, int]]] = {}
