@@ -58,6 +58,13 @@ def test_constraint_violation_is_the_loop(norm):
             ref = max(max(a[j] - _SC.a_max, -a[j], hyp(*v) - vlim) for j, v in enumerate(_rollout(v0, U, _SC.T)))
             got = criteria.constraint_violation(a, U, v0, _SC.T, _SC.a_max, vlim, norm)
             assert got == ref
+            # one plan goes through float arithmetic, a stack through arrays: the same bits
+            stacked = criteria.constraint_violation(a[None], U[None], v0[None], _SC.T, _SC.a_max, vlim, norm)
+            assert stacked.shape == (1,) and stacked[0] == got
+            vel = criteria.open_loop_velocities(v0, U, _SC.T)
+            per_step = criteria.violation_per_step(a, vel, _SC.a_max, vlim, norm)
+            assert np.array_equal(per_step, criteria.violation_per_step(a[None], vel[None], _SC.a_max, vlim, norm)[0])
+            assert per_step.max() == got
             ok = all(criteria.satisfies_constraints(a[j], U[j], v, _SC.T, _SC.a_max, vlim, norm=norm)
                      for j, v in enumerate(np.vstack([v0, _rollout(v0, U, _SC.T)[:-1]])))
             assert (got <= 0.0) == ok
