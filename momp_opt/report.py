@@ -25,6 +25,7 @@ from typing import Any
 from momp_opt.plots._common import (
     MissingDataWarning,
     ResultsCell,
+    cells_from_store,
     figure_png_bytes,
     load_results,
     missing_file_notes,
@@ -283,14 +284,15 @@ def write_report(
     title: str | None = None,
     solver_csv: str | Path | None = None,
 ) -> Path:
-    """Write the report of a Monte Carlo directory or a parent of several (a sweep export).
+    """Write the report of a Monte Carlo directory, a parent of several, or a results database.
 
     Parameters
     ----------
     source_dir : path
         A directory with ``summary.json`` (and ``runs.csv``, ``consistency.npz``), or one whose
         subdirectories are such directories; each becomes a cell, labelled by ``summary["label"]`` or
-        its directory name.
+        its directory name. Or a results database file (``momp sweep``, ``momp mc --db``), whose
+        cells are read from the store directly (:func:`~momp_opt.plots._common.cells_from_store`).
     out : path
         The page (``*.html``) or a directory for ``report.html``, see :func:`report_path`; parent
         directories are created.
@@ -315,7 +317,8 @@ def write_report(
         Per datum the page lacks (an absent ``runs.csv`` or ``consistency.npz``, an unrecorded scenario);
         the page lists them too.
     """
-    cells = load_results(source_dir)
+    source = Path(source_dir)
+    cells = cells_from_store(source) if source.is_file() else load_results(source)
     path = report_path(out)
     solver_rows = read_solver_comparison(solver_csv) if solver_csv is not None else None
     if title is None:

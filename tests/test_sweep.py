@@ -366,6 +366,22 @@ def test_momp_results_and_report_read_a_database(tmp_path, capsys):
     assert "ekf" in html and "ukf" in html
     assert main(["results", str(tmp_path / "missing.sqlite")]) == 2
 
+    # read from the store directly, the cells equal those of the same missions exported as directories
+    from momp_opt.plots._common import cells_from_store, load_results
+    from momp_opt.report import cells_table, metrics_table, paired_table
+    from momp_opt.study import ResultStore, export_cells
+
+    direct = cells_from_store(db)
+    with ResultStore(db, create=False) as store:
+        exported = load_results(export_cells(store, tmp_path / "export")[0].parent)
+    assert [c.label for c in direct] == [c.label for c in exported]
+    for table in (cells_table, metrics_table, paired_table):
+        assert table(direct) == table(exported)
+    for a, b in zip(direct, exported, strict=True):
+        assert set(a.consistency) == set(b.consistency)
+        for k in a.consistency:
+            np.testing.assert_array_equal(a.consistency[k], b.consistency[k])
+
 
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_work_units_cover_every_mission_once_in_balanced_batches(workers):

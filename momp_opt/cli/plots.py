@@ -284,26 +284,11 @@ def _cmd_report(args) -> int:
 
 
 def _report_from_database(db: Path, args) -> int:
-    """``momp report DB``: export every cell to a temporary results tree, then report on it."""
-    import tempfile
-
-    from momp_opt.plots._common import ResultsError
+    """``momp report DB``: the report of every cell of a results database, read from the store."""
     from momp_opt.report import write_report
-    from momp_opt.study import ResultStore, StoreError, export_cells
 
-    try:
-        store = ResultStore(db, create=False)
-    except StoreError as exc:
-        raise ResultsError(str(exc)) from exc
-    with store, tempfile.TemporaryDirectory(prefix="momp-report-") as tmp:
-        cells = export_cells(store, tmp)
-        if not cells:
-            raise ResultsError(f"{str(db)!r} holds no missions yet")
-        source = cells[0] if len(cells) == 1 else Path(tmp)
-        path = write_report(source, args.out, title=args.title or f"momp-opt results: {db.name}",
-                            solver_csv=args.solver_csv)
-        # The page names its source: the database, not the temporary export.
-        path.write_text(path.read_text().replace(str(source), str(db)))
+    path = write_report(db, args.out, title=args.title or f"momp-opt results: {db.name}",
+                        solver_csv=args.solver_csv)
     print(f"wrote {path}")
     return 0
 

@@ -417,3 +417,30 @@ def load_results(source: str | Path) -> list[ResultsCell]:
     if not cells:
         raise FileNotFoundError(f"results source {str(source)!r}: no summary.json in it or in its subdirectories")
     return cells
+
+
+def cells_from_store(db: str | Path) -> list[ResultsCell]:
+    """The cells of a results database as :class:`ResultsCell` objects, read from the store directly.
+
+    Each cell's summary is :func:`momp_opt.study.cell_summaries`'s (the scenario embedded), its runs
+    the stored mission rows and its consistency series the stored NEES/NIS series, so a report of a
+    database equals the report of the same missions written as directories.
+
+    Raises
+    ------
+    ResultsError
+        If the file is not a readable results database or holds no missions.
+    """
+    from momp_opt.study import ResultStore, StoreError, cell_summaries, consistency_series
+
+    try:
+        store = ResultStore(db, create=False)
+    except StoreError as exc:
+        raise ResultsError(str(exc)) from exc
+    with store:
+        cells = [ResultsCell(str(res.summary["label"]), Path(db), res.summary,
+                             [{k: v for k, v in r.items() if not k.startswith("_")} for r in res.rows],
+                             consistency_series(res.rows)) for res in cell_summaries(store)]
+    if not cells:
+        raise ResultsError(f"{str(db)!r} holds no missions yet")
+    return cells
