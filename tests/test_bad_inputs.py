@@ -184,3 +184,18 @@ def test_check_destination_probe_leaves_nothing(tmp_path):
     out = tmp_path / "new" / "dir"
     assert app.check_destination(out, "summary.json", force=False) is None
     assert out.is_dir() and list(out.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["plot", "mission", str(PAPER_SIM), "--out", "x.md"], "name an image file"),
+    (["plot", "mission", str(PAPER_SIM), "--out", "noext"], "name an image file"),
+    (["plot", "indicator", str(PAPER_SIM), "--out", str(PAPER_SIM / "x.png")], "is a file, not a directory"),
+    (["plot", "figures", str(PAPER_SIM), "--out", str(PAPER_SIM)], "exists and is not a directory"),
+    (["plot", "study", str(CORPUS), "--out", str(PAPER_SIM)], "exists and is not a directory"),
+])
+def test_a_figure_destination_is_checked_before_any_work(argv, needle, capsys, monkeypatch):
+    from momp_opt.plots import mission
+
+    monkeypatch.setattr(mission, "fly_missions", lambda *a, **k: pytest.fail("flew before checking --out"))
+    code, err = run_cli(argv, capsys)
+    assert code == 2 and len(err) == 1 and needle in err[0], err

@@ -114,3 +114,18 @@ def test_a_registered_planner_runs_through_the_command_line(tmp_path, capsys):
             del sys.modules[name]
     assert main(["mc", str(PAPER_SIM), "--solver", "toy"]) == 2
     assert "--solver: unknown toy" in capsys.readouterr().err
+
+
+def test_a_registered_strategy_flies_in_lockstep(plugin_path, short_sc, capfd):
+    """A user strategy is batched like the paper's three (no lockstep failure and one-by-one rerun)."""
+    from momp_opt.mission import run_lockstep, run_mission
+
+    import uncertainty_first  # noqa: F401  (registers it)
+
+    sc = short_sc.replace(timeout=2.0)
+    batch = run_lockstep(sc, [("uncertainty-first", 0), ("uncertainty-first", 1)])
+    for seed, res in enumerate(batch):
+        one = run_mission(sc, "uncertainty-first", seed)
+        assert (res.status, res.steps, res.final_error) == (one.status, one.steps, one.final_error)
+    run_monte_carlo(sc, ["uncertainty-first"], runs=2, seed=0, jobs=1, progress=False)
+    assert "lockstep batch raised" not in capfd.readouterr().err

@@ -60,6 +60,32 @@ class _Strict(Exception):
     """--strict and some data missing: exit 2 after the warnings."""
 
 
+# Figures whose --out is a directory (several files); every other figure's --out is one image file.
+_DIRECTORY_OUTPUTS = ("figures", "study")
+_IMAGE_SUFFIXES = (".png", ".svg", ".pdf")
+_FIGURES_WITH_OUT = ("mission", "indicator", "bounds", "figures", "study", "nees", "solvers")
+
+
+def _destination_problem(args: Any) -> str | None:
+    """Why a figure's destination cannot be written (None if it can), checked before any work."""
+    figure = getattr(args, "figure", None)
+    out = getattr(args, "out", None)
+    if figure not in _FIGURES_WITH_OUT or not out:
+        return None  # (``plot experiment`` names its image with --figure, checked by savefig)
+    out = Path(out)
+    if figure in _DIRECTORY_OUTPUTS:
+        if out.exists() and not out.is_dir():
+            return f"--out {out}: exists and is not a directory"
+    elif out.suffix.lower() not in _IMAGE_SUFFIXES:
+        return f"--out {out}: name an image file ending in {', '.join(_IMAGE_SUFFIXES)} (the suffix sets its type)"
+    elif out.is_dir():
+        return f"--out {out}: is a directory; name the image file"
+    blocked = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        return f"--out {out}: {blocked} is a file, not a directory"
+    return None
+
+
 def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
     """Run a subcommand: each :class:`~momp_opt.plots._common.MissingDataWarning` becomes one
     ``momp: warning: ...`` line on stderr; damaged input (a ResultsError, ConfigError or missing file)
@@ -69,12 +95,18 @@ def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
 
     @functools.wraps(func)
     def run(args: Any) -> int:
+        problem = _destination_problem(args)
+        if problem:  # before any mission is flown or any file read
+            print(f"momp: {problem}", file=sys.stderr)
+            return 2
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", MissingDataWarning)
             try:
                 code, error = func(args), None
             except (ResultsError, ConfigError, FileNotFoundError) as exc:
                 code, error = 2, exc
+            except OSError as exc:  # the destination failed after all (disk full, permissions)
+                code, error = 2, f"cannot write the figure: {exc}"
         if error is not None:  # the one line that matters; what would have been drawn without is moot
             print(f"momp: {error}", file=sys.stderr)
             return code

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 
 from momp_opt.studies import STUDIES
 
@@ -21,4 +22,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 def cmd_study(args: argparse.Namespace) -> int:
     """Import the study's module and run its ``main`` on the remaining arguments."""
     module = importlib.import_module(STUDIES[args.name])
-    return int(module.main(args.args) or 0)
+    saved = sys.argv[0]
+    sys.argv[0] = f"momp study {args.name}"  # the study's own parser names itself after sys.argv[0]
+    try:
+        return int(module.main(args.args) or 0)
+    finally:
+        sys.argv[0] = saved

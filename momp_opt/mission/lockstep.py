@@ -33,7 +33,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from momp_opt.config import STRATEGY_NAMES, Scenario
+from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.mission.record import (
     STATUS_DECLARED,
@@ -46,6 +46,7 @@ from momp_opt.mission.record import (
 from momp_opt.mission.step import next_anchor_state, planning_terms, stop_test
 from momp_opt.mission.truth import MissionNoise, TruthSimulator, initial_belief, initial_truth
 from momp_opt.models import POS, SystemModel
+from momp_opt.registry import STRATEGIES
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.strategies import Strategy
 
@@ -76,8 +77,9 @@ def _check_missions(missions: Sequence[tuple[str, int]]) -> list[tuple[str, int]
             strategy, seed = item
         except (TypeError, ValueError):
             raise ValueError(f"missions[{i}]: expected a (strategy, seed) pair, got {item!r}") from None
-        if strategy not in STRATEGY_NAMES:
-            raise ValueError(f"missions[{i}]: unknown strategy {strategy!r} (choose from {', '.join(STRATEGY_NAMES)})")
+        if strategy not in STRATEGIES:  # any registered strategy: the batch only calls its methods
+            raise ValueError(f"missions[{i}]: unknown strategy {strategy!r} (registered: "
+                             f"{', '.join(STRATEGIES.names())})")
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise ValueError(f"missions[{i}]: seed must be a non-negative integer, got {seed!r}")
         out.append((strategy, int(seed)))

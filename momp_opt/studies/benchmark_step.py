@@ -256,7 +256,8 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("config", nargs="?", default=DEFAULT_CONFIG, help=f"scenario TOML (default {DEFAULT_CONFIG})")
     ap.add_argument("--seed", type=int, default=0, help="mission seed of the recorded beliefs (default 0)")
     ap.add_argument("--beliefs", type=int, default=50, help="number of belief snapshots (default 50)")

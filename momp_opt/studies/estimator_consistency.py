@@ -80,8 +80,12 @@ def calibrate_inflation(rows: list[dict], strategy: str) -> float:
     return max(1.0, float(np.quantile(nees, 0.95) / stats.chi2.ppf(0.95, 2)))
 
 
+class _RawDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The module docstring as written, and every option's default."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=_RawDefaults)
     p.add_argument("--config", default="configs/paper_sim.toml")
     p.add_argument("--runs", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)

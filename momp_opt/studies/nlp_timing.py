@@ -229,7 +229,8 @@ def time_grid(planner: GridPlanner, problems: list[PlanningProblem], repeat: int
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print (and with ``--out`` write) the markdown table."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--config", default=DEFAULT_CONFIG)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--strategy", default="adaptive")

@@ -18,14 +18,16 @@ LABELS = {"naive": "Naive", "momp": "MOMP", "adaptive": "Adaptive MOMP"}
 
 def format_table(summary: dict[str, Any]) -> str:
     """Table II's layout (Time, FRMSE, FRMSD, Success) plus the extra columns, as text."""
-    head = (f"{'Strategy':<15}{'Time [s]':>9}{'FRMSE [m]':>11}{'FRMSD [m]':>11}{'Success [%]':>13}"
+    # the paper's labels fit 15 columns; a registered strategy's name may need more
+    w = max([15, *(len(LABELS.get(n, n)) + 1 for n in summary["strategies"])])
+    head = (f"{'Strategy':<{w}}{'Time [s]':>9}{'FRMSE [m]':>11}{'FRMSD [m]':>11}{'Success [%]':>13}"
             f"{'95% CI':>15}{'Declared':>10}{'Decl.prec':>10}{'Timeout':>9}{'Diverged':>9}{'med.NEES':>9}"
             f"{'NEES in band':>13}")
     lines = [head, "-" * len(head)]
     for name, m in summary["strategies"].items():
         lo, hi = m["success_ci95"]
         lines.append(
-            f"{LABELS.get(name, name):<15}{m['mean_time_s']:>9.2f}{m['frmse_m']:>11.2f}{m['frmsd_m']:>11.2f}"
+            f"{LABELS.get(name, name):<{w}}{m['mean_time_s']:>9.2f}{m['frmse_m']:>11.2f}{m['frmsd_m']:>11.2f}"
             f"{100 * m['success_rate']:>13.1f}{f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15}"
             f"{100 * m['declared_rate']:>9.1f}%{_pct(m['declared_precision']):>10}"
             f"{100 * m['timeout_rate']:>8.1f}%{m['diverged']:>9d}{m['median_final_nees']:>9.2f}"
