@@ -164,10 +164,10 @@ def _norm1(norm: str):
 
 
 def _ndim(x: object) -> int:
-    """``np.ndim(x)``, quick for arrays and Python numbers (the dispatch of the one-plan paths)."""
-    if isinstance(x, np.ndarray):
+    """``np.ndim(x)``, quick for arrays and Python floats (the dispatch of the one-plan paths)."""
+    if type(x) is np.ndarray:
         return x.ndim
-    return 0 if isinstance(x, (float, int)) else np.ndim(x)
+    return 0 if isinstance(x, float) else np.ndim(x)  # np.float64 is a float
 
 
 def _norm(vx: np.ndarray, vy: np.ndarray, norm: str) -> np.ndarray:

@@ -137,6 +137,14 @@ def project_onto_discs(u: np.ndarray, centres: list[np.ndarray], radii: list[flo
     return min(feasible, key=lambda p: math.hypot(*(p - u)))
 
 
+def _first_positive(x: np.ndarray, start: int) -> int:
+    """The first index i >= start with x[i] > 0, else len(x) (a short vector: a plain scan)."""
+    for i, xi in enumerate(x[start:].tolist(), start):
+        if xi > 0.0:
+            return i
+    return len(x)
+
+
 def _positive_int(n: object) -> bool:
     return isinstance(n, (int, np.integer)) and not isinstance(n, (bool, np.bool_)) and n >= 1
 
@@ -335,8 +343,7 @@ class MultiStartPlanner:
         vel = criteria.open_loop_velocities(v0, out.T, T)
         viol = criteria.violation_per_step(a, vel, a_max, v_limit, PLAN_NORM)
         shrink = 1.0 - PROJECTION_MARGIN
-        bad = np.flatnonzero(viol > 0.0)
-        j = int(bad[0]) if bad.size else N  # the first step violating (8); the blocks before it are kept
+        j = _first_positive(viol, 0)  # the first step violating (8); the blocks before it are kept
         while j < N:
             j0 = j - j % K
             L = min(K, N - j0)
@@ -350,8 +357,7 @@ class MultiStartPlanner:
                 a[j0 : j0 + L] = math.hypot(u[0], u[1])
                 vel[j0:] = criteria.open_loop_velocities(v, out[:, j0:].T, T)
                 viol[j0:] = criteria.violation_per_step(a[j0:], vel[j0:], a_max, v_limit, PLAN_NORM)
-            later = np.flatnonzero(viol[j0 + L :] > 0.0)
-            j = j0 + L + int(later[0]) if later.size else N
+            j = _first_positive(viol, j0 + L)
         return out, max(0.0, float(viol.max()))
 
     def _hold_sequence(self, u0: np.ndarray, v0: np.ndarray, v_limit: float) -> np.ndarray:
