@@ -118,9 +118,9 @@ def test_a_registered_planner_runs_through_the_command_line(tmp_path, capsys):
 
 def test_a_registered_strategy_flies_in_lockstep(plugin_path, short_sc, capfd):
     """A user strategy is batched like the paper's three (no lockstep failure and one-by-one rerun)."""
-    from momp_opt.mission import run_lockstep, run_mission
-
     import uncertainty_first  # noqa: F401  (registers it)
+
+    from momp_opt.mission import run_lockstep, run_mission
 
     sc = short_sc.replace(timeout=2.0)
     batch = run_lockstep(sc, [("uncertainty-first", 0), ("uncertainty-first", 1)])

@@ -48,6 +48,7 @@ from momp_opt.models import POS, VEL, SystemModel
 from momp_opt.objectives import J1, weighted_cost
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
+from momp_opt.symbolic import planning_parameters
 
 #: Tolerance to which external checks (tests, the solver-comparison study) compare (8); the planner's
 #: own guarantee on every plan it stores and returns is the tighter :data:`EQ8_TOL`.
@@ -214,6 +215,20 @@ class MultiStartPlanner:
     """
 
     name: str = "multistart"
+
+    def _params(self, problem: PlanningProblem) -> np.ndarray:
+        """The parameter vector of the CasADi functions of (39)-(40) for ``problem``
+        (:func:`momp_opt.symbolic.planning_parameters`).
+
+        Kept for the last problem (by identity: a step's solves and cost evaluations share it).
+        """
+        last = getattr(self, "_last_params", None)
+        if last is not None and last[0] is problem:
+            return last[1]
+        params = planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
+                                     problem.v_limit)
+        self._last_params = (problem, params)
+        return params
 
     def __init__(
         self,

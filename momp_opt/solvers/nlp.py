@@ -54,7 +54,7 @@ from momp_opt.solvers.multistart import (
     StepStats,
     project_onto_discs,
 )
-from momp_opt.symbolic import SMOOTH_EPS, belief_cache_key, build_belief_function, planning_parameters
+from momp_opt.symbolic import SMOOTH_EPS, belief_cache_key, build_belief_function
 
 SOLVERS = ("ipopt", "sqp")
 #: Default iteration budget of the N > 1 solves (a real-time iteration scheme: the solve is warm
@@ -281,19 +281,6 @@ class NLPPlanner(MultiStartPlanner):
         self._ubx = np.full(2 * self.n_blocks, sc.a_max)
 
     # ------------------------------------------------------------------ the local solve
-
-    def _params(self, problem: PlanningProblem) -> np.ndarray:
-        """The parameter vector of the nlpsols (:func:`momp_opt.symbolic.planning_parameters`).
-
-        Kept for the last problem (by identity: a step's solves and cost evaluations share it).
-        """
-        last = self._last_params
-        if last is not None and last[0] is problem:
-            return last[1]
-        params = planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
-                                     problem.v_limit)
-        self._last_params = (problem, params)
-        return params
 
     def solve_local(self, problem: PlanningProblem, start: np.ndarray) -> np.ndarray | None:
         """One IPOPT / SQP solve of (40) from the block inputs ``start`` (2, n_blocks).

@@ -82,7 +82,7 @@ from momp_opt.config import SCP_BACKENDS, Scenario
 from momp_opt.models import VEL, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem
 from momp_opt.solvers.multistart import EQ8_TOL, MultiStartPlanner, StepStats
-from momp_opt.symbolic import build_belief_function, planning_parameters
+from momp_opt.symbolic import build_belief_function
 
 BACKENDS = SCP_BACKENDS
 #: Acceptance and trust-region update thresholds on rho = actual / predicted decrease.
@@ -483,19 +483,6 @@ class SCPPlanner(MultiStartPlanner):
         self.subproblem = convex_subproblem(N, sc.T, sc.a_max, A)
 
     # ------------------------------------------------------------------ objective pieces
-
-    def _params(self, problem: PlanningProblem) -> np.ndarray:
-        """The parameter vector of the J2 functions (:func:`momp_opt.symbolic.planning_parameters`).
-
-        Kept for the last problem (by identity: a step's solves and cost evaluations share it).
-        """
-        last = self._last_params
-        if last is not None and last[0] is problem:
-            return last[1]
-        params = planning_parameters(problem.mean, problem.cov, problem.anchor_state, problem.w1, problem.w2,
-                                     problem.v_limit)
-        self._last_params = (problem, params)
-        return params
 
     def _j1_residual(self, mean: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Stacked r_hat(k+j+1|k) - r_t, j = 0..N-1, for the stacked inputs w (2N,)."""
