@@ -169,7 +169,7 @@ def run_lockstep(
         return []
     if model is None:
         model = SystemModel.from_scenario(sc)
-    planner = GridPlanner(sc)
+    planner = GridPlanner(sc, model=model)
     R = np.diag(np.asarray(sc.measurement_variances, dtype=float))
     strategies = {name: Strategy.from_name(name, sc) for name in {s for s, _ in missions}}
     noises = [MissionNoise.from_seed(seed, sc) for _, seed in missions]

@@ -131,12 +131,12 @@ def run_mission(
     started = time.perf_counter()
     sc = scenario
     strat = Strategy.from_name(strategy, sc)
-    planner = planner if planner is not None else make_planner("grid", sc)
     if model is None:
         model = SystemModel.from_scenario(sc)
     elif model.n_sops != sc.n_sops or model.T != sc.T:
         raise ValueError(f"run_mission: model has n_sops={model.n_sops}, T={model.T}; "
                          f"the scenario has n_sops={sc.n_sops}, T={sc.T}")
+    planner = planner if planner is not None else make_planner("grid", sc, model=model)
     ekf = make_estimator(sc.estimator, model, sc.measurement_variances)
     noise = MissionNoise.from_seed(seed, sc)
     truth = TruthSimulator(sc, model, noise)

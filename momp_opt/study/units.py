@@ -18,6 +18,7 @@ import numpy as np
 from momp_opt.config import (
     Scenario,
 )
+from momp_opt.models import SystemModel
 from momp_opt.registry import load_plugins
 from momp_opt.solvers.base import make_planner
 from momp_opt.study.spec import SERIES_KEYS, SERIES_STRIDE, Cell, SweepSpec, mission_key
@@ -79,12 +80,14 @@ def execute_unit(unit: WorkUnit) -> list[MissionOutput]:
             print(f"momp: a lockstep batch raised, rerunning its {len(unit.missions)} missions one by one:\n"
                   f"{traceback.format_exc()}", file=sys.stderr)
     out = []
+    model = SystemModel.from_scenario(unit.scenario)  # built once per unit, shared by planner and mission
     for key, strategy, seed in unit.missions:
         try:
             # A fresh planner per mission: no warm start leaks between missions, so results do not
             # depend on task order, batching or worker count.
-            planner = make_planner(unit.solver, unit.scenario, unit.horizon)
-            result = run_mission(unit.scenario, strategy, seed, planner=planner, record=unit.trajectories)
+            planner = make_planner(unit.solver, unit.scenario, unit.horizon, model=model)
+            result = run_mission(unit.scenario, strategy, seed, planner=planner, record=unit.trajectories,
+                                 model=model)
             out.append(_output(key, result, unit.solver, unit.horizon, unit.trajectories))
         except Exception:
             out.append(_error_output(key, strategy, seed, unit.solver, unit.horizon))
