@@ -28,7 +28,11 @@ from momp_opt.registry import STRATEGIES
 
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
-ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf")
+ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf", "fej-ekf", "gsf")
+#: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
+ESTIMATOR_SUBTABLES = ("gsf",)
+#: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
+GSF_JACOBIANS = ("latest", "first")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
 WEIGHT_MODES = ("indicator", "sigmoid")
@@ -255,6 +259,50 @@ class PlannerSettings:
 
 
 @dataclass(frozen=True)
+class GSFSettings:
+    """Settings of the Gaussian-sum filter ``gsf`` (``[estimator.gsf]``; :mod:`momp_opt.estimation.gsf`).
+
+    The prior (13) is split into components where the pseudorange (14) is most nonlinear across
+    it: each unknown SOP's position prior across its line of sight from the UAV's prior mean, and
+    the UAV's position prior along its principal axes. Each split is the binomial split of a
+    Gaussian along one direction (mean and covariance preserved). Defaults: see
+    ``docs/estimators.md`` (chosen on calibration seeds disjoint from the evaluation seeds).
+
+    Attributes
+    ----------
+    sop_split : int
+        Components per unknown SOP across its line of sight (odd, 1 = no split).
+    uav_split : int
+        Components per principal axis of the UAV's position prior (odd, 1 = no split); the UAV
+        contributes ``uav_split ** 2`` components.
+    split_spread : float
+        Standard deviation of each split component as a fraction of the prior's along the split
+        direction, in (0, 1).
+    weight_floor : float
+        Components whose weight falls below this are pruned (the rest renormalised), in [0, 1).
+    merge_threshold : float
+        Two components are merged (moments preserved) when the Runnalls upper bound on the
+        Kullback-Leibler cost of merging them is below this; 0 disables merging.
+    merge_interval : int
+        Steps between merging passes (merging is the only pass that compares components pairwise).
+    max_components : int
+        Upper bound on the number of components after a merging pass (the cheapest merges first).
+    jacobians : str
+        ``"latest"``: each component's EKF linearises at its own predicted mean; ``"first"``: the
+        SOP positions in the Jacobian are the component's first estimates (FEJ per component).
+    """
+
+    sop_split: int = 3
+    uav_split: int = 3
+    split_spread: float = 0.6716
+    weight_floor: float = 1e-4
+    merge_threshold: float = 0.0
+    merge_interval: int = 10
+    max_components: int = 1000
+    jacobians: str = "latest"
+
+
+@dataclass(frozen=True)
 class EstimatorSettings:
     """Estimator choice (Section III-F).
 
@@ -263,13 +311,18 @@ class EstimatorSettings:
     kind : str
         ``"ekf"``: the paper's extended Kalman filter with Joseph-form update (default);
         ``"iekf"``: iterated EKF (Gauss-Newton relinearisation of the update);
-        ``"ukf"``: unscented Kalman filter; ``"ckf"``: cubature Kalman filter.
+        ``"ukf"``: unscented Kalman filter; ``"ckf"``: cubature Kalman filter; ``"fej-ekf"``: the EKF
+        with first-estimates Jacobians for the SOP positions (Huang, Mourikis & Roumeliotis 2010);
+        ``"gsf"``: Gaussian-sum EKF (one Joseph-form EKF per component) certified with the mixture.
     iterations : int
         Maximum Gauss-Newton iterations of the iterated EKF update.
+    gsf : GSFSettings
+        ``[estimator.gsf]``: the Gaussian-sum filter.
     """
 
     kind: str = "ekf"
     iterations: int = 20
+    gsf: GSFSettings = field(default_factory=GSFSettings)
 
 
 @dataclass(frozen=True)
@@ -379,8 +432,17 @@ class Scenario:
         return self.replace(planner=_parse_planner(raw, "planner"))
 
     def with_estimator(self, **changes: Any) -> Scenario:
-        """Return a copy with some estimator settings replaced (validated)."""
+        """Return a copy with some estimator settings replaced (validated).
+
+        ``gsf=`` takes a :class:`GSFSettings` or a mapping of some of its fields (merged into it),
+        e.g. ``with_estimator(kind="gsf", gsf={"sop_split": 5})``.
+        """
         raw = dataclasses.asdict(self.estimator)
+        for key in ESTIMATOR_SUBTABLES:
+            if key in changes:
+                value = changes.pop(key)
+                raw[key] = (dataclasses.asdict(value) if dataclasses.is_dataclass(value)
+                            else {**raw[key], **value} if isinstance(value, Mapping) else value)
         raw.update(changes)
         return self.replace(estimator=_parse_estimator(raw, "estimator"))
 
@@ -615,12 +677,46 @@ def _at_least_one(value: Any, path: str) -> float:
 
 
 def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
-    _check_keys(table, {"kind", "iterations"}, path)
+    _check_keys(table, {"kind", "iterations", *ESTIMATOR_SUBTABLES}, path)
     kind = _take(table, "kind", path, "ekf")
     if kind not in ESTIMATOR_KINDS:
         raise ConfigError(f"{path}.kind", f"must be one of {list(ESTIMATOR_KINDS)}", kind)
     iterations = _integer(_take(table, "iterations", path, 20), f"{path}.iterations", 1)
-    return EstimatorSettings(kind=kind, iterations=iterations)
+    return EstimatorSettings(kind=kind, iterations=iterations, gsf=_parse_gsf(table.get("gsf", {}), f"{path}.gsf"))
+
+
+def _odd_split(value: Any, path: str) -> int:
+    n = _integer(value, path, 1)
+    if n % 2 == 0 or n > 9:
+        raise ConfigError(path, "must be an odd number of components from 1 to 9", value)
+    return n
+
+
+def _parse_gsf(table: Any, path: str) -> GSFSettings:
+    """``[estimator.gsf]``: :class:`GSFSettings`, every field checked, errors naming ``estimator.gsf.<field>``."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(path, "must be a table", table)
+    d = GSFSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(GSFSettings)}, path)
+    spread = _real(_take(table, "split_spread", path, d.split_spread), f"{path}.split_spread", positive=True)
+    if spread >= 1.0:
+        raise ConfigError(f"{path}.split_spread", "must be in (0, 1): a fraction of the prior's standard deviation",
+                          spread)
+    floor = _real(_take(table, "weight_floor", path, d.weight_floor), f"{path}.weight_floor", nonnegative=True)
+    if floor >= 1.0:
+        raise ConfigError(f"{path}.weight_floor", "must be in [0, 1)", floor)
+    return GSFSettings(
+        sop_split=_odd_split(_take(table, "sop_split", path, d.sop_split), f"{path}.sop_split"),
+        uav_split=_odd_split(_take(table, "uav_split", path, d.uav_split), f"{path}.uav_split"),
+        split_spread=spread,
+        weight_floor=floor,
+        merge_threshold=_real(_take(table, "merge_threshold", path, d.merge_threshold), f"{path}.merge_threshold",
+                              nonnegative=True),
+        merge_interval=_integer(_take(table, "merge_interval", path, d.merge_interval), f"{path}.merge_interval", 1),
+        max_components=_integer(_take(table, "max_components", path, d.max_components), f"{path}.max_components",
+                                1),
+        jacobians=_choice(_take(table, "jacobians", path, d.jacobians), f"{path}.jacobians", GSF_JACOBIANS),
+    )
 
 
 def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
@@ -767,8 +863,9 @@ def set_field(doc: dict[str, Any], dotted: str, value: Any, where: str | None = 
     where = where or dotted
     head, _, key = dotted.partition(".")
     sub, _, leaf = key.partition(".")
-    if head == "planner" and sub in PLANNER_SUBTABLES and leaf and "." not in leaf:  # planner.nlp.max_iter
-        doc.setdefault("planner", {}).setdefault(sub, {})[leaf] = value
+    if ((head == "planner" and sub in PLANNER_SUBTABLES) or (head == "estimator" and sub in ESTIMATOR_SUBTABLES)) \
+            and leaf and "." not in leaf:  # planner.nlp.max_iter, estimator.gsf.sop_split
+        doc.setdefault(head, {}).setdefault(sub, {})[leaf] = value
         return
     if not key or "." in key:
         raise ConfigError(where, "must be <table>.<field>, e.g. planner.stop_inflation")
@@ -853,6 +950,13 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
                    for f in dataclasses.fields(sub) if (v := getattr(sub, f.name)) != getattr(type(sub)(), f.name)}
         if changed:
             planner[key] = changed
+    estimator = {"kind": scenario.estimator.kind, "iterations": scenario.estimator.iterations}
+    for key in ESTIMATOR_SUBTABLES:  # as the planner's sub-tables: only fields away from their defaults
+        sub = getattr(scenario.estimator, key)
+        changed = {f.name: v for f in dataclasses.fields(sub)
+                   if (v := getattr(sub, f.name)) != getattr(type(sub)(), f.name)}
+        if changed:
+            estimator[key] = changed
     return {
         "scenario": {"name": scenario.name, "T": scenario.T, "timeout": scenario.timeout,
                      "speed_of_light": scenario.speed_of_light, "pv_noise_model": scenario.pv_noise_model},
@@ -863,5 +967,5 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
         "anchor": sop(scenario.anchor),
         "sop": [sop(s) for s in scenario.sops],
         "planner": planner,
-        "estimator": dataclasses.asdict(scenario.estimator),
+        "estimator": estimator,
     }

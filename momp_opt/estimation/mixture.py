@@ -1,0 +1,99 @@
+"""Gaussian-mixture beliefs: the representation the Gaussian-sum filter carries (issue 11).
+
+A :class:`GaussianMixture` is sum_i w_i N(m_i, P_i) over the joint state (13). Its ``mean`` and
+``cov`` are the moment-matched Gaussian (the mixture's own first two moments, the spread of the
+means included), so every consumer of a :class:`~momp_opt.estimation.ekf.Gaussian` belief — the
+planners' J2 of (39), NEES, the records — reads a mixture without knowing it is one. Only the
+certificate looks at the components (:func:`position_components`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from momp_opt.models import POS
+
+
+def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of sum_i w_i N(m_i, P_i), batch-invariant.
+
+    mean = sum_i w_i m_i and cov = sum_i w_i (P_i + (m_i - mean)(m_i - mean)^T): the moments of the
+    mixture itself, so merging all components into this one Gaussian preserves them exactly.
+
+    The sums run over components in order, one component at a time, on stacked arrays, so a
+    mission's moments do not depend on how many other missions (or zero-weight padding slots) are
+    in its batch (``x + 0.0 == x``).
+
+    Parameters
+    ----------
+    weights : (..., C) non-negative, summing to 1 over the last axis
+    means : (..., C, n)
+    covs : (..., C, n, n)
+
+    Returns
+    -------
+    mean : (..., n)
+    cov : (..., n, n)
+    """
+    w = np.asarray(weights, dtype=float)
+    C = w.shape[-1]
+    mean = w[..., 0, None] * means[..., 0, :]
+    for c in range(1, C):
+        mean = mean + w[..., c, None] * means[..., c, :]
+    cov = None
+    for c in range(C):
+        e = means[..., c, :] - mean
+        term = w[..., c, None, None] * (covs[..., c, :, :] + e[..., :, None] * e[..., None, :])
+        cov = term if cov is None else cov + term
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return mean, cov
+
+
+@dataclass(frozen=True)
+class GaussianMixture:
+    """A Gaussian-mixture belief sum_i w_i N(means[i], covs[i]) over the joint state (13).
+
+    Attributes
+    ----------
+    weights : ndarray (C,)
+        Component weights, non-negative, summing to 1.
+    means : ndarray (C, n)
+    covs : ndarray (C, n, n)
+    first_means : ndarray (C, n) or None
+        Each component's first estimate, kept for first-estimates Jacobians (``fej``).
+    mean, cov : ndarray (n,), (n, n)
+        The moment-matched Gaussian (:func:`moment_match`), computed once at construction.
+    """
+
+    weights: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    first_means: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        mean, cov = moment_match(self.weights, self.means, self.covs)
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "cov", cov)
+
+    @property
+    def n_components(self) -> int:
+        """C, the number of components."""
+        return int(self.weights.shape[0])
+
+
+def position_components(belief) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The UAV-position marginal of a belief as mixture components: (w, r_hat, Sigma_r).
+
+    A :class:`~momp_opt.estimation.ekf.Gaussian` is the one-component case.
+
+    Returns
+    -------
+    weights : (C,)
+    r_hat : (C, 2)
+    Sigma_r : (C, 2, 2)
+    """
+    if isinstance(belief, GaussianMixture):
+        return belief.weights, belief.means[:, POS], belief.covs[:, POS, POS]
+    return np.ones(1), belief.mean[None, POS], belief.cov[None, POS, POS]
