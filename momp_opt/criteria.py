@@ -371,3 +371,17 @@ def braking_input(v_hat: np.ndarray, T: float, a_max: float) -> tuple[float, flo
     if speed == 0.0:
         return 0.0, 0.0
     return min(a_max, speed / T), float(np.arctan2(-v_hat[1], -v_hat[0]))
+
+
+def mixture_stopping_bound(weights, r_hat, Sigma_r, r_t, d):  # provisional: replaced by the certificate branch
+    w = np.asarray(weights, dtype=float)
+    return 1.0 - np.sum(w * (1.0 - np.asarray(stopping_bound(r_hat, Sigma_r, r_t, d))), axis=-1)
+
+
+def mixture_indicator_condition(weights, Sigma_r, d, alpha, kappa=1.0):  # provisional
+    w = np.asarray(weights, dtype=float)
+    lam = kappa * np.asarray(lambda_max(Sigma_r))
+    with np.errstate(divide="ignore"):
+        lse = special.logsumexp(-d**2 / (2.0 * lam), b=w, axis=-1)
+    lam_eff = -d**2 / (2.0 * lse)
+    return eta_alpha(alpha, 2) * lam_eff - d**2

@@ -57,9 +57,17 @@ class Strategy:
         """Build a registered strategy by name (:func:`make_strategy`)."""
         return make_strategy(name, scenario)
 
-    def indicator_value(self, Sigma_r: np.ndarray) -> float:
-        """eta_alpha kappa lambda_max - d^2, the condition (48) on the (possibly inflated) covariance."""
+    def indicator_value(self, Sigma_r: np.ndarray, weights: np.ndarray | None = None) -> float:
+        """eta_alpha kappa lambda_max - d^2, the condition (48) on the (possibly inflated) covariance.
+
+        With ``weights`` (C,), ``Sigma_r`` is the (C, 2, 2) stack of a mixture's components and the
+        value is that of the mixture's necessary condition
+        (:func:`momp_opt.criteria.mixture_indicator_condition`), in the same units: <= 0 iff it holds.
+        """
         sc = self.scenario
+        if weights is not None:
+            return float(criteria.mixture_indicator_condition(weights, Sigma_r, sc.d, sc.alpha,
+                                                               sc.planner.stop_inflation))
         return criteria.indicator_condition(Sigma_r, sc.d, sc.alpha, sc.planner.stop_inflation)
 
     def weights(self, indicator_value: float) -> tuple[float, float]:
@@ -87,12 +95,20 @@ class Strategy:
             return criteria.speed_cap(r_hat, sc.waypoint, sc.a_max, sc.v_max)
         return sc.v_max
 
-    def stop(self, r_hat: np.ndarray, Sigma_r: np.ndarray, indicator_value: float) -> StopDecision:
+    def stop(
+        self, r_hat: np.ndarray, Sigma_r: np.ndarray, indicator_value: float,
+        components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> StopDecision:
         """Apply the strategy's stopping rule at the current posterior.
 
         ``indicator_value`` is :meth:`indicator_value` of ``Sigma_r``. With ``stop_inflation``
         kappa > 1 the test (42) must hold on both Sigma_r and kappa Sigma_r, so this rule never
         declares at a step where the paper's rule would not.
+
+        ``components`` = (w (C,), r_hat_i (C, 2), Sigma_r,i (C, 2, 2)) of a mixture belief (then
+        ``r_hat``/``Sigma_r`` are its moment-matched position and ``indicator_value`` the mixture's):
+        the certificate is the mixture's, 1 - sum_i w_i F_i <= alpha
+        (:func:`momp_opt.criteria.mixture_stopping_bound`), a bound of Theorem IV.2 on the mixture.
         """
         sc = self.scenario
         if self.name == "naive":
@@ -100,8 +116,14 @@ class Strategy:
             return StopDecision(dist <= sc.planner.naive_declare_radius, float("nan"))
         if indicator_value > 0.0:  # (48) fails, so (42) cannot hold (Lemma IV.2)
             return StopDecision(False, float("nan"))
-        bound = criteria.stopping_bound(r_hat, Sigma_r, sc.waypoint, sc.d)
         kappa = sc.planner.stop_inflation
+        if components is not None:
+            w, r_i, S_i = components
+            bound = float(criteria.mixture_stopping_bound(w, r_i, S_i, sc.waypoint, sc.d))
+            if kappa != 1.0 and bound <= sc.alpha:
+                bound = max(bound, float(criteria.mixture_stopping_bound(w, r_i, kappa * S_i, sc.waypoint, sc.d)))
+            return StopDecision(bound <= sc.alpha, bound)
+        bound = criteria.stopping_bound(r_hat, Sigma_r, sc.waypoint, sc.d)
         if kappa != 1.0 and bound <= sc.alpha:
             bound = max(bound, criteria.stopping_bound(r_hat, kappa * Sigma_r, sc.waypoint, sc.d))
         return StopDecision(bound <= sc.alpha, bound)

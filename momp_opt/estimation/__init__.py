@@ -16,6 +16,7 @@ from momp_opt.estimation.ekf import (
     joseph_update,
     kalman_predict,
 )
+from momp_opt.estimation.mixture import GaussianMixture, moment_match, position_components
 
 
 def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
@@ -24,7 +25,8 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     Parameters
     ----------
     settings : EstimatorSettings
-        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``; ``iterations`` for the iterated EKF.
+        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf``, ``gsf``; ``iterations`` for
+        the iterated EKF, ``gsf`` (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter.
     model : SystemModel
     R : (m+1,) measurement noise variances
     """
@@ -39,6 +41,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         from momp_opt.estimation.ukf import UnscentedKalmanFilter
 
         return UnscentedKalmanFilter(model, R)
+    if kind == "gsf":
+        from momp_opt.estimation.gsf import GaussianSumFilter
+
+        return GaussianSumFilter(model, R, settings.gsf)
     if kind == "ckf":
         from momp_opt.estimation.ukf import CubatureKalmanFilter
 
@@ -49,8 +55,11 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
 __all__ = [
     "ExtendedKalmanFilter",
     "Gaussian",
+    "GaussianMixture",
     "covariance_is_valid",
     "joseph_update",
     "kalman_predict",
     "make_estimator",
+    "moment_match",
+    "position_components",
 ]

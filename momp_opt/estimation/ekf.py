@@ -191,8 +191,9 @@ def ekf_predict_stacked(
 
 
 def ekf_update_stacked(
-    model: SystemModel, R: np.ndarray, mean: np.ndarray, cov: np.ndarray, z: np.ndarray, anchor_state: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    model: SystemModel, R: np.ndarray, mean: np.ndarray, cov: np.ndarray, z: np.ndarray, anchor_state: np.ndarray,
+    with_logdet: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Joseph-form pseudorange update (14) of B stacked beliefs, batch-invariant.
 
     The same algebra as :func:`joseph_update` with the Jacobian of (14) at each mean, on stacked
@@ -207,10 +208,14 @@ def ekf_update_stacked(
     cov : (B, n, n) Sigma(k|k-1)
     z : (B, m+1) pseudoranges, anchor first
     anchor_state : (B, 4)
+    with_logdet : bool
+        Also return log det S of each innovation covariance (the Gaussian-sum filter's weights
+        need the likelihood N(nu; 0, S), whose exponent is -nis / 2).
 
     Returns
     -------
     mean, cov, nis : (B, n), (B, n, n), (B,)
+        And ``logdet`` (B,) when ``with_logdet``.
 
     Raises
     ------
@@ -236,4 +241,6 @@ def ekf_update_stacked(
     new_cov = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
     new_mean = mean + (K @ innovation[:, :, None])[:, :, 0]
     nis = (innovation[:, None, :] @ s_inv_nu[:, :, None])[:, 0, 0]
+    if with_logdet:
+        return new_mean, new_cov, nis, np.linalg.slogdet(S)[1]
     return new_mean, new_cov, nis

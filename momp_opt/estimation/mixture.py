@@ -9,6 +9,7 @@ certificate looks at the components (:func:`position_components`).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,9 +23,9 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tu
     mean = sum_i w_i m_i and cov = sum_i w_i (P_i + (m_i - mean)(m_i - mean)^T): the moments of the
     mixture itself, so merging all components into this one Gaussian preserves them exactly.
 
-    The sums run over components in order, one component at a time, on stacked arrays, so a
-    mission's moments do not depend on how many other missions (or zero-weight padding slots) are
-    in its batch (``x + 0.0 == x``).
+    The sums run over components in order, one component at a time, so a mission's moments do not
+    depend on how many other missions (or zero-weight padding slots) are in its batch
+    (``x + 0.0 == x``).
 
     Parameters
     ----------
@@ -37,16 +38,12 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tu
     mean : (..., n)
     cov : (..., n, n)
     """
-    w = np.asarray(weights, dtype=float)
-    C = w.shape[-1]
-    mean = w[..., 0, None] * means[..., 0, :]
-    for c in range(1, C):
-        mean = mean + w[..., c, None] * means[..., c, :]
-    cov = None
-    for c in range(C):
-        e = means[..., c, :] - mean
-        term = w[..., c, None, None] * (covs[..., c, :, :] + e[..., :, None] * e[..., None, :])
-        cov = term if cov is None else cov + term
+    w = np.asarray(weights, dtype=float)[..., None]
+    # Sums over the component axis, which is never the last one: numpy adds those one component
+    # after another (no pairwise blocking), so trailing zero-weight slots add exact zeros.
+    mean = (w * means).sum(axis=-2)
+    e = means - mean[..., None, :]
+    cov = (w[..., None] * (covs + e[..., :, None] * e[..., None, :])).sum(axis=-3)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     return mean, cov
 
@@ -62,20 +59,32 @@ class GaussianMixture:
     means : ndarray (C, n)
     covs : ndarray (C, n, n)
     first_means : ndarray (C, n) or None
-        Each component's first estimate, kept for first-estimates Jacobians (``fej``).
+        Each component's first estimate, kept for first-estimates Jacobians (``jacobians = "first"``).
+    updates : int
+        Measurement updates the mixture has been through (the filter merges every few).
     mean, cov : ndarray (n,), (n, n)
-        The moment-matched Gaussian (:func:`moment_match`), computed once at construction.
+        The moment-matched Gaussian (:func:`moment_match`), computed once, when first read.
     """
 
     weights: np.ndarray
     means: np.ndarray
     covs: np.ndarray
     first_means: np.ndarray | None = None
+    updates: int = 0
 
-    def __post_init__(self) -> None:
-        mean, cov = moment_match(self.weights, self.means, self.covs)
-        object.__setattr__(self, "mean", mean)
-        object.__setattr__(self, "cov", cov)
+    @functools.cached_property
+    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+        return moment_match(self.weights, self.means, self.covs)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """The mixture's mean sum_i w_i m_i, (n,) (computed once, on first use)."""
+        return self._moments[0]
+
+    @property
+    def cov(self) -> np.ndarray:
+        """The mixture's covariance, the spread of the means included, (n, n) (computed once)."""
+        return self._moments[1]
 
     @property
     def n_components(self) -> int:

@@ -35,6 +35,14 @@ import numpy as np
 
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
+from momp_opt.estimation.gsf import (
+    compact_slots,
+    gsf_predict_stacked,
+    gsf_update_stacked,
+    merge_due,
+    reduce_stacked,
+)
+from momp_opt.estimation.mixture import moment_match
 from momp_opt.mission.record import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
@@ -53,18 +61,25 @@ from momp_opt.strategies import Strategy
 SOLVER = "grid"
 
 
+#: Estimators the lockstep engine stacks: the paper's EKF, and the Gaussian-sum EKF with its
+#: components as one more stacked axis.
+ESTIMATORS = ("ekf", "gsf")
+
+
 def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool:
     """Whether :func:`run_lockstep` handles these settings (else fly each mission with run_mission).
 
     Supported: the paper's grid search (``solver = "grid"``, greedy ``horizon = 1``, no move
-    blocking, braking when (8) is infeasible) with the paper's EKF (``estimator.kind = "ekf"``), for
-    all strategies and any weight mode or stopping inflation.
+    blocking, braking when (8) is infeasible) with the paper's EKF or the Gaussian-sum EKF
+    (``estimator.kind`` in :data:`ESTIMATORS`, ``gsf`` with ``jacobians = "latest"``), for all
+    strategies and any weight mode or stopping inflation.
     """
     planner = scenario.planner
+    est = scenario.estimator
     return (
         solver == SOLVER
         and horizon == 1
-        and scenario.estimator.kind == "ekf"
+        and (est.kind == "ekf" or (est.kind == "gsf" and est.gsf.jacobians == "latest"))
         and getattr(planner, "move_block", 1) == 1
         and planner.infeasible_policy == "brake"
     )
@@ -119,6 +134,96 @@ def _update_rows(model, R, mean, cov, z, anchor):
             continue
         new_mean[r], new_cov[r], nis[r] = m[0], c[0], v[0]
     return new_mean, new_cov, nis, failed
+
+
+class _EKFBank:
+    """B stacked EKF beliefs (the paper's estimator): the lockstep engine's view of its filters."""
+
+    def __init__(self, model: SystemModel, R: np.ndarray, priors: list):
+        self.model, self.R = model, R
+        self.mean = np.stack([b.mean for b in priors])
+        self.cov = np.stack([b.cov for b in priors])
+
+    def components(self, r: int):
+        return None
+
+    def final_components(self, r: int):
+        return None
+
+    def keep(self, keep: np.ndarray) -> None:
+        self.mean, self.cov = self.mean[keep], self.cov[keep]
+
+    def predict(self, a, cos_t, sin_t) -> None:
+        self.mean, self.cov = ekf_predict_stacked(self.model, self.mean, self.cov, a, cos_t, sin_t)
+
+    def update(self, z, anchor):
+        """Update every row; returns (nis, failed), failed rows keep their predicted belief."""
+        mean, cov, nis, failed = _update_rows(self.model, self.R, self.mean, self.cov, z, anchor)
+        self.pending = (mean, cov)
+        return nis, failed
+
+    def commit(self, keep: np.ndarray | None) -> None:
+        mean, cov = self.pending
+        self.mean, self.cov = (mean, cov) if keep is None else (mean[keep], cov[keep])
+
+
+class _GSFBank:
+    """B stacked Gaussian-sum beliefs: components as one more stacked axis (C slots per mission).
+
+    The same kernels as :class:`momp_opt.estimation.gsf.GaussianSumFilter` (its B = 1 case), with
+    each mission's live components kept in order in its first slots, so sums over components give
+    the bits of the one-mission filter. ``mean``/``cov`` are the moment-matched beliefs.
+    """
+
+    def __init__(self, model: SystemModel, R: np.ndarray, priors: list, settings):
+        from momp_opt.estimation.gsf import split_prior
+
+        self.model, self.R, self.s = model, R, settings
+        mixtures = [split_prior(b, model.n_sops, settings.sop_split, settings.uav_split, settings.split_spread)
+                    for b in priors]
+        self.W = np.stack([g.weights for g in mixtures])
+        self.M = np.stack([g.means for g in mixtures])
+        self.P = np.stack([g.covs for g in mixtures])
+        self.A = np.ones(self.W.shape, dtype=bool)
+        self.updates = 0
+        self._moments()
+
+    def _moments(self) -> None:
+        self.mean, self.cov = moment_match(self.W, self.M, self.P)
+
+    def components(self, r: int):
+        live = self.A[r]
+        return self.W[r, live], self.M[r, live][:, POS], self.P[r, live][:, POS, POS]
+
+    final_components = components
+
+    def keep(self, keep: np.ndarray) -> None:
+        self.W, self.M, self.P, self.A = self.W[keep], self.M[keep], self.P[keep], self.A[keep]
+        self.mean, self.cov = self.mean[keep], self.cov[keep]
+
+    def predict(self, a, cos_t, sin_t) -> None:
+        self.M, self.P = gsf_predict_stacked(self.model, self.M, self.P, self.A, a, cos_t, sin_t)
+
+    def update(self, z, anchor):
+        W, M, P, A, nis = gsf_update_stacked(self.model, self.R, self.W, self.M, self.P, self.A, z, anchor,
+                                             self.s.weight_floor)
+        self.updates += 1
+        if merge_due(self.updates, self.s.merge_interval):
+            W, M, P, A, _ = reduce_stacked(W, M, P, A, self.s.merge_threshold, self.s.max_components)
+        self.pending = (W, M, P, A)
+        failed = ~A.any(axis=1)
+        if failed.any():  # a failed mission keeps its predicted mixture (its moments are reported)
+            self._moments()
+        return nis, failed
+
+    def commit(self, keep: np.ndarray | None) -> None:
+        W, M, P, A = self.pending
+        if keep is not None:
+            W, M, P, A = W[keep], M[keep], P[keep], A[keep]
+        if A.size and A.sum(axis=1).max() < 0.75 * A.shape[1]:  # drop slots no mission uses any more
+            W, M, P, A = compact_slots(W, M, P, alive=A)
+        self.W, self.M, self.P, self.A = W, M, P, A
+        self._moments()
 
 
 def run_lockstep(
@@ -184,12 +289,13 @@ def run_lockstep(
     X = np.tile(initial_truth(sc), (n_total, 1))
     anchor = np.tile(np.asarray(sc.anchor.state, dtype=float), (n_total, 1))
     beliefs = [initial_belief(sc, nz) for nz in noises]
-    mean = np.stack([b.mean for b in beliefs])
-    cov = np.stack([b.cov for b in beliefs])
+    bank = (_GSFBank(model, R, beliefs, sc.estimator.gsf) if sc.estimator.kind == "gsf"
+            else _EKFBank(model, R, beliefs))
     z = truth.measure_stacked(X, anchor, measurement[:, 0])
-    mean, cov, nis, failed = _update_rows(model, R, mean, cov, z, anchor)
+    nis, failed = bank.update(z, anchor)
     if failed.any():  # run_mission lets this first update raise; so does the lockstep path
         raise np.linalg.LinAlgError(f"initial update failed for missions {ids[failed].tolist()}")
+    bank.commit(None)
 
     nees_pos = np.full((n_total, K + 1), np.nan)
     nees_full = np.full((n_total, K + 1), np.nan)
@@ -198,16 +304,18 @@ def run_lockstep(
     results: list[MissionResult | None] = [None] * n_total
     finish_args: dict[int, tuple] = {}
 
-    def finish(rows: np.ndarray, status: str, k: int, X_, mean_, cov_) -> None:
+    def finish(rows: np.ndarray, status: str, k: int) -> None:
         for r in rows:
             i = int(ids[r])
-            finish_args[i] = (status, k, X_[r].copy(), mean_[r].copy(), cov_[r].copy())
+            finish_args[i] = (status, k, X[r].copy(), bank.mean[r].copy(), bank.cov[r].copy(),
+                              bank.final_components(r))
 
     k = 0
     while ids.size:
+        mean, cov = bank.mean, bank.cov
         ok = _valid_rows(mean, cov)
         if not ok.all():
-            finish(np.flatnonzero(~ok), STATUS_DIVERGED, k, X, mean, cov)
+            finish(np.flatnonzero(~ok), STATUS_DIVERGED, k)
         keep = ok.copy()
         rows = np.flatnonzero(ok)
         if rows.size:
@@ -221,40 +329,41 @@ def run_lockstep(
         for r in rows:
             strat = strategies[missions[ids[r]][0]]
             r_hat = mean[r, POS]
-            ind, decision = stop_test(strat, r_hat, cov[r, POS, POS])
+            ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], bank.components(r))
             if decision.done:
                 keep[r] = False
-                finish(np.array([r]), STATUS_DECLARED, k, X, mean, cov)
+                finish(np.array([r]), STATUS_DECLARED, k)
                 continue
             if k >= K:
                 keep[r] = False
-                finish(np.array([r]), STATUS_TIMEOUT, k, X, mean, cov)
+                finish(np.array([r]), STATUS_TIMEOUT, k)
                 continue
             w1[r], w2[r], v_limit[r] = planning_terms(strat, r_hat, ind)
         if not keep.all():
-            ids, X, anchor, mean, cov = ids[keep], X[keep], anchor[keep], mean[keep], cov[keep]
+            ids, X, anchor = ids[keep], X[keep], anchor[keep]
+            bank.keep(keep)
             w1, w2, v_limit = w1[keep], w2[keep], v_limit[keep]
         if not ids.size:
             break
         # The anchor is known: the planner uses its deterministic next clock state.
-        plan = planner.plan_stacked(mean, cov, next_anchor_state(anchor, T), w1, w2, v_limit)
+        plan = planner.plan_stacked(bank.mean, bank.cov, next_anchor_state(anchor, T), w1, w2, v_limit)
         infeasible[ids] += ~plan.feasible
         X, anchor = truth.step_stacked(X, anchor, process[ids, k], plan.a, plan.cos_t, plan.sin_t)
-        mean, cov = ekf_predict_stacked(model, mean, cov, plan.a, plan.cos_t, plan.sin_t)
+        bank.predict(plan.a, plan.cos_t, plan.sin_t)
         z = truth.measure_stacked(X, anchor, measurement[ids, k + 1])
-        new_mean, new_cov, nis, failed = _update_rows(model, R, mean, cov, z, anchor)
+        nis, failed = bank.update(z, anchor)
         k += 1
+        keep = None
         if failed.any():  # run_mission: LinAlgError in the update -> diverged after k + 1 steps
-            finish(np.flatnonzero(failed), STATUS_DIVERGED, k, X, mean, cov)
+            finish(np.flatnonzero(failed), STATUS_DIVERGED, k)
             keep = ~failed
-            ids, X, anchor = ids[keep], X[keep], anchor[keep]
-            new_mean, new_cov, nis = new_mean[keep], new_cov[keep], nis[keep]
-        mean, cov = new_mean, new_cov
+            ids, X, anchor, nis = ids[keep], X[keep], anchor[keep], nis[keep]
+        bank.commit(keep)
 
     wall = time.perf_counter() - started
     total_updates = sum(args[1] + 1 for args in finish_args.values())
     for i, (strategy, seed) in enumerate(missions):
-        status, k_i, x_i, m_i, c_i = finish_args[i]
+        status, k_i, x_i, m_i, c_i, comps = finish_args[i]
         results[i] = mission_result(
             sc, strategy, seed, planner.name, status, k_i, x_i, m_i, c_i, int(infeasible[i]), 0,
             wall * (k_i + 1) / total_updates, nees_pos[i], nees_full[i], nis_series[i],

@@ -16,6 +16,7 @@ import numpy as np
 from momp_opt.config import Scenario
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.ekf import Gaussian, covariance_is_valid
+from momp_opt.estimation.mixture import GaussianMixture, position_components
 from momp_opt.mission.record import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
@@ -150,6 +151,9 @@ def run_mission(
     nis_series = np.full(K + 1, np.nan)
 
     bel = initial_belief(sc, noise)
+    initialize = getattr(ekf, "initialize", None)  # a Gaussian-sum filter splits the prior
+    if initialize is not None:
+        bel = initialize(bel)
     bel, nis = ekf.update(bel, truth.measure(), truth.anchor)
     status = STATUS_TIMEOUT
     infeasible = fallback = 0
@@ -164,7 +168,8 @@ def run_mission(
         nees_full[k] = nees_stacked(err, bel.cov[None])[0]
         nees_pos[k] = nees_stacked(err[:, POS], Sigma_r[None])[0]
         nis_series[k] = nis
-        ind, decision = stop_test(strat, r_hat, Sigma_r)
+        components = position_components(bel) if isinstance(bel, GaussianMixture) else None
+        ind, decision = stop_test(strat, r_hat, Sigma_r, components)
         if rec is not None:
             store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx)
         if decision.done:

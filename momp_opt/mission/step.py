@@ -38,14 +38,20 @@ def next_anchor_state(anchor: np.ndarray, T: float) -> np.ndarray:
     return out
 
 
-def stop_test(strategy: Strategy, r_hat: np.ndarray, Sigma_r: np.ndarray) -> tuple[float, StopDecision]:
+def stop_test(
+    strategy: Strategy, r_hat: np.ndarray, Sigma_r: np.ndarray,
+    components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[float, StopDecision]:
     """The strategy's stopping test at the posterior x_hat(k|k), Sigma(k|k) (top of the loop of Fig. 4).
 
     Parameters
     ----------
     strategy : Strategy
-    r_hat : (2,) estimated position
+    r_hat : (2,) estimated position (a mixture's moment-matched one)
     Sigma_r : (2, 2) its covariance Sigma_r(k|k)
+    components : (w (C,), r_hat_i (C, 2), Sigma_r,i (C, 2, 2)), optional
+        A mixture belief's position components: the indicator is then the mixture's necessary
+        condition and the certificate the mixture's (:meth:`Strategy.stop`).
 
     Returns
     -------
@@ -55,8 +61,11 @@ def stop_test(strategy: Strategy, r_hat: np.ndarray, Sigma_r: np.ndarray) -> tup
         ``done`` when the rule fires: the certificate 1 - F(...) <= alpha of (42) (MOMP, adaptive
         MOMP), or ||r_hat - r_t|| <= the declare radius (naive); ``bound`` is (42) where evaluated.
     """
-    indicator = strategy.indicator_value(Sigma_r)
-    return indicator, strategy.stop(r_hat, Sigma_r, indicator)
+    if components is None:
+        indicator = strategy.indicator_value(Sigma_r)
+        return indicator, strategy.stop(r_hat, Sigma_r, indicator)
+    indicator = strategy.indicator_value(components[2], weights=components[0])
+    return indicator, strategy.stop(r_hat, Sigma_r, indicator, components=components)
 
 
 def planning_terms(strategy: Strategy, r_hat: np.ndarray, indicator: float) -> tuple[float, float, float]:

@@ -1,0 +1,555 @@
+"""Gaussian-sum EKF for radio SLAM: a bank of Joseph-form EKFs over a split prior (issue 11).
+
+The pseudorange (14) is nonlinear across the position priors: a spread sigma perpendicular to a
+line of sight of length r makes the linearised range err by about sigma^2 / 2r, comparable to the
+pseudorange noise for the unknown SOPs' 32 m priors at a few hundred metres and for the UAV's own
+70 m prior. The EKF then settles confidently on a wrong solution in a tail of missions, and the
+certificate (42) on its covariance is kept in only ~83 % of declarations.
+
+The Gaussian-sum filter (Alspach & Sorenson 1972) replaces the prior of (13) by a mixture whose
+components are narrow where the range is most nonlinear, runs one EKF per component (the paper's
+Joseph-form update, Section III-F) and reweights the components by their pseudorange likelihood:
+
+- :func:`binomial_split` / :func:`split_along` — split a Gaussian along one direction into a
+  binomial mixture with the same mean and covariance (Raitoharju, Ali-Loytty & Piche 2015);
+- :func:`split_prior` — split each unknown SOP's position prior across its line of sight from the
+  UAV's prior mean, then the UAV's position prior along its principal axes;
+- :func:`gsf_predict_stacked` / :func:`gsf_update_stacked` — the time and measurement updates of
+  B missions x C component slots, batch-invariant (the one-mission filter is the B = 1 case, so the
+  lockstep engine and :func:`momp_opt.mission.loop.run_mission` give the same bits);
+- :func:`runnalls_reduce` — greedy merging of close components by the Runnalls (2007) upper bound
+  on the Kullback-Leibler cost, moments preserved;
+- :class:`GaussianSumFilter` — the estimator object with the interface of the others.
+
+The certificate on a mixture is the weighted sum of the components' (42) bounds
+(:func:`momp_opt.criteria.mixture_stopping_bound`); the planners see the moment-matched Gaussian
+(:attr:`GaussianMixture.mean` / ``cov``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from momp_opt.estimation.ekf import Gaussian, ekf_predict_stacked
+from momp_opt.estimation.mixture import GaussianMixture, moment_match
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
+
+
+def binomial_split(n_components: int, spread: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weights and offsets of the binomial split of N(0, 1) into ``n_components`` of std ``spread``.
+
+    sum_k w_k N(mu_k, spread^2) with w_k = binom(M - 1, k) / 2^(M - 1) and equally spaced
+    mu_k = (k - (M - 1)/2) delta, delta^2 = 4 (1 - spread^2) / (M - 1), so that the mixture has mean
+    0 and variance spread^2 + sum_k w_k mu_k^2 = 1 exactly (Raitoharju et al. 2015). M = 1 is N(0, 1).
+
+    Returns
+    -------
+    weights, offsets : (M,), (M,)
+    """
+    M = int(n_components)
+    if M == 1:
+        return np.ones(1), np.zeros(1)
+    k = np.arange(M)
+    weights = np.array([math.comb(M - 1, int(i)) for i in k], dtype=float) / 2.0 ** (M - 1)
+    delta = math.sqrt(4.0 * (1.0 - spread * spread) / (M - 1))
+    return weights, (k - 0.5 * (M - 1)) * delta
+
+
+def split_along(
+    weights: np.ndarray, means: np.ndarray, covs: np.ndarray, direction: np.ndarray, n_components: int, spread: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split every component of a mixture along a state-space direction v, moments preserved.
+
+    For a component N(m, P), y = v^T x has variance s2 = v^T P v and x | y is linear-Gaussian with
+    gain g = P v / s2. Splitting y by :func:`binomial_split` gives components
+    N(m + g sqrt(s2) mu_k, P - (1 - spread^2) P v v^T P / s2) with weights w w_k; their mixture has
+    mean m and covariance P.
+
+    Parameters
+    ----------
+    weights : (C,)
+    means : (C, n)
+    covs : (C, n, n)
+    direction : (n,) v (any scale)
+    n_components : int, odd
+    spread : float in (0, 1)
+
+    Returns
+    -------
+    weights, means, covs : (C M,), (C M, n), (C M, n, n), component c's children contiguous.
+    """
+    w_k, mu_k = binomial_split(n_components, spread)
+    Pv = covs @ direction  # (C, n)
+    s2 = Pv @ direction  # (C,)
+    shift = Pv / np.sqrt(s2)[:, None]  # g sqrt(s2)
+    new_means = means[:, None, :] + mu_k[None, :, None] * shift[:, None, :]
+    shrink = (1.0 - spread * spread) * Pv[:, :, None] * Pv[:, None, :] / s2[:, None, None]
+    new_covs = np.repeat((covs - shrink)[:, None], len(w_k), axis=1)
+    new_covs = 0.5 * (new_covs + np.swapaxes(new_covs, -1, -2))
+    n = means.shape[1]
+    return (weights[:, None] * w_k[None, :]).reshape(-1), new_means.reshape(-1, n), new_covs.reshape(-1, n, n)
+
+
+def split_prior(prior: Gaussian, n_sops: int, sop_split: int, uav_split: int, spread: float) -> GaussianMixture:
+    """The prior x_hat(0|-1), Sigma(0|-1) of (13) split where the pseudoranges (14) bend most.
+
+    First each unknown SOP's position prior across the line of sight from the UAV's prior mean to
+    the SOP's prior mean (the direction along which the range is nonlinear; splitting along it
+    changes nothing, the issue's probe found), ``sop_split`` components each; then the UAV's
+    position prior along each eigenvector of Sigma_r(0|-1), ``uav_split`` components each. The
+    mixture has ``sop_split ** n_sops * uav_split ** 2`` components and exactly the prior's mean and
+    covariance.
+
+    Returns
+    -------
+    GaussianMixture
+        Its ``first_means`` are the split means (the components' first estimates).
+    """
+    n = prior.mean.shape[0]
+    w, m, P = np.ones(1), prior.mean[None].copy(), prior.cov[None].copy()
+    r = prior.mean[POS]
+    if sop_split > 1:
+        for j in range(n_sops):
+            i = UAV_DIM + SOP_DIM * j
+            los = prior.mean[i : i + 2] - r
+            los = los / np.linalg.norm(los)
+            v = np.zeros(n)
+            v[i], v[i + 1] = -los[1], los[0]  # across the line of sight
+            w, m, P = split_along(w, m, P, v, sop_split, spread)
+    if uav_split > 1:
+        _, axes = np.linalg.eigh(prior.cov[POS, POS])
+        for e in axes.T:
+            v = np.zeros(n)
+            v[POS] = e
+            w, m, P = split_along(w, m, P, v, uav_split, spread)
+    return GaussianMixture(w, m, P, first_means=m.copy(), updates=0)
+
+
+def _sequential_sum(W: np.ndarray) -> np.ndarray:
+    """sum over the last axis of (B, C), one column at a time (the same bits whatever C's padding)."""
+    total = W[:, 0].copy()
+    for c in range(1, W.shape[1]):
+        total = total + W[:, c]
+    return total
+
+
+def normalize_weights(W: np.ndarray) -> np.ndarray:
+    """Rows of (B, C) non-negative weights divided by their sums (sequential, batch-invariant)."""
+    return W / _sequential_sum(W)[:, None]
+
+
+def gsf_predict_stacked(
+    model: SystemModel, means: np.ndarray, covs: np.ndarray, alive: np.ndarray,
+    a: np.ndarray, cos_t: np.ndarray, sin_t: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Time update (13) of every live component of B missions (C slots each) under its mission's input.
+
+    Parameters
+    ----------
+    model : SystemModel
+    means : (B, C, n)
+    covs : (B, C, n, n)
+    alive : (B, C) bool, the slots holding a component
+    a, cos_t, sin_t : (B,) the missions' inputs
+
+    Returns
+    -------
+    means, covs : new arrays of the same shapes (dead slots unchanged)
+    """
+    B, C, n = means.shape
+    rows = np.flatnonzero(alive.reshape(-1))
+    owner = rows // C
+    m, P = ekf_predict_stacked(model, means.reshape(B * C, n)[rows], covs.reshape(B * C, n, n)[rows],
+                               a[owner], cos_t[owner], sin_t[owner])
+    new_means, new_covs = means.copy(), covs.copy()
+    new_means.reshape(B * C, n)[rows] = m
+    new_covs.reshape(B * C, n, n)[rows] = P
+    return new_means, new_covs
+
+
+def joseph_update_stacked(
+    mean: np.ndarray, cov: np.ndarray, innovation: np.ndarray, H: np.ndarray, R_diag: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Joseph-form Kalman measurement update of stacked beliefs, with log det S for the weights.
+
+    P+ = (I - K H) P (I - K H)^T + K R K^T with K = P H^T S^-1 and S = H P H^T + R (the update of
+    :func:`~momp_opt.estimation.ekf.joseph_update`), evaluated as A = P - K (H P),
+    P+ = A - (A H^T) K^T + K R K^T: no n x n x n product, only products with the p measurements
+    on one side (numpy's stacked matmul is fast for those), so a component costs about half a dense
+    Joseph update. It agrees with the dense kernel to rounding (about 1e-15 relative on the paper's
+    scenario).
+
+    Parameters
+    ----------
+    mean : (B, n), cov : (B, n, n) prior x(k|k-1), Sigma(k|k-1)
+    innovation : (B, p) z - h(x(k|k-1))
+    H : (B, p, n) measurement Jacobians
+    R_diag : (p,) measurement noise variances (R is diagonal, eq. (12))
+
+    Returns
+    -------
+    mean, cov, nis, logdet : (B, n), (B, n, n), (B,), (B,)
+        The posterior, nu^T S^-1 nu and log det S per row.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If an innovation covariance is not positive definite (callers re-run rows one by one).
+    """
+    nu = innovation
+    Ht = np.swapaxes(H, -1, -2)
+    HP = H @ cov  # (B, p, n)
+    S = HP @ Ht
+    S = 0.5 * (S + np.swapaxes(S, -1, -2)) + np.diag(R_diag)
+    L = np.linalg.cholesky(S)  # raises for a row that is not positive definite
+    logdet = 2.0 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(axis=-1)
+    S_inv = np.linalg.inv(S)  # with p = 4, inverse and products beat LAPACK's solve with n + 1 columns
+    Kt = S_inv @ HP  # K^T = S^-1 H P
+    K = np.swapaxes(Kt, -1, -2)
+    s_inv_nu = (S_inv @ nu[:, :, None])[:, :, 0]
+    A = cov - K @ HP
+    new_cov = A - (A @ Ht) @ Kt + (K * R_diag) @ Kt
+    new_cov = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
+    new_mean = mean + (K @ nu[:, :, None])[:, :, 0]
+    nis = (nu * s_inv_nu).sum(axis=1)
+    return new_mean, new_cov, nis, logdet
+
+
+def pseudorange_linearisation(model: SystemModel):
+    """The linearisation of (14) every component uses: (means (B, n), anchor (B, 4)) -> (h (B, p), H (B, p, n))."""
+    from momp_opt.models import jacobian_stacked, pseudorange_stacked
+
+    def linearise(mean: np.ndarray, anchor_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, ux, uy = pseudorange_stacked(mean, anchor_state, model.n_sops)
+        return h, jacobian_stacked(ux, uy, mean.shape[1])
+
+    return linearise
+
+
+def _update_rows(linearise, R_diag, m, P, z, anchor):
+    """Linearise and update every row; a row whose S is not positive definite comes back ``failed``."""
+    R_ = m.shape[0]
+    h, H = linearise(m, anchor)
+    nu = z - h
+    try:
+        out = joseph_update_stacked(m, P, nu, H, R_diag)
+        return (*out, np.zeros(R_, dtype=bool))
+    except np.linalg.LinAlgError:
+        pass
+    new_m, new_P = m.copy(), P.copy()
+    nis, logdet = np.full(R_, np.nan), np.full(R_, np.nan)
+    failed = np.zeros(R_, dtype=bool)
+    for r in range(R_):  # the same kernel one row at a time (identical bits)
+        try:
+            mr, Pr, vr, lr = joseph_update_stacked(m[r : r + 1], P[r : r + 1], nu[r : r + 1], H[r : r + 1], R_diag)
+        except np.linalg.LinAlgError:
+            failed[r] = True
+            continue
+        new_m[r], new_P[r], nis[r], logdet[r] = mr[0], Pr[0], vr[0], lr[0]
+    return new_m, new_P, nis, logdet, failed
+
+
+def gsf_update_stacked(
+    model: SystemModel, R: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray,
+    alive: np.ndarray, z: np.ndarray, anchor_state: np.ndarray, weight_floor: float, linearise=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Measurement update (14) of B missions' mixtures: one Joseph EKF per component, likelihood weights.
+
+    Each live component i is updated by the paper's EKF (:func:`ekf_update_stacked`) and reweighted
+    by its predictive likelihood, w_i <- w_i N(nu_i; 0, S_i) / sum_j w_j N(nu_j; 0, S_j), computed as
+    log w_i - (nis_i + log det S_i) / 2 (the common (2 pi)^(-p/2) cancels). Components whose weight
+    falls below ``weight_floor`` are pruned (the heaviest is always kept) and the rest
+    renormalised. A component whose update fails (singular S) or whose result is not finite is
+    dropped; a mission left without components is ``failed``. Dead slots are zeroed so that sums
+    over padded slots add exact zeros.
+
+    Parameters
+    ----------
+    model : SystemModel
+    R : (m+1, m+1)
+    weights : (B, C) prior weights (0 in dead slots)
+    means : (B, C, n) x_i(k|k-1)
+    covs : (B, C, n, n) Sigma_i(k|k-1)
+    alive : (B, C) bool
+    z : (B, m+1) pseudoranges, anchor first
+    anchor_state : (B, 4)
+    weight_floor : float
+    linearise : callable, optional
+        (means (R, n), anchor (R, 4)) -> (h (R, p), H (R, p, n)) for the live rows; default the
+        pseudoranges (14) at each component's mean (:func:`pseudorange_linearisation`). Any
+        measurement model can be given (the linear-Gaussian case is the Kalman filter's).
+
+    Returns
+    -------
+    weights, means, covs, alive
+        The posterior mixtures (new arrays).
+    nis : (B,)
+        sum_i w_i(k|k-1) nis_i, the components' NIS averaged with the predictive weights (NaN for a
+        failed mission).
+    """
+    B, C, n = means.shape
+    rows = np.flatnonzero(alive.reshape(-1))
+    owner = rows // C
+    if linearise is None:
+        linearise = pseudorange_linearisation(model)
+    m, P, nis_r, logdet, failed = _update_rows(linearise, np.diagonal(R).copy(), means.reshape(B * C, n)[rows],
+                                               covs.reshape(B * C, n, n)[rows], z[owner], anchor_state[owner])
+    failed |= ~(np.isfinite(m).all(axis=1) & np.isfinite(P).all(axis=(1, 2)) & np.isfinite(logdet))
+    new_means = np.zeros_like(means)
+    new_covs = np.zeros_like(covs)
+    new_means.reshape(B * C, n)[rows] = m
+    new_covs.reshape(B * C, n, n)[rows] = P
+    loglik = np.full(B * C, -np.inf)
+    loglik[rows] = np.where(failed, -np.inf, -0.5 * (nis_r + logdet))
+    nis_slot = np.zeros(B * C)
+    nis_slot[rows] = np.where(failed, 0.0, nis_r)
+    loglik = loglik.reshape(B, C)
+    live = alive & np.isfinite(loglik)
+    with np.errstate(divide="ignore"):
+        logw = np.where(live, np.log(np.where(live, weights, 1.0)) + loglik, -np.inf)
+    top = logw.max(axis=1)
+    ok = np.isfinite(top)
+    W = np.where(live, np.exp(logw - np.where(ok, top, 0.0)[:, None]), 0.0)
+    W[~ok] = 0.0
+    W[~ok, 0] = 1.0  # placeholder for failed missions (reported through nis = NaN and alive all False)
+    W = normalize_weights(W)
+    heaviest = np.zeros_like(live)
+    heaviest[np.arange(B), np.argmax(W, axis=1)] = True
+    live = live & ((W >= weight_floor) | heaviest) & ok[:, None]
+    W = np.where(live, W, 0.0)
+    W[~ok, 0] = 1.0
+    W = normalize_weights(W)
+    W[~ok] = 0.0
+    prior_w = np.where(alive, weights, 0.0)
+    nis = _sequential_sum(prior_w * nis_slot.reshape(B, C))
+    nis[~ok] = np.nan
+    new_means[~live] = 0.0
+    new_covs[~live] = 0.0
+    return W, new_means, new_covs, live, nis
+
+
+def merge_pair_cost(w: np.ndarray, m: np.ndarray, P: np.ndarray, i: np.ndarray, j: np.ndarray,
+                    logdet: np.ndarray) -> np.ndarray:
+    """Runnalls's upper bound on the KL cost of merging components i and j (pairs as index arrays).
+
+    B(i, j) = [(w_i + w_j) log det P_ij - w_i log det P_i - w_j log det P_j] / 2 with P_ij the
+    covariance of the moment-preserving merge (Runnalls 2007, eq. 21).
+    """
+    wi, wj = w[i], w[j]
+    _, Pij = _merge_moments(wi, wj, m[i], m[j], P[i], P[j])
+    return 0.5 * ((wi + wj) * np.linalg.slogdet(Pij)[1] - wi * logdet[i] - wj * logdet[j])
+
+
+def _merge_moments(wi, wj, mi, mj, Pi, Pj):
+    """Mean and covariance of the moment-preserving merge of (stacks of) two weighted components."""
+    ws = wi + wj
+    a, b = (wi / ws)[..., None], (wj / ws)[..., None]
+    mean = a * mi + b * mj
+    e = mi - mj
+    cov = a[..., None] * Pi + b[..., None] * Pj + (a * b)[..., None] * e[..., :, None] * e[..., None, :]
+    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def runnalls_reduce(
+    w: np.ndarray, m: np.ndarray, P: np.ndarray, threshold: float, max_components: int,
+    first: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Greedy Runnalls reduction of one mixture: merge the cheapest pair while it is cheap or too many.
+
+    Repeatedly merges the pair of least :func:`merge_pair_cost` while that cost is below
+    ``threshold`` or more than ``max_components`` remain. Each merge preserves the mixture's mean
+    and covariance (the merged component has the pair's first two moments). The merged component
+    takes the lower index; order is otherwise kept.
+
+    Parameters
+    ----------
+    w : (C,), m : (C, n), P : (C, n, n)
+    first : (C, n), optional
+        The components' first estimates; a merged component's is the weighted mean of the pair's.
+
+    Returns
+    -------
+    w, m, P, first of the reduced mixture (new arrays; ``first`` None if not given).
+    """
+    C = w.shape[0]
+    w, m, P = w.copy(), m.copy(), P.copy()
+    first = None if first is None else first.copy()
+    if C < 2 or (threshold <= 0.0 and C <= max_components):
+        return w, m, P, first
+    logdet = np.linalg.slogdet(P)[1]
+    cost = np.full((C, C), np.inf)
+    iu, ju = np.triu_indices(C, 1)
+    for s in range(0, iu.size, 4096):  # bounded memory: a chunk of pairs at a time
+        cost[iu[s:s + 4096], ju[s:s + 4096]] = merge_pair_cost(w, m, P, iu[s:s + 4096], ju[s:s + 4096], logdet)
+    alive = np.ones(C, dtype=bool)
+    count = C
+    while count > 1:
+        flat = int(np.argmin(cost))
+        i, j = divmod(flat, C)
+        if not (cost[i, j] < threshold or count > max_components):
+            break
+        m[i], P[i] = _merge_moments(w[i], w[j], m[i], m[j], P[i], P[j])
+        if first is not None:
+            first[i] = (w[i] * first[i] + w[j] * first[j]) / (w[i] + w[j])
+        w[i] = w[i] + w[j]
+        alive[j] = False
+        count -= 1
+        cost[j, :] = cost[:, j] = np.inf
+        logdet[i] = np.linalg.slogdet(P[i])[1]
+        others = np.flatnonzero(alive)
+        others = others[others != i]
+        if others.size:
+            lo, hi = np.minimum(others, i), np.maximum(others, i)
+            cost[lo, hi] = merge_pair_cost(w, m, P, lo, hi, logdet)
+    return w[alive], m[alive], P[alive], (None if first is None else first[alive])
+
+
+def reduce_stacked(
+    weights: np.ndarray, means: np.ndarray, covs: np.ndarray, alive: np.ndarray, threshold: float,
+    max_components: int, first: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`runnalls_reduce` of each mission's live components, written back to its first slots in order.
+
+    Shapes as :func:`gsf_update_stacked`'s; ``first`` (B, C, n) the first estimates, if kept.
+    """
+    W, M, P, A = weights.copy(), means.copy(), covs.copy(), alive.copy()
+    F = None if first is None else first.copy()
+    for b in range(W.shape[0]):
+        idx = np.flatnonzero(A[b])
+        if idx.size < 2 or (threshold <= 0.0 and idx.size <= max_components):
+            continue
+        w, m, c, f = runnalls_reduce(W[b, idx], M[b, idx], P[b, idx], threshold, max_components,
+                                     None if F is None else F[b, idx])
+        W[b], M[b], P[b], A[b] = 0.0, 0.0, 0.0, False
+        k = w.shape[0]
+        W[b, :k], M[b, :k], P[b, :k], A[b, :k] = w, m, c, True
+        if F is not None:
+            F[b] = 0.0
+            F[b, :k] = f
+    return W, M, P, A, F
+
+
+def compact_slots(*arrays: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Move each mission's live slots to the front, in order, and drop slots no mission uses.
+
+    The live components keep their order, so every sum over components gives the same bits.
+    Returns the arrays (B, C', ...) followed by the new ``alive`` (B, C').
+    """
+    order = np.argsort(~alive, axis=1, kind="stable")
+    width = max(int(alive.sum(axis=1).max()), 1)
+    order = order[:, :width]
+    out = []
+    for arr in arrays:
+        idx = order.reshape(order.shape + (1,) * (arr.ndim - 2))
+        out.append(np.take_along_axis(arr, idx, axis=1))
+    return (*out, np.take_along_axis(alive, order, axis=1))
+
+
+@dataclass(frozen=True)
+class GSFOptions:
+    """What :class:`GaussianSumFilter` needs of :class:`momp_opt.config.GSFSettings` (the same fields)."""
+
+    sop_split: int = 3
+    uav_split: int = 3
+    split_spread: float = 0.6716
+    weight_floor: float = 1e-4
+    merge_threshold: float = 0.0
+    merge_interval: int = 10
+    max_components: int = 1000
+    jacobians: str = "latest"
+
+
+def merge_due(updates: int, merge_interval: int) -> bool:
+    """Whether the merging pass runs after the ``updates``-th measurement update (every interval)."""
+    return updates % merge_interval == 0
+
+
+class GaussianSumFilter:
+    """Gaussian-sum EKF over the joint UAV/SOP state (Section III-F), beliefs are :class:`GaussianMixture`.
+
+    :meth:`initialize` splits the Gaussian prior (:func:`split_prior`); :meth:`predict` and
+    :meth:`update` are the B = 1 case of :func:`gsf_predict_stacked` / :func:`gsf_update_stacked`
+    followed, every ``merge_interval`` updates, by :func:`runnalls_reduce`. With one component (no
+    split) it is the EKF, bit for bit.
+
+    Parameters
+    ----------
+    model : SystemModel
+    R : (m+1,) or (m+1, m+1) measurement noise
+    settings : GSFSettings
+        ``[estimator.gsf]`` (any object with the fields of :class:`GSFOptions`).
+    """
+
+    name = "gsf"
+
+    def __init__(self, model: SystemModel, R: np.ndarray, settings=None):
+        self.model = model
+        R = np.asarray(R, dtype=float)
+        self.R = np.diag(R) if R.ndim == 1 else R
+        self.settings = settings if settings is not None else GSFOptions()
+
+    def initialize(self, prior: Gaussian) -> GaussianMixture:
+        """Split the prior x_hat(0|-1), Sigma(0|-1) into the filter's starting mixture."""
+        s = self.settings
+        return split_prior(prior, self.model.n_sops, s.sop_split, s.uav_split, s.split_spread)
+
+    def _as_mixture(self, belief) -> GaussianMixture:
+        return belief if isinstance(belief, GaussianMixture) else self.initialize(belief)
+
+    def predict(self, belief: GaussianMixture, a: float, theta: float) -> GaussianMixture:
+        """Propagate every component with input u = (a, theta), eq. (13); weights unchanged."""
+        b = self._as_mixture(belief)
+        C = b.n_components
+        means, covs = gsf_predict_stacked(
+            self.model, b.means[None], b.covs[None], np.ones((1, C), dtype=bool), np.array([float(a)]),
+            np.array([math.cos(float(theta))]), np.array([math.sin(float(theta))]),
+        )
+        return GaussianMixture(b.weights, means[0], covs[0], first_means=b.first_means, updates=b.updates)
+
+    def update(self, belief: GaussianMixture, z: np.ndarray, anchor_state: np.ndarray) -> tuple[GaussianMixture, float]:
+        """Fuse pseudoranges z (anchor first), eq. (14): per-component EKF, likelihood weights, pruning.
+
+        Raises
+        ------
+        numpy.linalg.LinAlgError
+            When every component's update failed (the filter has diverged).
+        """
+        b = self._as_mixture(belief)
+        s = self.settings
+        C = b.n_components
+        W, M, P, A, nis = gsf_update_stacked(
+            self.model, self.R, b.weights[None], b.means[None], b.covs[None], np.ones((1, C), dtype=bool),
+            np.asarray(z, dtype=float)[None], np.asarray(anchor_state, dtype=float)[None], s.weight_floor,
+        )
+        if not A.any():
+            raise np.linalg.LinAlgError("gsf: every component's update failed")
+        updates = b.updates + 1
+        keep = A[0]
+        first = b.first_means[keep] if b.first_means is not None else None
+        w, m, c = W[0, keep], M[0, keep], P[0, keep]
+        if merge_due(updates, s.merge_interval):
+            w, m, c, first = runnalls_reduce(w, m, c, s.merge_threshold, s.max_components, first)
+        return GaussianMixture(w, m, c, first_means=first, updates=updates), float(nis[0])
+
+
+__all__ = [
+    "GSFOptions",
+    "GaussianSumFilter",
+    "binomial_split",
+    "compact_slots",
+    "gsf_predict_stacked",
+    "gsf_update_stacked",
+    "joseph_update_stacked",
+    "merge_due",
+    "merge_pair_cost",
+    "moment_match",
+    "normalize_weights",
+    "pseudorange_linearisation",
+    "reduce_stacked",
+    "runnalls_reduce",
+    "split_along",
+    "split_prior",
+]
