@@ -24,7 +24,8 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     Parameters
     ----------
     settings : EstimatorSettings
-        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``; ``iterations`` for the iterated EKF.
+        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf`` (first-estimates
+        Jacobians, :mod:`momp_opt.estimation.fej`); ``iterations`` for the iterated EKF.
     model : SystemModel
     R : (m+1,) measurement noise variances
     """
@@ -43,6 +44,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         from momp_opt.estimation.ukf import CubatureKalmanFilter
 
         return CubatureKalmanFilter(model, R)
+    if kind == "fej-ekf":
+        from momp_opt.estimation.fej import FirstEstimatesEKF
+
+        return FirstEstimatesEKF(model, R)
     raise ValueError(f"estimator.kind: unknown {kind!r}")
 
 

@@ -191,13 +191,28 @@ def ekf_predict_stacked(
 
 
 def ekf_update_stacked(
-    model: SystemModel, R: np.ndarray, mean: np.ndarray, cov: np.ndarray, z: np.ndarray, anchor_state: np.ndarray
+    model: SystemModel,
+    R: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    z: np.ndarray,
+    anchor_state: np.ndarray,
+    jacobian_sop_positions: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Joseph-form pseudorange update (14) of B stacked beliefs, batch-invariant.
 
     The same algebra as :func:`joseph_update` with the Jacobian of (14) at each mean, on stacked
     arrays: numpy's matmul and solve loop over the batch calling BLAS/LAPACK once per matrix, so a
     mission's result does not depend on the batch it is in (B = 1 is the one-mission filter).
+
+    With ``jacobian_sop_positions`` the Jacobian H of (14) is evaluated with the unknown SOPs at
+    those positions instead of at their means (first-estimates Jacobians, Huang, Mourikis &
+    Roumeliotis 2010; :class:`momp_opt.estimation.fej.FirstEstimatesEKF`, and per component in a
+    Gaussian-sum filter): the line-of-sight unit vectors of the UAV-position and SOP-position
+    blocks are those from each given SOP position to the UAV's predicted position
+    ``mean[:, 0:2]``; the anchor row and the clock entries (constant) are unchanged, and the
+    innovation is still ``z - h(mean)``. When the given positions equal the means' SOP positions
+    the result is bit-for-bit that of ``jacobian_sop_positions=None``.
 
     Parameters
     ----------
@@ -207,6 +222,10 @@ def ekf_update_stacked(
     cov : (B, n, n) Sigma(k|k-1)
     z : (B, m+1) pseudoranges, anchor first
     anchor_state : (B, 4)
+    jacobian_sop_positions : (B, m, 2), optional
+        Unknown-SOP positions (x, y) at which H is evaluated, SOP j in row j. ``None`` (default):
+        at the SOP positions of ``mean``, the paper's EKF (the code path is then exactly the
+        original one).
 
     Returns
     -------
@@ -217,11 +236,8 @@ def ekf_update_stacked(
     numpy.linalg.LinAlgError
         If an innovation covariance is singular (for any row: callers re-run rows one by one).
     """
-    from momp_opt.models import jacobian_stacked, pseudorange_stacked
-
     B, n = mean.shape
-    h, ux, uy = pseudorange_stacked(mean, anchor_state, model.n_sops)
-    H = jacobian_stacked(ux, uy, n)
+    h, H = linearize_pseudoranges_stacked(model, mean, anchor_state, jacobian_sop_positions)
     Ht = np.swapaxes(H, -1, -2)
     Rb = np.repeat(R[None], B, axis=0)
     innovation = z - h
@@ -237,3 +253,64 @@ def ekf_update_stacked(
     new_mean = mean + (K @ innovation[:, :, None])[:, :, 0]
     nis = (innovation[:, None, :] @ s_inv_nu[:, :, None])[:, 0, 0]
     return new_mean, new_cov, nis
+
+
+def linearize_pseudoranges_stacked(
+    model: SystemModel, mean: np.ndarray, anchor_state: np.ndarray, jacobian_sop_positions: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """h(mean) of (14) and the Jacobian H that :func:`ekf_update_stacked` uses, for B stacked means.
+
+    Parameters
+    ----------
+    model : SystemModel
+    mean : (B, n) x(k|k-1)
+    anchor_state : (B, 4)
+    jacobian_sop_positions : (B, m, 2), optional
+        Unknown-SOP positions at which H is evaluated (the UAV part at ``mean``); ``None``: at ``mean``.
+
+    Returns
+    -------
+    h : (B, m+1) pseudoranges at ``mean``, anchor first
+    H : (B, m+1, n) Jacobian of (14) at ``mean``, or at
+        :func:`linearization_points_stacked` ``(mean, jacobian_sop_positions)``
+    """
+    from momp_opt.models import jacobian_stacked, pseudorange_stacked
+
+    h, ux, uy = pseudorange_stacked(mean, anchor_state, model.n_sops)
+    if jacobian_sop_positions is not None:
+        # The same arithmetic as for h, on a copy of the mean whose SOP positions are the given ones.
+        lin = linearization_points_stacked(mean, jacobian_sop_positions, model.n_sops)
+        _, ux, uy = pseudorange_stacked(lin, anchor_state, model.n_sops)
+    return h, jacobian_stacked(ux, uy, mean.shape[1])
+
+
+def sop_positions_of(mean: np.ndarray, n_sops: int) -> np.ndarray:
+    """The unknown-SOP positions of stacked joint states (13): (B, n) -> (B, m, 2), a new array.
+
+    Row j of the result is (x, y) of SOP j, the layout ``jacobian_sop_positions`` of
+    :func:`ekf_update_stacked` takes.
+    """
+    from momp_opt.models import SOP_DIM, UAV_DIM
+
+    B = mean.shape[0]
+    sops = mean[:, UAV_DIM : UAV_DIM + SOP_DIM * n_sops].reshape(B, n_sops, SOP_DIM)
+    return sops[:, :, 0:2].copy()
+
+
+def linearization_points_stacked(mean: np.ndarray, sop_positions: np.ndarray, n_sops: int) -> np.ndarray:
+    """Copies of the stacked means (B, n) with the unknown-SOP positions replaced by ``sop_positions`` (B, m, 2).
+
+    The point at which the first-estimates Jacobian of (14) is evaluated: the UAV part (and the
+    clocks, which do not enter H) from ``mean``, the SOP positions from ``sop_positions``.
+    """
+    from momp_opt.models import SOP_DIM, UAV_DIM
+
+    B = mean.shape[0]
+    sop_positions = np.asarray(sop_positions, dtype=float)
+    if sop_positions.shape != (B, n_sops, 2):
+        raise ValueError(f"sop positions: expected shape {(B, n_sops, 2)}, got {sop_positions.shape}")
+    lin = np.array(mean, dtype=float, copy=True)
+    sops = lin[:, UAV_DIM : UAV_DIM + SOP_DIM * n_sops].reshape(B, n_sops, SOP_DIM)
+    sops[:, :, 0:2] = sop_positions
+    lin[:, UAV_DIM : UAV_DIM + SOP_DIM * n_sops] = sops.reshape(B, SOP_DIM * n_sops)
+    return lin
