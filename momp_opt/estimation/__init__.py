@@ -25,8 +25,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     Parameters
     ----------
     settings : EstimatorSettings
-        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf``, ``gsf``; ``iterations`` for
-        the iterated EKF, ``gsf`` (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter.
+        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf`` (first-estimates
+        Jacobians, :mod:`momp_opt.estimation.fej`), ``gsf`` (Gaussian-sum EKF,
+        :mod:`momp_opt.estimation.gsf`); ``iterations`` for the iterated EKF, ``gsf``
+        (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter.
     model : SystemModel
     R : (m+1,) measurement noise variances
     """
@@ -49,6 +51,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         from momp_opt.estimation.ukf import CubatureKalmanFilter
 
         return CubatureKalmanFilter(model, R)
+    if kind == "fej-ekf":
+        from momp_opt.estimation.fej import FirstEstimatesEKF
+
+        return FirstEstimatesEKF(model, R)
     raise ValueError(f"estimator.kind: unknown {kind!r}")
 
 
