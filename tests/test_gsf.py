@@ -271,3 +271,32 @@ def test_cli_rejects_a_bad_gsf_setting_in_one_line(tmp_path):
     lines = [ln for ln in out.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and "estimator.gsf.sop_split" in lines[0] and "4" in lines[0]
     assert "Traceback" not in out.stderr
+
+
+def test_one_component_gsf_with_first_estimates_is_fej_ekf(paper):
+    """``jacobians = "first"`` is the first-estimates EKF per component: with no split, fej-ekf (to 1e-12
+    per step from the same belief, first estimates = the posterior of the initial update)."""
+    from momp_opt.estimation.fej import FirstEstimatesEKF, FirstEstimatesGaussian
+
+    model = SystemModel.from_scenario(paper)
+    noise = MissionNoise.from_seed(4, paper)
+    truth = TruthSimulator(paper, model, noise)
+    fej = FirstEstimatesEKF(model, paper.measurement_variances)
+    est = paper.with_estimator(kind="gsf", gsf={"sop_split": 1, "uav_split": 1, "jacobians": "first"}).estimator
+    gsf = make_estimator(est, model, paper.measurement_variances)
+    prior = initial_belief(paper, noise)
+    z = truth.measure()
+    f, _ = fej.update(prior, z, truth.anchor)
+    g, _ = gsf.update(gsf.initialize(prior), z, truth.anchor)
+    assert isinstance(f, FirstEstimatesGaussian)
+    for k in range(120):
+        a, th = _fixed_inputs(k)
+        truth.step(a, th)
+        z = truth.measure()
+        g_from_f = GaussianMixture(np.ones(1), f.mean[None], f.cov[None], first_means=g.first_means, updates=k + 1)
+        g1, _ = gsf.update(gsf.predict(g_from_f, a, th), z, truth.anchor)
+        f, _ = fej.update(fej.predict(f, a, th), z, truth.anchor)
+        np.testing.assert_allclose(g1.means[0], f.mean, rtol=1e-12, atol=1e-12 * np.abs(f.mean).max())
+        np.testing.assert_allclose(g1.covs[0], f.cov, rtol=0, atol=1e-12 * np.abs(f.cov).max())
+    # the first estimates never moved, and they are the initial posterior's
+    np.testing.assert_array_equal(g1.first_means, g.first_means)

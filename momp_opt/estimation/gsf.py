@@ -33,7 +33,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from momp_opt.estimation.ekf import Gaussian, ekf_predict_stacked
+from momp_opt.estimation.ekf import (
+    Gaussian,
+    ekf_predict_stacked,
+    linearize_pseudoranges_stacked,
+    sop_positions_of,
+)
 from momp_opt.estimation.mixture import GaussianMixture, moment_match
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
 
@@ -219,20 +224,23 @@ def joseph_update_stacked(
 
 
 def pseudorange_linearisation(model: SystemModel):
-    """The linearisation of (14) every component uses: (means (B, n), anchor (B, 4)) -> (h (B, p), H (B, p, n))."""
-    from momp_opt.models import jacobian_stacked, pseudorange_stacked
+    """The linearisation of (14) every component uses, as a callable for :func:`gsf_update_stacked`.
 
-    def linearise(mean: np.ndarray, anchor_state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        h, ux, uy = pseudorange_stacked(mean, anchor_state, model.n_sops)
-        return h, jacobian_stacked(ux, uy, mean.shape[1])
+    ``linearise(means (R, n), anchor (R, 4), sop_positions (R, m, 2) or None) -> (h (R, p), H (R, p, n))``:
+    the pseudoranges at each component's predicted mean, and their Jacobian there, or with the SOPs at
+    ``sop_positions`` (the components' first estimates, :func:`linearize_pseudoranges_stacked`).
+    """
+
+    def linearise(mean, anchor_state, sop_positions=None):
+        return linearize_pseudoranges_stacked(model, mean, anchor_state, sop_positions)
 
     return linearise
 
 
-def _update_rows(linearise, R_diag, m, P, z, anchor):
+def _update_rows(linearise, R_diag, m, P, z, anchor, sop_positions=None):
     """Linearise and update every row; a row whose S is not positive definite comes back ``failed``."""
     R_ = m.shape[0]
-    h, H = linearise(m, anchor)
+    h, H = linearise(m, anchor) if sop_positions is None else linearise(m, anchor, sop_positions)
     nu = z - h
     try:
         out = joseph_update_stacked(m, P, nu, H, R_diag)
@@ -255,6 +263,7 @@ def _update_rows(linearise, R_diag, m, P, z, anchor):
 def gsf_update_stacked(
     model: SystemModel, R: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray,
     alive: np.ndarray, z: np.ndarray, anchor_state: np.ndarray, weight_floor: float, linearise=None,
+    jacobian_sop_positions: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update (14) of B missions' mixtures: one Joseph EKF per component, likelihood weights.
 
@@ -281,6 +290,8 @@ def gsf_update_stacked(
         (means (R, n), anchor (R, 4)) -> (h (R, p), H (R, p, n)) for the live rows; default the
         pseudoranges (14) at each component's mean (:func:`pseudorange_linearisation`). Any
         measurement model can be given (the linear-Gaussian case is the Kalman filter's).
+    jacobian_sop_positions : (B, C, m, 2), optional
+        Per component, the SOP positions H is evaluated at (first-estimates Jacobians).
 
     Returns
     -------
@@ -295,8 +306,12 @@ def gsf_update_stacked(
     owner = rows // C
     if linearise is None:
         linearise = pseudorange_linearisation(model)
+    sop_rows = None
+    if jacobian_sop_positions is not None:
+        sop_rows = jacobian_sop_positions.reshape(B * C, *jacobian_sop_positions.shape[2:])[rows]
     m, P, nis_r, logdet, failed = _update_rows(linearise, np.diagonal(R).copy(), means.reshape(B * C, n)[rows],
-                                               covs.reshape(B * C, n, n)[rows], z[owner], anchor_state[owner])
+                                               covs.reshape(B * C, n, n)[rows], z[owner], anchor_state[owner],
+                                               sop_rows)
     failed |= ~(np.isfinite(m).all(axis=1) & np.isfinite(P).all(axis=(1, 2)) & np.isfinite(logdet))
     new_means = np.zeros_like(means)
     new_covs = np.zeros_like(covs)
@@ -520,16 +535,19 @@ class GaussianSumFilter:
         b = self._as_mixture(belief)
         s = self.settings
         C = b.n_components
+        fej = s.jacobians == "first" and b.updates >= 1 and b.first_means is not None
         W, M, P, A, nis = gsf_update_stacked(
             self.model, self.R, b.weights[None], b.means[None], b.covs[None], np.ones((1, C), dtype=bool),
             np.asarray(z, dtype=float)[None], np.asarray(anchor_state, dtype=float)[None], s.weight_floor,
+            jacobian_sop_positions=sop_positions_of(b.first_means, self.model.n_sops)[None] if fej else None,
         )
         if not A.any():
             raise np.linalg.LinAlgError("gsf: every component's update failed")
         updates = b.updates + 1
         keep = A[0]
-        first = b.first_means[keep] if b.first_means is not None else None
         w, m, c = W[0, keep], M[0, keep], P[0, keep]
+        # First estimates (as fej-ekf): each component's posterior after the initial update, k = 0.
+        first = m.copy() if b.updates == 0 else (b.first_means[keep] if b.first_means is not None else None)
         if merge_due(updates, s.merge_interval):
             w, m, c, first = runnalls_reduce(w, m, c, s.merge_threshold, s.max_components, first)
         return GaussianMixture(w, m, c, first_means=first, updates=updates), float(nis[0])
