@@ -31,6 +31,8 @@ STRATEGY_NAMES = ("naive", "momp", "adaptive")
 ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf", "fej-ekf", "gsf")
 #: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
 ESTIMATOR_SUBTABLES = ("gsf",)
+#: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
+STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
 GSF_JACOBIANS = ("latest", "first")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
@@ -303,6 +305,33 @@ class GSFSettings:
 
 
 @dataclass(frozen=True)
+class StoppingSettings:
+    """When the mission is declared complete (``[stopping]``; :mod:`momp_opt.mission.step`).
+
+    The certificate (42) (or its mixture form) is tested at every step; declaring at the first
+    step it passes makes the declaration time a stopping time. ``docs/estimators.md`` explains
+    when that is honest and what the other rules buy.
+
+    Attributes
+    ----------
+    rule : str
+        ``"paper"``: declare at the first step the certificate holds (Section IV-E, default);
+        ``"confirm"``: declare once it has held at each of the last ``confirm_steps`` steps;
+        ``"spending"``: the integrity risk alpha is spent over the mission's test epochs, one every
+        ``spending_interval`` steps up to the timeout: at an epoch the test is the certificate at
+        alpha / J with J the number of epochs (a union bound over the declaration time).
+    confirm_steps : int
+        Window of ``"confirm"``, in steps (>= 1; 1 is the paper's rule).
+    spending_interval : int
+        Steps between test epochs of ``"spending"`` (>= 1).
+    """
+
+    rule: str = "paper"
+    confirm_steps: int = 20
+    spending_interval: int = 50
+
+
+@dataclass(frozen=True)
 class EstimatorSettings:
     """Estimator choice (Section III-F).
 
@@ -366,6 +395,8 @@ class Scenario:
         in (4).
     planner : PlannerSettings
     estimator : EstimatorSettings
+    stopping : StoppingSettings
+        ``[stopping]``: when a passing certificate is declared.
     source : str
         Path the scenario was loaded from ("" if built in code).
     """
@@ -389,6 +420,7 @@ class Scenario:
     pv_noise_model: str = "continuous"
     planner: PlannerSettings = field(default_factory=PlannerSettings)
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    stopping: StoppingSettings = field(default_factory=StoppingSettings)
     source: str = ""
 
     @property
@@ -430,6 +462,11 @@ class Scenario:
         raw.update(changes)
         raw["speed_cap_strategies"] = list(raw["speed_cap_strategies"])
         return self.replace(planner=_parse_planner(raw, "planner"))
+
+    def with_stopping(self, **changes: Any) -> Scenario:
+        """Return a copy with some ``[stopping]`` settings replaced (validated)."""
+        raw = {**dataclasses.asdict(self.stopping), **changes}
+        return self.replace(stopping=_parse_stopping(raw, "stopping"))
 
     def with_estimator(self, **changes: Any) -> Scenario:
         """Return a copy with some estimator settings replaced (validated).
@@ -676,6 +713,20 @@ def _at_least_one(value: Any, path: str) -> float:
     return x
 
 
+def _parse_stopping(table: Any, path: str) -> StoppingSettings:
+    """``[stopping]``: :class:`StoppingSettings`, every field checked, errors naming ``stopping.<field>``."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(path, "must be a table", table)
+    d = StoppingSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(StoppingSettings)}, path)
+    return StoppingSettings(
+        rule=_choice(_take(table, "rule", path, d.rule), f"{path}.rule", STOP_RULES),
+        confirm_steps=_integer(_take(table, "confirm_steps", path, d.confirm_steps), f"{path}.confirm_steps", 1),
+        spending_interval=_integer(_take(table, "spending_interval", path, d.spending_interval),
+                                   f"{path}.spending_interval", 1),
+    )
+
+
 def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
     _check_keys(table, {"kind", "iterations", *ESTIMATOR_SUBTABLES}, path)
     kind = _take(table, "kind", path, "ekf")
@@ -735,7 +786,7 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
     ConfigError
         On the first problem found, naming the field and the value.
     """
-    _check_keys(raw, {"scenario", "mission", "uav", "anchor", "sop", "planner", "estimator"}, "")
+    _check_keys(raw, {"scenario", "mission", "uav", "anchor", "sop", "planner", "estimator", "stopping"}, "")
     sc = _take(raw, "scenario", "")
     _check_keys(sc, {"name", "T", "timeout", "speed_of_light", "pv_noise_model", "description"}, "scenario")
     name = _take(sc, "name", "scenario")
@@ -795,6 +846,7 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
         pv_noise_model=pv_model,
         planner=_parse_planner(raw.get("planner", {}), "planner"),
         estimator=_parse_estimator(raw.get("estimator", {}), "estimator"),
+        stopping=_parse_stopping(raw.get("stopping", {}), "stopping"),
         source=source,
     )
 
@@ -841,7 +893,7 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(FILE_FIELD, f"not valid TOML: {exc}", str(p)) from exc
 
 
-SCENARIO_TABLES = ("scenario", "mission", "uav", "anchor", "planner", "estimator")
+SCENARIO_TABLES = ("scenario", "mission", "uav", "anchor", "planner", "estimator", "stopping")
 
 
 def set_field(doc: dict[str, Any], dotted: str, value: Any, where: str | None = None) -> None:
@@ -957,6 +1009,11 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
                    if (v := getattr(sub, f.name)) != getattr(type(sub)(), f.name)}
         if changed:
             estimator[key] = changed
+    extra: dict[str, Any] = {}
+    stopping = {f.name: v for f in dataclasses.fields(StoppingSettings)
+                if (v := getattr(scenario.stopping, f.name)) != getattr(StoppingSettings(), f.name)}
+    if stopping:  # written only away from the paper's rule, so existing config hashes stand
+        extra["stopping"] = stopping
     return {
         "scenario": {"name": scenario.name, "T": scenario.T, "timeout": scenario.timeout,
                      "speed_of_light": scenario.speed_of_light, "pv_noise_model": scenario.pv_noise_model},
@@ -968,4 +1025,5 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
         "sop": [sop(s) for s in scenario.sops],
         "planner": planner,
         "estimator": estimator,
+        **extra,
     }

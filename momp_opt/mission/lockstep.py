@@ -51,7 +51,7 @@ from momp_opt.mission.record import (
     mission_result,
     nees_stacked,
 )
-from momp_opt.mission.step import next_anchor_state, planning_terms, stop_test
+from momp_opt.mission.step import StoppingRule, next_anchor_state, planning_terms, stop_test
 from momp_opt.mission.truth import MissionNoise, TruthSimulator, initial_belief, initial_truth
 from momp_opt.models import POS, SystemModel
 from momp_opt.registry import STRATEGIES
@@ -310,6 +310,7 @@ def run_lockstep(
             finish_args[i] = (status, k, X[r].copy(), bank.mean[r].copy(), bank.cov[r].copy(),
                               bank.final_components(r))
 
+    rules = [StoppingRule(sc.stopping, sc.alpha, K) for _ in range(n_total)]
     k = 0
     while ids.size:
         mean, cov = bank.mean, bank.cov
@@ -330,7 +331,7 @@ def run_lockstep(
             strat = strategies[missions[ids[r]][0]]
             r_hat = mean[r, POS]
             ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], bank.components(r))
-            if decision.done:
+            if rules[ids[r]].declare(k, decision):
                 keep[r] = False
                 finish(np.array([r]), STATUS_DECLARED, k)
                 continue

@@ -30,7 +30,7 @@ from momp_opt.mission.record import (
     store_step,
     trim_record,
 )
-from momp_opt.mission.step import next_anchor_state, planning_terms, stop_test
+from momp_opt.mission.step import StoppingRule, next_anchor_state, planning_terms, stop_test
 from momp_opt.mission.truth import MissionNoise, TruthSimulator, initial_belief
 from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult, make_planner
@@ -156,6 +156,7 @@ def run_mission(
         bel = initialize(bel)
     bel, nis = ekf.update(bel, truth.measure(), truth.anchor)
     status = STATUS_TIMEOUT
+    rule = StoppingRule(sc.stopping, sc.alpha, K)
     infeasible = fallback = 0
     k = 0
     while True:
@@ -170,9 +171,10 @@ def run_mission(
         nis_series[k] = nis
         components = position_components(bel) if isinstance(bel, GaussianMixture) else None
         ind, decision = stop_test(strat, r_hat, Sigma_r, components)
+        declare = rule.declare(k, decision)
         if rec is not None:
             store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx)
-        if decision.done:
+        if declare:
             status = STATUS_DECLARED
             break
         if k >= K:

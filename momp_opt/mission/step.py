@@ -9,8 +9,11 @@ the speed limit of (8)/(41) the planner is given. :func:`momp_opt.mission.loop.r
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from momp_opt.config import StoppingSettings
 from momp_opt.strategies import StopDecision, Strategy
 
 
@@ -88,3 +91,53 @@ def planning_terms(strategy: Strategy, r_hat: np.ndarray, indicator: float) -> t
     """
     w1, w2 = strategy.weights(indicator)
     return w1, w2, strategy.velocity_limit(r_hat)
+
+
+class StoppingRule:
+    """When a mission declares: the paper's first passage, a confirmation window, or alpha spending.
+
+    One object per mission (it remembers how many steps in a row the certificate has held).
+    :meth:`declare` turns the strategy's test of a step (:func:`stop_test`) into the decision.
+
+    - ``paper``: declare when the certificate holds (Section IV-E): ``decision.done``.
+    - ``confirm``: declare when it has held at each of the last ``confirm_steps`` steps.
+    - ``spending``: test only at the epochs k = 0, I, 2I, ... (I = ``spending_interval``) and at
+      each against alpha / J, J = floor(K / I) + 1 the number of epochs up to the timeout step K:
+      by the union bound, the probability that any declaration of the mission is wrong is at most
+      sum_j alpha / J = alpha whenever each epoch's certificate is a valid bound, whatever the
+      declaration time.
+
+    ``confirm`` applies to any strategy's test; ``spending`` to the certificate (a strategy without
+    one, ``naive``, whose ``decision.bound`` is NaN, declares as its test says).
+
+    Parameters
+    ----------
+    settings : StoppingSettings
+    alpha : float
+        The scenario's alpha of (15).
+    n_steps : int
+        K, the timeout in steps.
+    """
+
+    def __init__(self, settings: StoppingSettings, alpha: float, n_steps: int):
+        self.settings = settings
+        self.alpha = alpha
+        self.epochs = n_steps // settings.spending_interval + 1
+        self.streak = 0
+
+    @property
+    def level(self) -> float:
+        """The per-test level of ``spending``, alpha / J (alpha for the other rules)."""
+        return self.alpha / self.epochs if self.settings.rule == "spending" else self.alpha
+
+    def declare(self, k: int, decision: StopDecision) -> bool:
+        """Whether the mission declares at step k, given its test ``decision`` there."""
+        rule = self.settings.rule
+        if rule == "paper":
+            return decision.done
+        if rule == "confirm":
+            self.streak = self.streak + 1 if decision.done else 0
+            return self.streak >= self.settings.confirm_steps
+        if math.isnan(decision.bound):  # no certificate evaluated: (48) failed, or naive's radius test
+            return decision.done
+        return k % self.settings.spending_interval == 0 and decision.bound <= self.level
