@@ -6,6 +6,7 @@ scripts in the repository's ``studies/`` folder forward to them.
 
 STUDIES: dict[str, str] = {
     "estimator-consistency": "momp_opt.studies.estimator_consistency",
+    "certificate": "momp_opt.studies.certificate",
     "solver-comparison": "momp_opt.studies.solver_comparison",
     "horizon-length": "momp_opt.studies.horizon_length",
     "benchmark-mc": "momp_opt.studies.benchmark_mc",

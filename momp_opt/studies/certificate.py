@@ -1,0 +1,219 @@
+"""Is the UAV there? Estimators, Gaussian-sum settings and stopping rules on identical seeds (issue 11).
+
+Every *variant* is the scenario with some fields set (``--set`` syntax, validated like the file):
+an estimator (``ekf``, ``ukf``, ``fej-ekf``, ``gsf`` with its component settings) and a stopping rule
+(``[stopping]``). Each flies the same seeds (common random numbers) and the table reports, per
+variant and strategy:
+
+- success as Table II counts it (true final position within d, whatever the status), Wilson 95 %;
+- success as Section V's text defines it (declared complete *and* within d), Wilson 95 %;
+- declared precision (declared missions truly within d) with its one-sided Clopper-Pearson 95 %
+  lower bound: the integrity the certificate promises is >= 1 - alpha = 95 %;
+- mean time (failures at the timeout), FRMSE, NEES inside the chi-square band, the median
+  certified radius d* at the end (the smallest d the certificate would grant), wall time;
+- exact McNemar tests against the reference variant (the paper's EKF), on success and on wrong
+  declarations, on the same seeds.
+
+Each variant is written to ``OUT/<label>/`` as soon as it finishes and reused on a rerun with the
+same settings, so an interrupted study resumes.
+
+Usage::
+
+    momp study certificate [--config configs/paper_sim.toml] [--runs 500] [--seed 0]
+        [--variant 'LABEL: estimator.kind=gsf, estimator.gsf.uav_split=1' ...] [--jobs J]
+        [--out results/certificate]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from momp_opt.config import ConfigError, Scenario, load_scenario_with
+from momp_opt.io import dumps_json
+from momp_opt.study import LABELS, mcnemar_exact, read_summary, run_monte_carlo, wilson_interval
+
+#: The variants of the issue's estimator study: the paper's EKF, the UKF, first-estimates
+#: Jacobians, and a Gaussian-sum component-count ablation (1 component is the EKF).
+DEFAULT_VARIANTS = (
+    "ekf:",
+    "ukf: estimator.kind=ukf",
+    "fej-ekf: estimator.kind=fej-ekf",
+    "gsf-1: estimator.kind=gsf, estimator.gsf.sop_split=1, estimator.gsf.uav_split=1",
+    "gsf-27: estimator.kind=gsf, estimator.gsf.uav_split=1",
+    "gsf-243: estimator.kind=gsf",
+    "gsf-675: estimator.kind=gsf, estimator.gsf.uav_split=5",
+)
+
+
+def parse_variant(text: str) -> tuple[str, list[str]]:
+    """``"LABEL: a.b=1, c.d=x"`` -> ``("LABEL", ["a.b=1", "c.d=x"])`` (assignments as ``--set``)."""
+    label, sep, rest = text.partition(":")
+    label = label.strip()
+    if not sep or not label or "/" in label or label.startswith("."):
+        raise ConfigError("--variant", "must be 'LABEL: table.field=value, ...' with a plain label", text)
+    return label, [a.strip() for a in rest.split(",") if a.strip()]
+
+
+def clopper_pearson_lower(successes: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson lower confidence bound on a binomial proportion (NaN for n = 0)."""
+    if n == 0:
+        return math.nan
+    if successes == 0:
+        return 0.0
+    return float(stats.beta.ppf(1.0 - confidence, successes, n - successes + 1))
+
+
+def _as_bool(v) -> bool:
+    return v is True or str(v) == "True"
+
+
+def _rows_of(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def run_variant(sc: Scenario, label: str, assignments: list[str], strategies: list[str], runs: int, seed: int,
+                jobs: int | None, out: Path) -> tuple[dict, list[dict]]:
+    """Fly (or reload) one variant; returns its summary and its per-mission rows."""
+    where = out / label
+    if (where / "summary.json").is_file() and (where / "runs.csv").is_file():
+        summary = read_summary(where)
+        if (summary.get("runs") == runs and summary.get("seed") == seed and summary.get("assignments") == assignments
+                and set(strategies) <= set(summary["strategies"])):
+            print(f"[{label}] reusing {where}", file=sys.stderr)
+            return summary, [r for r in _rows_of(where / "runs.csv") if r["strategy"] in strategies]
+    print(f"[{label}] {runs} seeds from {seed} x {strategies}: {', '.join(assignments) or 'the scenario as given'}",
+          file=sys.stderr)
+    started = time.perf_counter()
+    res = run_monte_carlo(sc, strategies, runs=runs, seed=seed, jobs=jobs, progress=True)
+    res.summary.update(label=label, assignments=assignments, estimator=sc.estimator.kind,
+                       stopping_rule=sc.stopping.rule, wall_time_s=time.perf_counter() - started)
+    res.write(where)
+    return res.summary, [{k: v for k, v in r.items() if not k.startswith("_")} for r in res.rows]
+
+
+def row_metrics(summary: dict, rows: list[dict], ref_rows: list[dict], strategy: str, d: float) -> dict:
+    """The table row of one (variant, strategy), with the paired tests against the reference rows."""
+    mine = [r for r in rows if r["strategy"] == strategy]
+    n = len(mine)
+    success = np.array([_as_bool(r["success"]) for r in mine])
+    declared = np.array([r["status"] == "declared" for r in mine])
+    declared_ok = success & declared
+    k_dec, k_dec_ok = int(declared.sum()), int(declared_ok.sum())
+    radius = np.array([float(r.get("certified_radius", "nan") or "nan") for r in mine])
+    s_lo, s_hi = wilson_interval(int(success.sum()), n)
+    v_lo, v_hi = wilson_interval(k_dec_ok, n)
+    ref = {int(r["seed"]): r for r in ref_rows if r["strategy"] == strategy}
+    by_seed = {int(r["seed"]): r for r in mine}
+    common = sorted(set(ref) & set(by_seed))
+    paired = mcnemar_exact([_as_bool(by_seed[s]["success"]) for s in common],
+                           [_as_bool(ref[s]["success"]) for s in common])
+
+    def wrong(r):
+        return r["status"] == "declared" and not _as_bool(r["success"])
+
+    paired_wrong = mcnemar_exact([wrong(by_seed[s]) for s in common], [wrong(ref[s]) for s in common])
+    m = summary["strategies"][strategy]
+    return {
+        "variant": summary.get("label", ""),
+        "strategy": strategy,
+        "runs": n,
+        "success": float(success.mean()) if n else math.nan,
+        "success_lo": s_lo, "success_hi": s_hi,
+        "declared_success": k_dec_ok / n if n else math.nan,
+        "declared_success_lo": v_lo, "declared_success_hi": v_hi,
+        "declared": k_dec,
+        "declared_precision": k_dec_ok / k_dec if k_dec else math.nan,
+        "declared_precision_lower95": clopper_pearson_lower(k_dec_ok, k_dec),
+        "mean_time_s": m["mean_time_s"],
+        "frmse_m": m["frmse_m"],
+        "nees_in_band_fraction": m.get("nees_in_band_fraction", math.nan),
+        "timeouts": int(sum(r["status"] == "timeout" for r in mine)),
+        "diverged": int(sum(r["status"] == "diverged" for r in mine)),
+        "median_certified_radius_m": float(np.nanmedian(radius)) if np.isfinite(radius).any() else math.nan,
+        "wall_time_s": summary.get("wall_time_s", math.nan),
+        "vs_ref_success": f"+{paired['only_first']}/-{paired['only_second']}",
+        "vs_ref_success_p": paired["p_value"],
+        "vs_ref_wrong_declarations": f"+{paired_wrong['only_first']}/-{paired_wrong['only_second']}",
+        "vs_ref_wrong_p": paired_wrong["p_value"],
+        "d": d,
+    }
+
+
+def to_markdown(table: list[dict], config: str, runs: int, seed: int, reference: str) -> str:
+    lines = [
+        f"Certificate study: `{config}`, {runs} seeds from {seed} (common random numbers); paired exact McNemar "
+        f"against `{reference}` on the same seeds. Success (II): within d at the end, as Table II counts it; "
+        "success (V): declared and within d, Section V's definition. Precision: declared missions truly within d, "
+        "with its one-sided Clopper-Pearson 95 % lower bound.",
+        "",
+        "| variant | strategy | success (II) [95 % CI] | success (V) [95 % CI] | declared | precision (lower 95 %) | "
+        "mean time [s] | FRMSE [m] | NEES in band | timeouts | median d* [m] | wall [s] | vs ref: success, p | "
+        "vs ref: wrong declarations, p |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in table:
+        lines.append(
+            f"| {r['variant']} | {LABELS.get(r['strategy'], r['strategy'])} | {100 * r['success']:.1f} % "
+            f"[{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}] | {100 * r['declared_success']:.1f} % "
+            f"[{100 * r['declared_success_lo']:.1f}, {100 * r['declared_success_hi']:.1f}] | {r['declared']} | "
+            f"{100 * r['declared_precision']:.1f} % ({100 * r['declared_precision_lower95']:.1f}) | "
+            f"{r['mean_time_s']:.1f} | {r['frmse_m']:.1f} | {100 * r['nees_in_band_fraction']:.0f} % | "
+            f"{r['timeouts']} | {r['median_certified_radius_m']:.1f} | {r['wall_time_s']:.0f} | "
+            f"{r['vs_ref_success']}, {r['vs_ref_success_p']:.2g} | {r['vs_ref_wrong_declarations']}, "
+            f"{r['vs_ref_wrong_p']:.2g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+class _RawDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The module docstring as written, and every option's default."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=_RawDefaults)
+    p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML")
+    p.add_argument("--runs", type=int, default=500, help="seeds per variant")
+    p.add_argument("--seed", type=int, default=0, help="first seed (run i uses seed + i)")
+    p.add_argument("--variant", action="append", default=None,
+                   help="'LABEL: table.field=value, ...' (repeatable; default: the issue's estimator ablation); "
+                        "the first is the reference of the paired tests")
+    p.add_argument("--strategies", default="adaptive", help="comma-separated strategies")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--out", default="results/certificate", help="results directory (one folder per variant)")
+    args = p.parse_args(argv)
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    try:
+        variants = [parse_variant(v) for v in (args.variant or DEFAULT_VARIANTS)]
+        if len({label for label, _ in variants}) != len(variants):
+            raise ConfigError("--variant", "two variants have the same label")
+        scenarios = [load_scenario_with(args.config, assignments) for _, assignments in variants]
+    except ConfigError as exc:
+        print(f"momp study certificate: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for (label, assignments), sc in zip(variants, scenarios, strict=True):
+        results[label] = run_variant(sc, label, assignments, strategies, args.runs, args.seed, args.jobs, out)
+    reference = variants[0][0]
+    table = [row_metrics(summary, rows, results[reference][1], s, scenarios[0].d)
+             for summary, rows in results.values() for s in strategies if s in summary["strategies"]]
+    (out / "table.json").write_text(dumps_json({"config": args.config, "runs": args.runs, "seed": args.seed,
+                                                "variants": [list(v) for v in variants], "rows": table}))
+    md = to_markdown(table, args.config, args.runs, args.seed, reference)
+    (out / "table.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
