@@ -381,7 +381,8 @@ def mixture_stopping_bound(weights, r_hat, Sigma_r, r_t, d):  # provisional: rep
 def mixture_indicator_condition(weights, Sigma_r, d, alpha, kappa=1.0):  # provisional
     w = np.asarray(weights, dtype=float)
     lam = kappa * np.asarray(lambda_max(Sigma_r))
-    with np.errstate(divide="ignore"):
-        lse = special.logsumexp(-d**2 / (2.0 * lam), b=w, axis=-1)
+    x = -d**2 / (2.0 * lam)
+    top = np.max(x, axis=-1, keepdims=True)
+    lse = np.log(np.sum(w * np.exp(x - top), axis=-1)) + top[..., 0]
     lam_eff = -d**2 / (2.0 * lse)
     return eta_alpha(alpha, 2) * lam_eff - d**2

@@ -193,7 +193,7 @@ class _GSFBank:
 
     def components(self, r: int):
         live = self.A[r]
-        return self.W[r, live], self.M[r, live][:, POS], self.P[r, live][:, POS, POS]
+        return self.W[r, live], self.M[r, :, POS][live], self.P[r, :, POS, POS][live]
 
     final_components = components
 
