@@ -3,6 +3,9 @@
 - :func:`stopping_bound` — the certificate 1 - F(d^2/lambda_max; n, sum b^2) of eq. (42),
   Theorem IV.2;
 - :func:`eta_alpha`, :func:`indicator_condition`, :func:`indicator` — Lemma IV.2, eqs. (48), (53);
+- :func:`mixture_stopping_bound`, :func:`mixture_indicator_condition`, :func:`certified_radius` — the
+  certificate (42)/(47) and the condition (48) for a Gaussian-mixture belief (a plain Gaussian is the
+  one-component case), and the smallest distance d*(k) the certificate holds for;
 - :func:`speed_cap` — the adaptive velocity limit v'_max of eq. (41);
 - :func:`next_speed`, :func:`open_loop_velocities`, :func:`satisfies_constraints`,
   :func:`violation_per_step`, :func:`constraint_violation` — the acceleration/speed constraints
@@ -127,6 +130,371 @@ def indicator(Sigma_r: np.ndarray, d: float, alpha: float, kappa: float = 1.0) -
     """The indicator 1(Sigma_r, d, alpha) of eq. (53): 1 if (48) holds, else 0."""
     w = np.asarray(indicator_weight(indicator_condition(Sigma_r, d, alpha, kappa))).astype(int)
     return int(w) if w.ndim == 0 else w
+
+
+# ---------------------------------------------------------------------------------------------------
+# Gaussian-mixture beliefs: the certificate (42)/(47), the condition (48) and the certified radius.
+#
+# A belief sum_i w_i N(r_hat_i, Sigma_i) over the UAV position (a plain Gaussian is C = 1). Theorem
+# IV.2 applied to component i gives F_i = F(d^2/lambda_max,i; 2, ||b_i||^2) <= P_i(||r - r_t|| <= d),
+# so sum_i w_i F_i <= P(||r - r_t|| <= d) under the mixture, and 1 - sum_i w_i F_i bounds the miss
+# probability from above. Components of weight 0 (padding slots) are ignored, whatever their arrays.
+
+
+def _mixture_arrays(
+    weights: np.ndarray, r_hat: np.ndarray, Sigma_r: np.ndarray, r_t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised weights (..., C), means (..., C, n), covariances (..., C, n, n) and the mask w > 0.
+
+    Zero-weight components get the mean r_t and the identity covariance, so that garbage in a padding
+    slot (NaN, a zero matrix) cannot reach a solve; their weight keeps them out of every sum.
+    """
+    w = np.asarray(weights, dtype=float)
+    m = np.asarray(r_hat, dtype=float)
+    S = np.asarray(Sigma_r, dtype=float)
+    if w.ndim < 1 or m.ndim < 2 or S.ndim < 3 or m.shape[:-1] != w.shape or S.shape[:-2] != w.shape \
+            or S.shape[-1] != S.shape[-2] or m.shape[-1] != S.shape[-1]:
+        raise ValueError(f"mixture components: weights (..., C), r_hat (..., C, n) and Sigma_r (..., C, n, n) "
+                         f"expected, got shapes {w.shape}, {m.shape} and {S.shape}")
+    present = w > 0.0
+    if not present.all():
+        n = S.shape[-1]
+        S = np.where(present[..., None, None], S, np.eye(n))
+        m = np.where(present[..., None], m, np.asarray(r_t, dtype=float))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = w / w.sum(axis=-1, keepdims=True)  # a row of zero weights gives NaN: no belief
+    return w, m, S, present
+
+
+def _component_tails(x: np.ndarray, n: int, nc: np.ndarray) -> np.ndarray:
+    """1 - F(x; n, nc) elementwise, computed as :func:`stopping_bound` does (its tiny tails by the sf)."""
+    bound = 1.0 - special.chndtr(x, n, nc)
+    tiny = bound < 1e-6
+    if np.any(tiny):
+        bound = np.where(tiny, _tail(np.broadcast_to(x, np.shape(bound)), n, np.broadcast_to(nc, np.shape(bound)),
+                                     tiny), bound)
+    return bound
+
+
+def _lam_nc(m: np.ndarray, S: np.ndarray, r_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """lambda_max and sum b^2 of Theorem IV.2 per component, as :func:`stopping_bound` computes them."""
+    return np.asarray(lambda_max(S)), np.maximum(np.asarray(noncentrality(m, S, r_t)), 0.0)
+
+
+def mixture_stopping_bound(
+    weights: np.ndarray, r_hat: np.ndarray, Sigma_r: np.ndarray, r_t: np.ndarray, d: float
+) -> float | np.ndarray:
+    """Upper bound on Pr(||r - r_t|| >= d) for a Gaussian mixture: 1 - sum_i w_i F_i, eqs. (42)/(47).
+
+    F_i = F(d^2/lambda_max,i; n, sum b_i^2) is the bound of Theorem IV.2 for component i,
+    N(r_hat_i, Sigma_i): by (47), F_i <= P_i(||r - r_t|| <= d), hence sum_i w_i F_i <= P(||r - r_t|| <= d)
+    under the mixture, and the value returned is an upper bound on the mixture's miss probability. The
+    mission may be declared complete when it is <= alpha, the mixture form of (42).
+
+    Computed as sum_i w_i (1 - F_i) (the same number for weights summing to 1), each 1 - F_i exactly as
+    :func:`stopping_bound` computes it, its tiny tails (< 1e-6) by the survival function, so small
+    bounds keep their relative accuracy. One component (C = 1) gives :func:`stopping_bound`'s value,
+    bit for bit.
+
+    Parameters
+    ----------
+    weights : (..., C) ndarray
+        Component weights, non-negative; normalised here to sum to 1 over the last axis. Components
+        of weight 0 are ignored (their means and covariances are not read).
+    r_hat : (..., C, n) ndarray
+        Component means of the UAV position.
+    Sigma_r : (..., C, n, n) ndarray
+        Component covariances.
+    r_t : (n,) ndarray
+        Waypoint.
+    d : float
+        Distance tolerance of (15).
+
+    Returns
+    -------
+    float in [0, 1] for one mixture (``weights`` of shape (C,)), else an array of shape (...); NaN for a
+    mixture whose weights are all 0.
+    """
+    w, m, S, present = _mixture_arrays(weights, r_hat, Sigma_r, r_t)
+    if w.shape == (1,):  # one Gaussian: (42) itself, bit for bit (stacks of one component agree anyway)
+        return stopping_bound(m[0], S[0], r_t, d) if present[0] else float("nan")
+    lam, nc = _lam_nc(m, S, r_t)
+    tails = _component_tails(d**2 / lam, S.shape[-1], nc)
+    bound = np.minimum(np.sum(np.where(present, w * tails, 0.0), axis=-1), 1.0)
+    return float(bound) if np.ndim(bound) == 0 else bound
+
+
+def mixture_indicator_condition(
+    weights: np.ndarray, Sigma_r: np.ndarray, d: float, alpha: float, kappa: float = 1.0
+) -> float | np.ndarray:
+    """The necessary condition (48) for the mixture certificate, in the units of (48): s <= 0 is necessary.
+
+    Since F(x; 2, nc) <= F(x; 2, 0) = 1 - exp(-x/2) (the noncentral chi-square grows stochastically
+    with nc, as in the proof of Lemma IV.2, (49)-(52)), the mixture certificate (42) on kappa Sigma_i,
+    1 - sum_i w_i F(d^2/(kappa lambda_i); 2, nc_i) <= alpha, implies
+
+        M = sum_i w_i exp(-d^2 / (2 kappa lambda_i)) <= alpha,     lambda_i = lambda_max(Sigma_i).
+
+    The value returned is that condition written as (48) for the one Gaussian with the same central
+    bound: lambda_eff with exp(-d^2 / (2 kappa lambda_eff)) = M, i.e.
+
+        kappa lambda_eff = d^2 / (2 L),   L = -log M   (a logsumexp of log w_i - d^2/(2 kappa lambda_i)),
+        s = eta_alpha kappa lambda_eff - d^2 = d^2 (eta_alpha / (2 L) - 1).
+
+    With eta_alpha = F^-1(1 - alpha; 2, 0) = -2 log alpha, s <= 0 <=> L >= -log alpha <=> M <= alpha:
+    exactly the necessary condition. lambda_eff is a quasi-arithmetic mean of the lambda_i (between
+    their smallest and largest), so s keeps the meaning and the metres^2 of (48) and a strategy's
+    weights (53) or sigmoid read it unchanged. One component (C = 1) returns
+    :func:`indicator_condition` itself (the formula gives lambda_eff = lambda_max up to rounding);
+    at d = 0 (L = 0) lambda_eff is the limit 1 / sum_i (w_i / lambda_i).
+
+    Parameters
+    ----------
+    weights : (..., C) ndarray
+        Component weights, non-negative (normalised here; weight-0 components are ignored).
+    Sigma_r : (..., C, 2, 2) ndarray
+        Component covariances of the UAV position.
+    d, alpha : float
+        Tolerance and miss probability of (15).
+    kappa : float
+        The stop inflation (``planner.stop_inflation``); 1 is the paper's (48).
+
+    Returns
+    -------
+    float (m^2) for one mixture, else an array of shape (...).
+    """
+    S = np.asarray(Sigma_r, dtype=float)
+    w, _, S, present = _mixture_arrays(weights, np.zeros(S.shape[:-1]), S, np.zeros(S.shape[-1]))
+    if S.shape[-1] != POSITION_DIM:
+        raise ValueError(f"mixture_indicator_condition: planar positions expected, got Sigma_r {S.shape}")
+    if w.shape[-1] == 1:  # one Gaussian: (48) itself, bit for bit
+        return indicator_condition(S[..., 0, :, :], d, alpha, kappa)
+    lam = np.asarray(lambda_max(S))
+    with np.errstate(divide="ignore"):
+        expo = np.where(present, -(d**2) / (2.0 * kappa * lam), -np.inf)
+        L = -special.logsumexp(expo, axis=-1, b=np.where(present, w, 0.0))
+    harmonic = kappa / np.sum(np.where(present, w / lam, 0.0), axis=-1)  # kappa lambda_eff as d -> 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k_lam_eff = np.where(L > 0.0, d**2 / (2.0 * np.where(L > 0.0, L, 1.0)), harmonic)
+    s = eta_alpha(alpha, POSITION_DIM) * k_lam_eff - d**2
+    return float(s) if np.ndim(s) == 0 else s
+
+
+def _ncx2_pdf_2(x: np.ndarray, nc: np.ndarray) -> np.ndarray:
+    """Density of the noncentral chi-square with 2 degrees of freedom: 1/2 e^{-(x + nc)/2} I_0(sqrt(nc x)).
+
+    Written with the scaled Bessel function i0e(z) = e^{-z} I_0(z), so that it neither overflows nor
+    underflows early: 1/2 exp(-(sqrt x - sqrt nc)^2 / 2) i0e(sqrt(nc x)).
+    """
+    return 0.5 * np.exp(-0.5 * (np.sqrt(x) - np.sqrt(nc)) ** 2) * special.i0e(np.sqrt(nc * x))
+
+
+def certified_radius(
+    weights: np.ndarray,
+    r_hat: np.ndarray,
+    Sigma_r: np.ndarray,
+    r_t: np.ndarray,
+    alpha: float,
+    kappa: float = 1.0,
+    *,
+    rtol: float = 1e-10,
+    max_iter: int = 100,
+) -> float | np.ndarray:
+    """d*(k): the smallest distance d for which the (mixture) certificate (42) holds at 1 - alpha.
+
+    The root of h(d) = alpha, with h(d) = :func:`mixture_stopping_bound` (d) (for a plain Gaussian,
+    C = 1, :func:`stopping_bound`). With ``kappa`` != 1 the test must hold on Sigma_i and on
+    kappa Sigma_i, as :meth:`momp_opt.strategies.Strategy.stop` requires, so h is the larger of the two
+    bounds. So the certificate at tolerance d holds iff d*(k) <= d: d*(k) says how close the belief
+    can certify the UAV to be, whatever d was asked for.
+
+    h is continuous and strictly decreasing in d (each F_i is a CDF of d^2), from h(0) = 1 to 0, so
+    the root is unique. It lies in [d_lo, d_hi], for each of the tests on Sigma_i and kappa Sigma_i
+    (lambda_i = lambda_max, nc_i = sum b_i^2 of that test; the bracket is the larger of the two
+    tests' brackets, since both must hold):
+
+    * lower: F(x; 2, nc) <= F(x; 2, 0) = 1 - exp(-x/2) gives h(d) >= sum_i w_i exp(-d^2/(2 lambda_i)),
+      which is >= exp(-d^2/(2 min_i lambda_i)) and >= w_j exp(-d^2/(2 lambda_j)) for every j; both
+      exceed alpha below d_lo^2 = max(eta_alpha min_i lambda_i, max_j 2 lambda_j log(w_j / alpha));
+    * upper: F_i(x; 2, ||b_i||^2) is the CDF of ||b_i + z||^2 at x, z ~ N(0, I_2), and
+      ||b_i + z|| <= ||b_i|| + ||z||, so F_i >= P(||z||^2 <= eta_alpha) = 1 - alpha once
+      sqrt(x) >= ||b_i|| + sqrt(eta_alpha), i.e. d >= sqrt(lambda_i) (||b_i|| + sqrt(eta_alpha)); at
+      d_hi = max_i sqrt(lambda_i) (||b_i|| + sqrt(eta_alpha)) every F_i >= 1 - alpha, so h <= alpha.
+      (||r_hat_i - r_t|| + sqrt(eta_alpha lambda_i) is not an upper bound for the bound (42): its
+      noncentrality is e^T Sigma^-1 e, up to ||e||^2 / lambda_min, not ||e||^2 / lambda_max.)
+
+    Solved by a safeguarded Newton iteration on log h - log alpha as a function of t = d^2 (nearly
+    linear in t: exactly so for one central component), vectorised over the stack, started at the
+    geometric mean of the bracket: h'(d) = -sum_i w_i f(d^2/lambda_i; 2, nc_i) 2 d / lambda_i with f
+    the noncentral chi-square density; a step leaving the current bracket (which every evaluation
+    narrows) is replaced by bisection. Converged when a Newton step inside the bracket is below
+    ``rtol`` d (convergence is quadratic there, so the point it leads to is far closer) or the bracket
+    is narrower than ``rtol`` d; about 7 evaluations for a mixture, 3-5 for one Gaussian. The
+    tests check d* against scipy.optimize.brentq on scipy.stats.ncx2 to 1e-12 relative. One Gaussian
+    (``weights`` of shape (1,)) runs the same iteration in float arithmetic.
+
+    Parameters
+    ----------
+    weights : (..., C) ndarray
+        Component weights (normalised here; weight-0 components ignored).
+    r_hat : (..., C, 2) ndarray
+        Component means of the UAV position.
+    Sigma_r : (..., C, 2, 2) ndarray
+        Component covariances.
+    r_t : (2,) ndarray
+        Waypoint.
+    alpha : float
+        Miss probability of (15), in (0, 1).
+    kappa : float
+        The stop inflation kappa >= 1 (``planner.stop_inflation``); 1 is the paper's rule.
+    rtol : float
+        Relative tolerance on d*.
+    max_iter : int
+        Iteration cap (reached only for pathological inputs; the current estimate is returned).
+
+    Returns
+    -------
+    float (m) for one mixture, else an array of shape (...); NaN where a component in use has a
+    non-finite mean or covariance (or every weight is 0).
+    """
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"certified_radius: alpha must lie in (0, 1), got {alpha}")
+    w, m, S, present = _mixture_arrays(weights, r_hat, Sigma_r, r_t)
+    if S.shape[-1] != POSITION_DIM:
+        raise ValueError(f"certified_radius: planar positions expected, got Sigma_r {S.shape}")
+    shape = w.shape[:-1]
+    C = w.shape[-1]
+    w = w.reshape(-1, C)
+    present = present.reshape(-1, C)
+    m = m.reshape(-1, C, 2)
+    S = S.reshape(-1, C, 2, 2)
+    ok = (np.isfinite(S).all(axis=(-1, -2)).all(axis=-1) & np.isfinite(m).all(axis=-1).all(axis=-1)
+          & np.isfinite(w).all(axis=-1))  # absent components were made finite by _mixture_arrays
+    if not ok.all():
+        S = np.where(ok[:, None, None, None], S, np.eye(2))
+        m = np.where(ok[:, None, None], m, np.asarray(r_t, dtype=float))
+        w = np.where(ok[:, None], w, 1.0 / C)
+    tests = [_lam_nc(m, S, r_t)]
+    if kappa != 1.0:
+        tests.append(_lam_nc(m, kappa * S, r_t))
+    eta = eta_alpha(alpha, POSITION_DIM)
+    if C == 1 and len(ok) == 1:  # one Gaussian: the same iteration in float arithmetic (no array overhead)
+        if not ok[0]:
+            return float("nan")
+        d1 = _radius_of_one([(float(lam[0, 0]), float(nc[0, 0])) for lam, nc in tests], alpha, eta, rtol, max_iter)
+        return d1 if not shape else np.full(shape, d1)
+    lo2 = np.zeros(w.shape[0])
+    hi = np.zeros(w.shape[0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for lam, nc in tests:
+            lam_min = np.min(np.where(present, lam, np.inf), axis=-1)
+            by_weight = np.max(np.where(present & (w > alpha), 2.0 * lam * np.log(w / alpha), 0.0), axis=-1)
+            lo2 = np.maximum(lo2, np.maximum(eta * lam_min, by_weight))
+            hi = np.maximum(hi, np.max(np.where(present, np.sqrt(lam) * (np.sqrt(nc) + math.sqrt(eta)), 0.0),
+                                       axis=-1))
+    lo = np.minimum(np.sqrt(lo2), hi)
+    log_alpha = math.log(alpha)
+    d = np.sqrt(lo * hi)  # the geometric mean of the bracket: fewer steps than either end
+    active = ok & (hi > lo)
+    for _ in range(max_iter):
+        if not active.any():
+            break
+        idx = np.flatnonzero(active)
+        dk = d[idx]
+        log_h, slope = _log_bound_and_slope(dk, w[idx], [(lam[idx], nc[idx]) for lam, nc in tests])
+        phi = log_h - log_alpha
+        above = phi > 0.0  # the certificate fails at dk: d* > dk
+        lo_k = np.where(above, dk, lo[idx])
+        hi_k = np.where(above, hi[idx], dk)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            # Newton on log h - log alpha as a function of t = d^2 (nearly linear there: exactly so for
+            # one central component), mapped back to d
+            newton = np.sqrt(dk * dk - phi * (2.0 * dk) / slope)
+            step = dk - newton
+        inside = np.isfinite(newton) & (newton >= lo_k) & (newton <= hi_k)
+        exact = phi == 0.0
+        nxt = np.where(exact, dk, np.where(inside, newton, 0.5 * (lo_k + hi_k)))
+        converged = (inside & (np.abs(step) <= rtol * dk)) | exact | (hi_k - lo_k <= rtol * hi_k)
+        lo[idx], hi[idx], d[idx] = lo_k, hi_k, nxt
+        active[idx[converged]] = False
+    d = np.where(ok, np.where(hi > lo, d, hi), np.nan).reshape(shape)
+    return float(d) if d.ndim == 0 else d
+
+
+#: Below this value of the mixture's bound, :func:`certified_radius` recomputes it with the accurate tails
+#: of :func:`_component_tails`; above it, 1 - chndtr per component (absolute error ~1e-16 each, weighted by
+#: w_i summing to 1) is accurate to ~1e-12 relative, and skips the survival function's cost on the many
+#: far-off components of a large mixture.
+_ACCURATE_BELOW = 1e-4
+
+
+def _log_bound_and_slope(
+    d: np.ndarray, w: np.ndarray, tests: list[tuple[np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """log h(d) and d log h / dd for rows of mixtures, h the larger bound over the tests (Sigma, kappa Sigma).
+
+    ``d`` (B,), ``w`` (B, C) (absent components have weight 0 and finite harmless arrays), each test a
+    (lambda_max, sum b^2) pair of (B, C) arrays.
+    """
+    best = np.full(d.shape, -np.inf)
+    slope = np.zeros(d.shape)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for lam, nc in tests:
+            x = d[:, None] ** 2 / lam
+            h = np.sum(w * (1.0 - special.chndtr(x, POSITION_DIM, nc)), axis=-1)
+            small = h < _ACCURATE_BELOW
+            if small.any():
+                h[small] = np.sum(w[small] * _component_tails(x[small], POSITION_DIM, nc[small]), axis=-1)
+            dh = np.sum(w * _ncx2_pdf_2(x, nc) * (2.0 * d[:, None] / lam), axis=-1)
+            log_h = np.log(h)
+            take = log_h > best
+            best = np.where(take, log_h, best)
+            slope = np.where(take, -dh / h, slope)
+    return best, slope
+
+
+def _radius_of_one(tests: list[tuple[float, float]], alpha: float, eta: float, rtol: float, max_iter: int) -> float:
+    """:func:`certified_radius` of one Gaussian in float arithmetic: the same bracket and iteration.
+
+    ``tests`` holds (lambda_max, sum b^2) of Sigma (and of kappa Sigma).
+    """
+    lo = max(math.sqrt(max(eta * lam, 2.0 * lam * math.log(1.0 / alpha))) for lam, _ in tests)
+    hi = max(math.sqrt(lam) * (math.sqrt(nc) + math.sqrt(eta)) for lam, nc in tests)
+    lo = min(lo, hi)
+    if not hi > lo:
+        return hi
+    log_alpha = math.log(alpha)
+    d = math.sqrt(lo * hi)
+    for _ in range(max_iter):
+        log_h, slope = -math.inf, 0.0
+        for lam, nc in tests:
+            x = d * d / lam
+            tail = 1.0 - float(special.chndtr(x, POSITION_DIM, nc))
+            if tail < 1e-6:  # as _component_tails
+                tail = float(stats.chi2.sf(x, POSITION_DIM) if nc <= 0.0 else stats.ncx2.sf(x, POSITION_DIM, nc))
+            if tail <= 0.0:
+                lh, s = -math.inf, math.nan
+            else:
+                pdf = 0.5 * math.exp(-0.5 * (math.sqrt(x) - math.sqrt(nc)) ** 2) * float(special.i0e(math.sqrt(nc * x)))
+                lh, s = math.log(tail), -pdf * (2.0 * d / lam) / tail
+            if lh > log_h:
+                log_h, slope = lh, s
+        phi = log_h - log_alpha
+        if phi > 0.0:
+            lo = d
+        else:
+            hi = d
+        t_new = d * d - phi * (2.0 * d) / slope if slope != 0.0 and math.isfinite(slope) else math.nan
+        newton = math.sqrt(t_new) if t_new >= 0.0 else math.nan  # Newton in t = d^2, as the array path
+        step = d - newton
+        inside = math.isfinite(newton) and lo <= newton <= hi
+        if phi == 0.0:
+            return d
+        nxt = newton if inside else 0.5 * (lo + hi)
+        if (inside and abs(step) <= rtol * d) or hi - lo <= rtol * hi:
+            return nxt
+        d = nxt
+    return d
 
 
 def speed_cap(r_hat: np.ndarray, r_t: np.ndarray, a_max: float, v_max: float) -> float:
