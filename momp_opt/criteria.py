@@ -330,7 +330,8 @@ def certified_radius(
     narrows) is replaced by bisection. Converged when a Newton step inside the bracket is below
     ``rtol`` d (convergence is quadratic there, so the point it leads to is far closer) or the bracket
     is narrower than ``rtol`` d; about 7 evaluations for a mixture, 3-5 for one Gaussian. The
-    tests check d* against scipy.optimize.brentq on scipy.stats.ncx2 to 1e-12 relative. One Gaussian
+    tests check d* against scipy.optimize.brentq on scipy.stats.ncx2 to 1e-12 relative (1e-10 for alpha
+    below 1e-4, where 1 - chndtr just above the switch to the survival function limits it). One Gaussian
     (``weights`` of shape (1,)) runs the same iteration in float arithmetic.
 
     Parameters
