@@ -402,7 +402,8 @@ def certified_radius(
             break
         idx = np.flatnonzero(active)
         dk = d[idx]
-        log_h, slope = _log_bound_and_slope(dk, w[idx], [(lam[idx], nc[idx]) for lam, nc in tests])
+        log_h, slope = _log_bound_and_slope(dk, w[idx], [(lam[idx], nc[idx]) for lam, nc in tests],
+                                            alpha < _ACCURATE_BELOW)
         phi = log_h - log_alpha
         above = phi > 0.0  # the certificate fails at dk: d* > dk
         lo_k = np.where(above, dk, lo[idx])
@@ -422,20 +423,23 @@ def certified_radius(
     return float(d) if d.ndim == 0 else d
 
 
-#: Below this value of the mixture's bound, :func:`certified_radius` recomputes it with the accurate tails
-#: of :func:`_component_tails`; above it, 1 - chndtr per component (absolute error ~1e-16 each, weighted by
-#: w_i summing to 1) is accurate to ~1e-12 relative, and skips the survival function's cost on the many
-#: far-off components of a large mixture.
+#: For alpha below this, :func:`certified_radius` recomputes a bound below it with the accurate tails of
+#: :func:`_component_tails` (the survival function for tails < 1e-6). For larger alpha it takes
+#: 1 - chndtr per component throughout: its absolute error (~1e-16 each, weighted by w_i summing to 1) is
+#: ~1e-12 relative near the root, where h ~ alpha, and far below the root it cannot flip h - alpha's
+#: sign, which is all the bracket needs there; this skips the survival function's cost (~0.1 ms a call)
+#: at iterates in the far tails.
 _ACCURATE_BELOW = 1e-4
 
 
 def _log_bound_and_slope(
-    d: np.ndarray, w: np.ndarray, tests: list[tuple[np.ndarray, np.ndarray]]
+    d: np.ndarray, w: np.ndarray, tests: list[tuple[np.ndarray, np.ndarray]], accurate: bool
 ) -> tuple[np.ndarray, np.ndarray]:
     """log h(d) and d log h / dd for rows of mixtures, h the larger bound over the tests (Sigma, kappa Sigma).
 
     ``d`` (B,), ``w`` (B, C) (absent components have weight 0 and finite harmless arrays), each test a
-    (lambda_max, sum b^2) pair of (B, C) arrays.
+    (lambda_max, sum b^2) pair of (B, C) arrays; ``accurate``: recompute bounds below
+    :data:`_ACCURATE_BELOW` with the survival function's tails.
     """
     best = np.full(d.shape, -np.inf)
     slope = np.zeros(d.shape)
@@ -443,7 +447,7 @@ def _log_bound_and_slope(
         for lam, nc in tests:
             x = d[:, None] ** 2 / lam
             h = np.sum(w * (1.0 - special.chndtr(x, POSITION_DIM, nc)), axis=-1)
-            small = h < _ACCURATE_BELOW
+            small = h < _ACCURATE_BELOW if accurate else np.zeros(h.shape, dtype=bool)
             if small.any():
                 h[small] = np.sum(w[small] * _component_tails(x[small], POSITION_DIM, nc[small]), axis=-1)
             dh = np.sum(w * _ncx2_pdf_2(x, nc) * (2.0 * d[:, None] / lam), axis=-1)
@@ -471,7 +475,7 @@ def _radius_of_one(tests: list[tuple[float, float]], alpha: float, eta: float, r
         for lam, nc in tests:
             x = d * d / lam
             tail = 1.0 - float(special.chndtr(x, POSITION_DIM, nc))
-            if tail < 1e-6:  # as _component_tails
+            if tail < 1e-6 and alpha < _ACCURATE_BELOW:  # as _component_tails, as the array path
                 tail = float(stats.chi2.sf(x, POSITION_DIM) if nc <= 0.0 else stats.ncx2.sf(x, POSITION_DIM, nc))
             if tail <= 0.0:
                 lh, s = -math.inf, math.nan

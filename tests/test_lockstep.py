@@ -38,7 +38,7 @@ _EXPERIMENT = load_scenario(PAPER_EXPERIMENT)
 FIELDS = [
     "seed", "strategy", "solver", "status", "success", "end_time", "final_true_position",
     "final_estimated_position", "final_error", "final_distance", "final_nees", "infeasible_steps",
-    "fallback_steps", "steps", "nees_position", "nees_state", "nis", "record",
+    "fallback_steps", "steps", "certified_radius", "nees_position", "nees_state", "nis", "record",
 ]
 
 

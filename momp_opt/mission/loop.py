@@ -16,6 +16,7 @@ import numpy as np
 from momp_opt.config import Scenario
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.ekf import Gaussian, covariance_is_valid
+from momp_opt.estimation.mixture import position_components
 from momp_opt.mission.record import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
@@ -166,7 +167,7 @@ def run_mission(
         nis_series[k] = nis
         ind, decision = stop_test(strat, r_hat, Sigma_r)
         if rec is not None:
-            store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx)
+            store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx, scenario=sc)
         if decision.done:
             status = STATUS_DECLARED
             break
@@ -202,4 +203,5 @@ def run_mission(
     return mission_result(
         sc, strategy, seed, getattr(planner, "name", type(planner).__name__), status, k, truth.x, bel.mean,
         bel.cov, infeasible, fallback, time.perf_counter() - started, nees_pos, nees_full, nis_series, rec,
+        final_components=position_components(bel),
     )

@@ -7,6 +7,7 @@ engine. :func:`nees_stacked` is the NEES / NIS quadratic form of the consistency
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +15,7 @@ import numpy as np
 from momp_opt import criteria
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import Gaussian
+from momp_opt.estimation.mixture import GaussianMixture, position_components
 from momp_opt.models import POS, SOP_DIM, UAV_DIM
 
 STATUS_DECLARED = "declared"
@@ -44,6 +46,10 @@ class StepRecord:
     stopping_bound : (K,) 1 - F(...) of (42)
     nis : (K,) normalised innovation squared of the update
     feasible : (K,) bool, whether the planned input satisfied (8)
+    certified_radius : (K,) m, d*(k): the smallest d for which the certificate (42) holds at 1 - alpha
+        on the belief at k (its mixture form for a Gaussian-mixture belief, with the scenario's
+        ``planner.stop_inflation``; :func:`momp_opt.criteria.certified_radius`). The mission may declare
+        at k exactly when d*(k) <= d. Optional when constructing: NaN-filled if not given.
     """
 
     t: np.ndarray
@@ -57,6 +63,11 @@ class StepRecord:
     stopping_bound: np.ndarray
     nis: np.ndarray
     feasible: np.ndarray
+    certified_radius: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.certified_radius is None:  # a record built without it (e.g. from an older steps.csv)
+            self.certified_radius = np.full(np.shape(self.t), np.nan)
 
     def as_columns(self) -> dict[str, np.ndarray]:
         """Flat named columns for CSV export."""
@@ -71,6 +82,7 @@ class StepRecord:
             "theta": self.input[:, 1],
             "indicator": self.indicator,
             "stopping_bound": self.stopping_bound,
+            "certified_radius": self.certified_radius,
             "nis": self.nis,
             "feasible": self.feasible.astype(int),
         }
@@ -94,7 +106,8 @@ class MissionResult:
     ----------
     seed, strategy, solver : identification
     status : ``declared``, ``timeout`` or ``diverged``
-    success : bool, true final position within d of the waypoint
+    success : bool, true final position within d of the waypoint, whatever the status (Table II's
+        success; :attr:`declared_success` is Section V's)
     end_time : float, s (the declaration time, the timeout, or the divergence time)
     final_error : ||r_hat - r|| at the end (m)
     final_distance : ||r - r_t|| at the end (m)
@@ -103,6 +116,9 @@ class MissionResult:
     fallback_steps : steps where a solver failed and its fallback planned
     steps : number of planning steps taken
     wall_time : s
+    certified_radius : float, m: d* of the final belief, the smallest d for which the certificate (42)
+        (its mixture form for a Gaussian-mixture belief) holds at 1 - alpha — how close the mission
+        could certify it came; NaN for a diverged mission (and for results stored before it existed)
     nees_position : (steps + 1,) position NEES after each update (chi-square, 2 dof, if consistent)
     nees_state : (steps + 1,) full joint-state NEES (chi-square, n dof)
     nis : (steps + 1,) pseudorange NIS (chi-square, m + 1 dof)
@@ -124,6 +140,7 @@ class MissionResult:
     fallback_steps: int
     steps: int
     wall_time: float
+    certified_radius: float = math.nan
     nees_position: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     nees_state: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     nis: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
@@ -134,6 +151,11 @@ class MissionResult:
         """Whether the planner declared the mission complete."""
         return self.status == STATUS_DECLARED
 
+    @property
+    def declared_success(self) -> bool:
+        """Section V's success: declared complete and truly within d (a timeout or divergence fails)."""
+        return self.declared and bool(self.success)
+
     def summary_row(self) -> dict:
         """Scalar fields, for tables."""
         return {
@@ -143,6 +165,7 @@ class MissionResult:
             "status": self.status,
             "declared": self.declared,
             "success": self.success,
+            "declared_success": self.declared_success,
             "end_time": self.end_time,
             "final_true_x": float(self.final_true_position[0]),
             "final_true_y": float(self.final_true_position[1]),
@@ -151,6 +174,7 @@ class MissionResult:
             "final_error": self.final_error,
             "final_distance": self.final_distance,
             "final_nees": self.final_nees,
+            "certified_radius": self.certified_radius,
             "infeasible_steps": self.infeasible_steps,
             "fallback_steps": self.fallback_steps,
             "steps": self.steps,
@@ -175,11 +199,18 @@ def mission_result(
     nees_full: np.ndarray,
     nis_series: np.ndarray,
     record: StepRecord | None = None,
+    *,
+    final_components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> MissionResult:
     """Assemble the :class:`MissionResult` of a finished mission (shared by run_mission and the lockstep engine).
 
     ``k`` is the number of steps taken; ``x_true``, ``mean`` and ``cov`` are the final truth and
     belief; the per-step series are cut to their first k + 1 entries (copied).
+
+    ``final_components`` is the final belief's UAV-position marginal as mixture components
+    (w (C,), r_hat (C, 2), Sigma_r (C, 2, 2)), :func:`momp_opt.estimation.mixture.position_components`;
+    by default the one Gaussian (``mean``, ``cov``). The result's ``certified_radius`` is d* of those
+    components (:func:`certified_radius_of`), NaN for a diverged mission.
     """
     r_true = x_true[POS].copy()
     r_hat = mean[POS].copy()
@@ -189,6 +220,12 @@ def mission_result(
     else:
         nees = float(err @ np.linalg.solve(cov[POS, POS], err))
     final_distance = float(np.linalg.norm(r_true - sc.waypoint))
+    if status == STATUS_DIVERGED:
+        certified = float("nan")
+    else:
+        if final_components is None:
+            final_components = (np.ones(1), mean[None, POS], cov[None, POS, POS])
+        certified = certified_radius_of(sc, *final_components)
     return MissionResult(
         seed=seed,
         strategy=strategy,
@@ -205,11 +242,22 @@ def mission_result(
         fallback_steps=int(fallback),
         steps=int(k),
         wall_time=wall_time,
+        certified_radius=certified,
         nees_position=nees_pos[: k + 1].copy(),
         nees_state=nees_full[: k + 1].copy(),
         nis=nis_series[: k + 1].copy(),
         record=record,
     )
+
+
+def certified_radius_of(sc: Scenario, weights: np.ndarray, r_hat: np.ndarray, Sigma_r: np.ndarray) -> float:
+    """d* of a belief's position components at the scenario's waypoint, alpha and ``planner.stop_inflation``.
+
+    :func:`momp_opt.criteria.certified_radius` with the certificate :meth:`momp_opt.strategies.Strategy.stop`
+    applies (on Sigma_r and, for kappa != 1, on kappa Sigma_r); NaN for a belief whose position marginal
+    is not finite. The one place the record and the result compute it, so both agree bit for bit.
+    """
+    return float(criteria.certified_radius(weights, r_hat, Sigma_r, sc.waypoint, sc.alpha, sc.planner.stop_inflation))
 
 
 def sop_position_index(m: int) -> np.ndarray:
@@ -232,12 +280,13 @@ def allocate_record(rows: int, m: int) -> StepRecord:
         stopping_bound=np.full(rows, nan),
         nis=np.full(rows, nan),
         feasible=np.ones(rows, dtype=bool),
+        certified_radius=np.full(rows, nan),
     )
 
 
 def store_step(
-    rec: StepRecord, k: int, t: float, x_true: np.ndarray, bel: Gaussian, indicator: float, bound: float,
-    nis: float, sop_pos_idx: np.ndarray,
+    rec: StepRecord, k: int, t: float, x_true: np.ndarray, bel: Gaussian | GaussianMixture, indicator: float,
+    bound: float, nis: float, sop_pos_idx: np.ndarray, *, scenario: Scenario,
 ) -> None:
     """Fill row k of ``rec`` after the update at t = k T (the input columns are set once planned).
 
@@ -247,14 +296,17 @@ def store_step(
     k : int
     t : float
     x_true : (n,) true joint state x(k)
-    bel : Gaussian
-        The posterior x_hat(k|k), Sigma(k|k) of the estimator (13)-(14).
+    bel : Gaussian or GaussianMixture
+        The posterior x_hat(k|k), Sigma(k|k) of the estimator (13)-(14) (a mixture's moment-matched
+        mean and covariance are recorded; its components give the certified radius).
     indicator, bound : float
         The indicator of (48) and the certificate of (42) (NaN where not evaluated).
     nis : float
         Normalised innovation squared of the update at k.
     sop_pos_idx : (m, 2) int
         :func:`sop_position_index` of the scenario.
+    scenario : Scenario
+        For the certified radius d*(k) (:func:`certified_radius_of` of ``bel``'s position components).
     """
     rec.t[k] = t
     rec.truth[k] = x_true[:UAV_DIM]
@@ -265,6 +317,7 @@ def store_step(
     rec.indicator[k] = indicator
     rec.stopping_bound[k] = bound
     rec.nis[k] = nis
+    rec.certified_radius[k] = certified_radius_of(scenario, *position_components(bel))
 
 
 def trim_record(rec: StepRecord, rows: int) -> StepRecord:

@@ -118,6 +118,7 @@ def record_from_steps_csv(path: str | Path) -> StepRecord:
         stopping_bound=cols.get("stopping_bound", nan),
         nis=cols.get("nis", nan),
         feasible=cols.get("feasible", np.ones(K)).astype(bool),
+        certified_radius=cols.get("certified_radius", nan),  # absent from steps.csv written before it existed
     )
 
 
@@ -174,8 +175,13 @@ def load_run(path: str | Path) -> MissionResult | StepRecord:
         final_error=float(row["final_error"]), final_distance=float(row["final_distance"]),
         final_nees=float(row["final_nees"]), infeasible_steps=int(row["infeasible_steps"]),
         fallback_steps=int(row["fallback_steps"]), steps=int(row["steps"]), wall_time=float(row["wall_time"]),
-        record=record,
+        certified_radius=_float_or_nan(row.get("certified_radius")), record=record,
     )
+
+
+def _float_or_nan(value: object) -> float:
+    """A number of ``mission.json``; NaN for ``null`` (an undefined value) or a field it lacks."""
+    return float("nan") if value is None else float(value)
 
 
 def load_runs(paths: Sequence[str | Path]) -> dict[str, MissionResult | StepRecord]:
