@@ -173,7 +173,7 @@ def run_mission(
         ind, decision = stop_test(strat, r_hat, Sigma_r, components)
         declare = rule.declare(k, decision)
         if rec is not None:
-            store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx)
+            store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx, scenario=sc)
         if declare:
             status = STATUS_DECLARED
             break
@@ -209,4 +209,5 @@ def run_mission(
     return mission_result(
         sc, strategy, seed, getattr(planner, "name", type(planner).__name__), status, k, truth.x, bel.mean,
         bel.cov, infeasible, fallback, time.perf_counter() - started, nees_pos, nees_full, nis_series, rec,
+        final_components=position_components(bel),
     )
