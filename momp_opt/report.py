@@ -36,6 +36,8 @@ from momp_opt.plots.study import (
     alpha_targets,
     declared_precision_figure,
     declared_precision_interval,
+    declared_precision_lower,
+    declared_success_interval,
     frmsd_figure,
     mission_time_figure,
     nees_figure,
@@ -147,6 +149,24 @@ def metrics_table(cells: Sequence[ResultsCell]) -> str:
     return _table("metrics", header, rows, text_cols=2)
 
 
+def certificate_table(cells: Sequence[ResultsCell]) -> str:
+    """Both success definitions, the declared precision and its lower bound, and the certified radius d*."""
+    header = ["cell", "strategy", "success: within d at the end (Table II) [95 % CI]",
+              "success: declared and within d (Section V) [95 % CI]", "declared precision [95 % CI]",
+              "declared precision >= (95 % Clopper-Pearson)", "median d* [m]", "median d* of the timeouts [m]"]
+    rows = []
+    for c in cells:
+        for s in c.strategies:
+            m = c.summary["strategies"][s]
+            lo, hi = (m.get("success_ci95") or [math.nan, math.nan])[:2]
+            prec, plo, phi, _ = declared_precision_interval(c, s)
+            rows.append([c.label, strategy_label(s), _pct(m.get("success_rate", math.nan), lo, hi),
+                         _pct(*declared_success_interval(c, s)), _pct(prec, plo, phi),
+                         _pct(declared_precision_lower(c, s)), _fmt(m.get("median_certified_radius_m")),
+                         _fmt(m.get("median_certified_radius_timeout_m"))])
+    return _table("certificate", header, rows, text_cols=2)
+
+
 def paired_table(cells: Sequence[ResultsCell]) -> str:
     """Exact McNemar tests on success between strategies of the same cell (same seeds)."""
     rows = []
@@ -239,11 +259,22 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         "<h2>Cells</h2>",
         cells_table(cells),
         "<h2>Results</h2>",
-        "<p>Success: true final position within d. Declared precision: share of missions declared complete "
+        "<p>Success: true final position within d at the end (Table II). Declared precision: share of missions "
+        "declared complete "
         "that are truly within d. Mean time counts a timeout at the timeout. Lost: missions ending more than "
         "1 km off. NEES in band: share of time points where the run-averaged position NEES lies in its "
         "95 % chi-square band.</p>",
         metrics_table(cells),
+        "<h2>Success and the certificate</h2>",
+        "<p>Two definitions of success: <em>within d at the end</em> is Table II's (the true final position "
+        "within d of the waypoint, whatever the mission's status; the success column above), <em>declared and "
+        "within d</em> is Section V's text (declared complete and truly within d; a timeout or a divergence "
+        "fails). Declared precision &ge;: the one-sided 95 % Clopper-Pearson lower bound of the share of "
+        "declared missions truly within d (Theorem IV.2 promises at least 1 - alpha). d*: the certified radius "
+        "at the end, the smallest distance for which the final belief passes the certificate (42) at 1 - alpha "
+        "(its mixture form for a Gaussian-mixture belief), median over the missions (diverged ones have none) "
+        "and over the missions that timed out: how close they could certify they came.</p>",
+        certificate_table(cells),
         "<h2>Paired tests</h2>",
         "<p>Exact McNemar tests on success between strategies flown on the same seeds "
         "(common random numbers).</p>",

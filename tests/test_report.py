@@ -131,7 +131,7 @@ def test_report_of_a_sweep_holds_every_table_and_figure(sweep_dir, tmp_path):
     assert path == tmp_path / "out" / REPORT_NAME
     page = _parse(path)
     assert "paper_sim" in page.title
-    assert set(page.tables) == {"cells", "metrics", "paired"}
+    assert set(page.tables) == {"cells", "metrics", "certificate", "paired"}
     cells = load_results(sweep_dir)
     cell_rows = page.tables["cells"][1:]
     assert [r[0] for r in cell_rows] == ["ekf-kappa1", "ekf-kappa1.5"]

@@ -31,7 +31,7 @@ from momp_opt.plots._common import (
     strategy_label,
     warn_missing,
 )
-from momp_opt.study import wilson_interval
+from momp_opt.study import clopper_pearson_lower, wilson_interval
 
 _DESCRIPTORS = ("solver", "horizon", "estimator", "scenario")
 _ORDER = ("scenario", "solver", "horizon", "estimator")  # order in a tick label
@@ -150,6 +150,41 @@ def declared_precision_interval(cell: ResultsCell, strategy: str) -> tuple[float
     k, n = counts
     lo, hi = wilson_interval(k, n)
     return k / n, lo, hi, n
+
+
+def completed_missions(cell: ResultsCell, strategy: str) -> int | None:
+    """Missions of one strategy that ran (error rows left out): from ``runs.csv``, else ``runs - errors`` of
+    the summary; None if neither records them."""
+    if cell.runs:
+        return sum(r.get("status") != "error" for r in cell.rows(strategy))
+    m = cell.summary["strategies"][strategy]
+    try:
+        return int(m["runs"]) - int(m.get("errors", 0))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def declared_success_interval(cell: ResultsCell, strategy: str) -> tuple[float, float, float]:
+    """Section V's success rate (declared and truly within d) with its 95 % Wilson interval.
+
+    Counted as :func:`declared_counts` counts (declared missions within d) over the missions that ran
+    (:func:`completed_missions`), so a results directory written before the column existed gives it too.
+
+    Returns
+    -------
+    (rate, lo, hi); NaN when nothing is recorded.
+    """
+    counts, n = declared_counts(cell, strategy), completed_missions(cell, strategy)
+    if counts is None or not n:
+        return float("nan"), float("nan"), float("nan")
+    lo, hi = wilson_interval(counts[0], n)
+    return counts[0] / n, lo, hi
+
+
+def declared_precision_lower(cell: ResultsCell, strategy: str) -> float:
+    """The declared precision's one-sided 95 % Clopper-Pearson lower bound (NaN when nothing was declared)."""
+    counts = declared_counts(cell, strategy)
+    return float("nan") if counts is None else clopper_pearson_lower(*counts)
 
 
 def alpha_targets(cells: Sequence[ResultsCell]) -> list[float | None]:

@@ -11,6 +11,7 @@ from momp_opt.study.executors import EXECUTORS, SCHEDULER_TIMEOUT_S, SchedulerUn
 from momp_opt.study.families import FamilySpec, family_from_dict
 from momp_opt.study.metrics import (
     LOST_DISTANCE_M,
+    clopper_pearson_lower,
     consistency_series,
     mcnemar_exact,
     scenario_sha256,
@@ -53,8 +54,8 @@ __all__ = [
     "PAPER_TABLE_II", "RUN_COLUMNS", "SCHEDULER_TIMEOUT_S", "SERIES_KEYS", "SERIES_STRIDE", "Cell", "CellResult",
     "FamilySpec", "MissionOutput", "MonteCarloResult", "ResultStore", "ResultsError", "SchedulerUnreachable",
     "StoreError", "SweepInterrupted", "SweepOutcome", "SweepSpec", "WorkUnit", "cell_label", "cell_summaries",
-    "code_version", "config_hash", "consistency_series", "execute_unit", "export_cells", "family_from_dict",
-    "format_table", "load_sweep", "make_units", "mcnemar_exact", "mission_key", "read_summary", "run_monte_carlo",
-    "run_sweep", "safe_name", "scenario_sha256", "series_matrix", "single_cell_sweep", "strategy_metrics",
-    "summarize", "sweep_from_dict", "wilson_interval",
+    "clopper_pearson_lower", "code_version", "config_hash", "consistency_series", "execute_unit", "export_cells",
+    "family_from_dict", "format_table", "load_sweep", "make_units", "mcnemar_exact", "mission_key", "read_summary",
+    "run_monte_carlo", "run_sweep", "safe_name", "scenario_sha256", "series_matrix", "single_cell_sweep",
+    "strategy_metrics", "summarize", "sweep_from_dict", "wilson_interval",
 ]

@@ -50,6 +50,19 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     return max(0.0, min(centre - half, p)), min(1.0, max(centre + half, p))
 
 
+def clopper_pearson_lower(successes: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson (exact binomial) lower confidence bound for a proportion.
+
+    The p_lo with P(Binomial(n, p_lo) >= successes) = 1 - confidence, i.e. the (1 - confidence)
+    quantile of Beta(successes, n - successes + 1); 0 when successes = 0, NaN when n = 0.
+    """
+    if n == 0:
+        return float("nan")
+    if successes == 0:
+        return 0.0
+    return float(stats.beta.ppf(1.0 - confidence, successes, n - successes + 1))
+
+
 def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, Any]:
     """Exact McNemar test of paired binary outcomes (success of two strategies on the same seeds).
 
@@ -100,6 +113,20 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
     missions ending more than 1 km off. ``mean_time_s`` counts a mission that did not declare —
     timed out or diverged — at the timeout, as the paper counts its failures (MOMP's 200.00 s):
     a filter that diverges after 0.25 s must not make a strategy look fast.
+
+    Two success definitions, each with its 95 % Wilson interval:
+
+    - ``success_rate`` / ``success_ci95``: the true final position within d, whatever the status —
+      Table II's (what the paper's table counts; the key name is kept for compatibility);
+    - ``declared_success_rate`` / ``declared_success_ci95``: declared complete *and* truly within d,
+      Section V's text (a timeout or a divergence is a failure).
+
+    ``declared_precision`` is the share of declared missions truly within d (Theorem IV.2 promises
+    at least 1 - alpha for a consistent filter), ``declared_precision_lower95`` its one-sided 95 %
+    Clopper-Pearson lower bound. ``median_certified_radius_m`` is the median over the missions of d*
+    at the end, the smallest d the final belief certifies at 1 - alpha (diverged missions, NaN, left
+    out), ``median_certified_radius_timeout_m`` the same over the timeouts: how close the missions
+    that never declared came. Both are NaN for rows without the column (results stored before it).
     """
     n = len(rows)
     ok = [r for r in rows if r["status"] != "error"]
@@ -111,8 +138,11 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
     dist = np.array([r["final_distance"] for r in ok], dtype=float)
     nees = np.array([r["final_nees"] for r in ok], dtype=float)
     declared = status == STATUS_DECLARED
+    declared_success = declared & success  # from status and success, so rows stored before the column count too
+    certified = np.array([_number(r.get("certified_radius")) for r in ok], dtype=float)
     n_ok = len(ok)
     lo, hi = wilson_interval(int(success.sum()), n_ok)
+    dlo, dhi = wilson_interval(int(declared_success.sum()), n_ok)
     kept = dist <= LOST_DISTANCE_M
     finite_nees = nees[np.isfinite(nees)]
     pos_series = series_matrix(ok, "nees_position")
@@ -130,6 +160,11 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
         "lost": int((~kept).sum()),
         "declared_rate": float(declared.mean()) if n_ok else float("nan"),
         "declared_precision": float(success[declared].mean()) if declared.any() else float("nan"),
+        "declared_precision_lower95": clopper_pearson_lower(int(declared_success.sum()), int(declared.sum())),
+        "declared_success_rate": float(declared_success.mean()) if n_ok else float("nan"),
+        "declared_success_ci95": [dlo, dhi],
+        "median_certified_radius_m": _nanmedian(certified),
+        "median_certified_radius_timeout_m": _nanmedian(certified[status == STATUS_TIMEOUT]),
         "timeout_rate": float((status == STATUS_TIMEOUT).mean()) if n_ok else float("nan"),
         "diverged": int((status == STATUS_DIVERGED).sum()),
         "errors": n - n_ok,
@@ -195,6 +230,16 @@ def scenario_sha256(scenario: Scenario) -> str:
 
     text = json.dumps(scenario_to_dict(scenario), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _number(value: Any) -> float:
+    """A row's number as float: NaN for None (NULL in a store, a column absent from an old row) or ""."""
+    return float("nan") if value is None or value == "" else float(value)
+
+
+def _nanmedian(a: np.ndarray) -> float:
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if a.size else float("nan")
 
 
 def _nanmean(a: np.ndarray) -> float:

@@ -19,7 +19,9 @@ Tables
     (sweep, cell, strategy, solver, horizon, estimator, seed, environment), ``code_version``,
     ``wall_time``, ``error`` (the traceback if the mission raised, status ``error``) and
     ``series``: the NEES/NIS time series (every :data:`momp_opt.study.spec.SERIES_STRIDE` steps) as a
-    compressed ``.npz`` blob.
+    compressed ``.npz`` blob. Columns added since a database was created (:data:`ADDED_COLUMNS`:
+    ``declared_success``, ``certified_radius``) are added to it when it is opened for writing; read
+    only, a database without them gives NULL (None) there.
 ``trajectories``
     Optional per-step records (:class:`momp_opt.mission.StepRecord`) as compressed ``.npz``.
 """
@@ -49,13 +51,15 @@ SCHEMA_VERSION = 1
 MISSION_COLUMNS: dict[str, str] = {
     "sweep": "TEXT", "cell": "TEXT", "config_hash": "TEXT", "scenario": "TEXT", "environment": "INTEGER",
     "strategy": "TEXT", "solver": "TEXT", "horizon": "INTEGER", "estimator": "TEXT", "seed": "INTEGER",
-    "status": "TEXT", "declared": "INTEGER", "success": "INTEGER", "end_time": "REAL",
-    "final_true_x": "REAL", "final_true_y": "REAL", "final_est_x": "REAL", "final_est_y": "REAL",
-    "final_error": "REAL", "final_distance": "REAL", "final_nees": "REAL", "infeasible_steps": "INTEGER",
-    "fallback_steps": "INTEGER", "steps": "INTEGER", "wall_time": "REAL", "error": "TEXT",
-    "code_version": "TEXT", "finished_at": "REAL",
+    "status": "TEXT", "declared": "INTEGER", "success": "INTEGER", "declared_success": "INTEGER",
+    "end_time": "REAL", "final_true_x": "REAL", "final_true_y": "REAL", "final_est_x": "REAL", "final_est_y": "REAL",
+    "final_error": "REAL", "final_distance": "REAL", "final_nees": "REAL", "certified_radius": "REAL",
+    "infeasible_steps": "INTEGER", "fallback_steps": "INTEGER", "steps": "INTEGER", "wall_time": "REAL",
+    "error": "TEXT", "code_version": "TEXT", "finished_at": "REAL",
 }
-_BOOL_COLUMNS = ("declared", "success")
+#: Mission columns a database of the same schema version may lack (it was created before they existed).
+ADDED_COLUMNS: tuple[str, ...] = ("declared_success", "certified_radius")
+_BOOL_COLUMNS = ("declared", "success", "declared_success")
 
 
 class StoreError(RuntimeError):
@@ -90,6 +94,7 @@ class ResultStore:
 
     def __init__(self, path: str | Path, create: bool = True):
         self.path = Path(path)
+        self._absent: list[str] = []  # ADDED_COLUMNS this (read-only) database lacks
         if self.path.is_dir():
             raise StoreError(f"results database {str(self.path)!r} is a directory, not a file")
         exists = self.path.exists()
@@ -130,6 +135,9 @@ class ResultStore:
             tables = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
             if tables or not fresh:
                 self._check_schema()
+                for name in self._absent:  # a database created before these columns existed
+                    self._conn.execute(f"ALTER TABLE missions ADD COLUMN {name} {MISSION_COLUMNS[name]}")
+                self._absent = []
             else:
                 self._create_tables()
         except BaseException:
@@ -209,6 +217,12 @@ class ResultStore:
         ok = self._conn.execute("PRAGMA quick_check").fetchone()[0]
         if ok != "ok":
             raise StoreError(f"{str(self.path)!r} is corrupt (sqlite quick_check: {ok})")
+        have = {r[1] for r in self._conn.execute("PRAGMA table_info(missions)")}
+        lacking = [c for c in MISSION_COLUMNS if c not in have]
+        if any(c not in ADDED_COLUMNS for c in lacking):
+            raise StoreError(f"{str(self.path)!r} is a damaged momp-opt results database (table missions lacks "
+                             f"columns {lacking})")
+        self._absent = lacking
 
     def close(self) -> None:
         """Close the connection (rows are already committed)."""
@@ -306,7 +320,7 @@ class ResultStore:
             Also decode the NEES/NIS series into ``_nees_position`` etc. (as Monte Carlo rows carry).
         """
         cols = ["key", *MISSION_COLUMNS] + (["series"] if series else [])
-        query = f"SELECT {', '.join(cols)} FROM missions"
+        query = f"SELECT {', '.join(f'NULL AS {c}' if c in self._absent else c for c in cols)} FROM missions"
         args: tuple = ()
         if cell is not None:
             query += " WHERE config_hash = ?"

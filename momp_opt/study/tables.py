@@ -17,7 +17,13 @@ LABELS = {"naive": "Naive", "momp": "MOMP", "adaptive": "Adaptive MOMP"}
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    """Table II's layout (Time, FRMSE, FRMSD, Success) plus the extra columns, as text."""
+    """Table II's layout (Time, FRMSE, FRMSD, Success) plus the extra columns, as text.
+
+    Then a second table (at most 120 columns for the paper's labels) with both success definitions —
+    Table II's (within d at the end, whatever the status) and Section V's (declared and within d) —
+    with their Wilson intervals, the declared precision's one-sided 95 % Clopper-Pearson lower bound
+    and the median certified radius d* at the end, over all missions and over the timeouts.
+    """
     # the paper's labels fit 15 columns; a registered strategy's name may need more
     w = max([15, *(len(LABELS.get(n, n)) + 1 for n in summary["strategies"])])
     head = (f"{'Strategy':<{w}}{'Time [s]':>9}{'FRMSE [m]':>11}{'FRMSD [m]':>11}{'Success [%]':>13}"
@@ -37,6 +43,8 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append("FRMSE / FRMSD without the missions ending more than 1 km off (lost): "
                  + "; ".join(f"{LABELS.get(n, n)} {m['frmse_m_excl_lost']:.1f} / {m['frmsd_m_excl_lost']:.1f} m "
                              f"({m['lost']} lost)" for n, m in summary["strategies"].items()))
+    lines.append("")
+    lines += _success_table(summary, w)
     if summary.get("paired"):
         lines.append("")
         lines.append("Paired exact McNemar tests on success (same seeds):")
@@ -45,6 +53,45 @@ def format_table(summary: dict[str, Any]) -> str:
             lines.append(f"  {LABELS.get(a, a)} vs {LABELS.get(b, b)}: only first {t['only_first']}, "
                          f"only second {t['only_second']}, p = {t['p_value']:.3g}")
     return "\n".join(lines)
+
+
+def _success_table(summary: dict[str, Any], w: int) -> list[str]:
+    """Both success definitions, the declared precision's lower bound and the certified radius, as lines."""
+    nan = float("nan")
+    head = (f"{'Strategy':<{w}}{'Within d [%]':>13}{'95% CI':>15}{'Decl.+within [%]':>18}{'95% CI':>15}"
+            f"{'Prec. >=':>10}{'med. d* [m]':>12}{'d* timeouts [m]':>16}")
+    lines = [head, "-" * len(head)]
+    for name, m in summary["strategies"].items():
+        lines.append(
+            f"{LABELS.get(name, name):<{w}}{_pct_plain(m.get('success_rate', nan)):>13}"
+            f"{_interval(m.get('success_ci95')):>15}{_pct_plain(m.get('declared_success_rate', nan)):>18}"
+            f"{_interval(m.get('declared_success_ci95')):>15}{_pct(m.get('declared_precision_lower95', nan)):>10}"
+            f"{_metres(m.get('median_certified_radius_m', nan)):>12}"
+            f"{_metres(m.get('median_certified_radius_timeout_m', nan)):>16}"
+        )
+    lines += [
+        "Within d: true final position within d, whatever the status (Table II's success). Decl.+within: declared",
+        "complete and truly within d (Section V; a timeout or a divergence fails). Prec. >=: one-sided 95 %",
+        "Clopper-Pearson lower bound of the declared precision. d*: the smallest d the final belief certifies at",
+        "1 - alpha by (42), median over the missions (diverged left out) and over the timeouts.",
+    ]
+    return lines
+
+
+def _pct_plain(x: float | None) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def _interval(ci: Any) -> str:
+    try:
+        lo, hi = (float(v) for v in ci)
+    except (TypeError, ValueError):
+        return "-"
+    return "-" if not (np.isfinite(lo) and np.isfinite(hi)) else f"[{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _metres(x: float | None) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.2f}"
 
 
 def _pct(x: float) -> str:
