@@ -13,5 +13,6 @@ STUDIES: dict[str, str] = {
     "benchmark-executors": "momp_opt.studies.benchmark_executors",
     "nlp-timing": "momp_opt.studies.nlp_timing",
     "benchmark-step": "momp_opt.studies.benchmark_step",
+    "benchmark-gsf": "momp_opt.studies.benchmark_gsf",
 }
 """``momp study`` names -> modules."""
