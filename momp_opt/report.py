@@ -4,9 +4,10 @@
 ``consistency.npz``) or a parent directory whose subdirectories are such directories (the cells of a
 sweep, e.g. ``momp results DB --export DIR``), and writes one HTML page (``report.html`` by default):
 the cells' settings, the Table II metrics per cell and strategy (success and declared precision with
-95 % Wilson intervals), the paired exact McNemar tests, and the study figures of
-:mod:`momp_opt.plots.study` embedded as base64 PNG; data the page lacks (an absent ``runs.csv`` or
-``consistency.npz``, an unrecorded scenario) is listed at its top.
+95 % Wilson intervals), both success definitions (Table II's and Section V's) with the declared
+precision's Clopper-Pearson lower bound and the median certified radius d*, the paired exact McNemar
+tests, and the study figures of :mod:`momp_opt.plots.study` embedded as base64 PNG; data the page
+lacks (an absent ``runs.csv`` or ``consistency.npz``, an unrecorded scenario) is listed at its top.
 The page loads nothing from the network (inline CSS, no scripts, data: URIs only).
 """
 
