@@ -59,15 +59,15 @@ def _success_table(summary: dict[str, Any], w: int) -> list[str]:
     """Both success definitions, the declared precision's lower bound and the certified radius, as lines."""
     nan = float("nan")
     head = (f"{'Strategy':<{w}}{'Within d [%]':>13}{'95% CI':>15}{'Decl.+within [%]':>18}{'95% CI':>15}"
-            f"{'Prec. >=':>10}{'med. d* [m]':>12}{'d* timeouts [m]':>16}")
+            f"{'Prec. >=':>11}{'med. d* [m]':>13}{'d* timeouts [m]':>17}")
     lines = [head, "-" * len(head)]
     for name, m in summary["strategies"].items():
         lines.append(
             f"{LABELS.get(name, name):<{w}}{_pct_plain(m.get('success_rate', nan)):>13}"
             f"{_interval(m.get('success_ci95')):>15}{_pct_plain(m.get('declared_success_rate', nan)):>18}"
-            f"{_interval(m.get('declared_success_ci95')):>15}{_pct(m.get('declared_precision_lower95', nan)):>10}"
-            f"{_metres(m.get('median_certified_radius_m', nan)):>12}"
-            f"{_metres(m.get('median_certified_radius_timeout_m', nan)):>16}"
+            f"{_interval(m.get('declared_success_ci95')):>15}{_pct(m.get('declared_precision_lower95', nan)):>11}"
+            f"{_metres(m.get('median_certified_radius_m', nan)):>13}"
+            f"{_metres(m.get('median_certified_radius_timeout_m', nan)):>17}"
         )
     lines += [
         "Within d: true final position within d, whatever the status (Table II's success). Decl.+within: declared",
