@@ -280,15 +280,6 @@ def mixture_indicator_condition(
     return float(s) if np.ndim(s) == 0 else s
 
 
-def _ncx2_pdf_2(x: np.ndarray, nc: np.ndarray) -> np.ndarray:
-    """Density of the noncentral chi-square with 2 degrees of freedom: 1/2 e^{-(x + nc)/2} I_0(sqrt(nc x)).
-
-    Written with the scaled Bessel function i0e(z) = e^{-z} I_0(z), so that it neither overflows nor
-    underflows early: 1/2 exp(-(sqrt x - sqrt nc)^2 / 2) i0e(sqrt(nc x)).
-    """
-    return 0.5 * np.exp(-0.5 * (np.sqrt(x) - np.sqrt(nc)) ** 2) * special.i0e(np.sqrt(nc * x))
-
-
 def certified_radius(
     weights: np.ndarray,
     r_hat: np.ndarray,
@@ -397,28 +388,33 @@ def certified_radius(
     log_alpha = math.log(alpha)
     d = np.sqrt(lo * hi)  # the geometric mean of the bracket: fewer steps than either end
     active = ok & (hi > lo)
-    for _ in range(max_iter):
-        if not active.any():
-            break
-        idx = np.flatnonzero(active)
-        dk = d[idx]
-        log_h, slope = _log_bound_and_slope(dk, w[idx], [(lam[idx], nc[idx]) for lam, nc in tests],
-                                            alpha < _ACCURATE_BELOW)
-        phi = log_h - log_alpha
-        above = phi > 0.0  # the certificate fails at dk: d* > dk
-        lo_k = np.where(above, dk, lo[idx])
-        hi_k = np.where(above, hi[idx], dk)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+    accurate = alpha < _ACCURATE_BELOW
+    parts = [(1.0 / lam, nc, np.sqrt(nc)) for lam, nc in tests]  # per test: 1/lambda_i, nc_i, sqrt(nc_i)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(max_iter):
+            rows = np.flatnonzero(active)
+            if not rows.size:
+                break
+            if rows.size == active.size:  # a single mixture, or every row still iterating: no copies
+                idx, dk, w_k, parts_k = slice(None), d, w, parts
+            else:
+                idx = rows
+                dk, w_k, parts_k = d[idx], w[idx], [tuple(a[idx] for a in part) for part in parts]
+            log_h, slope = _log_bound_and_slope(dk, w_k, parts_k, accurate)
+            phi = log_h - log_alpha
+            above = phi > 0.0  # the certificate fails at dk: d* > dk
+            lo_k = np.where(above, dk, lo[idx])
+            hi_k = np.where(above, hi[idx], dk)
             # Newton on log h - log alpha as a function of t = d^2 (nearly linear there: exactly so for
             # one central component), mapped back to d
             newton = np.sqrt(dk * dk - phi * (2.0 * dk) / slope)
             step = dk - newton
-        inside = np.isfinite(newton) & (newton >= lo_k) & (newton <= hi_k)
-        exact = phi == 0.0
-        nxt = np.where(exact, dk, np.where(inside, newton, 0.5 * (lo_k + hi_k)))
-        converged = (inside & (np.abs(step) <= rtol * dk)) | exact | (hi_k - lo_k <= rtol * hi_k)
-        lo[idx], hi[idx], d[idx] = lo_k, hi_k, nxt
-        active[idx[converged]] = False
+            inside = np.isfinite(newton) & (newton >= lo_k) & (newton <= hi_k)
+            exact = phi == 0.0
+            nxt = np.where(exact, dk, np.where(inside, newton, 0.5 * (lo_k + hi_k)))
+            converged = (inside & (np.abs(step) <= rtol * dk)) | exact | (hi_k - lo_k <= rtol * hi_k)
+            lo[idx], hi[idx], d[idx] = lo_k, hi_k, nxt
+            active[rows[converged]] = False
     d = np.where(ok, np.where(hi > lo, d, hi), np.nan).reshape(shape)
     return float(d) if d.ndim == 0 else d
 
@@ -433,28 +429,34 @@ _ACCURATE_BELOW = 1e-4
 
 
 def _log_bound_and_slope(
-    d: np.ndarray, w: np.ndarray, tests: list[tuple[np.ndarray, np.ndarray]], accurate: bool
+    d: np.ndarray, w: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], accurate: bool
 ) -> tuple[np.ndarray, np.ndarray]:
     """log h(d) and d log h / dd for rows of mixtures, h the larger bound over the tests (Sigma, kappa Sigma).
 
     ``d`` (B,), ``w`` (B, C) (absent components have weight 0 and finite harmless arrays), each test a
-    (lambda_max, sum b^2) pair of (B, C) arrays; ``accurate``: recompute bounds below
-    :data:`_ACCURATE_BELOW` with the survival function's tails.
+    (1 / lambda_max, sum b^2, sqrt(sum b^2)) triple of (B, C) arrays; ``accurate``: recompute bounds
+    below :data:`_ACCURATE_BELOW` with the survival function's tails. Call under ``np.errstate``
+    ignoring divide / invalid / overflow (a far iterate's h may be 0).
     """
-    best = np.full(d.shape, -np.inf)
-    slope = np.zeros(d.shape)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for lam, nc in tests:
-            x = d[:, None] ** 2 / lam
-            h = np.sum(w * (1.0 - special.chndtr(x, POSITION_DIM, nc)), axis=-1)
-            small = h < _ACCURATE_BELOW if accurate else np.zeros(h.shape, dtype=bool)
+    best = slope = None
+    for inv_lam, nc, sqrt_nc in parts:
+        x = (d * d)[:, None] * inv_lam
+        h = np.sum(w * (1.0 - special.chndtr(x, POSITION_DIM, nc)), axis=-1)
+        if accurate:
+            small = h < _ACCURATE_BELOW
             if small.any():
                 h[small] = np.sum(w[small] * _component_tails(x[small], POSITION_DIM, nc[small]), axis=-1)
-            dh = np.sum(w * _ncx2_pdf_2(x, nc) * (2.0 * d[:, None] / lam), axis=-1)
-            log_h = np.log(h)
+        sqrt_x = np.sqrt(x)
+        # the noncentral chi-square density (2 dof) 1/2 e^{-(x + nc)/2} I_0(sqrt(nc x)), written with the
+        # scaled Bessel function i0e(z) = e^{-z} I_0(z) so that it neither overflows nor underflows early
+        pdf = 0.5 * np.exp(-0.5 * (sqrt_x - sqrt_nc) ** 2) * special.i0e(sqrt_nc * sqrt_x)
+        log_h = np.log(h)
+        s = -(2.0 * d) * np.sum(w * pdf * inv_lam, axis=-1) / h
+        if best is None:
+            best, slope = log_h, s
+        else:
             take = log_h > best
-            best = np.where(take, log_h, best)
-            slope = np.where(take, -dh / h, slope)
+            best, slope = np.where(take, log_h, best), np.where(take, s, slope)
     return best, slope
 
 
