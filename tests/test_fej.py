@@ -229,3 +229,21 @@ def test_config_override_selects_fej(model):
     est = make_estimator(sc.estimator, model, sc.measurement_variances)
     assert isinstance(est, FirstEstimatesEKF) and est.name == "fej-ekf"
     np.testing.assert_array_equal(est.R, np.diag(sc.measurement_variances))
+
+
+def test_fej_ekf_flies_in_lockstep_bit_for_bit_as_run_mission():
+    """The lockstep engine keeps each mission's first estimates (the initial posterior's SOP positions)."""
+    from momp_opt.config import load_scenario
+    from momp_opt.mission.lockstep import run_lockstep, supports
+    from momp_opt.mission.loop import run_mission
+
+    sc = load_scenario("configs/paper_sim.toml").with_estimator(kind="fej-ekf").replace(timeout=15.0)
+    assert supports(sc)
+    missions = [("adaptive", 1), ("naive", 2), ("momp", 3)]
+    for (strategy, seed), res in zip(missions, run_lockstep(sc, missions), strict=True):
+        ref = run_mission(sc, strategy, seed, record=False)
+        assert (res.status, res.steps) == (ref.status, ref.steps)
+        np.testing.assert_array_equal(res.final_estimated_position, ref.final_estimated_position)
+        np.testing.assert_array_equal(res.nees_state, ref.nees_state)
+    ekf = run_mission(sc.with_estimator(kind="ekf"), "adaptive", 1, record=False)
+    assert not np.array_equal(ekf.nees_state, run_mission(sc, "adaptive", 1, record=False).nees_state)

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from momp_opt.config import Scenario
-from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
+from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked, sop_positions_of
 from momp_opt.estimation.gsf import (
     compact_slots,
     gsf_predict_stacked,
@@ -61,16 +61,16 @@ from momp_opt.strategies import Strategy
 SOLVER = "grid"
 
 
-#: Estimators the lockstep engine stacks: the paper's EKF, and the Gaussian-sum EKF with its
-#: components as one more stacked axis.
-ESTIMATORS = ("ekf", "gsf")
+#: Estimators the lockstep engine stacks: the paper's EKF, its first-estimates variant, and the
+#: Gaussian-sum EKF with its components as one more stacked axis.
+ESTIMATORS = ("ekf", "fej-ekf", "gsf")
 
 
 def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool:
     """Whether :func:`run_lockstep` handles these settings (else fly each mission with run_mission).
 
     Supported: the paper's grid search (``solver = "grid"``, greedy ``horizon = 1``, no move
-    blocking, braking when (8) is infeasible) with the paper's EKF or the Gaussian-sum EKF
+    blocking, braking when (8) is infeasible) with the paper's EKF, fej-ekf or the Gaussian-sum EKF
     (``estimator.kind`` in :data:`ESTIMATORS`, ``gsf`` with ``jacobians = "latest"``), for all
     strategies and any weight mode or stopping inflation.
     """
@@ -79,7 +79,7 @@ def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool
     return (
         solver == SOLVER
         and horizon == 1
-        and (est.kind == "ekf" or (est.kind == "gsf" and est.gsf.jacobians == "latest"))
+        and (est.kind in ("ekf", "fej-ekf") or (est.kind == "gsf" and est.gsf.jacobians == "latest"))
         and getattr(planner, "move_block", 1) == 1
         and planner.infeasible_policy == "brake"
     )
@@ -116,10 +116,18 @@ def _valid_rows(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return ok
 
 
-def _update_rows(model, R, mean, cov, z, anchor):
-    """Stacked EKF update; rows whose innovation covariance is singular come back with ``failed`` set."""
+def _update_rows(model, R, mean, cov, z, anchor, first=None):
+    """Stacked EKF update; rows whose innovation covariance is singular come back with ``failed`` set.
+
+    ``first`` (B, m, 2): the SOP positions of first-estimates Jacobians (fej-ekf), else None.
+    """
+    def update(rows: slice):
+        if first is None:  # the paper's EKF: its call, unchanged
+            return ekf_update_stacked(model, R, mean[rows], cov[rows], z[rows], anchor[rows])
+        return ekf_update_stacked(model, R, mean[rows], cov[rows], z[rows], anchor[rows], first[rows])
+
     try:
-        new_mean, new_cov, nis = ekf_update_stacked(model, R, mean, cov, z, anchor)
+        new_mean, new_cov, nis = update(slice(None))
         return new_mean, new_cov, nis, np.zeros(mean.shape[0], dtype=bool)
     except np.linalg.LinAlgError:
         pass
@@ -128,7 +136,7 @@ def _update_rows(model, R, mean, cov, z, anchor):
     failed = np.zeros(mean.shape[0], dtype=bool)
     for r in range(mean.shape[0]):  # the same kernel, one row at a time (identical bits)
         try:
-            m, c, v = ekf_update_stacked(model, R, mean[r : r + 1], cov[r : r + 1], z[r : r + 1], anchor[r : r + 1])
+            m, c, v = update(slice(r, r + 1))
         except np.linalg.LinAlgError:
             failed[r] = True
             continue
@@ -137,12 +145,19 @@ def _update_rows(model, R, mean, cov, z, anchor):
 
 
 class _EKFBank:
-    """B stacked EKF beliefs (the paper's estimator): the lockstep engine's view of its filters."""
+    """B stacked EKF beliefs (the paper's estimator): the lockstep engine's view of its filters.
 
-    def __init__(self, model: SystemModel, R: np.ndarray, priors: list):
+    With ``fej`` the first-estimates EKF: the SOP positions of the posterior of the initial update
+    are kept (:class:`momp_opt.estimation.fej.FirstEstimatesEKF`'s default) and every later update
+    evaluates H there.
+    """
+
+    def __init__(self, model: SystemModel, R: np.ndarray, priors: list, fej: bool = False):
         self.model, self.R = model, R
         self.mean = np.stack([b.mean for b in priors])
         self.cov = np.stack([b.cov for b in priors])
+        self.fej = fej
+        self.first = None
 
     def components(self, r: int):
         return None
@@ -152,19 +167,25 @@ class _EKFBank:
 
     def keep(self, keep: np.ndarray) -> None:
         self.mean, self.cov = self.mean[keep], self.cov[keep]
+        if self.first is not None:
+            self.first = self.first[keep]
 
     def predict(self, a, cos_t, sin_t) -> None:
         self.mean, self.cov = ekf_predict_stacked(self.model, self.mean, self.cov, a, cos_t, sin_t)
 
     def update(self, z, anchor):
         """Update every row; returns (nis, failed), failed rows keep their predicted belief."""
-        mean, cov, nis, failed = _update_rows(self.model, self.R, self.mean, self.cov, z, anchor)
+        mean, cov, nis, failed = _update_rows(self.model, self.R, self.mean, self.cov, z, anchor, self.first)
         self.pending = (mean, cov)
         return nis, failed
 
     def commit(self, keep: np.ndarray | None) -> None:
         mean, cov = self.pending
         self.mean, self.cov = (mean, cov) if keep is None else (mean[keep], cov[keep])
+        if self.fej and self.first is None:  # the initial update: its posterior gives the first estimates
+            self.first = sop_positions_of(self.mean, self.model.n_sops)
+        elif self.first is not None and keep is not None:
+            self.first = self.first[keep]
 
 
 class _GSFBank:
@@ -290,7 +311,7 @@ def run_lockstep(
     anchor = np.tile(np.asarray(sc.anchor.state, dtype=float), (n_total, 1))
     beliefs = [initial_belief(sc, nz) for nz in noises]
     bank = (_GSFBank(model, R, beliefs, sc.estimator.gsf) if sc.estimator.kind == "gsf"
-            else _EKFBank(model, R, beliefs))
+            else _EKFBank(model, R, beliefs, fej=sc.estimator.kind == "fej-ekf"))
     z = truth.measure_stacked(X, anchor, measurement[:, 0])
     nis, failed = bank.update(z, anchor)
     if failed.any():  # run_mission lets this first update raise; so does the lockstep path
