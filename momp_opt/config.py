@@ -713,12 +713,17 @@ def _at_least_one(value: Any, path: str) -> float:
     return x
 
 
-def _parse_stopping(table: Any, path: str) -> StoppingSettings:
-    """``[stopping]``: :class:`StoppingSettings`, every field checked, errors naming ``stopping.<field>``."""
+def _settings_table(table: Any, cls: type, path: str) -> Any:
+    """The defaults of settings dataclass ``cls`` once ``table`` is checked to be a table of its fields."""
     if not isinstance(table, Mapping):
         raise ConfigError(path, "must be a table", table)
-    d = StoppingSettings()
-    _check_keys(table, {f.name for f in dataclasses.fields(StoppingSettings)}, path)
+    _check_keys(table, {f.name for f in dataclasses.fields(cls)}, path)
+    return cls()
+
+
+def _parse_stopping(table: Any, path: str) -> StoppingSettings:
+    """``[stopping]``: :class:`StoppingSettings`, every field checked, errors naming ``stopping.<field>``."""
+    d = _settings_table(table, StoppingSettings, path)
     return StoppingSettings(
         rule=_choice(_take(table, "rule", path, d.rule), f"{path}.rule", STOP_RULES),
         confirm_steps=_integer(_take(table, "confirm_steps", path, d.confirm_steps), f"{path}.confirm_steps", 1),
@@ -745,10 +750,7 @@ def _odd_split(value: Any, path: str) -> int:
 
 def _parse_gsf(table: Any, path: str) -> GSFSettings:
     """``[estimator.gsf]``: :class:`GSFSettings`, every field checked, errors naming ``estimator.gsf.<field>``."""
-    if not isinstance(table, Mapping):
-        raise ConfigError(path, "must be a table", table)
-    d = GSFSettings()
-    _check_keys(table, {f.name for f in dataclasses.fields(GSFSettings)}, path)
+    d = _settings_table(table, GSFSettings, path)
     spread = _real(_take(table, "split_spread", path, d.split_spread), f"{path}.split_spread", positive=True)
     if spread >= 1.0:
         raise ConfigError(f"{path}.split_spread", "must be in (0, 1): a fraction of the prior's standard deviation",

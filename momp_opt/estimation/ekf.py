@@ -34,6 +34,12 @@ def symmetrize(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
+def measurement_covariance(R: np.ndarray) -> np.ndarray:
+    """R of (12) as a matrix: variances (m+1,) (anchor first) become diag(R); a matrix is kept."""
+    R = np.asarray(R, dtype=float)
+    return np.diag(R) if R.ndim == 1 else R
+
+
 def covariance_is_valid(P: np.ndarray) -> bool:
     """True when P is finite and positive definite (a Cholesky factor exists).
 
@@ -119,8 +125,7 @@ class ExtendedKalmanFilter:
 
     def __init__(self, model: SystemModel, R: np.ndarray):
         self.model = model
-        R = np.asarray(R, dtype=float)
-        self.R = np.diag(R) if R.ndim == 1 else R
+        self.R = measurement_covariance(R)
 
     def predict(self, belief: Gaussian, a: float, theta: float) -> Gaussian:
         """Propagate the belief with input u = (a, theta): x(k+1|k), Sigma(k+1|k).

@@ -53,7 +53,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from momp_opt.estimation.ekf import Gaussian, ekf_predict_stacked, ekf_update_stacked, sop_positions_of
+from momp_opt.estimation.ekf import (
+    Gaussian,
+    ekf_predict_stacked,
+    ekf_update_stacked,
+    measurement_covariance,
+    sop_positions_of,
+)
 from momp_opt.models import SystemModel
 
 #: The choices of ``first_estimate`` of :class:`FirstEstimatesEKF`.
@@ -125,8 +131,7 @@ class FirstEstimatesEKF:
         if first_estimate not in FIRST_ESTIMATES:
             raise ValueError(f"first_estimate must be one of {list(FIRST_ESTIMATES)} (got {first_estimate!r})")
         self.model = model
-        R = np.asarray(R, dtype=float)
-        self.R = np.diag(R) if R.ndim == 1 else R
+        self.R = measurement_covariance(R)
         self.first_estimate = first_estimate
 
     def predict(self, belief: Gaussian, a: float, theta: float) -> Gaussian:

@@ -29,14 +29,15 @@ The certificate on a mixture is the weighted sum of the components' (42) bounds
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from momp_opt.config import GSFSettings
 from momp_opt.estimation.ekf import (
     Gaussian,
     ekf_predict_stacked,
     linearize_pseudoranges_stacked,
+    measurement_covariance,
     sop_positions_of,
 )
 from momp_opt.estimation.mixture import GaussianMixture, moment_match
@@ -463,20 +464,6 @@ def compact_slots(*arrays: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, .
     return (*out, np.take_along_axis(alive, order, axis=1))
 
 
-@dataclass(frozen=True)
-class GSFOptions:
-    """What :class:`GaussianSumFilter` needs of :class:`momp_opt.config.GSFSettings` (the same fields)."""
-
-    sop_split: int = 3
-    uav_split: int = 3
-    split_spread: float = 0.6716
-    weight_floor: float = 1e-4
-    merge_threshold: float = 0.0
-    merge_interval: int = 10
-    max_components: int = 1000
-    jacobians: str = "latest"
-
-
 def merge_due(updates: int, merge_interval: int) -> bool:
     """Whether the merging pass runs after the ``updates``-th measurement update (every interval)."""
     return updates % merge_interval == 0
@@ -495,16 +482,15 @@ class GaussianSumFilter:
     model : SystemModel
     R : (m+1,) or (m+1, m+1) measurement noise
     settings : GSFSettings
-        ``[estimator.gsf]`` (any object with the fields of :class:`GSFOptions`).
+        ``[estimator.gsf]`` (default: :class:`momp_opt.config.GSFSettings`'s defaults).
     """
 
     name = "gsf"
 
     def __init__(self, model: SystemModel, R: np.ndarray, settings=None):
         self.model = model
-        R = np.asarray(R, dtype=float)
-        self.R = np.diag(R) if R.ndim == 1 else R
-        self.settings = settings if settings is not None else GSFOptions()
+        self.R = measurement_covariance(R)
+        self.settings = settings if settings is not None else GSFSettings()
 
     def initialize(self, prior: Gaussian) -> GaussianMixture:
         """Split the prior x_hat(0|-1), Sigma(0|-1) into the filter's starting mixture."""
@@ -554,7 +540,6 @@ class GaussianSumFilter:
 
 
 __all__ = [
-    "GSFOptions",
     "GaussianSumFilter",
     "binomial_split",
     "compact_slots",

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from momp_opt.estimation.ekf import Gaussian, joseph_update, linear_predict, symmetrize
+from momp_opt.estimation.ekf import Gaussian, joseph_update, linear_predict, measurement_covariance, symmetrize
 from momp_opt.models import SystemModel
 
 
@@ -154,8 +154,7 @@ class IteratedExtendedKalmanFilter:
         if not (np.isfinite(tolerance) and tolerance >= 0.0):
             raise ValueError(f"tolerance must be finite and non-negative (got {tolerance!r})")
         self.model = model
-        R = np.asarray(R, dtype=float)
-        self.R = np.diag(R) if R.ndim == 1 else R
+        self.R = measurement_covariance(R)
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from momp_opt.estimation.ekf import Gaussian, linear_predict, symmetrize
+from momp_opt.estimation.ekf import Gaussian, linear_predict, measurement_covariance, symmetrize
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel, pseudorange
 
 
@@ -194,8 +194,7 @@ class UnscentedKalmanFilter:
 
     def __init__(self, model: SystemModel, R: np.ndarray, *, alpha: float = 1.0, beta: float = 0.0, kappa: float = 0.0):
         self.model = model
-        R = np.asarray(R, dtype=float)
-        self.R = np.diag(R) if R.ndim == 1 else R
+        self.R = measurement_covariance(R)
         if not (np.isfinite(alpha) and alpha > 0.0):
             raise ValueError(f"alpha must be positive (got {alpha!r})")
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
