@@ -43,7 +43,15 @@ NLP_HESSIANS = ("auto", "exact", "limited-memory")
 #: How the SCP planner solves its convex subproblem (``planner.scp.backend``).
 SCP_BACKENDS = ("direct", "cvxpy")
 #: Sub-tables of ``[planner]``: one settings table per local solver.
-PLANNER_SUBTABLES = ("nlp", "scp")
+PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon")
+#: NLP solvers of the long-horizon planner (``planner.long_horizon.solver``).
+LONG_HORIZON_SOLVERS = ("sqp", "ipopt")
+#: Objectives of the long-horizon planner (``planner.long_horizon.objective``).
+LONG_HORIZON_OBJECTIVES = ("phased", "mission")
+#: QP solvers of the long-horizon planner's SQP (``planner.long_horizon.qpsol``).
+LONG_HORIZON_QPSOLS = ("daqp", "qrqp", "osqp")
+#: Transcriptions of the long-horizon NLP (``planner.long_horizon.transcription``).
+LONG_HORIZON_TRANSCRIPTIONS = ("multiple", "single")
 
 # Stated limits, checked on load so that a typo fails in one line instead of exhausting memory.
 # The grid search evaluates every candidate of every mission of a lockstep batch at once; 50,000
@@ -203,6 +211,89 @@ class SCPSettings:
 
 
 @dataclass(frozen=True)
+class LongHorizonSettings:
+    """Settings of the long-horizon planner ``long-horizon`` (``[planner.long_horizon]``;
+    :mod:`momp_opt.solvers.long_horizon`).
+
+    Attributes
+    ----------
+    objective : str
+        ``"phased"`` (default): inform (shrink lambda_max over the horizon) until the direct route is
+        predicted to arrive with (48) met, then arrive (time-weighted J1); ``"mission"``: one
+        objective, time-weighted J1 plus the soft (48) at every block.
+    horizon : float
+        Look-ahead, s (a multiple of ``block``).
+    block : float
+        Inputs are piecewise constant over blocks of this length, s (a multiple of T).
+    replan : float
+        Re-plan at least this often, s (a multiple of T).
+    sub_blocks : int
+        Covariance updates per block (divides the block's steps; block / T of them is the exact
+        per-step recursion).
+    solver : str
+        ``"sqp"`` (CasADi sqpmethod, daqp QPs) or ``"ipopt"``; both limited-memory.
+    qpsol : str
+        QP solver of ``sqp``: ``"daqp"`` (dense), ``"qrqp"``, or ``"osqp"`` (sparse).
+    transcription : str
+        ``"multiple"`` shooting (block-end states are variables) or ``"single"``.
+    max_iter : int
+        Iteration budget of one NLP solve (warm started; a capped solve's iterate is used if feasible).
+    nlp_starts : int
+        NLP solves per re-plan, started from the best starts by cost (the shifted previous plan and
+        the route primitives); 0 flies the best primitive.
+    uncertainty_weight : float
+        rho: weight of the soft (48) term; 0 plans the straight arrival only.
+    terminal_weight : float
+        c_M: weight of the last block's terms (the rest of the mission beyond the horizon).
+    softness : float
+        Width of the smooth max(0, s) of the soft (48), in units of d^2.
+    replan_distance : float or None
+        Re-plan when the estimate departs from the planned position by more than this, m (None: d).
+    via_offset : float
+        Via points pass this far from each SOP's estimate, m; legs switch within it.
+    loiter_radius : float or None
+        Radius of the ``loiter`` primitive around the waypoint, m (None: d).
+    reach_interval : float
+        ``mission`` objective: the reachability estimate (an NLP minimising lambda_max) is refreshed
+        this often, s.
+    arrival_horizon : float
+        ``phased``: how far ahead the direct route is rolled out to predict lambda_max on arrival, s.
+    arrival_radius : float or None
+        ``phased``: arrival is within this distance of the waypoint, m (None: d / 2).
+    arrival_margin : float
+        ``phased``: arrive when eta_alpha lambda_max on arrival <= (1 - margin) d^2.
+    inform_distance_weight : float
+        ``phased``: weight of J1 in the inform phase (keeps the information tour near the waypoint).
+    best_effort_margin : float
+        When the certificate is predicted unreachable, the objective's target radius is the
+        predicted best one with this relative margin on its square.
+    """
+
+    objective: str = "phased"
+    horizon: float = 20.0
+    block: float = 1.0
+    replan: float = 1.0
+    sub_blocks: int = 1
+    solver: str = "sqp"
+    qpsol: str = "daqp"
+    transcription: str = "single"
+    max_iter: int = 10
+    nlp_starts: int = 1
+    uncertainty_weight: float = 1.0
+    terminal_weight: float = 1.0
+    softness: float = 0.1
+    replan_distance: float | None = None
+    via_offset: float = 50.0
+    loiter_radius: float | None = None
+    reach_interval: float = 10.0
+    arrival_horizon: float = 60.0
+    arrival_radius: float | None = None
+    arrival_margin: float = 0.2
+    inform_distance_weight: float = 0.01
+    best_effort_margin: float = 0.1
+
+
+@dataclass(frozen=True)
 class PlannerSettings:
     """Settings of the greedy planners (Section IV-C).
 
@@ -245,6 +336,8 @@ class PlannerSettings:
         ``[planner.nlp]``: the IPOPT / SQP planners.
     scp : SCPSettings
         ``[planner.scp]``: the SCP planner.
+    long_horizon : LongHorizonSettings
+        ``[planner.long_horizon]``: the long-horizon planner.
     """
 
     n_accel: int = 20
@@ -258,6 +351,7 @@ class PlannerSettings:
     weight_width: float = 10.0
     nlp: NLPSettings = field(default_factory=NLPSettings)
     scp: SCPSettings = field(default_factory=SCPSettings)
+    long_horizon: LongHorizonSettings = field(default_factory=LongHorizonSettings)
 
 
 @dataclass(frozen=True)
@@ -658,6 +752,7 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
         ),
         nlp=_parse_nlp(table.get("nlp", {}), f"{path}.nlp"),
         scp=_parse_scp(table.get("scp", {}), f"{path}.scp"),
+        long_horizon=_parse_long_horizon(table.get("long_horizon", {}), f"{path}.long_horizon"),
     )
 
 
@@ -703,6 +798,48 @@ def _parse_scp(table: Any, path: str) -> SCPSettings:
         min_radius=_real(_take(table, "min_radius", path, d.min_radius), f"{path}.min_radius", nonnegative=True),
         ftol_abs=_real(_take(table, "ftol_abs", path, d.ftol_abs), f"{path}.ftol_abs", nonnegative=True),
         ftol_rel=_real(_take(table, "ftol_rel", path, d.ftol_rel), f"{path}.ftol_rel", nonnegative=True),
+    )
+
+
+def _parse_long_horizon(table: Any, path: str) -> LongHorizonSettings:
+    """``[planner.long_horizon]``: :class:`LongHorizonSettings`, every field checked, errors naming the field."""
+    d = LongHorizonSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(LongHorizonSettings)}, path)
+
+    def pos(name: str) -> float:
+        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", positive=True)
+
+    def nonneg(name: str) -> float:
+        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", nonnegative=True)
+
+    def optional(name: str) -> float | None:
+        value = table.get(name)
+        return None if value is None else _real(value, f"{path}.{name}", positive=True)
+
+    horizon, block = pos("horizon"), pos("block")
+    if horizon < block or abs(round(horizon / block) * block - horizon) > 1e-9 * horizon:
+        raise ConfigError(f"{path}.horizon", f"must be a positive multiple of block = {block} s", horizon)
+    if horizon / block > 400:
+        raise ConfigError(f"{path}.horizon", f"at most 400 blocks of {block} s", horizon)
+    margin = nonneg("arrival_margin")
+    if margin >= 1.0:
+        raise ConfigError(f"{path}.arrival_margin", "must be below 1", margin)
+    return LongHorizonSettings(
+        objective=_choice(_take(table, "objective", path, d.objective), f"{path}.objective", LONG_HORIZON_OBJECTIVES),
+        horizon=horizon, block=block, replan=pos("replan"),
+        sub_blocks=_integer(_take(table, "sub_blocks", path, d.sub_blocks), f"{path}.sub_blocks", 1),
+        solver=_choice(_take(table, "solver", path, d.solver), f"{path}.solver", LONG_HORIZON_SOLVERS),
+        qpsol=_choice(_take(table, "qpsol", path, d.qpsol), f"{path}.qpsol", LONG_HORIZON_QPSOLS),
+        transcription=_choice(_take(table, "transcription", path, d.transcription), f"{path}.transcription",
+                              LONG_HORIZON_TRANSCRIPTIONS),
+        max_iter=_integer(_take(table, "max_iter", path, d.max_iter), f"{path}.max_iter", 1),
+        nlp_starts=_integer(_take(table, "nlp_starts", path, d.nlp_starts), f"{path}.nlp_starts", 0),
+        uncertainty_weight=nonneg("uncertainty_weight"), terminal_weight=nonneg("terminal_weight"),
+        softness=pos("softness"), replan_distance=optional("replan_distance"), via_offset=pos("via_offset"),
+        loiter_radius=optional("loiter_radius"), reach_interval=pos("reach_interval"),
+        best_effort_margin=nonneg("best_effort_margin"), arrival_horizon=pos("arrival_horizon"),
+        arrival_radius=optional("arrival_radius"), arrival_margin=margin,
+        inform_distance_weight=nonneg("inform_distance_weight"),
     )
 
 

@@ -97,6 +97,7 @@ PLANNERS = Registry("solver", {
     "ipopt": "momp_opt.solvers.nlp:make",
     "sqp": "momp_opt.solvers.nlp:make",
     "scp": "momp_opt.solvers.scp:make",
+    "long-horizon": "momp_opt.solvers.long_horizon:make",
 })
 """Planners: ``factory(name, scenario, horizon, model=None) -> Planner`` (see :mod:`momp_opt.solvers.base`)."""
 

@@ -73,12 +73,12 @@ def smooth_actuation_covariance(u: ca.SX, q_a: float, q_theta: float, eps: float
     return ca.vertcat(ca.horzcat(xx, xy), ca.horzcat(xy, yy))
 
 
-def _symmetric(P_lower: ca.SX) -> ca.SX:
+def symmetric_from_lower(P_lower: ca.SX) -> ca.SX:
     """The symmetric matrix whose lower triangle is that of ``P_lower`` (upper triangle ignored)."""
     return ca.tril2symm(ca.tril(P_lower))
 
 
-def _cholesky_solve_lower(S: ca.SX, B: ca.SX) -> ca.SX:
+def cholesky_solve_lower(S: ca.SX, B: ca.SX) -> ca.SX:
     """Y = L^-1 B for the Cholesky factor S = L L^T of a small SPD S (written out, p x p)."""
     p = S.shape[0]
     L = [[None] * p for _ in range(p)]
@@ -158,12 +158,12 @@ def belief_rollout(
         Qc = smooth_actuation_covariance(u, model.q_a, model.q_theta, eps)
         Qpv = ca.vertcat(ca.horzcat(Mk[0, 0] * Qc, Mk[0, 1] * Qc), ca.horzcat(Mk[1, 0] * Qc, Mk[1, 1] * Qc))
         Q = Qfix + ca.diagcat(Qpv, ca.SX(model.dim - 4, model.dim - 4))
-        P_pred = _symmetric(ca.mtimes([F, P, F.T]) + Q)
+        P_pred = symmetric_from_lower(ca.mtimes([F, P, F.T]) + Q)
         H = pseudorange_jacobian(x, anchor_pos, model.n_sops)
         HP = ca.mtimes(H, P_pred)
         S = ca.mtimes(HP, H.T) + Rm
-        Y = _cholesky_solve_lower(S, HP)
-        P = _symmetric(P_pred - ca.mtimes(Y.T, Y))
+        Y = cholesky_solve_lower(S, HP)
+        P = symmetric_from_lower(P_pred - ca.mtimes(Y.T, Y))
         means.append(x[0:UAV_DIM])
         covs.append(ca.vertcat(P[0, 0], P[1, 0], P[1, 1]))
     return ca.horzcat(*means), ca.horzcat(*covs)

@@ -181,7 +181,8 @@ def run_mission(
             break
         # The anchor is known at all times: the planner uses its (deterministic) next clock state.
         problem = PlanningProblem(bel.mean, bel.cov, next_anchor_state(truth.anchor, T),
-                                  *planning_terms(strat, r_hat, ind))
+                                  *planning_terms(strat, r_hat, ind), speed_capped=getattr(strat, "speed_capped", None),
+                                  certify=getattr(strat, "name", "") != "naive")
         plan = planner.plan(problem)
         infeasible += not plan.feasible
         fallback += plan.fallback

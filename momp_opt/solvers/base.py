@@ -39,6 +39,12 @@ class PlanningProblem:
     anchor_state : (4,) anchor state at k+1 (known)
     w1, w2 : float cost weights of (39)
     v_limit : float speed limit of (8): v_max or v'_max of (41)
+    speed_capped : bool or None
+        Whether the strategy obeys the cap (41), for planners that look beyond the next step
+        (None: unknown; the long-horizon planner then infers it from v_limit < v_max).
+    certify : bool
+        Whether the strategy stops by the certificate (42) (False for naive), so that a
+        mission-level planner plans for it.
     """
 
     mean: np.ndarray
@@ -47,6 +53,8 @@ class PlanningProblem:
     w1: float
     w2: float
     v_limit: float
+    speed_capped: bool | None = None
+    certify: bool = True
 
 
 @dataclass(frozen=True)
