@@ -345,8 +345,11 @@ class LongHorizonPlanner:
         nlp_from = list(np.argsort(costs + 1e6 * np.maximum(viol, 0)))[: self.settings.nlp_starts]
         won = False
         for i in nlp_from:
-            U = self.solve(problem, starts[i], capped, certify)
             self.stats.solves += 1
+            try:
+                U = self.solve(problem, starts[i], capped, certify)
+            except Exception:  # a solver failure is counted and the re-plan goes on (module docstring)
+                U = None
             if U is None:
                 self.stats.solver_failures += 1
                 continue
@@ -474,8 +477,8 @@ class LongHorizonPlanner:
         p_nz = problem.cov[lower_triangle(n)]
         ends, cov = fn.map(S)(problem.mean, p_nz, problem.anchor_state[:2], U.transpose(2, 1, 0).reshape(2, B * S,
                                                                                                          order="F"))
-        ends = np.asarray(ends).reshape(2, S, B, order="F").transpose(1, 2, 0)
-        cov = np.asarray(cov).reshape(3, S, B, order="F").transpose(1, 2, 0)
+        ends = np.asarray(ends).reshape(2, B, S, order="F").transpose(2, 1, 0)  # column b + B s
+        cov = np.asarray(cov).reshape(3, B, S, order="F").transpose(2, 1, 0)
         r = np.concatenate([np.broadcast_to(problem.mean[POS], (S, 1, 2)), ends], axis=1)
         Sig = np.empty((S, B, 2, 2))
         Sig[..., 0, 0], Sig[..., 1, 1] = cov[..., 0], cov[..., 2]
