@@ -210,5 +210,5 @@ def run_mission(
     return mission_result(
         sc, strategy, seed, getattr(planner, "name", type(planner).__name__), status, k, truth.x, bel.mean,
         bel.cov, infeasible, fallback, time.perf_counter() - started, nees_pos, nees_full, nis_series, rec,
-        final_components=position_components(bel),
+        final_components=position_components(bel), planner=planner,
     )

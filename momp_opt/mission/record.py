@@ -98,6 +98,28 @@ class StepRecord:
 _UAV_NAMES = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
 
 
+#: Keys of :attr:`MissionResult.planner_report`, columns of runs.csv and of the results store.
+PLANNER_REPORT_KEYS: tuple[str, ...] = (
+    "reach_certifiable", "reach_radius", "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
+    "replan_median_ms",
+)
+
+
+def planner_report(planner: object) -> dict:
+    """:data:`PLANNER_REPORT_KEYS` of a planner that has ``reachability`` / ``stats`` (NaN otherwise)."""
+    out: dict = {}
+    reach = getattr(planner, "reachability", None)
+    if reach is not None:
+        c = reach.certifiable
+        out.update(reach_certifiable=math.nan if c is None else float(c), reach_radius=reach.predicted_radius,
+                   reach_unreachable_since=reach.unreachable_since, reach_lambda_lower_bound=reach.lambda_lower_bound)
+    stats = getattr(planner, "stats", None)
+    seconds = getattr(stats, "plan_seconds", None)
+    if seconds is not None:
+        out.update(replans=len(seconds), replan_median_ms=1e3 * float(np.median(seconds)) if seconds else math.nan)
+    return out
+
+
 @dataclass
 class MissionResult:
     """Outcome of one mission.
@@ -122,6 +144,11 @@ class MissionResult:
     nees_position : (steps + 1,) position NEES after each update (chi-square, 2 dof, if consistent)
     nees_state : (steps + 1,) full joint-state NEES (chi-square, n dof)
     nis : (steps + 1,) pseudorange NIS (chi-square, m + 1 dof)
+    planner_report : dict
+        What the planner reports of the mission (:data:`PLANNER_REPORT_KEYS`; NaN where it says
+        nothing): the long-horizon planner's reachability (whether the certificate was predicted
+        reachable, the predicted best radius, when it was first predicted unreachable, the proven
+        lower bound on lambda_max) and its re-plan count and median re-plan time.
     record : StepRecord or None
     """
 
@@ -141,6 +168,7 @@ class MissionResult:
     steps: int
     wall_time: float
     certified_radius: float = math.nan
+    planner_report: dict = field(default_factory=dict)
     nees_position: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     nees_state: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     nis: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
@@ -175,6 +203,7 @@ class MissionResult:
             "final_distance": self.final_distance,
             "final_nees": self.final_nees,
             "certified_radius": self.certified_radius,
+            **{k: self.planner_report.get(k, math.nan) for k in PLANNER_REPORT_KEYS},
             "infeasible_steps": self.infeasible_steps,
             "fallback_steps": self.fallback_steps,
             "steps": self.steps,
@@ -201,6 +230,7 @@ def mission_result(
     record: StepRecord | None = None,
     *,
     final_components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    planner: object | None = None,
 ) -> MissionResult:
     """Assemble the :class:`MissionResult` of a finished mission (shared by run_mission and the lockstep engine).
 
@@ -243,6 +273,7 @@ def mission_result(
         steps=int(k),
         wall_time=wall_time,
         certified_radius=certified,
+        planner_report=planner_report(planner) if planner is not None else {},
         nees_position=nees_pos[: k + 1].copy(),
         nees_state=nees_full[: k + 1].copy(),
         nis=nis_series[: k + 1].copy(),

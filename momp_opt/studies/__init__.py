@@ -9,6 +9,7 @@ STUDIES: dict[str, str] = {
     "certificate": "momp_opt.studies.certificate",
     "solver-comparison": "momp_opt.studies.solver_comparison",
     "horizon-length": "momp_opt.studies.horizon_length",
+    "horizon-v2": "momp_opt.studies.horizon_v2",
     "benchmark-mc": "momp_opt.studies.benchmark_mc",
     "benchmark-executors": "momp_opt.studies.benchmark_executors",
     "nlp-timing": "momp_opt.studies.nlp_timing",

@@ -78,6 +78,23 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, Any]:
             "only_second": only_b, "p_value": p}
 
 
+def holm_adjust(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjustment of m p-values (family-wise error rate), in the input order.
+
+    With p_(1) <= ... <= p_(m), the adjusted p_(i) is max_{j <= i} min(1, (m - j + 1) p_(j)); NaN
+    entries are left NaN and do not count in m.
+    """
+    p = np.asarray(p_values, dtype=float)
+    out = np.full(p.shape, np.nan)
+    ok = np.flatnonzero(np.isfinite(p))
+    m = ok.size
+    running = 0.0
+    for rank, i in enumerate(ok[np.argsort(p[ok], kind="stable")]):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out.tolist()
+
+
 def series_matrix(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:
     """Stack one consistency series over missions into (runs, time), NaN-padded."""
     series = [np.asarray(r.get("_" + key, []), dtype=float) for r in rows]

@@ -54,11 +54,15 @@ MISSION_COLUMNS: dict[str, str] = {
     "status": "TEXT", "declared": "INTEGER", "success": "INTEGER", "declared_success": "INTEGER",
     "end_time": "REAL", "final_true_x": "REAL", "final_true_y": "REAL", "final_est_x": "REAL", "final_est_y": "REAL",
     "final_error": "REAL", "final_distance": "REAL", "final_nees": "REAL", "certified_radius": "REAL",
+    "reach_certifiable": "REAL", "reach_radius": "REAL", "reach_unreachable_since": "REAL",
+    "reach_lambda_lower_bound": "REAL", "replans": "REAL", "replan_median_ms": "REAL",
     "infeasible_steps": "INTEGER", "fallback_steps": "INTEGER", "steps": "INTEGER", "wall_time": "REAL",
     "error": "TEXT", "code_version": "TEXT", "finished_at": "REAL",
 }
 #: Mission columns a database of the same schema version may lack (it was created before they existed).
-ADDED_COLUMNS: tuple[str, ...] = ("declared_success", "certified_radius")
+ADDED_COLUMNS: tuple[str, ...] = ("declared_success", "certified_radius", "reach_certifiable", "reach_radius",
+                                   "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
+                                   "replan_median_ms")
 _BOOL_COLUMNS = ("declared", "success", "declared_success")
 
 
