@@ -192,9 +192,13 @@ def test_the_reachability_bound_is_never_above_the_closed_loop_lambda_max():
     sc = SC.replace(timeout=60.0)
     for solver in ("grid", "long-horizon"):
         p = make_planner(solver, sc)
-        seen = []
-        res = run_mission(sc, "adaptive", 2, planner=p, record=True,
-                          on_step=lambda ev: seen.append(ev.belief.cov) if ev.k == 0 else None)
+        seen: list[np.ndarray] = []
+
+        def first_belief(ev, seen=seen):
+            if ev.k == 0:
+                seen.append(ev.belief.cov)
+
+        res = run_mission(sc, "adaptive", 2, planner=p, record=True, on_step=first_belief)
         lam = criteria.lambda_max(res.record.position_cov)
         bound = lambda_max_lower_bound(seen[0], R, sc.T, lam.size - 1)
         assert np.all(bound <= lam[0:] * (1 + 1e-9))

@@ -694,7 +694,9 @@ class LongHorizonPlanner:
         dist0 = float(np.hypot(*(problem.mean[POS] - sc.waypoint)))
         # long enough to arrive at 0.7 v_max and brake, at most arrival_horizon
         needed = dist0 / (0.7 * sc.v_max) + 2.0 * sc.v_max / sc.a_max
-        blocks = max(1, int(math.ceil(min(self.settings.arrival_horizon, needed) / self.settings.block)))
+        most = max(1, int(math.ceil(self.settings.arrival_horizon / self.settings.block)))
+        # rounded up to a multiple of 10 blocks: a few rollout Functions are built, not one per length
+        blocks = min(most, 10 * int(math.ceil(needed / self.settings.block / 10.0)))
         U = self.track(problem, self.scenario.waypoint[None], np.zeros(1, dtype=bool), capped, blocks=blocks)[0]
         r, Sig = self.rollout(problem, U[None])
         dist = np.hypot(*(r[0, 1:] - self.scenario.waypoint).T)

@@ -15,5 +15,6 @@ STUDIES: dict[str, str] = {
     "nlp-timing": "momp_opt.studies.nlp_timing",
     "benchmark-step": "momp_opt.studies.benchmark_step",
     "benchmark-gsf": "momp_opt.studies.benchmark_gsf",
+    "benchmark-long-horizon": "momp_opt.studies.benchmark_long_horizon",
 }
 """``momp study`` names -> modules."""

@@ -207,7 +207,8 @@ def to_markdown(table: list[dict], config: str, runs: int, seed: int, reference:
             f"{100 * r['nees_in_band_fraction']:.0f} % | {r['timeouts']} | {r['median_certified_radius_m']:.1f} | "
             f"{_maybe(r['replan_median_ms'], '.0f')} | {_maybe(100 * r['reach_certifiable_share'], '.0f', ' %')} | "
             f"{r['wall_time_s']:.0f} | {r['vs_ref_success']}, {r['vs_ref_success_p']:.2g} "
-            f"({_maybe(r['vs_ref_success_p_holm'], '.2g')}) | {r['vs_ref_wrong_declarations']}, {r['vs_ref_wrong_p']:.2g} |"
+            f"({_maybe(r['vs_ref_success_p_holm'], '.2g')}) | {r['vs_ref_wrong_declarations']}, "
+            f"{r['vs_ref_wrong_p']:.2g} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -56,7 +56,8 @@ __all__ = [
     "FamilySpec", "MissionOutput", "MonteCarloResult", "ResultStore", "ResultsError", "SchedulerUnreachable",
     "StoreError", "SweepInterrupted", "SweepOutcome", "SweepSpec", "WorkUnit", "cell_label", "cell_summaries",
     "clopper_pearson_lower", "code_version", "config_hash", "consistency_series", "execute_unit", "export_cells",
-    "family_from_dict", "format_table", "holm_adjust", "load_sweep", "make_units", "mcnemar_exact", "mission_key", "read_summary",
+    "family_from_dict", "format_table", "holm_adjust", "load_sweep", "make_units", "mcnemar_exact", "mission_key",
+    "read_summary",
     "run_monte_carlo", "run_sweep", "safe_name", "scenario_sha256", "series_matrix", "single_cell_sweep",
     "strategy_metrics", "summarize", "sweep_from_dict", "wilson_interval",
 ]
