@@ -251,3 +251,45 @@ def test_default_settings_leave_the_config_document_unchanged():
     changed = SC.with_planner(long_horizon={"horizon": 40.0})
     assert scenario_to_dict(changed)["planner"]["long_horizon"] == {"horizon": 40.0}
     assert scenario_from_dict(scenario_to_dict(changed)).planner.long_horizon.horizon == 40.0
+
+
+# ----------------------------------------------------------------------------- records and studies
+
+
+def test_the_mission_record_carries_the_planners_report():
+    sc = SC.replace(timeout=3.0)
+    p = make_planner("long-horizon", sc)
+    row = run_mission(sc, "adaptive", 0, planner=p, record=False).summary_row()
+    assert row["replans"] == p.stats.replans >= 3
+    assert row["reach_lambda_lower_bound"] == p.reachability.lambda_lower_bound > 0
+    assert row["reach_certifiable"] in (0.0, 1.0)
+    assert row["reach_radius"] == pytest.approx(math.sqrt(criteria.eta_alpha(SC.alpha)
+                                                          * p.reachability.predicted_lambda_min))
+    grid_row = run_mission(sc, "adaptive", 0, record=False).summary_row()
+    assert all(math.isnan(grid_row[k]) for k in ("replans", "reach_radius", "reach_certifiable"))
+
+
+def test_holm_adjustment_by_hand():
+    from momp_opt.study import holm_adjust
+
+    assert holm_adjust([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm_adjust([0.5, float("nan"), 0.01]) == pytest.approx([0.5, float("nan"), 0.02], nan_ok=True)
+    assert holm_adjust([0.6, 0.9]) == pytest.approx([1.0, 1.0])
+
+
+def test_a_study_variant_names_its_solver():
+    from momp_opt.studies.certificate import split_solver
+
+    assert split_solver(["solver=long-horizon", "planner.long_horizon.horizon=20"]) == (
+        "long-horizon", ["planner.long_horizon.horizon=20"])
+    assert split_solver(["estimator.kind=gsf"]) == ("grid", ["estimator.kind=gsf"])
+
+
+def test_a_study_with_an_unknown_solver_exits_2_before_any_work(tmp_path, capsys):
+    from momp_opt.studies import horizon_v2
+
+    code = horizon_v2.main(["--runs", "1", "--out", str(tmp_path / "out"), "--variant", "grid:",
+                            "--variant", "x: solver=nope"])
+    assert code == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
