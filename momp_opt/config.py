@@ -264,6 +264,9 @@ class LongHorizonSettings:
         ``phased``: arrive when eta_alpha lambda_max on arrival <= (1 - margin) d^2.
     inform_distance_weight : float
         ``phased``: weight of J1 in the inform phase (keeps the information tour near the waypoint).
+    sop_clearance : float
+        Penalise planned block ends closer than this to an unknown SOP's estimate, m (0: off): near a
+        transmitter the pseudorange's linearisation across its position prior is worst.
     best_effort_margin : float
         When the certificate is predicted unreachable, the objective's target radius is the
         predicted best one with this relative margin on its square.
@@ -290,6 +293,7 @@ class LongHorizonSettings:
     arrival_radius: float | None = None
     arrival_margin: float = 0.2
     inform_distance_weight: float = 0.01
+    sop_clearance: float = 0.0
     best_effort_margin: float = 0.1
 
 
@@ -839,7 +843,7 @@ def _parse_long_horizon(table: Any, path: str) -> LongHorizonSettings:
         loiter_radius=optional("loiter_radius"), reach_interval=pos("reach_interval"),
         best_effort_margin=nonneg("best_effort_margin"), arrival_horizon=pos("arrival_horizon"),
         arrival_radius=optional("arrival_radius"), arrival_margin=margin,
-        inform_distance_weight=nonneg("inform_distance_weight"),
+        inform_distance_weight=nonneg("inform_distance_weight"), sop_clearance=nonneg("sop_clearance"),
     )
 
 

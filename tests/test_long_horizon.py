@@ -293,3 +293,35 @@ def test_a_study_with_an_unknown_solver_exits_2_before_any_work(tmp_path, capsys
     assert code == 2
     assert "nope" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_benchmark_long_horizon_smoke(tmp_path, capsys):
+    from momp_opt.studies import benchmark_long_horizon
+
+    out = tmp_path / "bench.json"
+    assert benchmark_long_horizon.main(["--horizons", "5", "--seeds", "0", "--timeout", "3",
+                                        "--json", str(out)]) == 0
+    import json
+
+    rows = json.loads(out.read_text())["rows"]
+    assert rows[0]["horizon_s"] == 5.0 and rows[0]["replans"] >= 1
+    assert rows[0]["wall_median_ms"] > 0
+    assert "| 5 | 1 |" in capsys.readouterr().out
+    assert benchmark_long_horizon.main(["--horizons", "0.5"]) == 2
+
+
+def test_horizon_v2_smoke(tmp_path, capsys):
+    from momp_opt.studies import horizon_v2
+
+    out = tmp_path / "hv2"
+    assert horizon_v2.main(["--runs", "1", "--seed", "3", "--jobs", "1", "--out", str(out), "--config",
+                            "configs/paper_sim.toml", "--variant", "grid: scenario.timeout=3",
+                            "--variant", "lh: solver=long-horizon, planner.long_horizon.horizon=5, "
+                            "scenario.timeout=3"]) == 0
+    md = (out / "table.md").read_text()
+    assert "| lh | Adaptive MOMP |" in md and "Study horizon-v2" in md
+    import json
+
+    rows = json.loads((out / "table.json").read_text())["rows"]
+    lh = next(r for r in rows if r["variant"] == "lh")
+    assert lh["solver"] == "long-horizon" and lh["replan_median_ms"] > 0

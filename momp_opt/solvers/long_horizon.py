@@ -76,6 +76,8 @@ from momp_opt.symbolic import lower_triangle
 
 #: Relative tightening of the speed limits inside the NLP, so a converged answer passes the exact check.
 NLP_MARGIN = 1e-6
+#: Weight of the squared shortfall of the SOP clearance (``sop_clearance``), per block and SOP.
+CLEARANCE_WEIGHT = 100.0
 #: Smoothing of ||r - r_t|| inside sqrt for the cap (41) in the NLP, m.
 CAP_EPS = 1e-3
 
@@ -525,7 +527,13 @@ class LongHorizonPlanner:
         if rho > 0.0:
             lam = smoothed_lambda_max(Sig[..., 0, 0], Sig[..., 0, 1], Sig[..., 1, 1])
             cost = cost + rho * softplus(self.eta * lam - target2, self.width)
-        cost = (cost @ self.cweights) / self.d2
+        cost = cost @ self.cweights
+        if self.settings.sop_clearance > 0.0:
+            sops = problem.mean[UAV_DIM:].reshape(self.model.n_sops, SOP_DIM)[:, :2]
+            gap = self.settings.sop_clearance - np.sqrt(
+                np.sum((r[:, 1:, None, :] - sops) ** 2, axis=-1) + CAP_EPS ** 2)
+            cost = cost + CLEARANCE_WEIGHT * np.sum(np.maximum(gap, 0.0) ** 2, axis=(1, 2))
+        cost = cost / self.d2
         return cost, self.violation(problem, U, capped)
 
     def violation(self, problem: PlanningProblem, U: np.ndarray, capped: bool) -> np.ndarray:
@@ -827,6 +835,11 @@ class LongHorizonPlanner:
             sj = self.eta * lam - target2
             sp = ca.fmax(sj, 0) + width * ca.log1p(ca.exp(-ca.fabs(sj) / width))
             f = f + self.cweights[j] * (j1w * ca.sumsqr(ends[j] - rt) + rho * sp)
+            if s.sop_clearance > 0.0:
+                for i in range(model.n_sops):
+                    sop = x[UAV_DIM + SOP_DIM * i: UAV_DIM + SOP_DIM * i + 2]
+                    gap = s.sop_clearance - ca.sqrt(ca.sumsqr(ends[j] - sop) + CAP_EPS ** 2)
+                    f = f + CLEARANCE_WEIGHT * ca.fmax(gap, 0) ** 2
         f = f / self.d2
         wvars = ca.vertcat(ca.vec(U), ca.vec(Z)) if multiple else ca.vec(U)
         nlp = {"x": wvars, "p": params, "f": f, "g": ca.vertcat(*g)}
