@@ -60,13 +60,14 @@ Reachability (:class:`Reachability`). ``phased``: the inform plans minimise lamb
 horizon, so their smallest predicted lambda_max (and the arrival prediction) is the planner's own
 optimum of the information, recorded at every re-plan. ``mission``: every ``reach_interval``
 seconds the planner solves its NLP once more with J1 off, minimising lambda_max(Sigma_r) over the
-horizon (its own long-horizon optimum of the information). Either way it records the smallest predicted lambda_max and the radius it
-could certify, sqrt(eta_alpha lambda_min) (the d* of (42) for a mean on the waypoint); when that
-radius exceeds d the certificate is predicted unreachable, the mission record says so (with the
-time it was first predicted), and the objective's target becomes that best-effort radius, so the
-UAV flies to the waypoint and improves what it can there instead of touring. A
-proven lower bound on any reachable lambda_max (:func:`lambda_max_lower_bound`: the SOPs and all
-clocks known, no process noise, the pseudoranges' information isotropic) is recorded beside it.
+horizon (its own long-horizon optimum of the information). Either way it records the smallest
+predicted lambda_max and the radius it could certify, sqrt(eta_alpha lambda_min) (the d* of (42)
+for a mean on the waypoint); when that radius exceeds d the certificate is predicted unreachable,
+the mission record says so (with the time it was first predicted), and the objective's target
+becomes that best-effort radius, so the UAV flies to the waypoint and improves what it can there
+instead of touring. A proven lower bound on any reachable lambda_max
+(:func:`lambda_max_lower_bound`: the SOPs and all clocks known, no process noise, the pseudoranges'
+information isotropic) is recorded beside it.
 """
 
 from __future__ import annotations
