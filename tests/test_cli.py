@@ -45,7 +45,7 @@ def test_run_writes_mission_and_steps(tmp_path, capsys, strategy):
         if k == "wall_time":
             continue
         if isinstance(v, float) and math.isnan(v):
-            assert math.isnan(mission[k])
+            assert mission[k] is None, k  # strict JSON: NaN is written as null
         else:
             assert mission[k] == v, k
     with open(out / "steps.csv") as fh:

@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -85,6 +86,7 @@ from momp_opt.models import POS, SOP_DIM, UAV_DIM, VEL, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.block_belief import BlockModel, rollout_casadi, smoothed_lambda_max
 from momp_opt.solvers.grid import GridPlanner
+from momp_opt.solvers.multistart import PROJECTION_MARGIN, project_onto_discs
 from momp_opt.symbolic import lower_triangle
 
 #: Relative tightening of the speed limits inside the NLP, so a converged answer passes the exact check.
@@ -315,8 +317,6 @@ class LongHorizonPlanner:
 
     def _project(self, problem: PlanningProblem, u: np.ndarray) -> PlanResult:
         """u projected onto the discs of (8) at this step (braking when they do not intersect)."""
-        from momp_opt.solvers.multistart import PROJECTION_MARGIN, project_onto_discs
-
         sc = self.scenario
         mT = sc.T
         v = problem.mean[VEL]
@@ -340,8 +340,6 @@ class LongHorizonPlanner:
 
     def replan(self, problem: PlanningProblem, t: float = 0.0) -> bool:
         """Re-plan from ``problem``'s belief; False when no feasible plan was found (module docstring)."""
-        import time
-
         started = time.perf_counter()
         self.stats.replans += 1
         capped = self.capped(problem)
