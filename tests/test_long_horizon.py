@@ -325,3 +325,17 @@ def test_horizon_v2_smoke(tmp_path, capsys):
     rows = json.loads((out / "table.json").read_text())["rows"]
     lh = next(r for r in rows if r["variant"] == "lh")
     assert lh["solver"] == "long-horizon" and lh["replan_median_ms"] > 0
+
+
+def test_a_mission_does_not_depend_on_what_the_process_flew_before():
+    """The cached CasADi solvers keep no state between missions: same seed, same bits, any order."""
+    sc = SC.replace(timeout=4.0)
+
+    def fly(seed: int):
+        res = run_mission(sc, "adaptive", seed, planner=make_planner("long-horizon", sc), record=True)
+        return res.record.truth.copy(), res.record.input.copy()
+
+    first = fly(1)
+    fly(2)
+    again = fly(1)
+    assert np.array_equal(first[0], again[0]) and np.array_equal(first[1], again[1], equal_nan=True)
