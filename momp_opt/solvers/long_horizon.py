@@ -247,7 +247,6 @@ class LongHorizonPlanner:
                              f"{self.K} steps")
         self.sub = s.sub_blocks
         self.bm = BlockModel.from_model(self.model, self.K // self.sub)
-        self.block_bm = BlockModel.from_model(self.model, self.K)  # kinematics over a whole block
         self.R = np.diag(scenario.measurement_variances)
         self.eta = criteria.eta_alpha(scenario.alpha)
         self.d2 = scenario.d ** 2
@@ -438,18 +437,11 @@ class LongHorizonPlanner:
             lam = float(np.min(criteria.lambda_max(Sig)))
         if not np.isfinite(lam):
             return
-        reach.predicted_lambda_min = lam
-        reach.predicted_radius = math.sqrt(self.eta * lam)
-        reach.certifiable = reach.predicted_radius <= sc.d
-        if not reach.certifiable and math.isnan(reach.unreachable_since):
-            reach.unreachable_since = t
-        # best effort: aim at what can be certified (never below d)
-        self._target2 = max(self.d2, self.eta * lam * (1.0 + self.settings.best_effort_margin))
+        self._record_reach(lam, t, retarget=True)
 
     def _phased_reachability(self, problem: PlanningProblem, U: np.ndarray, t: float) -> None:
         """Reachability from the phases: arriving is predicted certifiable; an inform plan's smallest
         lambda_max is the planner's own optimum of the information over its horizon."""
-        reach = self.reachability
         if self._phase == "arrive":
             lam = self._arrival_lam
         else:
@@ -459,21 +451,19 @@ class LongHorizonPlanner:
                 lam = min(lam, self._arrival_lam)
         if not np.isfinite(lam):
             return
+        self._record_reach(lam, t, retarget=self._phase == "inform")
+
+    def _record_reach(self, lam: float, t: float, retarget: bool) -> None:
+        """Store a predicted smallest lambda_max at mission time t; with ``retarget``, aim the objective
+        at what can be certified (the best-effort radius, never below d)."""
+        reach = self.reachability
         reach.predicted_lambda_min = lam
         reach.predicted_radius = math.sqrt(self.eta * lam)
         reach.certifiable = reach.predicted_radius <= self.scenario.d
         if not reach.certifiable and math.isnan(reach.unreachable_since):
             reach.unreachable_since = t
-        if self._phase == "inform":
+        if retarget:
             self._target2 = max(self.d2, self.eta * lam * (1.0 + self.settings.best_effort_margin))
-
-    def _end_state(self, mean: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        tau = self.block_bm.tau
-        r, v = mean[POS].copy(), mean[VEL].copy()
-        for u in U:
-            r = r + tau * v + 0.5 * tau * tau * u
-            v = v + tau * u
-        return r, v
 
     # ------------------------------------------------------------------ rollouts of candidate plans
 
