@@ -390,6 +390,11 @@ class GSFSettings:
     jacobians : str
         ``"latest"``: each component's EKF linearises at its own predicted mean; ``"first"``: the
         SOP positions in the Jacobian are the component's first estimates (FEJ per component).
+    collapse_nonlinearity : float
+        After each update, a mixture whose moment-matched Gaussian no pseudorange bends across by
+        more than this many noise standard deviations (the second-order term of (14),
+        :func:`momp_opt.estimation.gsf.range_nonlinearity_stacked`) becomes that one Gaussian, and
+        the mission goes on with the EKF; 0 never collapses.
     """
 
     sop_split: int = 3
@@ -400,6 +405,7 @@ class GSFSettings:
     merge_interval: int = 10
     max_components: int = 1000
     jacobians: str = "latest"
+    collapse_nonlinearity: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -910,6 +916,8 @@ def _parse_gsf(table: Any, path: str) -> GSFSettings:
         max_components=_integer(_take(table, "max_components", path, d.max_components), f"{path}.max_components",
                                 1),
         jacobians=_choice(_take(table, "jacobians", path, d.jacobians), f"{path}.jacobians", GSF_JACOBIANS),
+        collapse_nonlinearity=_real(_take(table, "collapse_nonlinearity", path, d.collapse_nonlinearity),
+                                    f"{path}.collapse_nonlinearity", nonnegative=True),
     )
 
 

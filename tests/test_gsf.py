@@ -16,8 +16,10 @@ from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian, joseph_updat
 from momp_opt.estimation.gsf import (
     GaussianSumFilter,
     binomial_split,
+    collapse_stacked,
     gsf_update_stacked,
     moment_match,
+    range_nonlinearity_stacked,
     reduce_stacked,
     runnalls_reduce,
     split_along,
@@ -27,7 +29,7 @@ from momp_opt.estimation.mixture import GaussianMixture, position_components
 from momp_opt.mission.lockstep import run_lockstep, supports
 from momp_opt.mission.loop import run_mission
 from momp_opt.mission.truth import MissionNoise, TruthSimulator, initial_belief
-from momp_opt.models import POS, SystemModel
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
 
 PAPER = "configs/paper_sim.toml"
 
@@ -237,7 +239,8 @@ def test_position_components_of_a_gaussian_is_one_component(paper):
     np.testing.assert_array_equal(g.cov, b.cov)
 
 
-@pytest.mark.parametrize("gsf", [{}, {"merge_threshold": 1e-3, "merge_interval": 5, "max_components": 20}])
+@pytest.mark.parametrize("gsf", [{}, {"merge_threshold": 1e-3, "merge_interval": 5, "max_components": 20},
+                                 {"collapse_nonlinearity": 0.5}])
 def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
     sc = paper.replace(timeout=12.0).with_estimator(kind="gsf", gsf={"sop_split": 3, "uav_split": 1, **gsf})
     assert supports(sc)
@@ -255,7 +258,8 @@ def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
 
 def test_bad_gsf_settings_name_the_field(paper):
     for field, value in (("sop_split", 2), ("uav_split", 0), ("split_spread", 1.0), ("weight_floor", 1.0),
-                         ("merge_threshold", -1.0), ("merge_interval", 0), ("jacobians", "last"), ("bogus", 1)):
+                         ("merge_threshold", -1.0), ("merge_interval", 0), ("jacobians", "last"), ("bogus", 1),
+                         ("collapse_nonlinearity", -0.1)):
         with pytest.raises(ConfigError, match=rf"estimator\.gsf\.{field}"):
             load_scenario_with(PAPER, [f"estimator.gsf.{field}={value!r}".replace("'", '"')])
     sc = load_scenario_with(PAPER, ["estimator.kind=gsf", "estimator.gsf.sop_split=5"])
@@ -300,3 +304,84 @@ def test_one_component_gsf_with_first_estimates_is_fej_ekf(paper):
         np.testing.assert_allclose(g1.covs[0], f.cov, rtol=0, atol=1e-12 * np.abs(f.cov).max())
     # the first estimates never moved, and they are the initial posterior's
     np.testing.assert_array_equal(g1.first_means, g.first_means)
+
+
+def test_range_nonlinearity_is_the_sampled_second_order_linearisation_error(paper):
+    """eta_j sqrt(R_jj) is the mean error of linearising the range (14) at the belief's mean, checked by
+    sampling the belief: E[rho(x) - rho(mean) - d rho (x - mean)] over 400,000 draws, for the anchor
+    and every unknown SOP, at priors 4 and 16 times narrower than the paper's (where the higher orders
+    are small; at the full prior they add up to ~12 % for the farthest-bending SOP)."""
+    model = SystemModel.from_scenario(paper)
+    prior = initial_belief(paper, MissionNoise.from_seed(4, paper))
+    anchor = np.asarray(paper.anchor.state, dtype=float)
+    R = np.asarray(paper.measurement_variances, dtype=float)
+    rng = np.random.default_rng(0)
+    for scale in (1.0 / 4.0, 1.0 / 16.0):
+        cov = prior.cov * scale
+        eta = range_nonlinearity_stacked(model, R, prior.mean[None], cov[None], anchor[None])[0]
+        x = rng.multivariate_normal(prior.mean, cov, size=400_000)
+        r = x[:, 0:2]
+        emitters = [np.broadcast_to(anchor[:2], r.shape)] + [
+            x[:, UAV_DIM + SOP_DIM * j : UAV_DIM + SOP_DIM * j + 2] for j in range(model.n_sops)]
+        for j, s in enumerate(emitters):
+            s0 = anchor[:2] if j == 0 else prior.mean[UAV_DIM + SOP_DIM * (j - 1) : UAV_DIM + SOP_DIM * (j - 1) + 2]
+            rho0 = np.linalg.norm(prior.mean[0:2] - s0)
+            u = (prior.mean[0:2] - s0) / rho0
+            rel = r - s
+            err = np.linalg.norm(rel, axis=1) - rho0 - (rel - (prior.mean[0:2] - s0)) @ u
+            sampled = err.mean() / math.sqrt(R[j])
+            se = err.std() / math.sqrt(err.size) / math.sqrt(R[j])
+            # second order: agreement to the third-order term (a few % at these ranges) plus sampling noise
+            assert abs(eta[j] - sampled) <= 0.05 * eta[j] + 4 * se, (scale, j, eta[j], sampled)
+
+
+def test_collapse_keeps_the_moments_and_leaves_the_others_alone():
+    rng = np.random.default_rng(8)
+    B, C, n = 3, 4, 5
+    W = rng.random((B, C))
+    W /= W.sum(axis=1, keepdims=True)
+    M = rng.standard_normal((B, C, n))
+    P = np.stack([[_random_spd(rng, n) for _ in range(C)] for _ in range(B)])
+    A = np.ones((B, C), dtype=bool)
+    mean, cov = moment_match(W, M, P)
+    eta = np.array([[0.05, 0.01], [0.5, 0.01], [0.1, 0.1]])
+    W2, M2, P2, A2, collapsed = collapse_stacked(W, M, P, A, mean, cov, eta, threshold=0.1)
+    assert collapsed.tolist() == [True, False, True]
+    for b in (0, 2):
+        assert A2[b].tolist() == [True, False, False, False] and W2[b, 0] == 1.0
+        m2, c2 = moment_match(W2[b : b + 1], M2[b : b + 1], P2[b : b + 1])
+        np.testing.assert_allclose(m2[0], mean[b], rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(c2[0], cov[b], rtol=1e-14, atol=1e-14)
+    np.testing.assert_array_equal(W2[1], W[1])
+    np.testing.assert_array_equal(P2[1], P[1])
+    assert not collapse_stacked(W, M, P, A, mean, cov, eta, threshold=0.0)[4].any()
+
+
+def test_a_collapsed_mixture_runs_the_ekf_from_its_moment_matched_belief(paper):
+    """With a threshold above every nonlinearity the first update collapses the mixture to the
+    moment-matched Gaussian of its posterior components; from there the filter is the EKF's one
+    component (equal to 1e-12 at every step)."""
+    model = SystemModel.from_scenario(paper)
+    noise = MissionNoise.from_seed(2, paper)
+    truth = TruthSimulator(paper, model, noise)
+    kept = make_estimator(paper.with_estimator(kind="gsf").estimator, model, paper.measurement_variances)
+    sc = paper.with_estimator(kind="gsf", gsf={"collapse_nonlinearity": 1e9})
+    gsf = make_estimator(sc.estimator, model, paper.measurement_variances)
+    ekf = ExtendedKalmanFilter(model, paper.measurement_variances)
+    prior = initial_belief(paper, noise)
+    z = truth.measure()
+    full, _ = kept.update(kept.initialize(prior), z, truth.anchor)
+    g, _ = gsf.update(gsf.initialize(prior), z, truth.anchor)
+    assert full.n_components > 1 and g.n_components == 1 and g.weights[0] == 1.0
+    np.testing.assert_array_equal(g.means[0], full.mean)
+    np.testing.assert_array_equal(g.covs[0], full.cov)
+    e = Gaussian(full.mean, full.cov)
+    for k in range(50):
+        a, th = _fixed_inputs(k)
+        truth.step(a, th)
+        z = truth.measure()
+        g, _ = gsf.update(gsf.predict(g, a, th), z, truth.anchor)
+        e, _ = ekf.update(ekf.predict(e, a, th), z, truth.anchor)
+        assert g.n_components == 1
+        np.testing.assert_allclose(g.mean, e.mean, rtol=0, atol=1e-12 * np.abs(e.mean).max())
+        np.testing.assert_allclose(g.cov, e.cov, rtol=0, atol=1e-12 * np.abs(e.cov).max())

@@ -347,6 +347,80 @@ def gsf_update_stacked(
     return W, new_means, new_covs, live, nis
 
 
+def range_nonlinearity_stacked(
+    model: SystemModel, R_diag: np.ndarray, mean: np.ndarray, cov: np.ndarray, anchor_state: np.ndarray,
+) -> np.ndarray:
+    """How far each pseudorange (14) bends across a Gaussian belief, in units of its noise.
+
+    The range rho = ||r - r_s|| has Hessian (I - u u^T) / rho in the relative position r - r_s, so
+    linearising it at the mean errs by about v_perp / (2 rho) on average, where v_perp = u_perp^T
+    Cov(r - r_s) u_perp is the variance across the line of sight u (Cov(r - r_s) = Sigma_rr + Sigma_ss
+    - Sigma_rs - Sigma_sr for an unknown SOP; Sigma_rr for the anchor). The measure is that
+    second-order term over the pseudorange's noise standard deviation,
+    eta_j = v_perp,j / (2 rho_j sqrt(R_jj)): below about 0.1 an EKF on the belief linearises as
+    well as the noise allows (the criterion of Huber 2011's splitting, used here the other way round).
+
+    Parameters
+    ----------
+    model : SystemModel
+    R_diag : (m+1,) pseudorange noise variances, anchor first
+    mean : (B, n), cov : (B, n, n) the beliefs (for a mixture, its moment-matched Gaussian)
+    anchor_state : (B, 4)
+
+    Returns
+    -------
+    eta : (B, m+1), anchor first
+    """
+    from momp_opt.models import sop_positions_stacked
+
+    sx, sy, _ = sop_positions_stacked(mean, anchor_state, model.n_sops)
+    dx, dy = mean[:, 0:1] - sx, mean[:, 1:2] - sy
+    rho = np.sqrt(dx * dx + dy * dy)
+    px, py = -dy / rho, dx / rho  # u_perp
+    n = mean.shape[1]
+    D = np.zeros((model.n_sops + 1, 2, n))  # r - r_s = D x (the anchor's position is known)
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    for j in range(model.n_sops):
+        s = UAV_DIM + SOP_DIM * j
+        D[j + 1, 0, s] = D[j + 1, 1, s + 1] = -1.0
+    C = np.einsum("pin,bnm,pjm->bpij", D, cov, D)  # (B, m+1, 2, 2)
+    v_perp = px * px * C[..., 0, 0] + 2.0 * px * py * C[..., 0, 1] + py * py * C[..., 1, 1]
+    return v_perp / (2.0 * rho * np.sqrt(np.asarray(R_diag, dtype=float)))
+
+
+def collapse_stacked(
+    weights: np.ndarray, means: np.ndarray, covs: np.ndarray, alive: np.ndarray, mean: np.ndarray,
+    cov: np.ndarray, nonlinearity: np.ndarray, threshold: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Replace a mixture by its moment-matched Gaussian once no pseudorange bends across it.
+
+    A mission whose worst range nonlinearity (:func:`range_nonlinearity_stacked` of its
+    moment-matched belief) is at most ``threshold`` has no linearisation error left for the
+    components to resolve; its mixture becomes the one component N(mean, cov), with the same first
+    two moments (the means' spread included, so the certificate on it is the more cautious one).
+    From then on the mission runs the paper's EKF. ``threshold = 0`` never collapses.
+
+    Parameters
+    ----------
+    weights, means, covs, alive : (B, C), (B, C, n), (B, C, n, n), (B, C) the mixtures
+    mean, cov : (B, n), (B, n, n) their moment-matched Gaussians (:func:`moment_match`)
+    nonlinearity : (B, m+1) eta of each pseudorange
+    threshold : float
+
+    Returns
+    -------
+    weights, means, covs, alive : the mixtures, collapsed rows in slot 0 (new arrays)
+    collapsed : (B,) bool, the rows collapsed here (those with more than one component)
+    """
+    collapsed = (nonlinearity.max(axis=1) <= threshold) & (alive.sum(axis=1) > 1)
+    if not collapsed.any():
+        return weights, means, covs, alive, collapsed
+    W, M, P, A = weights.copy(), means.copy(), covs.copy(), alive.copy()
+    W[collapsed], M[collapsed], P[collapsed], A[collapsed] = 0.0, 0.0, 0.0, False
+    W[collapsed, 0], M[collapsed, 0], P[collapsed, 0], A[collapsed, 0] = 1.0, mean[collapsed], cov[collapsed], True
+    return W, M, P, A, collapsed
+
+
 def merge_pair_cost(w: np.ndarray, m: np.ndarray, P: np.ndarray, i: np.ndarray, j: np.ndarray,
                     logdet: np.ndarray) -> np.ndarray:
     """Runnalls's upper bound on the KL cost of merging components i and j (pairs as index arrays).
@@ -536,12 +610,21 @@ class GaussianSumFilter:
         first = m.copy() if b.updates == 0 else (b.first_means[keep] if b.first_means is not None else None)
         if merge_due(updates, s.merge_interval):
             w, m, c, first = runnalls_reduce(w, m, c, s.merge_threshold, s.max_components, first)
+        if s.collapse_nonlinearity > 0.0 and w.shape[0] > 1:
+            mean, cov = moment_match(w[None], m[None], c[None])
+            eta = range_nonlinearity_stacked(self.model, np.diagonal(self.R), mean, cov,
+                                             np.asarray(anchor_state, dtype=float)[None])
+            if eta.max() <= s.collapse_nonlinearity:
+                if first is not None:
+                    first = (w[:, None] * first).sum(axis=0)[None]
+                w, m, c = np.ones(1), mean, cov
         return GaussianMixture(w, m, c, first_means=first, updates=updates), float(nis[0])
 
 
 __all__ = [
     "GaussianSumFilter",
     "binomial_split",
+    "collapse_stacked",
     "compact_slots",
     "gsf_predict_stacked",
     "gsf_update_stacked",
@@ -551,6 +634,7 @@ __all__ = [
     "moment_match",
     "normalize_weights",
     "pseudorange_linearisation",
+    "range_nonlinearity_stacked",
     "reduce_stacked",
     "runnalls_reduce",
     "split_along",

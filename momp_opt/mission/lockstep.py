@@ -36,10 +36,12 @@ import numpy as np
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked, sop_positions_of
 from momp_opt.estimation.gsf import (
+    collapse_stacked,
     compact_slots,
     gsf_predict_stacked,
     gsf_update_stacked,
     merge_due,
+    range_nonlinearity_stacked,
     reduce_stacked,
 )
 from momp_opt.estimation.mixture import moment_match
@@ -231,6 +233,10 @@ class _GSFBank:
         self.updates += 1
         if merge_due(self.updates, self.s.merge_interval):
             W, M, P, A, _ = reduce_stacked(W, M, P, A, self.s.merge_threshold, self.s.max_components)
+        if self.s.collapse_nonlinearity > 0.0:
+            mean, cov = moment_match(W, M, P)
+            eta = range_nonlinearity_stacked(self.model, np.diagonal(self.R), mean, cov, anchor)
+            W, M, P, A, _ = collapse_stacked(W, M, P, A, mean, cov, eta, self.s.collapse_nonlinearity)
         self.pending = (W, M, P, A)
         failed = ~A.any(axis=1)
         if failed.any():  # a failed mission keeps its predicted mixture (its moments are reported)
