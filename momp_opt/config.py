@@ -395,6 +395,9 @@ class GSFSettings:
         more than this many noise standard deviations (the second-order term of (14),
         :func:`momp_opt.estimation.gsf.range_nonlinearity_stacked`) becomes that one Gaussian, and
         the mission goes on with the EKF; 0 never collapses.
+    iterations : int
+        Gauss-Newton relinearisations of each component's update of (14) (the iterated EKF's, Bell
+        & Cathey 1993); 1 is the paper's EKF update.
     """
 
     sop_split: int = 3
@@ -406,6 +409,7 @@ class GSFSettings:
     max_components: int = 1000
     jacobians: str = "latest"
     collapse_nonlinearity: float = 0.0
+    iterations: int = 1
 
 
 @dataclass(frozen=True)
@@ -918,6 +922,7 @@ def _parse_gsf(table: Any, path: str) -> GSFSettings:
         jacobians=_choice(_take(table, "jacobians", path, d.jacobians), f"{path}.jacobians", GSF_JACOBIANS),
         collapse_nonlinearity=_real(_take(table, "collapse_nonlinearity", path, d.collapse_nonlinearity),
                                     f"{path}.collapse_nonlinearity", nonnegative=True),
+        iterations=_integer(_take(table, "iterations", path, d.iterations), f"{path}.iterations", 1),
     )
 
 

@@ -259,7 +259,7 @@ def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
 def test_bad_gsf_settings_name_the_field(paper):
     for field, value in (("sop_split", 2), ("uav_split", 0), ("split_spread", 1.0), ("weight_floor", 1.0),
                          ("merge_threshold", -1.0), ("merge_interval", 0), ("jacobians", "last"), ("bogus", 1),
-                         ("collapse_nonlinearity", -0.1)):
+                         ("collapse_nonlinearity", -0.1), ("iterations", 0)):
         with pytest.raises(ConfigError, match=rf"estimator\.gsf\.{field}"):
             load_scenario_with(PAPER, [f"estimator.gsf.{field}={value!r}".replace("'", '"')])
     sc = load_scenario_with(PAPER, ["estimator.kind=gsf", "estimator.gsf.sop_split=5"])
@@ -385,3 +385,30 @@ def test_a_collapsed_mixture_runs_the_ekf_from_its_moment_matched_belief(paper):
         assert g.n_components == 1
         np.testing.assert_allclose(g.mean, e.mean, rtol=0, atol=1e-12 * np.abs(e.mean).max())
         np.testing.assert_allclose(g.cov, e.cov, rtol=0, atol=1e-12 * np.abs(e.cov).max())
+
+
+@pytest.mark.parametrize("iterations", [2, 5])
+def test_iterated_component_update_is_the_iterated_ekf(paper, iterations):
+    """With no split and N Gauss-Newton relinearisations the GSF's update is the iterated EKF's
+    (:func:`momp_opt.estimation.iekf.iterated_update` with N iterations, tolerance 0), to 1e-10."""
+    from momp_opt.estimation.iekf import iterated_update
+
+    model = SystemModel.from_scenario(paper)
+    noise = MissionNoise.from_seed(5, paper)
+    truth = TruthSimulator(paper, model, noise)
+    sc = paper.with_estimator(kind="gsf", gsf={"sop_split": 1, "uav_split": 1, "iterations": iterations})
+    gsf = make_estimator(sc.estimator, model, paper.measurement_variances)
+    prior = initial_belief(paper, noise)
+    z = truth.measure()
+    g, _ = gsf.update(gsf.initialize(prior), z, truth.anchor)
+    ref = iterated_update(model, prior.mean, prior.cov, z, truth.anchor, np.diag(paper.measurement_variances),
+                          max_iterations=iterations, tolerance=0.0)
+    assert ref.iterations == iterations
+    scale = np.sqrt(np.diag(prior.cov))
+    np.testing.assert_allclose(g.mean / scale, ref.mean / scale, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(g.cov, ref.cov, rtol=0, atol=1e-10 * np.abs(ref.cov).max())
+    # and the relinearisation moved the update: the plain EKF's differs
+    plain = make_estimator(paper.with_estimator(kind="gsf", gsf={"sop_split": 1, "uav_split": 1}).estimator, model,
+                           paper.measurement_variances).update(GaussianMixture(np.ones(1), prior.mean[None],
+                                                                               prior.cov[None]), z, truth.anchor)[0]
+    assert np.abs((plain.mean - ref.mean) / scale).max() > 1e-6

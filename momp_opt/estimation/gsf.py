@@ -238,11 +238,49 @@ def pseudorange_linearisation(model: SystemModel):
     return linearise
 
 
-def _update_rows(linearise, R_diag, m, P, z, anchor, sop_positions=None):
+def iterated_linearisation(linearise, R_diag, m, P, z, anchor, sop_positions=None, iterations=1):
+    """The innovation and Jacobian of the last of ``iterations`` Gauss-Newton relinearisations, stacked.
+
+    The iterated EKF update (Bell & Cathey 1993; :func:`momp_opt.estimation.iekf.iterated_update`)
+    of each row: x_0 = m, x_{i+1} = m + K_i (z - h(x_i) - H_i (m - x_i)) with H_i the Jacobian of
+    (14) at x_i. Returns nu = z - h(x_N) - H_N (m - x_N) and H_N for N = iterations - 1, so that the
+    Joseph update with (nu, H_N) has mean x_{N+1}; ``iterations = 1`` is the EKF's z - h(m), H(m).
+
+    Parameters
+    ----------
+    linearise : callable, as :func:`gsf_update_stacked`'s
+    R_diag : (p,)
+    m : (R, n), P : (R, n, n) the predicted rows
+    z : (R, p), anchor : (R, 4)
+    sop_positions : (R, m, 2), optional, first-estimates Jacobians
+    iterations : int >= 1
+
+    Returns
+    -------
+    nu : (R, p), H : (R, p, n)
+    """
+    def lin(x):
+        return linearise(x, anchor) if sop_positions is None else linearise(x, anchor, sop_positions)
+
+    h, H = lin(m)
+    nu = z - h
+    x = m
+    for _ in range(iterations - 1):
+        HP = H @ P
+        S = HP @ np.swapaxes(H, -1, -2) + np.diag(R_diag)
+        x = m + (np.swapaxes(HP, -1, -2) @ np.linalg.solve(0.5 * (S + np.swapaxes(S, -1, -2)), nu[:, :, None]))[:, :, 0]
+        h, H = lin(x)
+        nu = z - h - (H @ (m - x)[:, :, None])[:, :, 0]
+    return nu, H
+
+
+def _update_rows(linearise, R_diag, m, P, z, anchor, sop_positions=None, iterations=1):
     """Linearise and update every row; a row whose S is not positive definite comes back ``failed``."""
     R_ = m.shape[0]
-    h, H = linearise(m, anchor) if sop_positions is None else linearise(m, anchor, sop_positions)
-    nu = z - h
+    try:
+        nu, H = iterated_linearisation(linearise, R_diag, m, P, z, anchor, sop_positions, iterations)
+    except np.linalg.LinAlgError:  # a singular S while iterating: those rows fail below, one by one
+        nu, H = iterated_linearisation(linearise, R_diag, m, P, z, anchor, sop_positions, 1)
     try:
         out = joseph_update_stacked(m, P, nu, H, R_diag)
         return (*out, np.zeros(R_, dtype=bool))
@@ -264,7 +302,7 @@ def _update_rows(linearise, R_diag, m, P, z, anchor, sop_positions=None):
 def gsf_update_stacked(
     model: SystemModel, R: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray,
     alive: np.ndarray, z: np.ndarray, anchor_state: np.ndarray, weight_floor: float, linearise=None,
-    jacobian_sop_positions: np.ndarray | None = None,
+    jacobian_sop_positions: np.ndarray | None = None, iterations: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update (14) of B missions' mixtures: one Joseph EKF per component, likelihood weights.
 
@@ -293,6 +331,9 @@ def gsf_update_stacked(
         measurement model can be given (the linear-Gaussian case is the Kalman filter's).
     jacobian_sop_positions : (B, C, m, 2), optional
         Per component, the SOP positions H is evaluated at (first-estimates Jacobians).
+    iterations : int
+        Gauss-Newton relinearisations of each component's update (:func:`iterated_linearisation`);
+        1 is the EKF's; the likelihood weight uses the last linearisation's innovation.
 
     Returns
     -------
@@ -312,7 +353,7 @@ def gsf_update_stacked(
         sop_rows = jacobian_sop_positions.reshape(B * C, *jacobian_sop_positions.shape[2:])[rows]
     m, P, nis_r, logdet, failed = _update_rows(linearise, np.diagonal(R).copy(), means.reshape(B * C, n)[rows],
                                                covs.reshape(B * C, n, n)[rows], z[owner], anchor_state[owner],
-                                               sop_rows)
+                                               sop_rows, iterations)
     failed |= ~(np.isfinite(m).all(axis=1) & np.isfinite(P).all(axis=(1, 2)) & np.isfinite(logdet))
     new_means = np.zeros_like(means)
     new_covs = np.zeros_like(covs)
@@ -376,7 +417,8 @@ def range_nonlinearity_stacked(
     sx, sy, _ = sop_positions_stacked(mean, anchor_state, model.n_sops)
     dx, dy = mean[:, 0:1] - sx, mean[:, 1:2] - sy
     rho = np.sqrt(dx * dx + dy * dy)
-    px, py = -dy / rho, dx / rho  # u_perp
+    with np.errstate(divide="ignore", invalid="ignore"):  # a belief on an emitter: eta is NaN (never collapses)
+        px, py = -dy / rho, dx / rho  # u_perp
     n = mean.shape[1]
     D = np.zeros((model.n_sops + 1, 2, n))  # r - r_s = D x (the anchor's position is known)
     D[:, 0, 0] = D[:, 1, 1] = 1.0
@@ -385,7 +427,8 @@ def range_nonlinearity_stacked(
         D[j + 1, 0, s] = D[j + 1, 1, s + 1] = -1.0
     C = np.einsum("pin,bnm,pjm->bpij", D, cov, D)  # (B, m+1, 2, 2)
     v_perp = px * px * C[..., 0, 0] + 2.0 * px * py * C[..., 0, 1] + py * py * C[..., 1, 1]
-    return v_perp / (2.0 * rho * np.sqrt(np.asarray(R_diag, dtype=float)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return v_perp / (2.0 * rho * np.sqrt(np.asarray(R_diag, dtype=float)))
 
 
 def collapse_stacked(
@@ -600,6 +643,7 @@ class GaussianSumFilter:
             self.model, self.R, b.weights[None], b.means[None], b.covs[None], np.ones((1, C), dtype=bool),
             np.asarray(z, dtype=float)[None], np.asarray(anchor_state, dtype=float)[None], s.weight_floor,
             jacobian_sop_positions=sop_positions_of(b.first_means, self.model.n_sops)[None] if fej else None,
+            iterations=s.iterations,
         )
         if not A.any():
             raise np.linalg.LinAlgError("gsf: every component's update failed")
@@ -628,6 +672,7 @@ __all__ = [
     "compact_slots",
     "gsf_predict_stacked",
     "gsf_update_stacked",
+    "iterated_linearisation",
     "joseph_update_stacked",
     "merge_due",
     "merge_pair_cost",

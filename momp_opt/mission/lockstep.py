@@ -229,28 +229,28 @@ class _GSFBank:
 
     def update(self, z, anchor):
         W, M, P, A, nis = gsf_update_stacked(self.model, self.R, self.W, self.M, self.P, self.A, z, anchor,
-                                             self.s.weight_floor)
+                                             self.s.weight_floor, iterations=self.s.iterations)
         self.updates += 1
         if merge_due(self.updates, self.s.merge_interval):
             W, M, P, A, _ = reduce_stacked(W, M, P, A, self.s.merge_threshold, self.s.max_components)
+        mean, cov = moment_match(W, M, P)  # the posterior beliefs (unchanged by a collapse)
         if self.s.collapse_nonlinearity > 0.0:
-            mean, cov = moment_match(W, M, P)
             eta = range_nonlinearity_stacked(self.model, np.diagonal(self.R), mean, cov, anchor)
             W, M, P, A, _ = collapse_stacked(W, M, P, A, mean, cov, eta, self.s.collapse_nonlinearity)
-        self.pending = (W, M, P, A)
+        self.pending = (W, M, P, A, mean, cov)
         failed = ~A.any(axis=1)
         if failed.any():  # a failed mission keeps its predicted mixture (its moments are reported)
             self._moments()
         return nis, failed
 
     def commit(self, keep: np.ndarray | None) -> None:
-        W, M, P, A = self.pending
+        W, M, P, A, mean, cov = self.pending
         if keep is not None:
-            W, M, P, A = W[keep], M[keep], P[keep], A[keep]
+            W, M, P, A, mean, cov = W[keep], M[keep], P[keep], A[keep], mean[keep], cov[keep]
         if A.size and A.sum(axis=1).max() < 0.75 * A.shape[1]:  # drop slots no mission uses any more
             W, M, P, A = compact_slots(W, M, P, alive=A)
         self.W, self.M, self.P, self.A = W, M, P, A
-        self._moments()
+        self.mean, self.cov = mean, cov
 
 
 def run_lockstep(
