@@ -3,7 +3,7 @@
 Usage::
 
     momp study benchmark-gsf [--config configs/paper_sim.toml] [--components 1,27,243] [--missions 1,50]
-        [--repeat 30] [--table2-runs 0] [--jobs J] [--json PATH]
+        [--repeat 30] [--table2-runs 0] [--jobs J] [--variant 'LABEL: table.field=value, ...'] [--json PATH]
 
 (a) Per-step cost. From the beliefs of one adaptive-MOMP mission (seed 0, the paper's EKF, taken
     after 30 s of flight), it times one filter step (prediction (13) + update (14)) of B missions:
@@ -13,9 +13,9 @@ Usage::
     median time per step and per *component*-step (time / (B C)), and the ratio of one GSF
     component-step to one EKF mission-step at the same B.
 (b) With ``--table2-runs N > 0``, it flies Table II (naive, MOMP, adaptive MOMP, N seeds each, the
-    grid planner) with the EKF and with the default Gaussian-sum filter through
-    :func:`momp_opt.study.run_monte_carlo` and reports the wall time of each (N = 500 is the
-    paper's 1,500 missions).
+    grid planner) with the EKF and with the default Gaussian-sum filter (or each ``--variant``, in
+    ``--set`` syntax) through :func:`momp_opt.study.run_monte_carlo` and reports the wall time of
+    each (N = 500 is the paper's 1,500 missions).
 
 Timings are medians after a warm-up, with the garbage collector disabled; they depend on the
 machine and its load (the JSON records the platform).
@@ -30,16 +30,18 @@ import math
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from momp_opt.config import load_scenario
+from momp_opt.config import ConfigError, load_scenario, load_scenario_with
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.estimation.gsf import gsf_predict_stacked, gsf_update_stacked, split_prior
 from momp_opt.io import dumps_json
 from momp_opt.mission import StepEvent, run_mission
 from momp_opt.models import SystemModel
+from momp_opt.studies.certificate import parse_variant
 
 
 def _splits_for(components: int, n_sops: int) -> tuple[int, int]:
@@ -109,13 +111,20 @@ def step_costs(config: str, components: list[int], missions: list[int], repeat: 
     return rows
 
 
-def table2_times(config: str, runs: int, jobs: int | None) -> list[dict]:
-    """Part (b): wall time of Table II's 3 x ``runs`` missions with the EKF and the default GSF."""
+#: Part (b)'s default variants: the paper's EKF and the default Gaussian-sum filter.
+TABLE2_VARIANTS = ("ekf:", "gsf: estimator.kind=gsf")
+
+
+def table2_times(config: str, runs: int, jobs: int | None, variants: Sequence[str] = TABLE2_VARIANTS) -> list[dict]:
+    """Part (b): wall time of Table II's 3 x ``runs`` missions for each variant (``LABEL: --set ...``)."""
     from momp_opt.study import run_monte_carlo
 
-    base = load_scenario(config)
+    scenarios = []
+    for text in variants:  # every variant is validated before any mission flies
+        label, assignments = parse_variant(text)
+        scenarios.append((label, load_scenario_with(config, assignments)))
     out = []
-    for label, sc in (("ekf", base), ("gsf", base.with_estimator(kind="gsf"))):
+    for label, sc in scenarios:
         t = time.perf_counter()
         cpu = time.process_time()
         res = run_monte_carlo(sc, runs=runs, jobs=jobs, progress=False)
@@ -133,8 +142,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=30, help="timed repetitions (default: %(default)s)")
     p.add_argument("--table2-runs", type=int, default=0, help="also time Table II with N seeds (default: off)")
     p.add_argument("--jobs", type=int, default=None, help="workers for --table2-runs (default: all cores)")
+    p.add_argument("--variant", action="append", default=None,
+                   help="a --table2-runs variant 'LABEL: table.field=value, ...' (repeatable; default: "
+                        + " and ".join(repr(v) for v in TABLE2_VARIANTS) + ")")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
+    try:
+        for text in args.variant or ():
+            load_scenario_with(args.config, parse_variant(text)[1])
+    except (ConfigError, ValueError) as exc:
+        print(f"momp study benchmark-gsf: error: {exc}", file=sys.stderr)
+        return 2
     comps = [int(c) for c in args.components.split(",") if c.strip()]
     missions = [int(b) for b in args.missions.split(",") if b.strip()]
     rows = step_costs(args.config, comps, missions, args.repeat)
@@ -146,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['gsf_per_component_us']:.1f} | {r['component_over_ekf']:.2f} |")
     result = {"step_costs": rows, "platform": platform.platform(), "python": sys.version.split()[0]}
     if args.table2_runs > 0:
-        result["table2"] = table2_times(args.config, args.table2_runs, args.jobs)
+        result["table2"] = table2_times(args.config, args.table2_runs, args.jobs, args.variant or TABLE2_VARIANTS)
         for r in result["table2"]:
             print(f"Table II with {r['estimator']}: {r['missions']} missions in {r['wall_s']:.0f} s wall")
     if args.json:
