@@ -28,7 +28,7 @@ from momp_opt.registry import STRATEGIES
 
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
-ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf", "fej-ekf", "gsf")
+ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "oracle-ekf")
 #: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
 ESTIMATOR_SUBTABLES = ("gsf",)
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
@@ -450,7 +450,9 @@ class EstimatorSettings:
         ``"iekf"``: iterated EKF (Gauss-Newton relinearisation of the update);
         ``"ukf"``: unscented Kalman filter; ``"ckf"``: cubature Kalman filter; ``"fej-ekf"``: the EKF
         with first-estimates Jacobians for the SOP positions (Huang, Mourikis & Roumeliotis 2010);
-        ``"gsf"``: Gaussian-sum EKF (one Joseph-form EKF per component) certified with the mixture.
+        ``"gsf"``: Gaussian-sum EKF (one Joseph-form EKF per component) certified with the mixture;
+        ``"oracle-ekf"``: a diagnostic, the EKF linearised about the simulated *true* state
+        (:mod:`momp_opt.estimation.oracle`; no real UAV can run it).
     iterations : int
         Maximum Gauss-Newton iterations of the iterated EKF update.
     gsf : GSFSettings

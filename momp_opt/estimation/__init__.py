@@ -27,7 +27,8 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     settings : EstimatorSettings
         ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf`` (first-estimates
         Jacobians, :mod:`momp_opt.estimation.fej`), ``gsf`` (Gaussian-sum EKF,
-        :mod:`momp_opt.estimation.gsf`); ``iterations`` for the iterated EKF, ``gsf``
+        :mod:`momp_opt.estimation.gsf`), ``oracle-ekf`` (a diagnostic linearised about the true
+        state, :mod:`momp_opt.estimation.oracle`); ``iterations`` for the iterated EKF, ``gsf``
         (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter.
     model : SystemModel
     R : (m+1,) measurement noise variances
@@ -55,6 +56,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         from momp_opt.estimation.fej import FirstEstimatesEKF
 
         return FirstEstimatesEKF(model, R)
+    if kind == "oracle-ekf":
+        from momp_opt.estimation.oracle import TruthLinearisedEKF
+
+        return TruthLinearisedEKF(model, R)
     raise ValueError(f"estimator.kind: unknown {kind!r}")
 
 

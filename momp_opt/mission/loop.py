@@ -150,6 +150,9 @@ def run_mission(
     nees_full = np.full(K + 1, np.nan)
     nis_series = np.full(K + 1, np.nan)
 
+    attach_truth = getattr(ekf, "attach_truth", None)  # a diagnostic oracle reads the simulated truth
+    if attach_truth is not None:
+        attach_truth(truth)
     bel = initial_belief(sc, noise)
     initialize = getattr(ekf, "initialize", None)  # a Gaussian-sum filter splits the prior
     if initialize is not None:
