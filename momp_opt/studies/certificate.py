@@ -37,12 +37,19 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from momp_opt.config import ConfigError, Scenario, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.solvers.base import make_planner
-from momp_opt.study import LABELS, holm_adjust, mcnemar_exact, read_summary, run_monte_carlo, wilson_interval
+from momp_opt.study import (
+    LABELS,
+    clopper_pearson_lower,
+    holm_adjust,
+    mcnemar_exact,
+    read_summary,
+    run_monte_carlo,
+    wilson_interval,
+)
 
 #: The variants of the issue's estimator study: the paper's EKF, the UKF, first-estimates
 #: Jacobians, and a Gaussian-sum component-count ablation (1 component is the EKF).
@@ -64,15 +71,6 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
     if not sep or not label or "/" in label or label.startswith("."):
         raise ConfigError("--variant", "must be 'LABEL: table.field=value, ...' with a plain label", text)
     return label, [a.strip() for a in rest.split(",") if a.strip()]
-
-
-def clopper_pearson_lower(successes: int, n: int, confidence: float = 0.95) -> float:
-    """One-sided Clopper-Pearson lower confidence bound on a binomial proportion (NaN for n = 0)."""
-    if n == 0:
-        return math.nan
-    if successes == 0:
-        return 0.0
-    return float(stats.beta.ppf(1.0 - confidence, successes, n - successes + 1))
 
 
 def _as_bool(v) -> bool:
