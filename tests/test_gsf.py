@@ -240,7 +240,7 @@ def test_position_components_of_a_gaussian_is_one_component(paper):
 
 
 @pytest.mark.parametrize("gsf", [{}, {"merge_threshold": 1e-3, "merge_interval": 5, "max_components": 20},
-                                 {"collapse_nonlinearity": 0.5}])
+                                 {"collapse_nonlinearity": 0.15}])  # naive 2 and momp 3 collapse mid-flight
 def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
     sc = paper.replace(timeout=12.0).with_estimator(kind="gsf", gsf={"sop_split": 3, "uav_split": 1, **gsf})
     assert supports(sc)
@@ -254,6 +254,10 @@ def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
         np.testing.assert_array_equal(res.nees_state, ref.nees_state)
         np.testing.assert_array_equal(res.nis, ref.nis)
     np.testing.assert_array_equal(alone[0].nees_state, batch[1].nees_state)
+    if gsf.get("collapse_nonlinearity"):  # the case is the one meant: a collapse in the batch, not at k = 0
+        sizes = []
+        run_mission(sc, "naive", 2, record=False, on_step=lambda ev: sizes.append(ev.belief.n_components))
+        assert sizes[0] > 1 and sizes[-1] == 1
 
 
 def test_bad_gsf_settings_name_the_field(paper):
