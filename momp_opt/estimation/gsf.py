@@ -398,8 +398,9 @@ def range_nonlinearity_stacked(
     Cov(r - r_s) u_perp is the variance across the line of sight u (Cov(r - r_s) = Sigma_rr + Sigma_ss
     - Sigma_rs - Sigma_sr for an unknown SOP; Sigma_rr for the anchor). The measure is that
     second-order term over the pseudorange's noise standard deviation,
-    eta_j = v_perp,j / (2 rho_j sqrt(R_jj)): below about 0.1 an EKF on the belief linearises as
-    well as the noise allows (the criterion of Huber 2011's splitting, used here the other way round).
+    eta_j = v_perp,j / (2 rho_j sqrt(R_jj)), the kind of criterion Huber (2011) splits on, used here
+    the other way round (``docs/estimators.md`` §4.1 measures what collapsing at a threshold costs:
+    the bias repeats at every step, so even 0.1-0.3 matters).
 
     Parameters
     ----------
@@ -438,7 +439,7 @@ def collapse_stacked(
     """Replace a mixture by its moment-matched Gaussian once no pseudorange bends across it.
 
     A mission whose worst range nonlinearity (:func:`range_nonlinearity_stacked` of its
-    moment-matched belief) is at most ``threshold`` has no linearisation error left for the
+    moment-matched belief) is at most ``threshold`` has little linearisation error left for the
     components to resolve; its mixture becomes the one component N(mean, cov), with the same first
     two moments (the means' spread included, so the certificate on it is the more cautious one).
     From then on the mission runs the paper's EKF. ``threshold = 0`` never collapses.
