@@ -121,3 +121,21 @@ def test_paired_time_test(horizon_length):
     assert res["n"] == 8 and res["median_diff_s"] > 0 and res["p_value"] < 0.05
     none = horizon_length.paired_time_test([{"seed": 0, "status": "timeout", "end_time": 200.0}], ref)
     assert none["n"] == 0 and np.isnan(none["p_value"])
+
+
+def test_benchmark_gsf_times_table2_variants_and_refuses_a_bad_one(tmp_path, capsys):
+    """``momp study benchmark-gsf --variant``: a bad variant exits 2 with one line before any work; good
+    ones are each flown as Table II (here 1 seed, a 3 s timeout) and written to the JSON."""
+    bench = _load("benchmark_gsf")
+    assert bench.main(["--variant", "x: estimator.gsf.iterations=0", "--table2-runs", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "estimator.gsf.iterations" in err[0]
+    out = tmp_path / "b.json"
+    rc = bench.main(["--components", "1", "--missions", "1", "--repeat", "1", "--table2-runs", "1", "--jobs", "1",
+                     "--variant", "ekf: scenario.timeout=3.0",
+                     "--variant", "gsf27: scenario.timeout=3.0, estimator.kind=gsf, estimator.gsf.uav_split=1",
+                     "--json", str(out)])
+    assert rc == 0
+    rows = json.loads(out.read_text())["table2"]
+    assert [r["estimator"] for r in rows] == ["ekf", "gsf27"]
+    assert all(r["missions"] == 3 and r["wall_s"] > 0 for r in rows)
