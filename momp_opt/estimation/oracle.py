@@ -33,7 +33,6 @@ class TruthLinearisedEKF(ExtendedKalmanFilter):
     """
 
     name = "oracle-ekf"
-    needs_truth = True
 
     def __init__(self, model, R):
         super().__init__(model, R)

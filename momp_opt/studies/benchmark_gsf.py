@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from momp_opt.config import ConfigError, load_scenario, load_scenario_with
+from momp_opt.config import ConfigError, Scenario, load_scenario, load_scenario_with
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.estimation.gsf import gsf_predict_stacked, gsf_update_stacked, split_prior
 from momp_opt.io import dumps_json
@@ -115,14 +115,25 @@ def step_costs(config: str, components: list[int], missions: list[int], repeat: 
 TABLE2_VARIANTS = ("ekf:", "gsf: estimator.kind=gsf")
 
 
-def table2_times(config: str, runs: int, jobs: int | None, variants: Sequence[str] = TABLE2_VARIANTS) -> list[dict]:
-    """Part (b): wall time of Table II's 3 x ``runs`` missions for each variant (``LABEL: --set ...``)."""
+def table2_scenarios(config: str, variants: Sequence[str] = TABLE2_VARIANTS) -> list[tuple[str, Scenario]]:
+    """Part (b)'s variants (``LABEL: --set ...``) as (label, scenario), all validated before any work.
+
+    Raises
+    ------
+    ConfigError
+        For a malformed variant or a bad setting, naming it.
+    """
+    out = []
+    for text in variants:
+        label, assignments = parse_variant(text)
+        out.append((label, load_scenario_with(config, assignments)))
+    return out
+
+
+def table2_times(scenarios: Sequence[tuple[str, Scenario]], runs: int, jobs: int | None) -> list[dict]:
+    """Part (b): wall time of Table II's 3 x ``runs`` missions for each (label, scenario)."""
     from momp_opt.study import run_monte_carlo
 
-    scenarios = []
-    for text in variants:  # every variant is validated before any mission flies
-        label, assignments = parse_variant(text)
-        scenarios.append((label, load_scenario_with(config, assignments)))
     out = []
     for label, sc in scenarios:
         t = time.perf_counter()
@@ -148,8 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
     try:
-        for text in args.variant or ():
-            load_scenario_with(args.config, parse_variant(text)[1])
+        scenarios = table2_scenarios(args.config, args.variant or TABLE2_VARIANTS)
     except (ConfigError, ValueError) as exc:
         print(f"momp study benchmark-gsf: error: {exc}", file=sys.stderr)
         return 2
@@ -164,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['gsf_per_component_us']:.1f} | {r['component_over_ekf']:.2f} |")
     result = {"step_costs": rows, "platform": platform.platform(), "python": sys.version.split()[0]}
     if args.table2_runs > 0:
-        result["table2"] = table2_times(args.config, args.table2_runs, args.jobs, args.variant or TABLE2_VARIANTS)
+        result["table2"] = table2_times(scenarios, args.table2_runs, args.jobs)
         for r in result["table2"]:
             print(f"Table II with {r['estimator']}: {r['missions']} missions in {r['wall_s']:.0f} s wall")
     if args.json:
