@@ -771,21 +771,17 @@ class LongHorizonPlanner:
                 tuple(sc.waypoint), sc.d, sc.alpha, sc.a_max, sc.v_max, self.K, self.M, self.sub,
                 self.settings)
 
-    def _build(self, capped: bool) -> tuple:
-        """The nlpsol of the long-horizon problem and its bounds (module docstring)."""
-        sc, model, s = self.scenario, self.model, self.settings
-        n, M, K, T = model.dim, self.M, self.K, sc.T
+    def _path_constraints(self, x: ca.SX, U: ca.SX, vlim0: ca.SX, capped: bool, Z: ca.SX | None = None) -> tuple:
+        """(8)/(41) at every T-step of block inputs U (2, M) from the state x, symbolic.
+
+        Returns (g, lbg, ubg, r_start, v_start, r_end): the constraint expressions and bounds, the
+        position and velocity at the start of each block and the position at the end of the plan.
+        With ``Z`` (4, M) the block-end states are decision variables tied by the exact block
+        dynamics (multiple shooting); without, they are expressions of U (single shooting).
+        """
+        sc = self.scenario
+        M, K, T = self.M, self.K, sc.T
         tau = K * T
-        lower = ca.Sparsity.lower(n)
-        x = ca.SX.sym("x", n)
-        p_nz = ca.SX.sym("P", lower.nnz())
-        anchor = ca.SX.sym("anchor", 2)
-        vlim0, target2, rho, j1w = ca.SX.sym("v_limit"), ca.SX.sym("target2"), ca.SX.sym("rho"), ca.SX.sym("j1w")
-        params = ca.vertcat(x, p_nz, anchor, vlim0, target2, rho, j1w)
-        U = ca.SX.sym("U", 2, M)
-        multiple = s.transcription == "multiple"
-        if multiple:
-            Z = ca.SX.sym("Z", 4, M)  # block-end (r, v)
         rt = ca.DM(sc.waypoint)
         r_start, v_start, g, lbg, ubg = [], [], [], [], []
         r, v = x[0:2], x[2:4]
@@ -819,13 +815,31 @@ class LongHorizonPlanner:
                 prev = ri
             r_next = r + tau * v + 0.5 * tau * tau * u
             v_next = v + tau * u
-            if multiple:
+            if Z is not None:
                 g.append(Z[:, j] - ca.vertcat(r_next, v_next))
                 lbg += [0.0] * 4
                 ubg += [0.0] * 4
                 r, v = Z[0:2, j], Z[2:4, j]
             else:
                 r, v = r_next, v_next
+        return g, lbg, ubg, r_start, v_start, r
+
+    def _build(self, capped: bool) -> tuple:
+        """The nlpsol of the long-horizon problem and its bounds (module docstring)."""
+        sc, model, s = self.scenario, self.model, self.settings
+        n, M, K, T = model.dim, self.M, self.K, sc.T
+        tau = K * T
+        lower = ca.Sparsity.lower(n)
+        x = ca.SX.sym("x", n)
+        p_nz = ca.SX.sym("P", lower.nnz())
+        anchor = ca.SX.sym("anchor", 2)
+        vlim0, target2, rho, j1w = ca.SX.sym("v_limit"), ca.SX.sym("target2"), ca.SX.sym("rho"), ca.SX.sym("j1w")
+        params = ca.vertcat(x, p_nz, anchor, vlim0, target2, rho, j1w)
+        U = ca.SX.sym("U", 2, M)
+        multiple = s.transcription == "multiple"
+        Z = ca.SX.sym("Z", 4, M) if multiple else None  # block-end (r, v)
+        rt = ca.DM(sc.waypoint)
+        g, lbg, ubg, r_start, v_start, r = self._path_constraints(x, U, vlim0, capped, Z)
         ends = [r_start[j + 1] for j in range(M - 1)] + [r]
         cov = rollout_casadi(self.bm, model, self.R, x, ca.tril2symm(ca.SX(lower, p_nz)), anchor, r_start, v_start,
                              U, self.sub)
@@ -878,6 +892,64 @@ class LongHorizonPlanner:
             return w[:nU].reshape(M, 2)
 
         return solver, np.array(lbg), np.array(ubg), lbx, ubx, unpack, pack
+
+    # ------------------------------------------------------------------ the arrival NLP (reachability)
+
+    def solve_arrival(self, problem: PlanningProblem, start: np.ndarray, arrival_block: int, capped: bool,
+                      max_iter: int = 60) -> np.ndarray | None:
+        """Block inputs (M, 2) that arrive at block ``arrival_block`` as certifiable as the NLP can make it.
+
+        Minimises (||r_j - r_t||^2 + eta_alpha lambda_max(Sigma_r,j)) / d^2 at j = ``arrival_block``
+        (the two terms of the certificate (42) for a mean at r_j: its distance from the waypoint and
+        the radius^2 eta_alpha lambda_max of (48)), subject to (8)/(41) at every T-step, from
+        ``start`` (M, 2); single shooting, SQP with daqp QPs, ``max_iter`` iterations. Built once per
+        planner shape, ``capped`` and ``max_iter`` (cached); the answer is repaired to satisfy
+        (8)/(41) exactly (:meth:`repair`). None when the solver fails or returns non-finite values.
+        """
+        if not 0 <= arrival_block < self.M:
+            raise ValueError(f"arrival_block: must be in [0, {self.M}), got {arrival_block!r}")
+        key = (self._key(), capped, "arrival", max_iter)
+        solver = _NLP_CACHE.get(key)
+        if solver is None:
+            solver = _NLP_CACHE[key] = self._build_arrival(capped, max_iter)
+        nlp, ubg = solver
+        onehot = np.zeros(self.M)
+        onehot[arrival_block] = 1.0
+        p = np.concatenate([problem.mean, problem.cov[lower_triangle(problem.mean.shape[0])],
+                            problem.anchor_state[:2], [problem.v_limit], onehot])
+        try:
+            sol = nlp(x0=start.T.ravel(order="F"), p=p, lbg=-np.inf, ubg=ubg, lbx=-self.scenario.a_max,
+                      ubx=self.scenario.a_max)
+        except RuntimeError:
+            return None
+        w = np.asarray(sol["x"], dtype=float).ravel()
+        if not np.all(np.isfinite(w)):
+            return None
+        return self.repair(problem, w.reshape(self.M, 2), capped)
+
+    def _build_arrival(self, capped: bool, max_iter: int) -> tuple:
+        """The nlpsol of :meth:`solve_arrival` and its constraint upper bounds."""
+        sc, model = self.scenario, self.model
+        n, M = model.dim, self.M
+        lower = ca.Sparsity.lower(n)
+        x, p_nz, anchor = ca.SX.sym("x", n), ca.SX.sym("P", lower.nnz()), ca.SX.sym("anchor", 2)
+        vlim0, at = ca.SX.sym("v_limit"), ca.SX.sym("arrival", M)
+        U = ca.SX.sym("U", 2, M)
+        g, _, ubg, r_start, v_start, r = self._path_constraints(x, U, vlim0, capped)
+        ends = r_start[1:] + [r]
+        cov = rollout_casadi(self.bm, model, self.R, x, ca.tril2symm(ca.SX(lower, p_nz)), anchor, r_start, v_start,
+                             U, self.sub)
+        rt = ca.DM(sc.waypoint)
+        f = 0
+        for j in range(M):
+            lam = smoothed_lambda_max(cov[0, j], cov[1, j], cov[2, j])
+            f = f + at[j] * (ca.sumsqr(ends[j] - rt) + self.eta * lam)
+        nlp = {"x": ca.vec(U), "p": ca.vertcat(x, p_nz, anchor, vlim0, at), "f": f / self.d2, "g": ca.vertcat(*g)}
+        opts = {"print_time": False, "calc_lam_p": False, "error_on_fail": False, "qpsol": "daqp",
+                "qpsol_options": {"error_on_fail": False}, "print_header": False, "print_iteration": False,
+                "print_status": False, "hessian_approximation": "limited-memory", "max_iter": max_iter,
+                "tol_pr": 1e-8, "tol_du": 1e-6, "min_step_size": 1e-12}
+        return ca.nlpsol(f"momp_arrival_{'capped' if capped else 'free'}", "sqpmethod", nlp, opts), np.array(ubg)
 
 
 @functools.lru_cache(maxsize=8)

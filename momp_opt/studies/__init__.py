@@ -16,5 +16,6 @@ STUDIES: dict[str, str] = {
     "benchmark-step": "momp_opt.studies.benchmark_step",
     "benchmark-gsf": "momp_opt.studies.benchmark_gsf",
     "benchmark-long-horizon": "momp_opt.studies.benchmark_long_horizon",
+    "reachability": "momp_opt.studies.reachability",
 }
 """``momp study`` names -> modules."""

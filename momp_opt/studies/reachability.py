@@ -1,0 +1,250 @@
+"""Reachability of the certificate under exact linearisation: how early can (42) hold at the waypoint? (issue 12)
+
+For each arrival time t_a this study searches for the block inputs that bring the UAV to the
+waypoint at t_a with the smallest certified radius d* of (42), when the EKF is linearised about
+the true state (the ``oracle-ekf`` of :mod:`momp_opt.estimation.oracle`). Then the covariance is a
+deterministic function of the path alone (it does not depend on the measurement values or on the
+mission seed), the maximum-likelihood-observation assumption of belief-space planning is exact
+for the covariance, and the estimate is taken to follow the plan (its mean at the planned
+position). So the question "how early can an honest certificate hold?" has one answer per
+scenario, and this study brackets it:
+
+- **reachable (constructive):** a path found that satisfies (8)/(41) at every T-step and has
+  d*(t_a) <= d proves the certificate reachable at t_a (for that covariance recursion, exactly:
+  the per-step EKF recursion of (13)-(14), H at each step's planned position);
+- **not found:** the smallest d* over the searched paths. Not a proof: the search is local
+  (route primitives, then the arrival NLP of
+  :meth:`~momp_opt.solvers.long_horizon.LongHorizonPlanner.solve_arrival` from the best of them);
+- **proven lower bound:** :func:`~momp_opt.solvers.long_horizon.lambda_max_lower_bound` (every SOP
+  and clock known, no process noise, isotropic information) bounds lambda_max from below for every
+  path; where sqrt(eta_alpha lambda_lb) > d no path certifies at t_a.
+
+The route primitives are those of the long-horizon planner (direct, loiter, via each unknown SOP)
+and via points on circles of ``ROUTE_RADII`` around the waypoint at ``ROUTE_ANGLES`` bearings;
+the block rollout ranks them, the best ``--starts`` seed the arrival NLP, and every candidate
+and answer is then scored with the exact per-step recursion. The UAV flies as adaptive MOMP
+does: (8) with the speed cap (41).
+
+Also reported: the probability that a UAV whose consistent estimate sits at the planned arrival
+point is truly within d (``within_d``, from 20,000 fixed draws of N(0, Sigma_r)): what a
+best-effort planner that ends there could reach at most in the simulated Table III.
+
+Usage::
+
+    momp study reachability [--config configs/paper_sim.toml] [--arrivals 40,60,80,100,120]
+        [--starts 8] [--iterations 60] [--block 1] [--set TABLE.FIELD=VALUE ...] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from momp_opt import criteria
+from momp_opt.config import ConfigError, Scenario, load_scenario_with
+from momp_opt.estimation.ekf import joseph_update, linearize_pseudoranges_stacked
+from momp_opt.io import dumps_json
+from momp_opt.mission.step import next_anchor_state
+from momp_opt.mission.truth import initial_truth, prior_covariance
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
+from momp_opt.solvers.base import PlanningProblem
+from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
+from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_bound
+from momp_opt.strategies import Strategy
+
+#: Radii of the circles of via points around the waypoint, m.
+ROUTE_RADII = (100.0, 200.0, 350.0, 500.0)
+#: Bearings per circle.
+ROUTE_ANGLES = 12
+#: Fixed draws behind ``within_d``.
+WITHIN_DRAWS = 20_000
+
+
+def truth_linearised_start(scenario: Scenario, model: SystemModel | None = None) -> PlanningProblem:
+    """The first planning problem of an adaptive-MOMP mission when the EKF is linearised about the truth.
+
+    The mean is the true joint state x(0); the covariance is the prior Sigma(0|-1) after the first
+    pseudorange update (14) with H = H(x(0)) (as ``oracle-ekf`` does); the speed limit is adaptive
+    MOMP's (41) at the true position.
+    """
+    sc = scenario
+    model = model if model is not None else SystemModel.from_scenario(sc)
+    x0 = initial_truth(sc).astype(float)
+    anchor = np.asarray(sc.anchor.state, dtype=float)
+    _, H = linearize_pseudoranges_stacked(model, x0[None], anchor[None])
+    # the innovation is zero: only the covariance matters here, and the mean stays at the truth
+    _, P, _ = joseph_update(x0, prior_covariance(sc), np.zeros(sc.n_sops + 1), H[0],
+                            np.diag(sc.measurement_variances))
+    v_limit = Strategy.from_name("adaptive", sc).velocity_limit(x0[POS])
+    return PlanningProblem(x0, P, next_anchor_state(anchor, sc.T), 0.0, 1.0, v_limit, speed_capped=True)
+
+
+def route_family(planner: LongHorizonPlanner, problem: PlanningProblem) -> np.ndarray:
+    """Block inputs (S, M, 2) of the searched routes (module docstring), all within (8)/(41)."""
+    sc = planner.scenario
+    x = problem.mean
+    rt = np.asarray(sc.waypoint, dtype=float)
+    first = [rt, rt]
+    for j in range(planner.model.n_sops):
+        s = x[UAV_DIM + SOP_DIM * j: UAV_DIM + SOP_DIM * j + 2]
+        off = x[POS] - s
+        dist = float(np.hypot(*off))
+        first.append(s + (off / dist if dist > 0 else np.array([1.0, 0.0])) * planner.settings.via_offset)
+    bearings = np.arange(ROUTE_ANGLES) * (2.0 * math.pi / ROUTE_ANGLES)
+    circle = np.stack([np.cos(bearings), np.sin(bearings)], axis=1)
+    first += [p for radius in ROUTE_RADII for p in rt + radius * circle]
+    loiter = np.zeros(len(first), dtype=bool)
+    loiter[1] = True
+    return planner.track(problem, np.array(first), loiter, capped=True)
+
+
+def exact_rollout(planner: LongHorizonPlanner, problem: PlanningProblem, U: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Block-end positions (S, M + 1, 2) and Sigma_r (S, M, 2, 2) of plans U by the per-step EKF recursion.
+
+    One-step sub-blocks of :func:`~momp_opt.solvers.block_belief.rollout_numpy`: (13) then (14) at
+    every T-step, H at that step's planned position (tested equal to the per-step recursion).
+    """
+    one_step = BlockModel.from_model(planner.model, 1)
+    r, _, Sig, _ = rollout_numpy(one_step, planner.model, planner.R, problem.mean, problem.cov,
+                                 problem.anchor_state[:2], U, sub=planner.K)
+    return r, Sig
+
+
+def within_probability(offset: np.ndarray, Sigma_r: np.ndarray, d: float, draws: int = WITHIN_DRAWS) -> float:
+    """P(||offset + e|| <= d), e ~ N(0, Sigma_r), from ``draws`` fixed standard-normal draws."""
+    z = np.random.default_rng(0).standard_normal((draws, 2))
+    w, V = np.linalg.eigh(0.5 * (Sigma_r + Sigma_r.T))
+    e = (z * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+    return float(np.mean(np.hypot(*(offset + e).T) <= d))
+
+
+def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations: int = 60, block: float = 1.0,
+                 model: SystemModel | None = None) -> dict:
+    """The most certifiable arrival at the waypoint at ``arrival`` seconds found (module docstring).
+
+    Returns
+    -------
+    dict with ``arrival_s``; ``d_star`` (m) of (42) at the arrival, the mean at the planned point;
+    ``lambda_max`` (m^2) and ``distance`` (m, planned point to waypoint) there; ``certifiable``
+    (d_star <= d); ``lambda_lower_bound`` (m^2, proven, any path) and its radius
+    ``lower_bound_radius`` = sqrt(eta_alpha lambda_lb); ``within_d``; ``found_by`` (``nlp`` or
+    ``route``); ``nlp_solves``, ``nlp_failures``; ``violation`` (largest of (8)/(41) over the
+    T-steps, <= 0); ``inputs`` (M, 2) block accelerations, m/s^2; ``seconds`` (wall).
+    """
+    started = time.perf_counter()
+    sc = scenario.with_planner(long_horizon={"horizon": arrival, "block": block, "replan": block})
+    model = model if model is not None else SystemModel.from_scenario(sc)
+    planner = LongHorizonPlanner(sc, model=model)
+    problem = truth_linearised_start(sc, model)
+    eta = criteria.eta_alpha(sc.alpha)
+    routes = route_family(planner, problem)
+    r, Sig = planner.rollout(problem, routes)
+    proxy = np.sum((r[:, -1] - sc.waypoint) ** 2, axis=-1) + eta * criteria.lambda_max(Sig[:, -1])
+    cands, origin, failures = [routes], ["route"] * routes.shape[0], 0
+    seeds = np.argsort(proxy)[:starts]
+    for i in seeds:
+        U = planner.solve_arrival(problem, routes[i], planner.M - 1, capped=True, max_iter=iterations)
+        if U is None:
+            failures += 1
+            continue
+        cands.append(U[None])
+        origin.append("nlp")
+    cands = np.concatenate(cands)
+    viol = planner.violation(problem, cands, capped=True)
+    r, Sig = exact_rollout(planner, problem, cands)
+    ends, covs = r[:, -1], Sig[:, -1]
+    dstar = np.asarray(criteria.certified_radius(np.ones((len(cands), 1)), ends[:, None], covs[:, None],
+                                                 sc.waypoint, sc.alpha))
+    dstar = np.where(viol <= 0.0, dstar, np.inf)
+    b = int(np.argmin(dstar))
+    steps = int(round(arrival / sc.T))
+    lb = float(lambda_max_lower_bound(problem.cov, planner.R, sc.T, steps)[-1])
+    offset = ends[b] - np.asarray(sc.waypoint)
+    return {"arrival_s": arrival, "d_star": float(dstar[b]), "lambda_max": float(criteria.lambda_max(covs[b])),
+            "distance": float(np.hypot(*offset)), "certifiable": bool(dstar[b] <= sc.d),
+            "lambda_lower_bound": lb, "lower_bound_radius": math.sqrt(eta * lb),
+            "within_d": within_probability(offset, covs[b], sc.d), "found_by": origin[b],
+            "nlp_solves": int(len(seeds)), "nlp_failures": failures, "violation": float(viol[b]),
+            "inputs": cands[b].tolist(), "seconds": time.perf_counter() - started}
+
+
+def _arrivals(text: str, sc: Scenario, block: float) -> list[float]:
+    out = []
+    for item in text.split(","):
+        if not item.strip():
+            continue
+        try:
+            t = float(item)
+        except ValueError:
+            raise ValueError(f"--arrivals: {item.strip()!r} is not a number of seconds") from None
+        k = round(t / block) if block > 0 else 0
+        if not (math.isfinite(t) and t > 0 and k >= 1 and abs(k * block - t) <= 1e-9 * max(1.0, t)):
+            raise ValueError(f"--arrivals: {item.strip()} s must be a positive multiple of --block {block:g} s")
+        if t > sc.timeout:
+            raise ValueError(f"--arrivals: {t:g} s is beyond scenario.timeout = {sc.timeout:g} s")
+        out.append(t)
+    if not out:
+        raise ValueError("--arrivals: give at least one arrival time, e.g. --arrivals 60,80")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``momp study reachability`` (options: ``--help``)."""
+    p = argparse.ArgumentParser(prog="momp study reachability", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML (default: %(default)s)")
+    p.add_argument("--arrivals", default="40,60,80,100,120", help="arrival times, s (default: %(default)s)")
+    p.add_argument("--starts", type=int, default=8, help="arrival NLP solves per arrival time (default: %(default)s)")
+    p.add_argument("--iterations", type=int, default=60, help="SQP iterations per solve (default: %(default)s)")
+    p.add_argument("--block", type=float, default=1.0, help="block length, s (default: %(default)s)")
+    p.add_argument("--set", action="append", default=[], metavar="TABLE.FIELD=VALUE",
+                   help="other scenario fields (repeatable)")
+    p.add_argument("--json", default=None, help="also write the numbers to this file (must not exist)")
+    args = p.parse_args(argv)
+    prog = "momp study reachability: error:"
+    try:
+        sc = load_scenario_with(args.config, args.set)
+        if args.starts < 0:
+            raise ValueError(f"--starts: must be >= 0, got {args.starts}")
+        if args.iterations < 1:
+            raise ValueError(f"--iterations: must be >= 1, got {args.iterations}")
+        arrivals = _arrivals(args.arrivals, sc, args.block)
+        for t in arrivals:  # every planner setting is checked before any search runs
+            LongHorizonPlanner(sc.with_planner(long_horizon={"horizon": t, "block": args.block, "replan": args.block}))
+        if args.json is not None and Path(args.json).exists():
+            raise ValueError(f"--json: {args.json} exists; choose a new file (nothing is overwritten)")
+    except (ConfigError, ValueError) as exc:
+        print(f"{prog} {exc}", file=sys.stderr)
+        return 2
+    model = SystemModel.from_scenario(sc)
+    rows = [best_arrival(sc, t, args.starts, args.iterations, args.block, model) for t in arrivals]
+    eta = criteria.eta_alpha(sc.alpha)
+    print(f"{sc.name}: d = {sc.d:g} m, alpha = {sc.alpha:g}; (42) at the waypoint needs lambda_max <= "
+          f"d^2 / eta_alpha = {sc.d ** 2 / eta:.1f} m^2")
+    print("| arrival [s] | best d* found [m] | lambda_max [m^2] | distance [m] | certifiable | found by | "
+          "proven lambda_max >= [m^2] | radius bound [m] | P(within d) |")
+    print("|---:|---:|---:|---:|---|---|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['arrival_s']:g} | {r['d_star']:.1f} | {r['lambda_max']:.1f} | {r['distance']:.1f} | "
+              f"{'yes' if r['certifiable'] else 'no'} | {r['found_by']} | {r['lambda_lower_bound']:.3g} | "
+              f"{r['lower_bound_radius']:.2f} | {r['within_d']:.3f} |")
+    first = next((r["arrival_s"] for r in rows if r["certifiable"]), None)
+    print(f"earliest certifiable arrival found: {'none' if first is None else f'{first:g} s'}")
+    if args.json is not None:
+        Path(args.json).write_text(dumps_json({
+            "scenario": sc.name, "config": str(Path(args.config).resolve()), "settings": args.set, "d": sc.d,
+            "alpha": sc.alpha, "lambda_needed": sc.d ** 2 / eta, "starts": args.starts,
+            "iterations": args.iterations, "block_s": args.block, "rows": rows,
+            "earliest_certifiable_s": first, "platform": platform.platform(), "python": sys.version.split()[0]}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
