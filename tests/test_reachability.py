@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,20 +85,22 @@ def test_the_proven_bound_is_never_above_the_lambda_max_reached(arrival_30s):
     assert arrival_30s["lower_bound_radius"] <= arrival_30s["d_star"]
 
 
-def test_the_arrival_nlp_improves_on_its_start_by_its_own_objective():
-    p = _planner(30.0)
+def test_the_arrival_nlp_improves_on_its_start_in_the_certificates_terms():
+    """From the direct route (which arrives within the 40 s), the arrival NLP ends with a smaller
+    certified radius d* of (42) at the last block (the offset from the waypoint included)."""
+    p = _planner(40.0)
     prob = truth_linearised_start(SC, MODEL)
-    routes = route_family(p, prob)
-    eta = criteria.eta_alpha(SC.alpha)
+    start = route_family(p, prob)[0]  # direct
 
-    def objective(U):
-        r, Sig = p.rollout(prob, U[None])
-        return float(np.sum((r[0, -1] - SC.waypoint) ** 2) + eta * criteria.lambda_max(Sig[0, -1]))
+    def dstar(U):
+        r, Sig = exact_rollout(p, prob, U[None])
+        return float(criteria.certified_radius(np.ones(1), r[0, -1][None], Sig[0, -1][None], SC.waypoint, SC.alpha))
 
-    start = routes[0]  # direct
+    r, _ = exact_rollout(p, prob, start[None])
+    assert np.hypot(*(r[0, -1] - SC.waypoint)) < 1.0
     U = p.solve_arrival(prob, start, p.M - 1, capped=True, max_iter=30)
     assert U is not None
-    assert objective(U) < objective(start)
+    assert dstar(U) < 0.8 * dstar(start)
     with pytest.raises(ValueError, match="arrival_block"):
         p.solve_arrival(prob, start, p.M, capped=True)
 
@@ -164,6 +167,31 @@ def test_smoke_writes_the_rows(tmp_path, capsys):
     assert reachability.main(["--arrivals", "5,10", "--starts", "1", "--iterations", "5", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert [r["arrival_s"] for r in doc["rows"]] == [5.0, 10.0]
-    assert doc["earliest_certifiable_s"] is None  # 10 s is far too early on paper_sim
+    assert doc["summary"][0]["earliest_certifiable_s"] is None  # 10 s is far too early on paper_sim
     assert all(not r["certifiable"] and r["d_star"] > SC.d for r in doc["rows"])
     assert "earliest certifiable arrival found: none" in capsys.readouterr().out
+
+
+def test_a_family_searches_every_environment(tmp_path, capsys):
+    sweep = tmp_path / "family.toml"
+    sweep.write_text(f"""
+[sweep]
+name = "tiny"
+scenario = "{(Path.cwd() / 'configs/paper_sim.toml').as_posix()}"
+strategies = ["adaptive"]
+seeds = {{ start = 0, count = 1 }}
+
+[family]
+environments = 2
+seed = 7
+n_sops = [1, 2]
+sop_region = {{ x = [-300.0, 700.0], y = [-300.0, 700.0] }}
+waypoint_distance = [300.0, 700.0]
+""")
+    out = tmp_path / "r.json"
+    assert reachability.main(["--family", str(sweep), "--arrivals", "5", "--starts", "0", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert [r["environment"] for r in doc["rows"]] == [0, 1]
+    assert [s["environment"] for s in doc["summary"]] == [0, 1]
+    assert "environments certifiable by 5 s (found): 0 of 2" in capsys.readouterr().out
+    assert reachability.main(["--family", str(tmp_path / "missing.toml"), "--arrivals", "5"]) == 2

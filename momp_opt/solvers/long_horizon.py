@@ -95,6 +95,8 @@ NLP_MARGIN = 1e-6
 CLEARANCE_WEIGHT = 100.0
 #: Smoothing of ||r - r_t|| inside sqrt for the cap (41) in the NLP, m.
 CAP_EPS = 1e-3
+#: The arrival NLP (:meth:`LongHorizonPlanner.solve_arrival`) ends this close to the waypoint, m.
+ARRIVAL_TOLERANCE = 1.0
 
 _NLP_CACHE: dict[tuple, tuple] = {}
 #: Options of the QP solvers of sqpmethod (silenced).
@@ -897,14 +899,15 @@ class LongHorizonPlanner:
 
     def solve_arrival(self, problem: PlanningProblem, start: np.ndarray, arrival_block: int, capped: bool,
                       max_iter: int = 60) -> np.ndarray | None:
-        """Block inputs (M, 2) that arrive at block ``arrival_block`` as certifiable as the NLP can make it.
+        """Block inputs (M, 2) that arrive at block ``arrival_block`` with the smallest lambda_max the NLP finds.
 
-        Minimises (||r_j - r_t||^2 + eta_alpha lambda_max(Sigma_r,j)) / d^2 at j = ``arrival_block``
-        (the two terms of the certificate (42) for a mean at r_j: its distance from the waypoint and
-        the radius^2 eta_alpha lambda_max of (48)), subject to (8)/(41) at every T-step, from
-        ``start`` (M, 2); single shooting, SQP with daqp QPs, ``max_iter`` iterations. Built once per
-        planner shape, ``capped`` and ``max_iter`` (cached); the answer is repaired to satisfy
-        (8)/(41) exactly (:meth:`repair`). None when the solver fails or returns non-finite values.
+        Minimises eta_alpha lambda_max(Sigma_r,j) at j = ``arrival_block`` (the radius^2 of (48)),
+        subject to ||r_j - r_t|| <= ``ARRIVAL_TOLERANCE`` (so the certificate (42) for a mean at r_j
+        is that radius, nearly) and (8)/(41) at every T-step, from ``start`` (M, 2); single shooting,
+        SQP with daqp QPs, ``max_iter`` iterations. Built once per planner shape, ``capped`` and
+        ``max_iter`` (cached); the answer is repaired to satisfy (8)/(41) exactly (:meth:`repair`),
+        the arrival tolerance is not enforced on it. None when the solver fails or returns
+        non-finite values.
         """
         if not 0 <= arrival_block < self.M:
             raise ValueError(f"arrival_block: must be in [0, {self.M}), got {arrival_block!r}")
@@ -940,12 +943,18 @@ class LongHorizonPlanner:
         cov = rollout_casadi(self.bm, model, self.R, x, ca.tril2symm(ca.SX(lower, p_nz)), anchor, r_start, v_start,
                              U, self.sub)
         rt = ca.DM(sc.waypoint)
-        f = 0
+        f = arrive = 0
         for j in range(M):
             lam = smoothed_lambda_max(cov[0, j], cov[1, j], cov[2, j])
-            f = f + at[j] * (ca.sumsqr(ends[j] - rt) + self.eta * lam)
+            f = f + at[j] * self.eta * lam
+            arrive = arrive + at[j] * ca.sumsqr(ends[j] - rt)
+        g.append(arrive)
+        ubg.append(ARRIVAL_TOLERANCE ** 2)
         nlp = {"x": ca.vec(U), "p": ca.vertcat(x, p_nz, anchor, vlim0, at), "f": f / self.d2, "g": ca.vertcat(*g)}
+        # a trial step can leave the region where the covariance is defined (NaN): SQP then shortens
+        # its step, so the warning is noise to a user
         opts = {"print_time": False, "calc_lam_p": False, "error_on_fail": False, "qpsol": "daqp",
+                "show_eval_warnings": False,
                 "qpsol_options": {"error_on_fail": False}, "print_header": False, "print_iteration": False,
                 "print_status": False, "hessian_approximation": "limited-memory", "max_iter": max_iter,
                 "tol_pr": 1e-8, "tol_du": 1e-6, "min_step_size": 1e-12}

@@ -29,10 +29,16 @@ Also reported: the probability that a UAV whose consistent estimate sits at the 
 point is truly within d (``within_d``, from 20,000 fixed draws of N(0, Sigma_r)): what a
 best-effort planner that ends there could reach at most in the simulated Table III.
 
+With ``--family SWEEP.toml`` the search runs on every environment of the sweep's random family
+(e.g. ``configs/sweeps/environments.toml``) instead of one scenario, one row per environment and
+arrival time, and the summary counts the environments certifiable by the timeout (found) and those
+proven not certifiable (the bound's radius above d at the last arrival time).
+
 Usage::
 
-    momp study reachability [--config configs/paper_sim.toml] [--arrivals 40,60,80,100,120]
-        [--starts 8] [--iterations 60] [--block 1] [--set TABLE.FIELD=VALUE ...] [--json PATH]
+    momp study reachability [--config configs/paper_sim.toml | --family SWEEP.toml]
+        [--arrivals 40,60,80,100,120] [--starts 8] [--iterations 60] [--block 1]
+        [--set TABLE.FIELD=VALUE ...] [--json PATH]
 """
 
 from __future__ import annotations
@@ -47,7 +53,15 @@ from pathlib import Path
 import numpy as np
 
 from momp_opt import criteria
-from momp_opt.config import ConfigError, Scenario, load_scenario_with
+from momp_opt.config import (
+    ConfigError,
+    Scenario,
+    load_scenario_with,
+    parse_assignment,
+    scenario_from_dict,
+    scenario_to_dict,
+    set_field,
+)
 from momp_opt.estimation.ekf import joseph_update, linearize_pseudoranges_stacked
 from momp_opt.io import dumps_json
 from momp_opt.mission.step import next_anchor_state
@@ -57,6 +71,7 @@ from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_bound
 from momp_opt.strategies import Strategy
+from momp_opt.study.spec import load_sweep
 
 #: Radii of the circles of via points around the waypoint, m.
 ROUTE_RADII = (100.0, 200.0, 350.0, 500.0)
@@ -195,11 +210,42 @@ def _arrivals(text: str, sc: Scenario, block: float) -> list[float]:
     return out
 
 
+def _scenarios(args: argparse.Namespace) -> list[tuple[int | None, Scenario]]:
+    """(environment index or None, scenario) pairs to search, ``--set`` applied, all validated."""
+    if args.family is None:
+        return [(None, load_scenario_with(args.config, args.set))]
+    spec = load_sweep(args.family)
+    envs = {c.environment: c.scenario for c in spec.cells if c.environment is not None}
+    if not envs:
+        raise ValueError(f"--family: {args.family} has no [family] table of environments")
+    out = []
+    for i in sorted(envs):
+        doc = scenario_to_dict(envs[i])
+        for text in args.set:
+            dotted, value = parse_assignment(text)
+            set_field(doc, dotted, value, where=f"--set {dotted}")
+        out.append((i, scenario_from_dict(doc, source=envs[i].source)))
+    return out
+
+
+def _print_rows(rows: list[dict], family: bool) -> None:
+    env = "| environment " if family else ""
+    print(f"{env}| arrival [s] | best d* found [m] | lambda_max [m^2] | distance [m] | certifiable | found by | "
+          "proven lambda_max >= [m^2] | radius bound [m] | P(within d) |")
+    print(("|---:" if family else "") + "|---:|---:|---:|---:|---|---|---:|---:|---:|")
+    for r in rows:
+        e = f"| {r['environment']} " if family else ""
+        print(f"{e}| {r['arrival_s']:g} | {r['d_star']:.1f} | {r['lambda_max']:.1f} | {r['distance']:.1f} | "
+              f"{'yes' if r['certifiable'] else 'no'} | {r['found_by']} | {r['lambda_lower_bound']:.3g} | "
+              f"{r['lower_bound_radius']:.2f} | {r['within_d']:.3f} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     """``momp study reachability`` (options: ``--help``)."""
     p = argparse.ArgumentParser(prog="momp study reachability", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML (default: %(default)s)")
+    p.add_argument("--family", default=None, help="a sweep TOML with a [family] table: search every environment")
     p.add_argument("--arrivals", default="40,60,80,100,120", help="arrival times, s (default: %(default)s)")
     p.add_argument("--starts", type=int, default=8, help="arrival NLP solves per arrival time (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=60, help="SQP iterations per solve (default: %(default)s)")
@@ -208,41 +254,52 @@ def main(argv: list[str] | None = None) -> int:
                    help="other scenario fields (repeatable)")
     p.add_argument("--json", default=None, help="also write the numbers to this file (must not exist)")
     args = p.parse_args(argv)
-    prog = "momp study reachability: error:"
     try:
-        sc = load_scenario_with(args.config, args.set)
+        scenarios = _scenarios(args)
         if args.starts < 0:
             raise ValueError(f"--starts: must be >= 0, got {args.starts}")
         if args.iterations < 1:
             raise ValueError(f"--iterations: must be >= 1, got {args.iterations}")
-        arrivals = _arrivals(args.arrivals, sc, args.block)
-        for t in arrivals:  # every planner setting is checked before any search runs
-            LongHorizonPlanner(sc.with_planner(long_horizon={"horizon": t, "block": args.block, "replan": args.block}))
+        arrivals = {}
+        for env, sc in scenarios:
+            arrivals[env] = _arrivals(args.arrivals, sc, args.block)
+            for t in arrivals[env]:  # every planner setting is checked before any search runs
+                LongHorizonPlanner(sc.with_planner(long_horizon={"horizon": t, "block": args.block,
+                                                                 "replan": args.block}))
         if args.json is not None and Path(args.json).exists():
             raise ValueError(f"--json: {args.json} exists; choose a new file (nothing is overwritten)")
     except (ConfigError, ValueError) as exc:
-        print(f"{prog} {exc}", file=sys.stderr)
+        print(f"momp study reachability: error: {exc}", file=sys.stderr)
         return 2
-    model = SystemModel.from_scenario(sc)
-    rows = [best_arrival(sc, t, args.starts, args.iterations, args.block, model) for t in arrivals]
-    eta = criteria.eta_alpha(sc.alpha)
-    print(f"{sc.name}: d = {sc.d:g} m, alpha = {sc.alpha:g}; (42) at the waypoint needs lambda_max <= "
-          f"d^2 / eta_alpha = {sc.d ** 2 / eta:.1f} m^2")
-    print("| arrival [s] | best d* found [m] | lambda_max [m^2] | distance [m] | certifiable | found by | "
-          "proven lambda_max >= [m^2] | radius bound [m] | P(within d) |")
-    print("|---:|---:|---:|---:|---|---|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['arrival_s']:g} | {r['d_star']:.1f} | {r['lambda_max']:.1f} | {r['distance']:.1f} | "
-              f"{'yes' if r['certifiable'] else 'no'} | {r['found_by']} | {r['lambda_lower_bound']:.3g} | "
-              f"{r['lower_bound_radius']:.2f} | {r['within_d']:.3f} |")
-    first = next((r["arrival_s"] for r in rows if r["certifiable"]), None)
-    print(f"earliest certifiable arrival found: {'none' if first is None else f'{first:g} s'}")
+    rows, summary = [], []
+    family = args.family is not None
+    for env, sc in scenarios:
+        model = SystemModel.from_scenario(sc)
+        got = [{"environment": env, **best_arrival(sc, t, args.starts, args.iterations, args.block, model)}
+               for t in arrivals[env]]
+        rows += got
+        eta = criteria.eta_alpha(sc.alpha)
+        first = next((r["arrival_s"] for r in got if r["certifiable"]), None)
+        summary.append({"environment": env, "scenario": sc.name, "d": sc.d, "lambda_needed": sc.d ** 2 / eta,
+                        "earliest_certifiable_s": first,
+                        "proven_not_certifiable": bool(got[-1]["lower_bound_radius"] > sc.d)})
+        if not family:
+            print(f"{sc.name}: d = {sc.d:g} m, alpha = {sc.alpha:g}; (42) at the waypoint needs lambda_max <= "
+                  f"d^2 / eta_alpha = {sc.d ** 2 / eta:.1f} m^2")
+    _print_rows(rows, family)
+    if family:
+        found = sum(s["earliest_certifiable_s"] is not None for s in summary)
+        proven = sum(s["proven_not_certifiable"] for s in summary)
+        print(f"environments certifiable by {max(max(a) for a in arrivals.values()):g} s (found): {found} of "
+              f"{len(summary)}; proven not certifiable: {proven}")
+    else:
+        first = summary[0]["earliest_certifiable_s"]
+        print(f"earliest certifiable arrival found: {'none' if first is None else f'{first:g} s'}")
     if args.json is not None:
         Path(args.json).write_text(dumps_json({
-            "scenario": sc.name, "config": str(Path(args.config).resolve()), "settings": args.set, "d": sc.d,
-            "alpha": sc.alpha, "lambda_needed": sc.d ** 2 / eta, "starts": args.starts,
-            "iterations": args.iterations, "block_s": args.block, "rows": rows,
-            "earliest_certifiable_s": first, "platform": platform.platform(), "python": sys.version.split()[0]}))
+            "source": str(Path(args.family if family else args.config).resolve()), "settings": args.set,
+            "starts": args.starts, "iterations": args.iterations, "block_s": args.block, "rows": rows,
+            "summary": summary, "platform": platform.platform(), "python": sys.version.split()[0]}))
     return 0
 
 
