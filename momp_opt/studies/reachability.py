@@ -21,8 +21,10 @@ scenario, and this study brackets it:
 
 The route primitives are those of the long-horizon planner (direct, loiter, via each unknown SOP)
 and via points on circles of ``ROUTE_RADII`` around the waypoint at ``ROUTE_ANGLES`` bearings;
-the block rollout ranks them, the best ``--starts`` seed the arrival NLP, and every candidate
-and answer is then scored with the exact per-step recursion. The UAV flies as adaptive MOMP
+the block rollout ranks them, the best ``--starts`` seed the arrival NLP. With
+``--greedy-seeds N`` the paths greedy adaptive MOMP flew (with ``oracle-ekf``) on seeds 0 .. N-1,
+block-averaged, seed it too: the paper's information tour is then among the starts. Every
+candidate and answer is scored with the exact per-step recursion. The UAV flies as adaptive MOMP
 does: (8) with the speed cap (41).
 
 Also reported: the probability that a UAV whose consistent estimate sits at the planned arrival
@@ -44,6 +46,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import platform
 import sys
@@ -64,6 +67,7 @@ from momp_opt.config import (
 )
 from momp_opt.estimation.ekf import joseph_update, linearize_pseudoranges_stacked
 from momp_opt.io import dumps_json
+from momp_opt.mission import run_mission
 from momp_opt.mission.step import next_anchor_state
 from momp_opt.mission.truth import initial_truth, prior_covariance
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
@@ -140,8 +144,32 @@ def within_probability(offset: np.ndarray, Sigma_r: np.ndarray, d: float, draws:
     return float(np.mean(np.hypot(*(offset + e).T) <= d))
 
 
+def greedy_paths(scenario: Scenario, seeds: list[int], model: SystemModel | None = None) -> list[np.ndarray]:
+    """The inputs (steps, 2) that greedy adaptive MOMP (the grid) flew with ``oracle-ekf``, one per seed.
+
+    The paper's information tour, as starts for the arrival NLP: each mission is flown to its own
+    end (declared or timeout) and its applied accelerations a (cos theta, sin theta) returned.
+    """
+    sc = scenario.replace(estimator=dataclasses.replace(scenario.estimator, kind="oracle-ekf"))
+    out = []
+    for seed in seeds:
+        rec = run_mission(sc, "adaptive", seed, model=model).record
+        a, th = rec.input[:-1, 0], rec.input[:-1, 1]
+        out.append(np.stack([a * np.cos(th), a * np.sin(th)], axis=1))
+    return out
+
+
+def _blocks(path: np.ndarray, K: int, M: int) -> np.ndarray:
+    """Per-step inputs (steps, 2) averaged over blocks of K steps, cut or padded (hover) to M blocks."""
+    steps = np.zeros((M * K, 2))
+    n = min(M * K, path.shape[0])
+    steps[:n] = path[:n]
+    return steps.reshape(M, K, 2).mean(axis=1)
+
+
 def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations: int = 60, block: float = 1.0,
-                 model: SystemModel | None = None) -> dict:
+                 model: SystemModel | None = None,
+                 paths: list[np.ndarray] = ()) -> dict:
     """The most certifiable arrival at the waypoint at ``arrival`` seconds found (module docstring).
 
     Returns
@@ -149,8 +177,8 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
     dict with ``arrival_s``; ``d_star`` (m) of (42) at the arrival, the mean at the planned point;
     ``lambda_max`` (m^2) and ``distance`` (m, planned point to waypoint) there; ``certifiable``
     (d_star <= d); ``lambda_lower_bound`` (m^2, proven, any path) and its radius
-    ``lower_bound_radius`` = sqrt(eta_alpha lambda_lb); ``within_d``; ``found_by`` (``nlp`` or
-    ``route``); ``nlp_solves``, ``nlp_failures``; ``violation`` (largest of (8)/(41) over the
+    ``lower_bound_radius`` = sqrt(eta_alpha lambda_lb); ``within_d``; ``found_by`` (``nlp``,
+    ``route`` or ``greedy``); ``nlp_solves``, ``nlp_failures``; ``violation`` (largest of (8)/(41) over the
     T-steps, <= 0); ``inputs`` (M, 2) block accelerations, m/s^2; ``seconds`` (wall).
     """
     started = time.perf_counter()
@@ -163,9 +191,14 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
     r, Sig = planner.rollout(problem, routes)
     proxy = np.sum((r[:, -1] - sc.waypoint) ** 2, axis=-1) + eta * criteria.lambda_max(Sig[:, -1])
     cands, origin, failures = [routes], ["route"] * routes.shape[0], 0
-    seeds = np.argsort(proxy)[:starts]
-    for i in seeds:
-        U = planner.solve_arrival(problem, routes[i], planner.M - 1, capped=True, max_iter=iterations)
+    # the best routes by the block rollout, then every greedy path (block-averaged, made feasible)
+    seeds = [routes[i] for i in np.argsort(proxy)[:starts]]
+    seeds += [planner.repair(problem, _blocks(path, planner.K, planner.M), capped=True) for path in paths]
+    if paths:
+        cands.append(np.array(seeds[-len(paths):]))
+        origin += ["greedy"] * len(paths)
+    for start in seeds:
+        U = planner.solve_arrival(problem, start, planner.M - 1, capped=True, max_iter=iterations)
         if U is None:
             failures += 1
             continue
@@ -186,7 +219,7 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
             "distance": float(np.hypot(*offset)), "certifiable": bool(dstar[b] <= sc.d),
             "lambda_lower_bound": lb, "lower_bound_radius": math.sqrt(eta * lb),
             "within_d": within_probability(offset, covs[b], sc.d), "found_by": origin[b],
-            "nlp_solves": int(len(seeds)), "nlp_failures": failures, "violation": float(viol[b]),
+            "nlp_solves": len(seeds), "nlp_failures": failures, "violation": float(viol[b]),
             "inputs": cands[b].tolist(), "seconds": time.perf_counter() - started}
 
 
@@ -250,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--starts", type=int, default=8, help="arrival NLP solves per arrival time (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=60, help="SQP iterations per solve (default: %(default)s)")
     p.add_argument("--block", type=float, default=1.0, help="block length, s (default: %(default)s)")
+    p.add_argument("--greedy-seeds", type=int, default=0,
+                   help="also start the NLP from the paths greedy adaptive MOMP flew with oracle-ekf on seeds "
+                        "0 .. N-1 (default: %(default)s)")
     p.add_argument("--set", action="append", default=[], metavar="TABLE.FIELD=VALUE",
                    help="other scenario fields (repeatable)")
     p.add_argument("--json", default=None, help="also write the numbers to this file (must not exist)")
@@ -260,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--starts: must be >= 0, got {args.starts}")
         if args.iterations < 1:
             raise ValueError(f"--iterations: must be >= 1, got {args.iterations}")
+        if args.greedy_seeds < 0:
+            raise ValueError(f"--greedy-seeds: must be >= 0, got {args.greedy_seeds}")
         arrivals = {}
         for env, sc in scenarios:
             arrivals[env] = _arrivals(args.arrivals, sc, args.block)
@@ -275,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     family = args.family is not None
     for env, sc in scenarios:
         model = SystemModel.from_scenario(sc)
-        got = [{"environment": env, **best_arrival(sc, t, args.starts, args.iterations, args.block, model)}
+        paths = greedy_paths(sc, list(range(args.greedy_seeds)), model)
+        got = [{"environment": env, **best_arrival(sc, t, args.starts, args.iterations, args.block, model, paths)}
                for t in arrivals[env]]
         rows += got
         eta = criteria.eta_alpha(sc.alpha)
@@ -298,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json is not None:
         Path(args.json).write_text(dumps_json({
             "source": str(Path(args.family if family else args.config).resolve()), "settings": args.set,
-            "starts": args.starts, "iterations": args.iterations, "block_s": args.block, "rows": rows,
+            "starts": args.starts, "greedy_seeds": args.greedy_seeds, "iterations": args.iterations,
+            "block_s": args.block, "rows": rows,
             "summary": summary, "platform": platform.platform(), "python": sys.version.split()[0]}))
     return 0
 
