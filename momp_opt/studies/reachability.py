@@ -51,6 +51,7 @@ import math
 import platform
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -169,7 +170,7 @@ def _blocks(path: np.ndarray, K: int, M: int) -> np.ndarray:
 
 def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations: int = 60, block: float = 1.0,
                  model: SystemModel | None = None,
-                 paths: list[np.ndarray] = ()) -> dict:
+                 paths: Sequence[np.ndarray] = ()) -> dict:
     """The most certifiable arrival at the waypoint at ``arrival`` seconds found (module docstring).
 
     Returns
