@@ -1127,11 +1127,21 @@ def load_scenario_with(path: str | Path, assignments: Sequence[str] = ()) -> Sce
     ConfigError
         Naming the file, the override or the field.
     """
-    doc = load_toml(path)
+    return scenario_from_dict(apply_assignments(load_toml(path), assignments), source=str(path))
+
+
+def apply_assignments(doc: dict[str, Any], assignments: Sequence[str]) -> dict[str, Any]:
+    """``--set``-style ``table.field=value`` strings applied, in order, to a scenario document (in place).
+
+    Raises
+    ------
+    ConfigError
+        Naming the override or the field.
+    """
     for text in assignments:
         dotted, value = parse_assignment(text)
         set_field(doc, dotted, value, where=f"--set {dotted}")
-    return scenario_from_dict(doc, source=str(path))
+    return doc
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:

@@ -574,19 +574,22 @@ class LongHorizonPlanner:
     def primitives(self, problem: PlanningProblem, capped: bool) -> np.ndarray:
         """Block inputs (S, M, 2) of the route primitives: direct, via each unknown SOP, loiter."""
         rt = self.scenario.waypoint
-        x = problem.mean
-        r0 = x[POS]
-        vias = [rt]
-        for j in range(self.model.n_sops):
-            s = x[UAV_DIM + SOP_DIM * j: UAV_DIM + SOP_DIM * j + 2]
-            off = r0 - s
-            dist = np.hypot(*off)
-            vias.append(s + (off / dist if dist > 0 else np.array([1.0, 0.0])) * self.settings.via_offset)
-        vias.append(rt)
-        first = np.array(vias)  # (S, 2): the first leg's target; the second leg is the waypoint
-        loiter = np.zeros(len(vias), dtype=bool)
+        # (S, 2): the first leg's target; the second leg is the waypoint
+        first = np.array([rt, *self.sop_vias(problem.mean), rt])
+        loiter = np.zeros(len(first), dtype=bool)
         loiter[-1] = True
         return self.track(problem, first, loiter, capped)
+
+    def sop_vias(self, mean: np.ndarray) -> list[np.ndarray]:
+        """Via points (2,), one per unknown SOP: ``via_offset`` from its estimate, on the UAV's side."""
+        r0 = mean[POS]
+        out = []
+        for j in range(self.model.n_sops):
+            s = mean[UAV_DIM + SOP_DIM * j: UAV_DIM + SOP_DIM * j + 2]
+            off = r0 - s
+            dist = np.hypot(*off)
+            out.append(s + (off / dist if dist > 0 else np.array([1.0, 0.0])) * self.settings.via_offset)
+        return out
 
     def track(self, problem: PlanningProblem, first_leg: np.ndarray, loiter: np.ndarray, capped: bool,
               blocks: int | None = None) -> np.ndarray:

@@ -60,18 +60,17 @@ from momp_opt import criteria
 from momp_opt.config import (
     ConfigError,
     Scenario,
+    apply_assignments,
     load_scenario_with,
-    parse_assignment,
     scenario_from_dict,
     scenario_to_dict,
-    set_field,
 )
 from momp_opt.estimation.ekf import joseph_update, linearize_pseudoranges_stacked
 from momp_opt.io import dumps_json
 from momp_opt.mission import run_mission
 from momp_opt.mission.step import next_anchor_state
 from momp_opt.mission.truth import initial_truth, prior_covariance
-from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
+from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_bound
@@ -110,12 +109,7 @@ def route_family(planner: LongHorizonPlanner, problem: PlanningProblem) -> np.nd
     sc = planner.scenario
     x = problem.mean
     rt = np.asarray(sc.waypoint, dtype=float)
-    first = [rt, rt]
-    for j in range(planner.model.n_sops):
-        s = x[UAV_DIM + SOP_DIM * j: UAV_DIM + SOP_DIM * j + 2]
-        off = x[POS] - s
-        dist = float(np.hypot(*off))
-        first.append(s + (off / dist if dist > 0 else np.array([1.0, 0.0])) * planner.settings.via_offset)
+    first = [rt, rt, *planner.sop_vias(x)]
     bearings = np.arange(ROUTE_ANGLES) * (2.0 * math.pi / ROUTE_ANGLES)
     circle = np.stack([np.cos(bearings), np.sin(bearings)], axis=1)
     first += [p for radius in ROUTE_RADII for p in rt + radius * circle]
@@ -252,14 +246,8 @@ def _scenarios(args: argparse.Namespace) -> list[tuple[int | None, Scenario]]:
     envs = {c.environment: c.scenario for c in spec.cells if c.environment is not None}
     if not envs:
         raise ValueError(f"--family: {args.family} has no [family] table of environments")
-    out = []
-    for i in sorted(envs):
-        doc = scenario_to_dict(envs[i])
-        for text in args.set:
-            dotted, value = parse_assignment(text)
-            set_field(doc, dotted, value, where=f"--set {dotted}")
-        out.append((i, scenario_from_dict(doc, source=envs[i].source)))
-    return out
+    return [(i, scenario_from_dict(apply_assignments(scenario_to_dict(envs[i]), args.set), source=envs[i].source))
+            for i in sorted(envs)]
 
 
 def _print_rows(rows: list[dict], family: bool) -> None:
