@@ -40,8 +40,9 @@ from momp_opt.estimation.ekf import (
     measurement_covariance,
     sop_positions_of,
 )
+from momp_opt.estimation._gsf_kernels import joseph_update_slots, predict_slots
 from momp_opt.estimation.mixture import GaussianMixture, moment_match
-from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel, transition_pairs
 
 
 def binomial_split(n_components: int, spread: float) -> tuple[np.ndarray, np.ndarray]:
@@ -164,16 +165,17 @@ def gsf_predict_stacked(
     Returns
     -------
     means, covs : new arrays of the same shapes (dead slots unchanged)
+
+    Notes
+    -----
+    Compiled (:func:`momp_opt.estimation._gsf_kernels.predict_slots`): each live slot gets the bits
+    :func:`~momp_opt.estimation.ekf.ekf_predict_stacked` gives its row.
     """
-    B, C, n = means.shape
-    rows = np.flatnonzero(alive.reshape(-1))
-    owner = rows // C
-    m, P = ekf_predict_stacked(model, means.reshape(B * C, n)[rows], covs.reshape(B * C, n, n)[rows],
-                               a[owner], cos_t[owner], sin_t[owner])
-    new_means, new_covs = means.copy(), covs.copy()
-    new_means.reshape(B * C, n)[rows] = m
-    new_covs.reshape(B * C, n, n)[rows] = P
-    return new_means, new_covs
+    rows, cols, vals = transition_pairs(model)
+    f = np.ascontiguousarray
+    return predict_slots(f(means, dtype=float), f(covs, dtype=float), f(alive, dtype=bool), f(a, dtype=float),
+                         f(cos_t, dtype=float), f(sin_t, dtype=float), rows, cols, vals, model.Q_fixed,
+                         model.pv_kernel, float(model.T), float(model.q_a), float(model.q_theta))
 
 
 def joseph_update_stacked(
@@ -274,31 +276,6 @@ def iterated_linearisation(linearise, R_diag, m, P, z, anchor, sop_positions=Non
     return nu, H
 
 
-def _update_rows(linearise, R_diag, m, P, z, anchor, sop_positions=None, iterations=1):
-    """Linearise and update every row; a row whose S is not positive definite comes back ``failed``."""
-    R_ = m.shape[0]
-    try:
-        nu, H = iterated_linearisation(linearise, R_diag, m, P, z, anchor, sop_positions, iterations)
-    except np.linalg.LinAlgError:  # a singular S while iterating: those rows fail below, one by one
-        nu, H = iterated_linearisation(linearise, R_diag, m, P, z, anchor, sop_positions, 1)
-    try:
-        out = joseph_update_stacked(m, P, nu, H, R_diag)
-        return (*out, np.zeros(R_, dtype=bool))
-    except np.linalg.LinAlgError:
-        pass
-    new_m, new_P = m.copy(), P.copy()
-    nis, logdet = np.full(R_, np.nan), np.full(R_, np.nan)
-    failed = np.zeros(R_, dtype=bool)
-    for r in range(R_):  # the same kernel one row at a time (identical bits)
-        try:
-            mr, Pr, vr, lr = joseph_update_stacked(m[r : r + 1], P[r : r + 1], nu[r : r + 1], H[r : r + 1], R_diag)
-        except np.linalg.LinAlgError:
-            failed[r] = True
-            continue
-        new_m[r], new_P[r], nis[r], logdet[r] = mr[0], Pr[0], vr[0], lr[0]
-    return new_m, new_P, nis, logdet, failed
-
-
 def gsf_update_stacked(
     model: SystemModel, R: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray,
     alive: np.ndarray, z: np.ndarray, anchor_state: np.ndarray, weight_floor: float, linearise=None,
@@ -306,7 +283,9 @@ def gsf_update_stacked(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update (14) of B missions' mixtures: one Joseph EKF per component, likelihood weights.
 
-    Each live component i is updated by the paper's EKF (:func:`ekf_update_stacked`) and reweighted
+    Each live component i is updated by the paper's Joseph-form EKF (the compiled
+    :func:`momp_opt.estimation._gsf_kernels.joseph_update_slots`, equal to
+    :func:`joseph_update_stacked` to rounding) and reweighted
     by its predictive likelihood, w_i <- w_i N(nu_i; 0, S_i) / sum_j w_j N(nu_j; 0, S_j), computed as
     log w_i - (nis_i + log det S_i) / 2 (the common (2 pi)^(-p/2) cancels). Components whose weight
     falls below ``weight_floor`` are pruned (the heaviest is always kept) and the rest
@@ -351,14 +330,23 @@ def gsf_update_stacked(
     sop_rows = None
     if jacobian_sop_positions is not None:
         sop_rows = jacobian_sop_positions.reshape(B * C, *jacobian_sop_positions.shape[2:])[rows]
-    m, P, nis_r, logdet, failed = _update_rows(linearise, np.diagonal(R).copy(), means.reshape(B * C, n)[rows],
-                                               covs.reshape(B * C, n, n)[rows], z[owner], anchor_state[owner],
-                                               sop_rows, iterations)
-    failed |= ~(np.isfinite(m).all(axis=1) & np.isfinite(P).all(axis=(1, 2)) & np.isfinite(logdet))
-    new_means = np.zeros_like(means)
-    new_covs = np.zeros_like(covs)
-    new_means.reshape(B * C, n)[rows] = m
-    new_covs.reshape(B * C, n, n)[rows] = P
+    R_diag = np.diagonal(R).copy()
+    m_rows = means.reshape(B * C, n)[rows]
+    P_rows = covs.reshape(B * C, n, n)[rows] if iterations > 1 else None  # the EKF's nu, H need no P
+    try:
+        nu_r, H_r = iterated_linearisation(linearise, R_diag, m_rows, P_rows, z[owner], anchor_state[owner],
+                                           sop_rows, iterations)
+    except np.linalg.LinAlgError:  # a singular S while iterating: those rows fail in the update below
+        nu_r, H_r = iterated_linearisation(linearise, R_diag, m_rows, P_rows, z[owner], anchor_state[owner],
+                                           sop_rows, 1)
+    p = nu_r.shape[1]
+    nu = np.zeros((B * C, p))
+    H = np.zeros((B * C, p, n))
+    nu[rows], H[rows] = nu_r, H_r
+    new_means, new_covs, nis_s, logdet_s, failed_s = joseph_update_slots(
+        np.ascontiguousarray(means, dtype=float), np.ascontiguousarray(covs, dtype=float),
+        np.ascontiguousarray(alive, dtype=bool), nu.reshape(B, C, p), H.reshape(B, C, p, n), R_diag)
+    nis_r, logdet, failed = nis_s.reshape(-1)[rows], logdet_s.reshape(-1)[rows], failed_s.reshape(-1)[rows]
     loglik = np.full(B * C, -np.inf)
     loglik[rows] = np.where(failed, -np.inf, -0.5 * (nis_r + logdet))
     nis_slot = np.zeros(B * C)

@@ -25,7 +25,8 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tu
 
     The sums run over components in order, one component at a time, so a mission's moments do not
     depend on how many other missions (or zero-weight padding slots) are in its batch
-    (``x + 0.0 == x``).
+    (``x + 0.0 == x``). A row whose one non-zero weight is exactly 1 is that component, bit for bit
+    (its covariance symmetrised). Compiled: :func:`momp_opt.estimation._gsf_kernels.moment_match_slots`.
 
     Parameters
     ----------
@@ -38,32 +39,14 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tu
     mean : (..., n)
     cov : (..., n, n)
     """
+    from momp_opt.estimation._gsf_kernels import moment_match_slots
+
     weights = np.asarray(weights, dtype=float)
     lead, (C, n) = weights.shape[:-1], means.shape[-2:]
-    W = weights.reshape(-1, C)
-    M = np.asarray(means, dtype=float).reshape(-1, C, n)
-    P = np.asarray(covs, dtype=float).reshape(-1, C, n, n)
-    # A row whose one non-zero weight is exactly 1 is that component: the sums below would give
-    # 1.0 * m_i + 0.0 + ... = m_i and sym(P_i) bit for bit, so take it without the (C, n, n) work.
-    single = ((W != 0.0).sum(axis=1) == 1) & (W.max(axis=1) == 1.0)
-    mean = np.empty((W.shape[0], n))
-    cov = np.empty((W.shape[0], n, n))
-    if single.any():
-        rows = np.flatnonzero(single)
-        slot = np.argmax(W[rows], axis=1)
-        mean[rows] = M[rows, slot]
-        Pi = P[rows, slot]
-        cov[rows] = 0.5 * (Pi + np.swapaxes(Pi, -1, -2))
-    if not single.all():
-        rows = np.flatnonzero(~single)
-        w = W[rows][..., None]
-        # Sums over the component axis, which is never the last one: numpy adds those one component
-        # after another (no pairwise blocking), so trailing zero-weight slots add exact zeros.
-        m = (w * M[rows]).sum(axis=-2)
-        e = M[rows] - m[..., None, :]
-        c = (w[..., None] * (P[rows] + e[..., :, None] * e[..., None, :])).sum(axis=-3)
-        mean[rows] = m
-        cov[rows] = 0.5 * (c + np.swapaxes(c, -1, -2))
+    W = np.ascontiguousarray(weights.reshape(-1, C))
+    M = np.ascontiguousarray(np.asarray(means, dtype=float).reshape(-1, C, n))
+    P = np.ascontiguousarray(np.asarray(covs, dtype=float).reshape(-1, C, n, n))
+    mean, cov = moment_match_slots(W, M, P)
     return mean.reshape(*lead, n), cov.reshape(*lead, n, n)
 
 

@@ -1,0 +1,347 @@
+"""Compiled per-component kernels of the Gaussian-sum filter (numba; issue 11's speed target).
+
+The numpy kernels of :mod:`momp_opt.estimation.gsf` run every array operation over all component
+rows at once: each of the dozen passes of a Joseph update streams the whole (rows, n, n) stack
+through memory, and the gathers of the live rows out of the padded (B, C, n, n) slots and the
+scatters back add more. Here each live slot is finished while its covariance sits in the cache,
+reading and writing the padded slots directly.
+
+Exactness. :func:`predict_slots` and :func:`moment_match_slots` perform the numpy kernels'
+floating-point operations in the same order (elementwise products and sums; the sums over
+components run one component after another), so they give the same bits as
+:func:`momp_opt.estimation.ekf.ekf_predict_stacked` and :func:`momp_opt.estimation.mixture.moment_match`
+(tested). :func:`joseph_update_slots` computes the Joseph update of
+:func:`momp_opt.estimation.gsf.joseph_update_stacked` with its own summation order (numpy's stacked
+matmul goes through BLAS), so the two agree to rounding, not bit for bit. Every kernel handles
+each slot on its own: a slot's result does not depend on the other missions or slots in its batch.
+
+The functions compile on first use (cached on disk beside this file when it is writable).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta):  # pragma: no cover - compiled
+    """Time update (13) of every live slot (B, C) under its mission's input; dead slots are copied.
+
+    The operations of :func:`momp_opt.estimation.ekf.ekf_predict_stacked` (with
+    :func:`momp_opt.models.transition_mean_stacked` / ``transition_cov_stacked`` /
+    ``process_noise_blocks_stacked``), in the same order. F = I + sum_k t_vals[k] e_{t_rows[k]}
+    e_{t_cols[k]}^T (:func:`momp_opt.models.transition_pairs`).
+
+    Returns new arrays (B, C, n) and (B, C, n, n).
+    """
+    B, C, n = M.shape
+    M2 = np.empty_like(M)
+    P2 = np.empty_like(P)
+    npair = t_rows.shape[0]
+    half = 0.5 * T * T
+    A = np.empty((n, n))
+    for b in range(B):
+        c_, s_ = cos_t[b], sin_t[b]
+        ax = a[b] * c_
+        ay = a[b] * s_
+        qt = q_theta * a[b] * a[b]
+        qxx = q_a * c_ * c_ + qt * s_ * s_
+        qxy = (q_a - qt) * c_ * s_
+        qyy = q_a * s_ * s_ + qt * c_ * c_
+        for c in range(C):
+            x = M[b, c]
+            y = M2[b, c]
+            S = P[b, c]
+            O = P2[b, c]
+            if not alive[b, c]:
+                y[:] = x
+                O[:, :] = S
+                continue
+            y[:] = x
+            for k in range(npair):
+                y[t_rows[k]] = x[t_rows[k]] + t_vals[k] * x[t_cols[k]]
+            y[0] += half * ax
+            y[1] += half * ay
+            y[2] += T * ax
+            y[3] += T * ay
+            for i in range(n):
+                for j in range(n):
+                    A[i, j] = S[i, j]
+            for k in range(npair):
+                r, q, v = t_rows[k], t_cols[k], t_vals[k]
+                for j in range(n):
+                    A[r, j] = S[r, j] + v * S[q, j]
+            for i in range(n):
+                for j in range(n):
+                    O[i, j] = A[i, j]
+            for k in range(npair):
+                r, q, v = t_rows[k], t_cols[k], t_vals[k]
+                for i in range(n):
+                    O[i, r] = A[i, r] + v * A[i, q]
+            for i in range(n):
+                for j in range(n):
+                    O[i, j] = O[i, j] + Q_fixed[i, j]
+            for bi in (0, 2):
+                for bj in (0, 2):
+                    m = pv[bi // 2, bj // 2]
+                    O[bi, bj] += m * qxx
+                    O[bi, bj + 1] += m * qxy
+                    O[bi + 1, bj] += m * qxy
+                    O[bi + 1, bj + 1] += m * qyy
+            for i in range(n):
+                for j in range(i + 1, n):
+                    u = 0.5 * (O[i, j] + O[j, i])
+                    O[i, j] = u
+                    O[j, i] = u
+                O[i, i] = 0.5 * (O[i, i] + O[i, i])
+    return M2, P2
+
+
+@njit(cache=True)
+def joseph_update_slots(M, P, alive, nu, H, R_diag):  # pragma: no cover - compiled
+    """Joseph-form measurement update of every live slot, with NIS and log det S.
+
+    For each live slot: S = sym(H P H^T) + R, K = P H^T S^-1, mean + K nu and
+    P+ = A - (A H^T) K^T + K R K^T with A = P - K H P (the update of
+    :func:`momp_opt.estimation.gsf.joseph_update_stacked`), then symmetrised. The zeros of H (the
+    pseudorange Jacobian (14) has six non-zeros per row of 4 + 4 m columns) are skipped.
+
+    Parameters
+    ----------
+    M : (B, C, n), P : (B, C, n, n) the predicted slots; alive : (B, C) bool
+    nu : (B, C, p) innovations, H : (B, C, p, n) Jacobians (read at live slots only)
+    R_diag : (p,)
+
+    Returns
+    -------
+    M2, P2 : (B, C, n), (B, C, n, n)
+        Posteriors at live slots, zeros elsewhere.
+    nis, logdet : (B, C)
+        nu^T S^-1 nu and log det S at live slots (0 elsewhere).
+    failed : (B, C) bool
+        Live slots whose S is not positive definite (posterior left at zero) or whose result is not
+        finite.
+    """
+    B, C, n = M.shape
+    p = nu.shape[2]
+    M2 = np.empty_like(M)
+    P2 = np.empty_like(P)
+    nis = np.zeros((B, C))
+    logdet = np.zeros((B, C))
+    failed = np.zeros((B, C), dtype=np.bool_)
+    HP = np.empty((p, n))
+    S = np.empty((p, p))
+    L = np.empty((p, p))
+    Li = np.empty((p, p))
+    Si = np.empty((p, p))
+    Kt = np.empty((p, n))
+    A = np.empty((n, n))
+    G = np.empty((n, p))
+    nzc = np.empty((p, n), dtype=np.int64)
+    nzn = np.empty(p, dtype=np.int64)
+    for b in range(B):
+        for c in range(C):
+            M2[b, c, :] = 0.0  # dead and failed slots hold zeros
+            P2[b, c, :, :] = 0.0
+            if not alive[b, c]:
+                continue
+            Pc = P[b, c]
+            Hc = H[b, c]
+            for j in range(p):
+                cnt = 0
+                for k in range(n):
+                    if Hc[j, k] != 0.0:
+                        nzc[j, cnt] = k
+                        cnt += 1
+                nzn[j] = cnt
+            for j in range(p):
+                HPj = HP[j]
+                for l in range(n):
+                    HPj[l] = 0.0
+                for t in range(nzn[j]):
+                    k = nzc[j, t]
+                    h = Hc[j, k]
+                    Pk = Pc[k]
+                    for l in range(n):
+                        HPj[l] += h * Pk[l]
+            for i in range(p):
+                for j in range(p):
+                    s = 0.0
+                    for t in range(nzn[j]):
+                        k = nzc[j, t]
+                        s += HP[i, k] * Hc[j, k]
+                    S[i, j] = s
+            for i in range(p):
+                for j in range(i + 1, p):
+                    u = 0.5 * (S[i, j] + S[j, i])
+                    S[i, j] = u
+                    S[j, i] = u
+                S[i, i] += R_diag[i]
+            # Cholesky S = L L^T (a non-positive pivot fails the slot, as numpy's cholesky raises).
+            ok = True
+            for j in range(p):
+                d = S[j, j]
+                for k in range(j):
+                    d -= L[j, k] * L[j, k]
+                if not d > 0.0:
+                    ok = False
+                    break
+                L[j, j] = np.sqrt(d)
+                for i in range(j + 1, p):
+                    s = S[i, j]
+                    for k in range(j):
+                        s -= L[i, k] * L[j, k]
+                    L[i, j] = s / L[j, j]
+            if not ok:
+                failed[b, c] = True
+                continue
+            ld = 0.0
+            for j in range(p):
+                ld += np.log(L[j, j])
+            logdet[b, c] = 2.0 * ld
+            # S^-1 = L^-T L^-1 (L^-1 by forward substitution).
+            for j in range(p):
+                for i in range(p):
+                    Li[i, j] = 0.0
+                Li[j, j] = 1.0 / L[j, j]
+                for i in range(j + 1, p):
+                    s = 0.0
+                    for k in range(j, i):
+                        s -= L[i, k] * Li[k, j]
+                    Li[i, j] = s / L[i, i]
+            for i in range(p):
+                for j in range(i, p):
+                    s = 0.0
+                    for k in range(j, p):
+                        s += Li[k, i] * Li[k, j]
+                    Si[i, j] = s
+                    Si[j, i] = s
+            for i in range(p):  # innermost loops run along contiguous rows (they vectorise)
+                Ki = Kt[i]
+                for l in range(n):
+                    Ki[l] = 0.0
+                for j in range(p):
+                    f = Si[i, j]
+                    HPj = HP[j]
+                    for l in range(n):
+                        Ki[l] += f * HPj[l]
+            q = 0.0
+            for i in range(p):
+                s = 0.0
+                for j in range(p):
+                    s += Si[i, j] * nu[b, c, j]
+                q += nu[b, c, i] * s
+            nis[b, c] = q
+            x = M[b, c]
+            y = M2[b, c]
+            for l in range(n):
+                s = x[l]
+                for j in range(p):
+                    s += Kt[j, l] * nu[b, c, j]
+                y[l] = s
+            for i in range(n):
+                Ai = A[i]
+                Pi = Pc[i]
+                for l in range(n):
+                    Ai[l] = Pi[l]
+                for j in range(p):
+                    f = Kt[j, i]
+                    HPj = HP[j]
+                    for l in range(n):
+                        Ai[l] -= f * HPj[l]
+            for i in range(n):
+                for j in range(p):
+                    s = 0.0
+                    for t in range(nzn[j]):
+                        k = nzc[j, t]
+                        s += A[i, k] * Hc[j, k]
+                    G[i, j] = Kt[j, i] * R_diag[j] - s
+            O = P2[b, c]
+            for i in range(n):
+                Oi = O[i]
+                Ai = A[i]
+                for l in range(n):
+                    Oi[l] = Ai[l]
+                for j in range(p):
+                    f = G[i, j]
+                    Kj = Kt[j]
+                    for l in range(n):
+                        Oi[l] += f * Kj[l]
+            for i in range(n):
+                for l in range(i + 1, n):
+                    u = 0.5 * (O[i, l] + O[l, i])
+                    O[i, l] = u
+                    O[l, i] = u
+            # x * 0 is 0 for a finite x and NaN otherwise: one branch-free pass finds any inf or NaN.
+            zero = logdet[b, c] * 0.0 + q * 0.0
+            for i in range(n):
+                zero += y[i] * 0.0
+                Oi = O[i]
+                for l in range(n):
+                    zero += Oi[l] * 0.0
+            if not zero == 0.0:
+                failed[b, c] = True
+                y[:] = 0.0
+                O[:, :] = 0.0
+    return M2, P2, nis, logdet, failed
+
+
+@njit(cache=True)
+def moment_match_slots(W, M, P):  # pragma: no cover - compiled
+    """Moments of each row's mixture sum_c W[b, c] N(M[b, c], P[b, c]), as :func:`moment_match`.
+
+    The same operations in the same order: a row whose only non-zero weight is exactly 1 is that
+    component (covariance symmetrised); otherwise mean = sum_c w_c m_c and
+    cov = sym(sum_c w_c (P_c + e_c e_c^T)), e_c = m_c - mean, summed one component after another.
+
+    Returns (B, n), (B, n, n).
+    """
+    B, C, n = M.shape
+    mean = np.empty((B, n))
+    cov = np.empty((B, n, n))
+    e = np.empty(n)
+    for b in range(B):
+        nonzero = 0
+        wmax = -np.inf
+        slot = 0
+        for c in range(C):
+            if W[b, c] != 0.0:
+                nonzero += 1
+            if W[b, c] > wmax:
+                wmax = W[b, c]
+                slot = c
+        m = mean[b]
+        O = cov[b]
+        if nonzero == 1 and wmax == 1.0:
+            for i in range(n):
+                m[i] = M[b, slot, i]
+            for i in range(n):
+                for j in range(n):
+                    O[i, j] = 0.5 * (P[b, slot, i, j] + P[b, slot, j, i])
+            continue
+        for i in range(n):
+            m[i] = W[b, 0] * M[b, 0, i]
+        for c in range(1, C):
+            w = W[b, c]
+            for i in range(n):
+                m[i] = m[i] + w * M[b, c, i]
+        for c in range(C):
+            w = W[b, c]
+            for i in range(n):
+                e[i] = M[b, c, i] - m[i]
+            if c == 0:
+                for i in range(n):
+                    for j in range(n):
+                        O[i, j] = w * (P[b, c, i, j] + e[i] * e[j])
+            else:
+                for i in range(n):
+                    for j in range(n):
+                        O[i, j] = O[i, j] + w * (P[b, c, i, j] + e[i] * e[j])
+        for i in range(n):
+            for j in range(i + 1, n):
+                u = 0.5 * (O[i, j] + O[j, i])
+                O[i, j] = u
+                O[j, i] = u
+            O[i, i] = 0.5 * (O[i, i] + O[i, i])
+    return mean, cov
