@@ -25,7 +25,7 @@ from numba import njit
 
 
 @njit(cache=True)
-def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta):  # pragma: no cover - compiled
+def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta):
     """Time update (13) of every live slot (B, C) under its mission's input; dead slots are copied.
 
     The operations of :func:`momp_opt.estimation.ekf.ekf_predict_stacked` (with
@@ -99,7 +99,7 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
 
 
 @njit(cache=True)
-def joseph_update_slots(M, P, alive, nu, H, R_diag):  # pragma: no cover - compiled
+def joseph_update_slots(M, P, alive, nu, H, R_diag):
     """Joseph-form measurement update of every live slot, with NIS and log det S.
 
     For each live slot: S = sym(H P H^T) + R, K = P H^T S^-1, mean + K nu and
@@ -288,7 +288,7 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):  # pragma: no cover - compi
 
 
 @njit(cache=True)
-def moment_match_slots(W, M, P):  # pragma: no cover - compiled
+def moment_match_slots(W, M, P):
     """Moments of each row's mixture sum_c W[b, c] N(M[b, c], P[b, c]), as :func:`moment_match`.
 
     The same operations in the same order: a row whose only non-zero weight is exactly 1 is that

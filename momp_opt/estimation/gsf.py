@@ -33,14 +33,13 @@ import math
 import numpy as np
 
 from momp_opt.config import GSFSettings
+from momp_opt.estimation._gsf_kernels import joseph_update_slots, predict_slots
 from momp_opt.estimation.ekf import (
     Gaussian,
-    ekf_predict_stacked,
     linearize_pseudoranges_stacked,
     measurement_covariance,
     sop_positions_of,
 )
-from momp_opt.estimation._gsf_kernels import joseph_update_slots, predict_slots
 from momp_opt.estimation.mixture import GaussianMixture, moment_match
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel, transition_pairs
 

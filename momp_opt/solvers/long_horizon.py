@@ -83,6 +83,7 @@ import numpy as np
 from momp_opt import criteria
 from momp_opt.config import LongHorizonSettings, Scenario
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, VEL, SystemModel
+from momp_opt.solvers._feasibility import feasible_blend
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.block_belief import BlockModel, rollout_casadi, smoothed_lambda_max
 from momp_opt.solvers.grid import GridPlanner
@@ -638,31 +639,14 @@ class LongHorizonPlanner:
         (1 - lam) u_s + lam brake_s with the smallest feasible lam of ``levels`` values in [0, 1] (all
         checked at once), brake_s = the strongest deceleration along -v_s; brake_s if none is feasible.
 
-        Shapes: r, v, u (S, 2); returns (S, 2).
+        Shapes: r, v, u (S, 2); returns (S, 2). Compiled (:func:`momp_opt.solvers._feasibility.feasible_blend`,
+        the numpy formulation's bits).
         """
         sc = self.scenario
-        T, K = sc.T, self.K
-        speed = np.hypot(*v.T)
-        brake = -v / np.where(speed > 0, speed, 1.0)[:, None] * np.minimum(sc.a_max, speed / (K * T))[:, None]
-        lam = _blend_levels(levels)
-        c = (1.0 - lam) * u[:, None, :] + lam * brake[:, None, :]  # (S, L, 2)
-        i = (np.arange(1, K + 1) * T)[None, None, :, None]  # (1, 1, K, 1)
-        vel = v[:, None, None, :] + i * c[:, :, None, :]  # (S, L, K, 2)
-        lim = np.full(vel.shape[:3], sc.v_max)
-        if capped:
-            pos = r[:, None, None, :] + i * v[:, None, None, :] + 0.5 * i * i * c[:, :, None, :]
-            start = np.concatenate([np.broadcast_to(r[:, None, None, :], (*vel.shape[:2], 1, 2)), pos[:, :, :-1]],
-                                   axis=2)
-            lim = np.minimum(lim, np.sqrt(np.hypot(start[..., 0] - sc.waypoint[0], start[..., 1] - sc.waypoint[1])
-                                          * sc.a_max))
-        if first:
-            lim[:, :, 0] = v_limit
-        ok = np.all(np.hypot(vel[..., 0], vel[..., 1]) <= lim * (1 - 1e-9), axis=2)  # (S, L)
-        pick = np.argmax(ok, axis=1)
-        out = c[np.arange(c.shape[0]), pick]
-        none = ~ok.any(axis=1)
-        out[none] = brake[none]
-        return out
+        f = np.ascontiguousarray
+        return feasible_blend(f(r, dtype=float), f(v, dtype=float), f(u, dtype=float), _blend_levels(levels)[0, :, 0],
+                              float(sc.T), int(self.K), float(sc.v_max), float(sc.a_max), float(sc.waypoint[0]),
+                              float(sc.waypoint[1]), bool(capped), bool(first), float(v_limit))
 
     def repair(self, problem: PlanningProblem, U: np.ndarray, capped: bool) -> np.ndarray:
         """Plan U (M, 2) made feasible block by block (:meth:`_feasible_block`): a solver's answer within
