@@ -54,3 +54,65 @@ def test_compiled_block_check_gives_the_numpy_formulations_bits(capped, first, b
     # Both outcomes occur: inputs kept, blended, and replaced by the brake.
     kept = (got == u).all(axis=1)
     assert kept.any() and (~kept).any()
+
+
+def _track_numpy(planner, problem, first_leg, loiter, capped, blocks):
+    """The numpy formulation of LongHorizonPlanner.track (all routes at once, block by block)."""
+    import math
+
+    from momp_opt.models import POS, VEL
+
+    sc = planner.scenario
+    tau = planner.K * sc.T
+    S = first_leg.shape[0]
+    rt = sc.waypoint
+    r = np.broadcast_to(problem.mean[POS], (S, 2)).copy()
+    v = np.broadcast_to(problem.mean[VEL], (S, 2)).copy()
+    target = first_leg.copy()
+    U = np.zeros((S, blocks, 2))
+    rho = planner.settings.loiter_radius if planner.settings.loiter_radius is not None else sc.d
+    for j in range(blocks):
+        switch = np.hypot(*(target - r).T) < planner.settings.via_offset
+        target[switch] = rt
+        off = target - r
+        dist = np.hypot(*off.T)
+        safe = np.where(dist > 0, dist, 1.0)[:, None]
+        speed = np.minimum.reduce([np.full(S, sc.v_max), np.sqrt(dist * sc.a_max) * 0.7, dist / tau])
+        v_des = off / safe * speed[:, None]
+        circling = loiter & (dist < 2.0 * rho) & (target == rt).all(axis=1)
+        if circling.any():
+            radial = -off[circling] / safe[circling]
+            tangent = np.stack([-radial[:, 1], radial[:, 0]], axis=1)
+            v_des[circling] = (tangent * 0.5 * math.sqrt(sc.a_max * rho)
+                               + 0.5 * (rho - dist[circling])[:, None] * radial / tau)
+        u = (v_des - v) / tau
+        n = np.hypot(*u.T)
+        u *= np.minimum(1.0, sc.a_max / np.where(n > 0, n, 1.0))[:, None]
+        u = _feasible_blocks_numpy(sc, planner.K, r, v, u, capped, j == 0, problem.v_limit)
+        U[:, j] = u
+        r = r + tau * v + 0.5 * tau * tau * u
+        v = v + tau * u
+    return U
+
+
+@pytest.mark.parametrize("capped", [False, True])
+def test_compiled_tracking_law_gives_the_numpy_formulations_bits(capped):
+    from momp_opt.models import POS, VEL
+    from momp_opt.solvers.base import PlanningProblem
+
+    sc = load_scenario_with("configs/paper_sim.toml", ["planner.long_horizon.horizon=40"])
+    planner = LongHorizonPlanner(sc)
+    rng = np.random.default_rng(11 + capped)
+    n = planner.model.dim
+    for trial in range(20):
+        mean = np.zeros(n)
+        mean[POS] = np.asarray(sc.waypoint) + rng.normal(size=2) * (30.0 if trial % 2 else 400.0)
+        mean[VEL] = rng.normal(size=2) * 8.0
+        problem = PlanningProblem(mean=mean, cov=np.eye(n), anchor_state=np.zeros(4), w1=1.0, w2=1.0,
+                                  v_limit=float(sc.v_max))
+        S = 12
+        first_leg = np.where(rng.random((S, 1)) < 0.3, np.asarray(sc.waypoint),
+                             np.asarray(sc.waypoint) + rng.normal(size=(S, 2)) * 300.0)
+        loiter = rng.random(S) < 0.5
+        got = planner.track(problem, first_leg, loiter, capped)
+        np.testing.assert_array_equal(got, _track_numpy(planner, problem, first_leg, loiter, capped, planner.M))

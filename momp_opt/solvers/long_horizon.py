@@ -83,7 +83,7 @@ import numpy as np
 from momp_opt import criteria
 from momp_opt.config import LongHorizonSettings, Scenario
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, VEL, SystemModel
-from momp_opt.solvers._feasibility import feasible_blend
+from momp_opt.solvers._feasibility import feasible_blend, track_routes
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.block_belief import BlockModel, rollout_casadi, smoothed_lambda_max
 from momp_opt.solvers.grid import GridPlanner
@@ -598,40 +598,18 @@ class LongHorizonPlanner:
 
         Route s flies to ``first_leg[s]``, then (within ``via_offset`` of it) to the waypoint, at the
         speed from which it can brake there with a fraction of a_max; a ``loiter`` route circles the
-        waypoint at ``loiter_radius`` once within twice that radius.
+        waypoint at ``loiter_radius`` once within twice that radius. Compiled
+        (:func:`momp_opt.solvers._feasibility.track_routes`, the numpy formulation's bits).
         """
         sc = self.scenario
-        tau = self.K * sc.T
-        S = first_leg.shape[0]
         blocks = self.M if blocks is None else blocks
-        rt = sc.waypoint
-        r = np.broadcast_to(problem.mean[POS], (S, 2)).copy()
-        v = np.broadcast_to(problem.mean[VEL], (S, 2)).copy()
-        target = first_leg.copy()
-        U = np.zeros((S, blocks, 2))
         rho = self.settings.loiter_radius if self.settings.loiter_radius is not None else sc.d
-        for j in range(blocks):
-            switch = np.hypot(*(target - r).T) < self.settings.via_offset
-            target[switch] = rt
-            off = target - r
-            dist = np.hypot(*off.T)
-            safe = np.where(dist > 0, dist, 1.0)[:, None]
-            speed = np.minimum.reduce([np.full(S, sc.v_max), np.sqrt(dist * sc.a_max) * 0.7, dist / tau])
-            v_des = off / safe * speed[:, None]
-            circling = loiter & (dist < 2.0 * rho) & (target == rt).all(axis=1)
-            if circling.any():
-                radial = -off[circling] / safe[circling]
-                tangent = np.stack([-radial[:, 1], radial[:, 0]], axis=1)
-                v_des[circling] = (tangent * 0.5 * math.sqrt(sc.a_max * rho)
-                                   + 0.5 * (rho - dist[circling])[:, None] * radial / tau)
-            u = (v_des - v) / tau
-            n = np.hypot(*u.T)
-            u *= np.minimum(1.0, sc.a_max / np.where(n > 0, n, 1.0))[:, None]
-            u = self.feasible_blocks(r, v, u, capped, first=(j == 0), v_limit=problem.v_limit)
-            U[:, j] = u
-            r = r + tau * v + 0.5 * tau * tau * u
-            v = v + tau * u
-        return U
+        f = np.ascontiguousarray
+        return track_routes(f(problem.mean[POS], dtype=float), f(problem.mean[VEL], dtype=float),
+                            f(first_leg, dtype=float), f(loiter, dtype=bool), int(blocks), float(self.K * sc.T),
+                            float(rho), float(self.settings.via_offset), _blend_levels(17)[0, :, 0], float(sc.T),
+                            int(self.K), float(sc.v_max), float(sc.a_max), float(sc.waypoint[0]),
+                            float(sc.waypoint[1]), bool(capped), float(problem.v_limit))
 
     def feasible_blocks(self, r: np.ndarray, v: np.ndarray, u: np.ndarray, capped: bool, first: bool,
                         v_limit: float, levels: int = 17) -> np.ndarray:
