@@ -65,23 +65,17 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
             y[1] += half * ay
             y[2] += T * ax
             y[3] += T * ay
-            for i in range(n):
-                for j in range(n):
-                    A[i, j] = S[i, j]
+            A[:, :] = S
             for k in range(npair):
                 r, q, v = t_rows[k], t_cols[k], t_vals[k]
                 for j in range(n):
                     A[r, j] = S[r, j] + v * S[q, j]
-            for i in range(n):
-                for j in range(n):
-                    O[i, j] = A[i, j]
+            O[:, :] = A
             for k in range(npair):
                 r, q, v = t_rows[k], t_cols[k], t_vals[k]
                 for i in range(n):
                     O[i, r] = A[i, r] + v * A[i, q]
-            for i in range(n):
-                for j in range(n):
-                    O[i, j] = O[i, j] + Q_fixed[i, j]
+            O += Q_fixed
             for bi in (0, 2):
                 for bj in (0, 2):
                     m = pv[bi // 2, bj // 2]
@@ -96,6 +90,20 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
                     O[j, i] = u
                 O[i, i] = 0.5 * (O[i, i] + O[i, i])
     return M2, P2
+
+
+@njit(cache=True)
+def _add_products(out, base, F, V, sign):
+    """out = base + sign F V for (n, n) out and base, F (n, p), V (p, n), along contiguous rows of V."""
+    n, p = F.shape
+    for i in range(n):
+        row = out[i]
+        row[:] = base[i]
+        for j in range(p):
+            f = sign * F[i, j]
+            Vj = V[j]
+            for l in range(n):
+                row[l] += f * Vj[l]
 
 
 @njit(cache=True)
@@ -240,16 +248,7 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
                 for j in range(p):
                     s += Kt[j, l] * nu[b, c, j]
                 y[l] = s
-            for i in range(n):
-                Ai = A[i]
-                Pi = Pc[i]
-                for l in range(n):
-                    Ai[l] = Pi[l]
-                for j in range(p):
-                    f = Kt[j, i]
-                    HPj = HP[j]
-                    for l in range(n):
-                        Ai[l] -= f * HPj[l]
+            _add_products(A, Pc, Kt.T, HP, -1.0)  # A = P - K (H P)
             for i in range(n):
                 for j in range(p):
                     s = 0.0
@@ -258,16 +257,7 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
                         s += A[i, k] * Hc[j, k]
                     G[i, j] = Kt[j, i] * R_diag[j] - s
             O = P2[b, c]
-            for i in range(n):
-                Oi = O[i]
-                Ai = A[i]
-                for l in range(n):
-                    Oi[l] = Ai[l]
-                for j in range(p):
-                    f = G[i, j]
-                    Kj = Kt[j]
-                    for l in range(n):
-                        Oi[l] += f * Kj[l]
+            _add_products(O, A, G, Kt, 1.0)  # A + (K R - A H^T) K^T
             for i in range(n):
                 for l in range(i + 1, n):
                     u = 0.5 * (O[i, l] + O[l, i])
