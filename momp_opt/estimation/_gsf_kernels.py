@@ -25,6 +25,18 @@ from numba import njit
 
 
 @njit(cache=True)
+def _symmetrise(O):
+    """O <- (O + O^T) / 2 in place, entry by entry as numpy's 0.5 * (O + O.swapaxes) computes it."""
+    n = O.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            u = 0.5 * (O[i, j] + O[j, i])
+            O[i, j] = u
+            O[j, i] = u
+        O[i, i] = 0.5 * (O[i, i] + O[i, i])
+
+
+@njit(cache=True)
 def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta):
     """Time update (13) of every live slot (B, C) under its mission's input; dead slots are copied.
 
@@ -83,13 +95,20 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
                     O[bi, bj + 1] += m * qxy
                     O[bi + 1, bj] += m * qxy
                     O[bi + 1, bj + 1] += m * qyy
-            for i in range(n):
-                for j in range(i + 1, n):
-                    u = 0.5 * (O[i, j] + O[j, i])
-                    O[i, j] = u
-                    O[j, i] = u
-                O[i, i] = 0.5 * (O[i, i] + O[i, i])
+            _symmetrise(O)
     return M2, P2
+
+
+@njit(cache=True)
+def _times_sparse_transpose(out, X, H, nzc, nzn):
+    """out = X H^T for X (r, n) and H (p, n) whose row j is non-zero only at columns nzc[j, :nzn[j]]."""
+    for i in range(X.shape[0]):
+        for j in range(H.shape[0]):
+            s = 0.0
+            for t in range(nzn[j]):
+                k = nzc[j, t]
+                s += X[i, k] * H[j, k]
+            out[i, j] = s
 
 
 @njit(cache=True)
@@ -145,6 +164,7 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
     Si = np.empty((p, p))
     Kt = np.empty((p, n))
     A = np.empty((n, n))
+    AH = np.empty((n, p))
     G = np.empty((n, p))
     nzc = np.empty((p, n), dtype=np.int64)
     nzn = np.empty(p, dtype=np.int64)
@@ -173,13 +193,7 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
                     Pk = Pc[k]
                     for l in range(n):
                         HPj[l] += h * Pk[l]
-            for i in range(p):
-                for j in range(p):
-                    s = 0.0
-                    for t in range(nzn[j]):
-                        k = nzc[j, t]
-                        s += HP[i, k] * Hc[j, k]
-                    S[i, j] = s
+            _times_sparse_transpose(S, HP, Hc, nzc, nzn)  # H P H^T
             for i in range(p):
                 for j in range(i + 1, p):
                     u = 0.5 * (S[i, j] + S[j, i])
@@ -249,20 +263,13 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
                     s += Kt[j, l] * nu[b, c, j]
                 y[l] = s
             _add_products(A, Pc, Kt.T, HP, -1.0)  # A = P - K (H P)
+            _times_sparse_transpose(AH, A, Hc, nzc, nzn)
             for i in range(n):
                 for j in range(p):
-                    s = 0.0
-                    for t in range(nzn[j]):
-                        k = nzc[j, t]
-                        s += A[i, k] * Hc[j, k]
-                    G[i, j] = Kt[j, i] * R_diag[j] - s
+                    G[i, j] = Kt[j, i] * R_diag[j] - AH[i, j]
             O = P2[b, c]
             _add_products(O, A, G, Kt, 1.0)  # A + (K R - A H^T) K^T
-            for i in range(n):
-                for l in range(i + 1, n):
-                    u = 0.5 * (O[i, l] + O[l, i])
-                    O[i, l] = u
-                    O[l, i] = u
+            _symmetrise(O)
             # x * 0 is 0 for a finite x and NaN otherwise: one branch-free pass finds any inf or NaN.
             zero = logdet[b, c] * 0.0 + q * 0.0
             for i in range(n):
@@ -328,10 +335,5 @@ def moment_match_slots(W, M, P):
                 for i in range(n):
                     for j in range(n):
                         O[i, j] = O[i, j] + w * (P[b, c, i, j] + e[i] * e[j])
-        for i in range(n):
-            for j in range(i + 1, n):
-                u = 0.5 * (O[i, j] + O[j, i])
-                O[i, j] = u
-                O[j, i] = u
-            O[i, i] = 0.5 * (O[i, i] + O[i, i])
+        _symmetrise(O)
     return mean, cov
