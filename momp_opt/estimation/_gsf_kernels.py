@@ -9,8 +9,9 @@ reading and writing the padded slots directly.
 Exactness. :func:`predict_slots` and :func:`moment_match_slots` perform the numpy kernels'
 floating-point operations in the same order (elementwise products and sums; the sums over
 components run one component after another), so they give the same bits as
-:func:`momp_opt.estimation.ekf.ekf_predict_stacked` and :func:`momp_opt.estimation.mixture.moment_match`
-(tested). :func:`joseph_update_slots` computes the Joseph update of
+:func:`momp_opt.estimation.ekf.ekf_predict_stacked` and as the numpy sums
+:func:`momp_opt.estimation.mixture.moment_match` used before it called :func:`moment_match_slots`
+(``tests/test_gsf_kernels.py``). :func:`joseph_update_slots` computes the Joseph update of
 :func:`momp_opt.estimation.gsf.joseph_update_stacked` with its own summation order (numpy's stacked
 matmul goes through BLAS), so the two agree to rounding, not bit for bit. Every kernel handles
 each slot on its own: a slot's result does not depend on the other missions or slots in its batch.
