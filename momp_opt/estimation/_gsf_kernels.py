@@ -171,9 +171,9 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
     nzn = np.empty(p, dtype=np.int64)
     for b in range(B):
         for c in range(C):
-            M2[b, c, :] = 0.0  # dead and failed slots hold zeros
-            P2[b, c, :, :] = 0.0
-            if not alive[b, c]:
+            if not alive[b, c]:  # dead and failed slots hold zeros
+                M2[b, c, :] = 0.0
+                P2[b, c, :, :] = 0.0
                 continue
             Pc = P[b, c]
             Hc = H[b, c]
@@ -218,6 +218,8 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
                     L[i, j] = s / L[j, j]
             if not ok:
                 failed[b, c] = True
+                M2[b, c, :] = 0.0
+                P2[b, c, :, :] = 0.0
                 continue
             ld = 0.0
             for j in range(p):

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from momp_opt.estimation._gsf_kernels import moment_match_slots
 from momp_opt.models import POS
 
 
@@ -39,8 +40,6 @@ def moment_match(weights: np.ndarray, means: np.ndarray, covs: np.ndarray) -> tu
     mean : (..., n)
     cov : (..., n, n)
     """
-    from momp_opt.estimation._gsf_kernels import moment_match_slots
-
     weights = np.asarray(weights, dtype=float)
     lead, (C, n) = weights.shape[:-1], means.shape[-2:]
     W = np.ascontiguousarray(weights.reshape(-1, C))

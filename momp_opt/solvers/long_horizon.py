@@ -100,6 +100,9 @@ CAP_EPS = 1e-3
 ARRIVAL_TOLERANCE = 1.0
 
 _NLP_CACHE: dict[tuple, tuple] = {}
+#: Blend levels between an input and braking that the (8)/(41) check of a block tries, in order.
+BLEND_LEVELS = 17
+
 #: Options of the QP solvers of sqpmethod (silenced).
 QPSOL_OPTIONS: dict[str, dict] = {"osqp": {"osqp": {"verbose": False}},
                                    "qrqp": {"print_iter": False, "print_header": False}, "daqp": {}}
@@ -607,12 +610,11 @@ class LongHorizonPlanner:
         f = np.ascontiguousarray
         return track_routes(f(problem.mean[POS], dtype=float), f(problem.mean[VEL], dtype=float),
                             f(first_leg, dtype=float), f(loiter, dtype=bool), int(blocks), float(self.K * sc.T),
-                            float(rho), float(self.settings.via_offset), _blend_levels(17)[0, :, 0], float(sc.T),
-                            int(self.K), float(sc.v_max), float(sc.a_max), float(sc.waypoint[0]),
-                            float(sc.waypoint[1]), bool(capped), float(problem.v_limit))
+                            float(rho), float(self.settings.via_offset), _blend_levels(BLEND_LEVELS),
+                            *self._step_limits(), bool(capped), float(problem.v_limit))
 
     def feasible_blocks(self, r: np.ndarray, v: np.ndarray, u: np.ndarray, capped: bool, first: bool,
-                        v_limit: float, levels: int = 17) -> np.ndarray:
+                        v_limit: float, levels: int = BLEND_LEVELS) -> np.ndarray:
         """Per row s: u_s if its K steps satisfy (8)/(41) from (r_s, v_s); else the blend
         (1 - lam) u_s + lam brake_s with the smallest feasible lam of ``levels`` values in [0, 1] (all
         checked at once), brake_s = the strongest deceleration along -v_s; brake_s if none is feasible.
@@ -620,11 +622,15 @@ class LongHorizonPlanner:
         Shapes: r, v, u (S, 2); returns (S, 2). Compiled (:func:`momp_opt.solvers._feasibility.feasible_blend`,
         the numpy formulation's bits).
         """
-        sc = self.scenario
         f = np.ascontiguousarray
-        return feasible_blend(f(r, dtype=float), f(v, dtype=float), f(u, dtype=float), _blend_levels(levels)[0, :, 0],
-                              float(sc.T), int(self.K), float(sc.v_max), float(sc.a_max), float(sc.waypoint[0]),
-                              float(sc.waypoint[1]), bool(capped), bool(first), float(v_limit))
+        return feasible_blend(f(r, dtype=float), f(v, dtype=float), f(u, dtype=float), _blend_levels(levels),
+                              *self._step_limits(), bool(capped), bool(first), float(v_limit))
+
+    def _step_limits(self) -> tuple[float, int, float, float, float, float]:
+        """(T, K, v_max, a_max, waypoint x, y): the constants of the compiled (8)/(41) checks."""
+        sc = self.scenario
+        return (float(sc.T), int(self.K), float(sc.v_max), float(sc.a_max), float(sc.waypoint[0]),
+                float(sc.waypoint[1]))
 
     def repair(self, problem: PlanningProblem, U: np.ndarray, capped: bool) -> np.ndarray:
         """Plan U (M, 2) made feasible block by block (:meth:`_feasible_block`): a solver's answer within
@@ -928,7 +934,8 @@ class LongHorizonPlanner:
 
 @functools.lru_cache(maxsize=8)
 def _blend_levels(levels: int) -> np.ndarray:
-    out = np.linspace(0.0, 1.0, levels)[None, :, None]
+    """The blend weights lam of :meth:`LongHorizonPlanner.feasible_blocks`, (levels,) in [0, 1] (cached, read-only)."""
+    out = np.linspace(0.0, 1.0, levels)
     out.setflags(write=False)
     return out
 
