@@ -283,7 +283,7 @@ def run_lockstep(
     Notes
     -----
     Memory is about 0.3 MB per mission for the pre-drawn noise (paper scenario, 2000 steps) plus
-    the stacked beliefs; the grid planner evaluates J2 in chunks (see
+    the stacked beliefs (the grid planner evaluates J2 one candidate at a time, see
     :meth:`~momp_opt.solvers.grid.GridPlanner.plan_stacked`), so a batch of a few dozen to a few
     hundred missions is fine. A mission whose filter diverges ends with status ``diverged`` exactly
     as in run_mission; the others are unaffected.

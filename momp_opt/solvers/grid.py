@@ -18,8 +18,16 @@ import numpy as np
 from momp_opt import belief, criteria
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked
-from momp_opt.models import SystemModel, accel_vector, jacobian_stacked, pseudorange_stacked
+from momp_opt.models import (
+    SystemModel,
+    accel_vector,
+    jacobian_stacked,
+    pseudorange_stacked,
+    sop_positions_stacked,
+    transition_cov_stacked,
+)
 from momp_opt.objectives import J1, weighted_cost
+from momp_opt.solvers._grid_kernels import j2_argmin_rows
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.blocking import with_move_blocking
 
@@ -145,7 +153,6 @@ class GridPlanner:
         w1: np.ndarray,
         w2: np.ndarray,
         v_limit: np.ndarray,
-        chunk: int = 24_000,
     ) -> StackedPlan:
         """Plan for B stacked problems at once; row b equals :meth:`plan` of problem b bit for bit.
 
@@ -155,9 +162,6 @@ class GridPlanner:
             The beliefs x(k|k), Sigma(k|k) and the anchor states at k+1.
         w1, w2 : (B,) cost weights of (39)
         v_limit : (B,) speed limits of (8)
-        chunk : int
-            Target number of (mission, candidate) pairs per J2 evaluation (memory locality only;
-            the result does not depend on it).
 
         Returns
         -------
@@ -167,10 +171,11 @@ class GridPlanner:
         Notes
         -----
         J1 and (8) are evaluated for every candidate. J2 (only for rows with w2 != 0) is evaluated
-        on each row's feasible candidates, packed to the left of a (rows, C_max) block, by
-        :func:`momp_opt.belief.posterior_position_terms_stacked`, which is elementwise, so a row's
-        costs do not depend on the other rows. The minimiser is the first feasible candidate of least
-        cost (as ``np.argmin`` over the feasible subset). When w1 > 0 (MOMP) and ``self.prune``,
+        on each row's feasible candidates, one candidate at a time, by the compiled
+        :func:`momp_opt.solvers._grid_kernels.j2_argmin_rows`: the operations of
+        :func:`momp_opt.belief.posterior_position_terms_stacked` (the same bits), so a row's costs do
+        not depend on the other rows. The minimiser is the first feasible candidate of least cost
+        (as ``np.argmin`` over the feasible subset). When w1 > 0 (MOMP) and ``self.prune``,
         candidates that provably cost more than the least-J1 candidate are skipped first
         (:meth:`_surviving_candidates`); this never changes the answer, only the work.
         """
@@ -203,7 +208,7 @@ class GridPlanner:
             if self.prune and prune.size:
                 keep = self._surviving_candidates(prune, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry)
                 candidates[np.searchsorted(j2_rows, prune)] = keep
-            self._minimise_j2(j2_rows, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, chunk, best, cost)
+            self._minimise_j2(j2_rows, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, best, cost)
         a = self.a[best]
         theta = self.theta[best]
         cos_t, sin_t = self._cos[best], self._sin[best]
@@ -230,44 +235,24 @@ class GridPlanner:
                                                             v_limit[rows, None])
         return feasible
 
-    def _j2_costs(self, rows, idx, mean, cov, anchor_state, w1, w2, j1, rx, ry) -> np.ndarray:
-        """w1 J1 + w2 J2 of the candidates idx (rows, C') of the given rows (elementwise kernel)."""
-        xx, _, yy = belief.posterior_position_terms_stacked(
-            self.model, mean[rows], cov[rows],
-            np.take_along_axis(rx[rows], idx, axis=1), np.take_along_axis(ry[rows], idx, axis=1),
-            self._q_rr[0][idx], self._q_rr[1][idx], self._q_rr[2][idx], anchor_state[rows], self.R,
-            need_xy=False,
-        )
-        return w1[rows, None] * np.take_along_axis(j1[rows], idx, axis=1) + w2[rows, None] * (xx + yy)
+    def _minimise_j2(self, rows, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, best, cost) -> None:
+        """First least-cost candidate among ``candidates`` (rows, C) bool for each row of ``rows``.
 
-    def _minimise_j2(self, rows_all, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, chunk, best, cost):
-        """First least-cost candidate among ``candidates`` (rows, C) bool for each row of ``rows_all``.
-
-        Rows are grouped by their number of candidates (so a row with few does not pay for one
-        with many) into chunks of about ``chunk`` (row, candidate) pairs; within a row the candidates
-        are packed to the left in grid order and padded with its first one (masked out).
+        The compiled :func:`momp_opt.solvers._grid_kernels.j2_argmin_rows` evaluates w1 J1 + w2 J2 with
+        the operations of :func:`momp_opt.belief.posterior_position_terms_stacked` (the same bits) and
+        keeps ``np.argmin``'s choice; the per-row blocks below are that function's first lines.
         """
-        n_cand = candidates.sum(axis=1)
-        by_size = np.argsort(n_cand, kind="stable")
-        start = 0
-        while start < by_size.size:
-            end = start + 1
-            while end < by_size.size and (end + 1 - start) * n_cand[by_size[end]] <= chunk:
-                end += 1
-            sel = by_size[start:end]
-            start = end
-            counts = n_cand[sel]
-            width = int(counts.max())
-            ri, ci = np.nonzero(candidates[sel])  # row-major: grid order within each row
-            first = np.cumsum(counts) - counts
-            idx = np.repeat(ci[first], width).reshape(sel.size, width)
-            idx[ri, np.arange(ri.size) - np.repeat(first, counts)] = ci
-            rows = rows_all[sel]
-            c = self._j2_costs(rows, idx, mean, cov, anchor_state, w1, w2, j1, rx, ry)
-            c = np.where(np.arange(width) < counts[:, None], c, np.inf)
-            pick = np.argmin(c, axis=1)  # packed columns keep the grid order; column 0 is a candidate
-            best[rows] = idx[np.arange(sel.size), pick]
-            cost[rows] = c[np.arange(sel.size), pick]
+        m = self.model.n_sops
+        P0 = transition_cov_stacked(self.model, cov[rows]) + self.model.Q_fixed
+        G, V = belief.relative_blocks_stacked(P0, m)
+        sx, sy, _ = sop_positions_stacked(mean[rows], anchor_state[rows], m)
+        pick, c = j2_argmin_rows(
+            np.ascontiguousarray(candidates), G, V, P0[:, 0, 0].copy(), P0[:, 1, 1].copy(), sx, sy,
+            np.ascontiguousarray(np.diag(self.R)), rx[rows], ry[rows], j1[rows], *self._q_rr,
+            np.ascontiguousarray(w1[rows]), np.ascontiguousarray(w2[rows]),
+        )
+        best[rows] = pick
+        cost[rows] = c
 
     def _surviving_candidates(self, rows, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry) -> np.ndarray:
         """Feasible candidates of ``rows`` (w1 > 0) that can still minimise w1 J1 + w2 J2.
