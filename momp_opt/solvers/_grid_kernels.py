@@ -4,7 +4,8 @@
 J2 = tr Sigma_r(k+1|k+1) of (39) for the grid's candidates (1,369 on the paper's grid). The numpy
 kernel :func:`momp_opt.belief.posterior_position_terms_stacked` runs about two hundred elementwise
 passes over a (rows, candidates) block, each through memory. Here each candidate is finished in
-registers, one after another, and the first least-cost candidate is kept on the fly.
+the cache, a block of candidates at a time (the innermost loops run over the block, so they
+vectorise), and the first least-cost candidate is kept on the fly.
 
 Exactness. :func:`j2_argmin_rows` performs :func:`~momp_opt.belief.posterior_position_terms_stacked`'s
 floating-point operations (and :func:`~momp_opt.belief._gain_terms_lists`'s) in the same order for
@@ -14,16 +15,14 @@ first least cost; the first NaN if any cost is NaN). ``tests/test_grid_kernel.py
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
-#: Emitters (anchor + SOPs) the kernel's fixed-size scratch arrays hold.
-MAX_EMITTERS = 16
+#: Candidates evaluated together (the innermost loops run over them, so they vectorise).
+BLOCK = 32
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")  # numpy's division semantics (x / 0 is inf, not an exception)
 def j2_argmin_rows(candidates, G, V, P0xx, P0yy, sx, sy, Rd, rx, ry, j1, qxx, qxy, qyy, w1, w2):
     """First least w1 J1 + w2 J2 over each row's candidates, J2 = tr Sigma_r(k+1|k+1) of (39).
 
@@ -57,92 +56,111 @@ def j2_argmin_rows(candidates, G, V, P0xx, P0yy, sx, sy, Rd, rx, ry, j1, qxx, qx
     p = sx.shape[1]
     best = np.zeros(R, dtype=np.int64)
     cost = np.full(R, np.inf)
-    ux = np.empty(p)
-    uy = np.empty(p)
-    qux = np.empty(p)
-    quy = np.empty(p)
-    cx = np.empty(p)
-    cy = np.empty(p)
-    S = np.empty((p, p))
-    L = np.empty((p, p))
-    yx = np.empty(p)
-    yy = np.empty(p)
+    idx = np.empty(C, dtype=np.int64)
+    # One block of candidates: their inputs, then per emitter i the line of sight u_i, Q_rr u_i,
+    # the lower triangle of S, its Cholesky factor L, the columns of Sigma_r H^T and Y = L^-1 (...).
+    px, py, bj1 = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
+    bqxx, bqxy, bqyy = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
+    ux, uy = np.empty((p, BLOCK)), np.empty((p, BLOCK))
+    qux, quy = np.empty((p, BLOCK)), np.empty((p, BLOCK))
+    cx, cy = np.empty((p, BLOCK)), np.empty((p, BLOCK))
+    yx, yy = np.empty((p, BLOCK)), np.empty((p, BLOCK))
+    S, L = np.empty((p, p, BLOCK)), np.empty((p, p, BLOCK))
+    inv, gxx, gyy = np.empty(BLOCK), np.empty(BLOCK), np.empty(BLOCK)
     for r in range(R):
         g = G[r]
-        v_ = V[r]
-        found = False
-        nan_found = False
+        v = V[r]
+        nc = 0
         for c in range(C):
-            if not candidates[r, c]:
-                continue
-            px = rx[r, c]
-            py = ry[r, c]
-            a_xx, a_xy, a_yy = qxx[c], qxy[c], qyy[c]
+            if candidates[r, c]:
+                idx[nc] = c
+                nc += 1
+        has_nan = False
+        for start in range(0, nc, BLOCK):
+            nb = min(BLOCK, nc - start)
+            for t in range(nb):
+                c = idx[start + t]
+                px[t], py[t], bj1[t] = rx[r, c], ry[r, c], j1[r, c]
+                bqxx[t], bqxy[t], bqyy[t] = qxx[c], qxy[c], qyy[c]
             for i in range(p):
-                dx = px - sx[r, i]
-                dy = py - sy[r, i]
-                rng = dx * dx + dy * dy
-                rng = 1.0 / math.sqrt(rng)
-                dx = dx * rng
-                dy = dy * rng
-                ux[i] = dx
-                uy[i] = dy
-                qux[i] = a_xx * dx + a_xy * dy
-                quy[i] = a_xy * dx + a_yy * dy
+                sxi, syi = sx[r, i], sy[r, i]
+                for t in range(nb):
+                    dx = px[t] - sxi
+                    dy = py[t] - syi
+                    rng = 1.0 / np.sqrt(dx * dx + dy * dy)
+                    dx = dx * rng
+                    dy = dy * rng
+                    ux[i, t] = dx
+                    uy[i, t] = dy
+                    qux[i, t] = bqxx[t] * dx + bqxy[t] * dy
+                    quy[i, t] = bqxy[t] * dx + bqyy[t] * dy
+            # S_ij = [u_i; 1]^T G_ij [u_j; 1] + u_i^T Q_rr u_j (+ R_ii): w_b = sum_a [u_i; 1]_a G[(i, a), (j, b)].
             for i in range(p):
-                a0 = 3 * i
-                u = ux[i]
-                w = uy[i]
+                a = 3 * i
                 for j in range(i + 1):
                     b = 3 * j
-                    w0 = g[a0, b] * u + g[a0 + 1, b] * w + g[a0 + 2, b]
-                    w1_ = g[a0, b + 1] * u + g[a0 + 1, b + 1] * w + g[a0 + 2, b + 1]
-                    w2_ = g[a0, b + 2] * u + g[a0 + 1, b + 2] * w + g[a0 + 2, b + 2]
-                    w0 = w0 + qux[i]
-                    w1_ = w1_ + quy[i]
-                    s = w0 * ux[j] + w1_ * uy[j] + w2_
+                    g00, g10, g20 = g[a, b], g[a + 1, b], g[a + 2, b]
+                    g01, g11, g21 = g[a, b + 1], g[a + 1, b + 1], g[a + 2, b + 1]
+                    g02, g12, g22 = g[a, b + 2], g[a + 1, b + 2], g[a + 2, b + 2]
+                    for t in range(nb):
+                        u = ux[i, t]
+                        w = uy[i, t]
+                        w0 = g00 * u + g10 * w + g20 + qux[i, t]
+                        w1_ = g01 * u + g11 * w + g21 + quy[i, t]
+                        w2_ = g02 * u + g12 * w + g22
+                        S[i, j, t] = w0 * ux[j, t] + w1_ * uy[j, t] + w2_
                     if i == j:
-                        s = s + Rd[i]
-                    S[i, j] = s
+                        for t in range(nb):
+                            S[i, i, t] = S[i, i, t] + Rd[i]
             for i in range(p):
-                a0 = 3 * i
-                cx[i] = v_[a0, 0] * ux[i] + v_[a0 + 1, 0] * uy[i] + v_[a0 + 2, 0] + qux[i]
-                cy[i] = v_[a0, 1] * ux[i] + v_[a0 + 1, 1] * uy[i] + v_[a0 + 2, 1] + quy[i]
-            # Cholesky S = L L^T and forward substitution, as belief._gain_terms_lists.
+                a = 3 * i
+                v00, v10, v20 = v[a, 0], v[a + 1, 0], v[a + 2, 0]
+                v01, v11, v21 = v[a, 1], v[a + 1, 1], v[a + 2, 1]
+                for t in range(nb):
+                    cx[i, t] = v00 * ux[i, t] + v10 * uy[i, t] + v20 + qux[i, t]
+                    cy[i, t] = v01 * ux[i, t] + v11 * uy[i, t] + v21 + quy[i, t]
+            # Cholesky S = L L^T and forward substitution Y = L^-1 [cx cy], column by column.
             for j in range(p):
-                d = S[j, j]
+                for t in range(nb):
+                    inv[t] = S[j, j, t]
                 for k in range(j):
-                    d = d - L[j, k] * L[j, k]
-                inv = 1.0 / math.sqrt(d) if d >= 0.0 else math.nan
+                    for t in range(nb):
+                        inv[t] = inv[t] - L[j, k, t] * L[j, k, t]
+                for t in range(nb):
+                    inv[t] = 1.0 / np.sqrt(inv[t])
                 for i in range(j + 1, p):
-                    acc = S[i, j]
+                    for t in range(nb):
+                        L[i, j, t] = S[i, j, t]
                     for k in range(j):
-                        acc = acc - L[i, k] * L[j, k]
-                    L[i, j] = acc * inv
-                tx = cx[j]
-                ty = cy[j]
+                        for t in range(nb):
+                            L[i, j, t] = L[i, j, t] - L[i, k, t] * L[j, k, t]
+                    for t in range(nb):
+                        L[i, j, t] = L[i, j, t] * inv[t]
+                for t in range(nb):
+                    yx[j, t] = cx[j, t]
+                    yy[j, t] = cy[j, t]
                 for k in range(j):
-                    tx = tx - L[j, k] * yx[k]
-                    ty = ty - L[j, k] * yy[k]
-                yx[j] = tx * inv
-                yy[j] = ty * inv
-            gxx = yx[0] * yx[0]
-            gyy = yy[0] * yy[0]
+                    for t in range(nb):
+                        yx[j, t] = yx[j, t] - L[j, k, t] * yx[k, t]
+                        yy[j, t] = yy[j, t] - L[j, k, t] * yy[k, t]
+                for t in range(nb):
+                    yx[j, t] = yx[j, t] * inv[t]
+                    yy[j, t] = yy[j, t] * inv[t]
+            for t in range(nb):
+                gxx[t] = yx[0, t] * yx[0, t]
+                gyy[t] = yy[0, t] * yy[0, t]
             for k in range(1, p):
-                gxx = gxx + yx[k] * yx[k]
-                gyy = gyy + yy[k] * yy[k]
-            xx = P0xx[r] + a_xx - gxx
-            yv = P0yy[r] + a_yy - gyy
-            val = w1[r] * j1[r, c] + w2[r] * (xx + yv)
-            if not found:
-                found = True
-                best[r] = c
-                cost[r] = val
+                for t in range(nb):
+                    gxx[t] = gxx[t] + yx[k, t] * yx[k, t]
+                    gyy[t] = gyy[t] + yy[k, t] * yy[k, t]
+            # np.argmin's choice: the first NaN if there is one, else the first least cost.
+            for t in range(nb):
+                if has_nan:
+                    break
+                val = w1[r] * bj1[t] + w2[r] * ((P0xx[r] + bqxx[t] - gxx[t]) + (P0yy[r] + bqyy[t] - gyy[t]))
                 if val != val:
-                    nan_found = True
-            elif not nan_found and (val < cost[r] or val != val):
-                best[r] = c
-                cost[r] = val
-                if val != val:
-                    nan_found = True
+                    has_nan = True
+                if (start == 0 and t == 0) or has_nan or val < cost[r]:
+                    best[r] = idx[start + t]
+                    cost[r] = val
     return best, cost
