@@ -32,6 +32,8 @@ import math
 import numpy as np
 from scipy import special, stats
 
+from momp_opt._criteria_kernels import mixture_indicator_rows
+
 POSITION_DIM = 2
 
 
@@ -224,14 +226,6 @@ def mixture_stopping_bound(
     return float(bound) if np.ndim(bound) == 0 else bound
 
 
-def _logsumexp(x: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """log sum_i b_i exp(x_i) over the last axis (scipy's logsumexp costs ~4 ms a call in its array-API layer)."""
-    top = np.max(np.where(b > 0.0, x, -np.inf), axis=-1, keepdims=True)
-    top = np.where(np.isfinite(top), top, 0.0)
-    with np.errstate(divide="ignore"):
-        return np.log(np.sum(b * np.exp(x - top), axis=-1)) + top[..., 0]
-
-
 def mixture_indicator_condition(
     weights: np.ndarray, Sigma_r: np.ndarray, d: float, alpha: float, kappa: float = 1.0
 ) -> float | np.ndarray:
@@ -277,14 +271,12 @@ def mixture_indicator_condition(
         raise ValueError(f"mixture_indicator_condition: planar positions expected, got Sigma_r {S.shape}")
     if w.shape[-1] == 1:  # one Gaussian: (48) itself, bit for bit
         return indicator_condition(S[..., 0, :, :], d, alpha, kappa)
+    # The sums run one present component after another (compiled), so padding slots change no bit.
+    raw = np.where(present, np.asarray(weights, dtype=float), 0.0)
     lam = np.asarray(lambda_max(S))
-    with np.errstate(divide="ignore"):
-        expo = np.where(present, -(d**2) / (2.0 * kappa * lam), -np.inf)
-        L = -_logsumexp(expo, np.where(present, w, 0.0))
-    harmonic = kappa / np.sum(np.where(present, w / lam, 0.0), axis=-1)  # kappa lambda_eff as d -> 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        k_lam_eff = np.where(L > 0.0, d**2 / (2.0 * np.where(L > 0.0, L, 1.0)), harmonic)
-    s = eta_alpha(alpha, POSITION_DIM) * k_lam_eff - d**2
+    C = w.shape[-1]
+    s = mixture_indicator_rows(np.ascontiguousarray(raw.reshape(-1, C)), np.ascontiguousarray(lam.reshape(-1, C)),
+                               float(d) ** 2, float(kappa), eta_alpha(alpha, POSITION_DIM)).reshape(w.shape[:-1])
     return float(s) if np.ndim(s) == 0 else s
 
 

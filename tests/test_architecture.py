@@ -19,7 +19,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("models",),
     ("estimation",),
     ("belief", "symbolic"),
-    ("objectives", "criteria"),
+    ("objectives", "criteria", "_criteria_kernels"),
     ("strategies",),
     ("solvers",),
     ("mission", "simulation", "lockstep"),

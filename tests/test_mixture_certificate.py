@@ -193,6 +193,27 @@ def test_mixture_can_certify_what_its_moment_matched_gaussian_cannot():
         np.ones(1), mean[None], cov[None], R_T, 0.05)
 
 
+def test_indicator_of_a_padded_batch_row_has_the_bits_of_its_live_components_alone():
+    """The lockstep engine's one call over padded slots gives each mission the one-mission bits."""
+    rng = np.random.default_rng(11)
+    B, width = 7, 9
+    W = np.zeros((B, width))
+    S = np.full((B, width, 2, 2), np.nan)  # garbage in the padding
+    live = []
+    for b in range(B):
+        C = [1, 2, 3, 5, 9, 4, 1][b]
+        slots = np.sort(rng.choice(width, size=C, replace=False))
+        w, _, Sb = _random_mixture(rng, C, scale=float(rng.uniform(1.0, 600.0)))
+        W[b, slots], S[b, slots] = w * rng.uniform(0.5, 2.0), Sb  # unnormalised weights
+        live.append((W[b, slots].copy(), Sb))
+    for d, alpha, kappa in ((25.0, 0.05, 1.0), (8.0, 0.01, 1.4), (0.0, 0.05, 1.0)):
+        batch = criteria.mixture_indicator_condition(W, S, d, alpha, kappa)
+        for b, (w, Sb) in enumerate(live):
+            assert batch[b] == criteria.mixture_indicator_condition(w, Sb, d, alpha, kappa)
+        # a row with one present slot is (48) of that component, as a one-component mixture
+        assert batch[0] == criteria.indicator_condition(live[0][1][0], d, alpha, kappa)
+
+
 # ------------------------------------------------------------------ the indicator condition
 
 @settings(max_examples=200)

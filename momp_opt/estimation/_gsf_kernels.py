@@ -112,21 +112,23 @@ def _times_sparse_transpose(out, X, H, nzc, nzn):
             out[i, j] = s
 
 
-@njit(cache=True)
-def _add_products(out, base, F, V, sign):
-    """out = base + sign F V for (n, n) out and base, F (n, p), V (p, n), along contiguous rows of V."""
-    n, p = F.shape
+@njit(cache=True, error_model="numpy")
+def _add_products(out, base, Ft, V, sign):
+    """out = base + sign Ft^T V for (n, n) out and base, Ft (p, n), V (p, n), along contiguous rows of V.
+
+    Entry (i, l) is base[i, l] + (sign Ft[0, i]) V[0, l] + (sign Ft[1, i]) V[1, l] + ..., in that order.
+    """
+    p, n = Ft.shape
     for i in range(n):
-        row = out[i]
-        row[:] = base[i]
+        for l in range(n):
+            out[i, l] = base[i, l]
         for j in range(p):
-            f = sign * F[i, j]
-            Vj = V[j]
+            f = sign * Ft[j, i]
             for l in range(n):
-                row[l] += f * Vj[l]
+                out[i, l] += f * V[j, l]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def joseph_update_slots(M, P, alive, nu, H, R_diag):
     """Joseph-form measurement update of every live slot, with NIS and log det S.
 
@@ -166,7 +168,7 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
     Kt = np.empty((p, n))
     A = np.empty((n, n))
     AH = np.empty((n, p))
-    G = np.empty((n, p))
+    Gt = np.empty((p, n))
     nzc = np.empty((p, n), dtype=np.int64)
     nzn = np.empty(p, dtype=np.int64)
     for b in range(B):
@@ -265,22 +267,21 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
                 for j in range(p):
                     s += Kt[j, l] * nu[b, c, j]
                 y[l] = s
-            _add_products(A, Pc, Kt.T, HP, -1.0)  # A = P - K (H P)
+            _add_products(A, Pc, Kt, HP, -1.0)  # A = P - K (H P)
             _times_sparse_transpose(AH, A, Hc, nzc, nzn)
-            for i in range(n):
-                for j in range(p):
-                    G[i, j] = Kt[j, i] * R_diag[j] - AH[i, j]
+            for j in range(p):
+                for i in range(n):
+                    Gt[j, i] = Kt[j, i] * R_diag[j] - AH[i, j]
             O = P2[b, c]
-            _add_products(O, A, G, Kt, 1.0)  # A + (K R - A H^T) K^T
+            _add_products(O, A, Gt, Kt, 1.0)  # A + (K R - A H^T) K^T
             _symmetrise(O)
-            # x * 0 is 0 for a finite x and NaN otherwise: one branch-free pass finds any inf or NaN.
-            zero = logdet[b, c] * 0.0 + q * 0.0
+            # x - x is 0 for a finite x and NaN otherwise: a branch-free pass finds any inf or NaN.
+            finite = (logdet[b, c] - logdet[b, c] == 0.0) & (q - q == 0.0)
             for i in range(n):
-                zero += y[i] * 0.0
-                Oi = O[i]
+                finite &= y[i] - y[i] == 0.0
                 for l in range(n):
-                    zero += Oi[l] * 0.0
-            if not zero == 0.0:
+                    finite &= O[i, l] - O[i, l] == 0.0
+            if not finite:
                 failed[b, c] = True
                 y[:] = 0.0
                 O[:, :] = 0.0

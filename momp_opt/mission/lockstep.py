@@ -33,6 +33,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from momp_opt import criteria
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked, sop_positions_of
 from momp_opt.estimation.gsf import (
@@ -167,6 +168,10 @@ class _EKFBank:
     def final_components(self, r: int):
         return None
 
+    def indicators(self, d: float, alpha: float, kappa: float) -> np.ndarray:
+        """(48) of every row, as :meth:`Strategy.indicator_value` gives it one mission at a time (elementwise)."""
+        return np.asarray(criteria.indicator_condition(self.cov[:, POS, POS], d, alpha, kappa), dtype=float)
+
     def keep(self, keep: np.ndarray) -> None:
         self.mean, self.cov = self.mean[keep], self.cov[keep]
         if self.first is not None:
@@ -219,6 +224,17 @@ class _GSFBank:
         return self.W[r, live], self.M[r, :, POS][live], self.P[r, :, POS, POS][live]
 
     final_components = components
+
+    def indicators(self, d: float, alpha: float, kappa: float) -> np.ndarray:
+        """The mixture condition of every row from its padded slots, with the bits of its live components alone.
+
+        :func:`momp_opt.criteria.mixture_indicator_condition` sums one present component after
+        another, so the padding changes nothing; a single slot is (48) of that component, as for a
+        one-component mixture.
+        """
+        W = np.where(self.A, self.W, 0.0)
+        return np.asarray(criteria.mixture_indicator_condition(W, self.P[:, :, POS, POS], d, alpha, kappa),
+                          dtype=float).reshape(W.shape[0])
 
     def keep(self, keep: np.ndarray) -> None:
         self.W, self.M, self.P, self.A = self.W[keep], self.M[keep], self.P[keep], self.A[keep]
@@ -354,10 +370,17 @@ def run_lockstep(
         w1 = np.zeros(ids.size)
         w2 = np.zeros(ids.size)
         v_limit = np.zeros(ids.size)
+        indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
         for r in rows:
             strat = strategies[missions[ids[r]][0]]
             r_hat = mean[r, POS]
-            ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], bank.components(r))
+            if type(strat).indicator_value is not Strategy.indicator_value:  # a plugin's own (48)
+                ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], bank.components(r))
+            else:
+                ind = float(indicators[r])
+                # Strategy.stop reads a mixture's components only where (48) holds.
+                lazy = ind > 0.0 and type(strat).stop is Strategy.stop
+                ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], None if lazy else bank.components(r), ind)
             if rules[ids[r]].declare(k, decision):
                 keep[r] = False
                 finish(np.array([r]), STATUS_DECLARED, k)

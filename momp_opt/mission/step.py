@@ -44,6 +44,7 @@ def next_anchor_state(anchor: np.ndarray, T: float) -> np.ndarray:
 def stop_test(
     strategy: Strategy, r_hat: np.ndarray, Sigma_r: np.ndarray,
     components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    indicator: float | None = None,
 ) -> tuple[float, StopDecision]:
     """The strategy's stopping test at the posterior x_hat(k|k), Sigma(k|k) (top of the loop of Fig. 4).
 
@@ -55,6 +56,9 @@ def stop_test(
     components : (w (C,), r_hat_i (C, 2), Sigma_r,i (C, 2, 2)), optional
         A mixture belief's position components: the indicator is then the mixture's necessary
         condition and the certificate the mixture's (:meth:`Strategy.stop`).
+    indicator : float, optional
+        The strategy's :meth:`~Strategy.indicator_value` of this belief, if already computed (the
+        lockstep engine evaluates it for all its missions at once, with the same bits).
 
     Returns
     -------
@@ -65,9 +69,11 @@ def stop_test(
         MOMP), or ||r_hat - r_t|| <= the declare radius (naive); ``bound`` is (42) where evaluated.
     """
     if components is None:
-        indicator = strategy.indicator_value(Sigma_r)
+        if indicator is None:
+            indicator = strategy.indicator_value(Sigma_r)
         return indicator, strategy.stop(r_hat, Sigma_r, indicator)
-    indicator = strategy.indicator_value(components[2], weights=components[0])
+    if indicator is None:
+        indicator = strategy.indicator_value(components[2], weights=components[0])
     return indicator, strategy.stop(r_hat, Sigma_r, indicator, components=components)
 
 
