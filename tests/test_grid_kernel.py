@@ -40,6 +40,10 @@ def _kernel_inputs(planner, mean, cov, anchor, w1, w2):
             *planner._q_rr, w1, w2)
 
 
+def _no_pruning(B):
+    return np.zeros(B, dtype=bool), np.zeros(B), np.zeros(B), np.zeros(B, dtype=np.int64)
+
+
 def _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2):
     """w1 J1 + w2 J2 of every candidate by the numpy kernel (B, C), from the kernel's inputs."""
     rx, ry, j1, qxx, qxy, qyy = inputs[7:13]
@@ -68,7 +72,7 @@ def test_every_candidates_cost_has_the_numpy_kernels_bits(planner, seed):
     for c in rng.choice(C, size=40, replace=False):
         only = np.zeros((B, C), dtype=bool)
         only[:, c] = True
-        best, cost = j2_argmin_rows(only, *inputs)
+        best, cost = j2_argmin_rows(only, *inputs, *_no_pruning(B))
         np.testing.assert_array_equal(best, np.full(B, c))
         np.testing.assert_array_equal(cost, ref[:, c])
 
@@ -95,7 +99,7 @@ def test_choice_is_numpys_first_least_cost_among_the_candidates(planner, seed):
             arr[1] = arr[2]
         ref = _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2)
         assert (ref[:, 1] == ref[:, 2]).all()
-    best, cost = j2_argmin_rows(mask, *inputs)
+    best, cost = j2_argmin_rows(mask, *inputs, *_no_pruning(B))
     masked = np.where(mask, ref, np.inf)
     want = np.argmin(masked, axis=1)
     np.testing.assert_array_equal(best, want)
@@ -114,7 +118,31 @@ def test_a_nan_cost_is_chosen_first_as_argmin_does(planner):
     inputs[9] = j1
     mask = np.zeros((B, planner.n_candidates), dtype=bool)
     mask[:, :12] = True
-    best, cost = j2_argmin_rows(mask, *inputs)
+    best, cost = j2_argmin_rows(mask, *inputs, *_no_pruning(B))
     ref = _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2)[:, :12]
     np.testing.assert_array_equal(best, np.argmin(ref, axis=1))
     assert best[0] == 5 and best[1] == 2 and np.isnan(cost[:2]).all() and np.isfinite(cost[2])
+
+
+def test_pruned_candidates_are_the_ones_the_bound_rules_out(planner):
+    """Where pruning is active, exactly the candidates with w1 J1 + w2 L > U are skipped, least_j1 never."""
+    rng = np.random.default_rng(8)
+    B = 5
+    mean, cov, anchor = _problems(planner.scenario, rng, B)
+    w1, w2 = np.ones(B), np.full(B, 0.5)
+    inputs = _kernel_inputs(planner, mean, cov, anchor, w1, w2)
+    ref = _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2)
+    j1 = inputs[9]
+    C = planner.n_candidates
+    mask = rng.random((B, C)) < 0.7
+    least = np.array([int(np.flatnonzero(~mask[b])[0]) for b in range(B)])  # outside the mask: still evaluated
+    w2_lower = np.zeros(B)
+    upper = np.array([np.quantile(j1[b], 0.3) for b in range(B)])
+    prune = np.array([True, True, True, True, False])
+    best, cost = j2_argmin_rows(mask, *inputs, prune, w2_lower, upper, least)
+    for b in range(B):
+        evaluated = mask[b] & ~(w1[b] * j1[b] + w2_lower[b] > upper[b]) if prune[b] else mask[b].copy()
+        if prune[b]:
+            evaluated[least[b]] = True
+        masked = np.where(evaluated, ref[b], np.inf)
+        assert best[b] == np.argmin(masked) and cost[b] == masked.min()

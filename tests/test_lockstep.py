@@ -257,9 +257,11 @@ def test_lower_bound_is_tight_enough_to_prune(paper_sc):
     rx, ry = (r[0] + planner._half_g[0])[None], (r[1] + planner._half_g[1])[None]
     j1 = (rx - paper_sc.waypoint[0]) ** 2 + (ry - paper_sc.waypoint[1]) ** 2
     one = np.array([1.0])
-    keep = planner._surviving_candidates(np.array([0]), M, P, A, one, one, j1,
-                                         np.ones((1, planner.n_candidates), dtype=bool), rx, ry)
-    assert 0 < keep.sum() < 0.5 * planner.n_candidates
+    w2_lower, upper, c1, usable = planner._pruning_bounds(np.array([0]), M, P, A, one, one, j1,
+                                                          np.ones((1, planner.n_candidates), dtype=bool), rx, ry)
+    keep = j1[0] + w2_lower[0] <= upper[0]  # the candidates the search still evaluates
+    keep[c1[0]] = True
+    assert usable[0] and 0 < keep.sum() < 0.5 * planner.n_candidates
 
 
 def test_lockstep_equals_run_mission_experiment_config():

@@ -23,7 +23,8 @@ BLOCK = 32
 
 
 @njit(cache=True, error_model="numpy")  # numpy's division semantics (x / 0 is inf, not an exception)
-def j2_argmin_rows(candidates, G, V, P0xx, P0yy, sx, sy, Rd, rx, ry, j1, qxx, qxy, qyy, w1, w2):
+def j2_argmin_rows(candidates, G, V, P0xx, P0yy, sx, sy, Rd, rx, ry, j1, qxx, qxy, qyy, w1, w2,
+                   prune, w2_lower, upper, least_j1):
     """First least w1 J1 + w2 J2 over each row's candidates, J2 = tr Sigma_r(k+1|k+1) of (39).
 
     Parameters
@@ -44,6 +45,10 @@ def j2_argmin_rows(candidates, G, V, P0xx, P0yy, sx, sy, Rd, rx, ry, j1, qxx, qx
         The position block of Q_pv(u) (4) per candidate.
     w1, w2 : (R,)
         Cost weights of (39).
+    prune : (R,) bool, w2_lower, upper : (R,), least_j1 : (R,) int64
+        Where ``prune``, candidate c is evaluated only if it is ``least_j1`` (whether or not it is
+        among ``candidates``) or w1 J1(c) + ``w2_lower`` <= ``upper``
+        (:meth:`momp_opt.solvers.grid.GridPlanner._pruning_bounds`).
 
     Returns
     -------
@@ -72,7 +77,11 @@ def j2_argmin_rows(candidates, G, V, P0xx, P0yy, sx, sy, Rd, rx, ry, j1, qxx, qx
         v = V[r]
         nc = 0
         for c in range(C):
-            if candidates[r, c]:
+            if prune[r]:
+                take = c == least_j1[r] or (candidates[r, c] and not w1[r] * j1[r, c] + w2_lower[r] > upper[r])
+            else:
+                take = candidates[r, c]
+            if take:
                 idx[nc] = c
                 nc += 1
         has_nan = False

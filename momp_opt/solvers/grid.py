@@ -65,6 +65,26 @@ class StackedPlan:
     index: np.ndarray
 
 
+@dataclass(frozen=True)
+class PruningBounds:
+    """Per J2 row of :meth:`GridPlanner.plan_stacked`: which candidates provably cannot win.
+
+    Where ``active``, a candidate c other than ``least_j1`` is skipped when
+    w1 J1(c) + ``w2_lower`` > ``upper`` (:meth:`GridPlanner._pruning_bounds`); ``least_j1`` is
+    always evaluated.
+    """
+
+    active: np.ndarray
+    w2_lower: np.ndarray
+    upper: np.ndarray
+    least_j1: np.ndarray
+
+    @classmethod
+    def none(cls, rows: int) -> PruningBounds:
+        """Bounds that skip nothing, for ``rows`` rows (filled in where pruning applies)."""
+        return cls(np.zeros(rows, dtype=bool), np.zeros(rows), np.zeros(rows), np.zeros(rows, dtype=np.int64))
+
+
 class GridPlanner:
     """The paper's exhaustive search over a fixed input grid.
 
@@ -176,8 +196,8 @@ class GridPlanner:
         :func:`momp_opt.belief.posterior_position_terms_stacked` (the same bits), so a row's costs do
         not depend on the other rows. The minimiser is the first feasible candidate of least cost
         (as ``np.argmin`` over the feasible subset). When w1 > 0 (MOMP) and ``self.prune``,
-        candidates that provably cost more than the least-J1 candidate are skipped first
-        (:meth:`_surviving_candidates`); this never changes the answer, only the work.
+        candidates that provably cost more than the least-J1 candidate are skipped
+        (:meth:`_pruning_bounds`); this never changes the answer, only the work.
         """
         sc = self.scenario
         B = mean.shape[0]
@@ -203,12 +223,15 @@ class GridPlanner:
             cost[j1_rows] = c[np.arange(pick.size), pick]
         j2_rows = np.flatnonzero(any_feasible & (w2 != 0.0))
         if j2_rows.size:
-            candidates = feasible[j2_rows]
+            bounds = PruningBounds.none(j2_rows.size)
             prune = j2_rows[(w1[j2_rows] > 0.0) & np.isfinite(w1[j2_rows]) & np.isfinite(w2[j2_rows])]
             if self.prune and prune.size:
-                keep = self._surviving_candidates(prune, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry)
-                candidates[np.searchsorted(j2_rows, prune)] = keep
-            self._minimise_j2(j2_rows, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, best, cost)
+                at = np.searchsorted(j2_rows, prune)
+                w2lb, upper, c1, usable = self._pruning_bounds(prune, mean, cov, anchor_state, w1, w2, j1, feasible,
+                                                               rx, ry)
+                bounds.active[at], bounds.w2_lower[at], bounds.upper[at], bounds.least_j1[at] = usable, w2lb, upper, c1
+            self._minimise_j2(j2_rows, feasible[j2_rows], bounds, mean, cov, anchor_state, w1, w2, j1, rx, ry,
+                              best, cost)
         a = self.a[best]
         theta = self.theta[best]
         cos_t, sin_t = self._cos[best], self._sin[best]
@@ -235,12 +258,13 @@ class GridPlanner:
                                                             v_limit[rows, None])
         return feasible
 
-    def _minimise_j2(self, rows, candidates, mean, cov, anchor_state, w1, w2, j1, rx, ry, best, cost) -> None:
+    def _minimise_j2(self, rows, candidates, bounds, mean, cov, anchor_state, w1, w2, j1, rx, ry, best, cost) -> None:
         """First least-cost candidate among ``candidates`` (rows, C) bool for each row of ``rows``.
 
         The compiled :func:`momp_opt.solvers._grid_kernels.j2_argmin_rows` evaluates w1 J1 + w2 J2 with
         the operations of :func:`momp_opt.belief.posterior_position_terms_stacked` (the same bits) and
-        keeps ``np.argmin``'s choice; the per-row blocks below are that function's first lines.
+        keeps ``np.argmin``'s choice, skipping the candidates ``bounds`` rules out; the per-row blocks
+        below are that function's first lines.
         """
         m = self.model.n_sops
         P0 = transition_cov_stacked(self.model, cov[rows]) + self.model.Q_fixed
@@ -250,17 +274,24 @@ class GridPlanner:
             np.ascontiguousarray(candidates), G, V, P0[:, 0, 0].copy(), P0[:, 1, 1].copy(), sx, sy,
             np.ascontiguousarray(np.diag(self.R)), rx[rows], ry[rows], j1[rows], *self._q_rr,
             np.ascontiguousarray(w1[rows]), np.ascontiguousarray(w2[rows]),
+            bounds.active, bounds.w2_lower, bounds.upper, bounds.least_j1,
         )
         best[rows] = pick
         cost[rows] = c
 
-    def _surviving_candidates(self, rows, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry) -> np.ndarray:
-        """Feasible candidates of ``rows`` (w1 > 0) that can still minimise w1 J1 + w2 J2.
+    def _pruning_bounds(self, rows, mean, cov, anchor_state, w1, w2, j1, feasible, rx, ry):
+        """What rules candidates of ``rows`` (w1 > 0) out of minimising w1 J1 + w2 J2: see :class:`PruningBounds`.
 
         With L <= J2(u) for every u (:func:`momp_opt.belief.j2_lower_bound_stacked`) and U the exact
         cost of the feasible candidate of least J1, a candidate with w1 J1 + w2 L > U costs more than
-        U (rounding is monotone), so it is neither the minimiser nor tied with it: dropping it
+        U (rounding is monotone), so it is neither the minimiser nor tied with it: skipping it
         leaves the first least-cost candidate, hence the plan, unchanged (bit for bit).
+
+        Returns
+        -------
+        w2_lower, upper : (rows,) w2 L and U
+        least_j1 : (rows,) int64, the candidate of least w1 J1 (always evaluated)
+        usable : (rows,) bool, False where L or U is not finite (nothing is skipped)
         """
         f = feasible[rows]
         M, P, A = mean[rows], cov[rows], anchor_state[rows]
@@ -273,12 +304,7 @@ class GridPlanner:
         j2 = self._posterior_trace(P1, M, A, rx[rows, c1], ry[rows, c1])
         upper = w1[rows] * j1[rows, c1] + w2[rows] * j2
         upper = upper + 1e-7 * np.abs(upper)
-        bound = w1[rows, None] * j1[rows] + (w2[rows] * lb)[:, None]
-        keep = f & ~(bound > upper[:, None])
-        keep[np.arange(rows.size), c1] = True
-        bad = ~np.isfinite(lb) | ~np.isfinite(upper)
-        keep[bad] = f[bad]
-        return keep
+        return w2[rows] * lb, upper, c1.astype(np.int64), np.isfinite(lb) & np.isfinite(upper)
 
     def _posterior_trace(
         self, P_pred: np.ndarray, mean: np.ndarray, anchor_state: np.ndarray, rx: np.ndarray, ry: np.ndarray
