@@ -52,6 +52,15 @@ def _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2):
     return w1[:, None] * j1 + w2[:, None] * (xx + yy)
 
 
+def _random_case(planner, rng, B):
+    """B random problems with MOMP-like and adaptive-like weights, the kernel's inputs and the numpy costs."""
+    mean, cov, anchor = _problems(planner.scenario, rng, B)
+    w1 = rng.choice([0.0, 1e-3, 1.0], B)
+    w2 = rng.choice([1.0, 0.3], B)
+    inputs = _kernel_inputs(planner, mean, cov, anchor, w1, w2)
+    return mean, cov, anchor, w1, w2, inputs, _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2)
+
+
 @pytest.fixture(scope="module")
 def planner():
     sc = load_scenario("configs/paper_sim.toml")
@@ -62,11 +71,7 @@ def planner():
 def test_every_candidates_cost_has_the_numpy_kernels_bits(planner, seed):
     rng = np.random.default_rng(seed)
     B = 6
-    mean, cov, anchor = _problems(planner.scenario, rng, B)
-    w1 = rng.choice([0.0, 1e-3, 1.0], B)
-    w2 = rng.choice([1.0, 0.3], B)
-    inputs = _kernel_inputs(planner, mean, cov, anchor, w1, w2)
-    ref = _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2)
+    mean, cov, anchor, w1, w2, inputs, ref = _random_case(planner, rng, B)
     C = planner.n_candidates
     # One candidate per row at a time: the kernel's cost of that candidate.
     for c in rng.choice(C, size=40, replace=False):
@@ -81,11 +86,7 @@ def test_every_candidates_cost_has_the_numpy_kernels_bits(planner, seed):
 def test_choice_is_numpys_first_least_cost_among_the_candidates(planner, seed):
     rng = np.random.default_rng(seed)
     B = 8
-    mean, cov, anchor = _problems(planner.scenario, rng, B)
-    w1 = rng.choice([0.0, 1e-3, 1.0], B)
-    w2 = rng.choice([1.0, 0.3], B)
-    inputs = _kernel_inputs(planner, mean, cov, anchor, w1, w2)
-    ref = _numpy_costs_of(planner, mean, cov, anchor, inputs, w1, w2)
+    mean, cov, anchor, w1, w2, inputs, ref = _random_case(planner, rng, B)
     C = planner.n_candidates
     mask = rng.random((B, C)) < rng.uniform(0.05, 1.0, (B, 1))
     mask[:, 0] = True
