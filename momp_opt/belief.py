@@ -107,7 +107,8 @@ def posterior_position_terms(
     (3p x 3p) block per step, and the p x p Cholesky factorisation is carried out elementwise
     over candidates. Equal to the dense update (see :func:`predict_update_covariance`).
     :func:`posterior_position_terms_stacked` computes the same for many beliefs at once,
-    elementwise (its rounding differs slightly; the grid planner's ``plan`` uses that one).
+    elementwise (its rounding differs slightly); the grid planner runs its compiled twin
+    :func:`momp_opt.solvers._grid_kernels.j2_argmin_rows`, which has its bits.
     """
     P0 = model.F @ cov @ model.F.T + model.Q_fixed  # input-independent part of Sigma(k+1|k)
     x_pred = model.F @ mean  # SOP part and clocks do not depend on u

@@ -12,13 +12,16 @@ field but ``wall_time``), bit for bit, whatever the batch. This holds by constru
 one-mission path uses the same stacked kernels with a batch of one —
 :func:`momp_opt.estimation.ekf.ekf_predict_stacked` / :func:`~momp_opt.estimation.ekf.ekf_update_stacked`
 (the EKF, Section III-F), :meth:`momp_opt.solvers.grid.GridPlanner.plan_stacked` (the grid search of
-(40), with :func:`momp_opt.belief.posterior_position_terms_stacked` for J2 of (39)),
+(40), J2 of (39) by :func:`momp_opt.solvers._grid_kernels.j2_argmin_rows`, one candidate of one
+mission at a time),
 :meth:`momp_opt.mission.truth.TruthSimulator.step_stacked` and ``measure_stacked`` (the truth of (1)-(12))
 and :func:`momp_opt.mission.record.nees_stacked` — and those kernels are batch-invariant: they use only
 elementwise operations across missions and numpy's per-matrix BLAS/LAPACK loops, never a reduction
 across the batch axis. The scalar rules of a strategy (indicator (48)/(53), speed cap (41),
 stopping test (42)) are evaluated per mission with the very functions run_mission calls
-(:func:`momp_opt.mission.step.stop_test` and :func:`~momp_opt.mission.step.planning_terms`), and
+(:func:`momp_opt.mission.step.stop_test` and :func:`~momp_opt.mission.step.planning_terms`); the
+condition (48) of all missions comes from one call with the one-mission bits (the banks'
+``indicators``), and
 the anchor's next state is :func:`~momp_opt.mission.step.next_anchor_state` of the stacked
 anchors. ``tests/test_lockstep.py`` checks the equality.
 
