@@ -271,11 +271,11 @@ def mixture_indicator_condition(
         raise ValueError(f"mixture_indicator_condition: planar positions expected, got Sigma_r {S.shape}")
     if w.shape[-1] == 1:  # one Gaussian: (48) itself, bit for bit
         return indicator_condition(S[..., 0, :, :], d, alpha, kappa)
-    # The sums run one present component after another (compiled), so padding slots change no bit.
-    raw = np.where(present, np.asarray(weights, dtype=float), 0.0)
+    # The sums run one present (w > 0) component after another (compiled), so padding slots change no bit.
     lam = np.asarray(lambda_max(S))
     C = w.shape[-1]
-    s = mixture_indicator_rows(np.ascontiguousarray(raw.reshape(-1, C)), np.ascontiguousarray(lam.reshape(-1, C)),
+    raw = np.asarray(weights, dtype=float).reshape(-1, C)
+    s = mixture_indicator_rows(np.ascontiguousarray(raw), np.ascontiguousarray(lam.reshape(-1, C)),
                                float(d) ** 2, float(kappa), eta_alpha(alpha, POSITION_DIM)).reshape(w.shape[:-1])
     return float(s) if np.ndim(s) == 0 else s
 

@@ -233,11 +233,10 @@ class _GSFBank:
 
         :func:`momp_opt.criteria.mixture_indicator_condition` sums one present component after
         another, so the padding changes nothing; a single slot is (48) of that component, as for a
-        one-component mixture.
+        one-component mixture. Dead slots hold weight 0 (:func:`momp_opt.estimation.gsf.gsf_update_stacked`).
         """
-        W = np.where(self.A, self.W, 0.0)
-        return np.asarray(criteria.mixture_indicator_condition(W, self.P[:, :, POS, POS], d, alpha, kappa),
-                          dtype=float).reshape(W.shape[0])
+        return np.asarray(criteria.mixture_indicator_condition(self.W, self.P[:, :, POS, POS], d, alpha, kappa),
+                          dtype=float).reshape(self.W.shape[0])
 
     def keep(self, keep: np.ndarray) -> None:
         self.W, self.M, self.P, self.A = self.W[keep], self.M[keep], self.P[keep], self.A[keep]
