@@ -43,12 +43,14 @@ def main(argv: list[str] | None = None) -> int:
     sc = load_scenario_with(args.config, args.set)
     missions = [(s, args.seed + i) for i in range(args.runs) for s in ("naive", "momp", "adaptive")]
     live: list = []
+    slots: list = []  # the padded slot count C of the batch after each step
     if sc.estimator.kind == "gsf":  # observe the component slots after every step (reads only)
         commit = lockstep._GSFBank.commit
 
         def observed(bank, keep):
             commit(bank, keep)
             live.append(bank.A.sum(axis=1))
+            slots.append(bank.A.shape[1])
 
         lockstep._GSFBank.commit = observed
     profiler = cProfile.Profile() if args.profile else None
@@ -66,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
         at = [k for k in (0, 50, 100, 200, 400, 600, 1000, 1500) if k < len(live)]
         print("live components (mean over the missions flying) at", ", ".join(
             f"{k * sc.T:g} s: {live[k].mean():.0f}" for k in at))
-        print(f"mean over all mission-steps: {sum(a.sum() for a in live) / sum(a.size for a in live):.1f}")
+        held = sum(c * a.size for c, a in zip(slots, live, strict=True)) / sum(a.size for a in live)
+        print(f"mean over all mission-steps: {sum(a.sum() for a in live) / sum(a.size for a in live):.1f} live "
+              f"in {held:.1f} slots")
     if profiler is not None:
         stats = pstats.Stats(profiler)
         total = sum(row[2] for row in stats.stats.values())

@@ -11,7 +11,7 @@ floating-point operations in the same order (elementwise products and sums; the 
 components run one component after another), so they give the same bits as
 :func:`momp_opt.estimation.ekf.ekf_predict_stacked` and as the numpy sums
 :func:`momp_opt.estimation.mixture.moment_match` used before it called :func:`moment_match_slots`
-(``tests/test_gsf_kernels.py``). :func:`joseph_update_slots` computes the Joseph update of
+(``tests/test_gsf_kernels.py``). :func:`joseph_update_rows` computes the Joseph update of
 :func:`momp_opt.estimation.gsf.joseph_update_stacked` with its own summation order (numpy's stacked
 matmul goes through BLAS), so the two agree to rounding, not bit for bit. Every kernel handles
 each slot on its own: a slot's result does not depend on the other missions or slots in its batch.
@@ -38,22 +38,43 @@ def _symmetrise(O):
 
 
 @njit(cache=True)
-def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta):
-    """Time update (13) of every live slot (B, C) under its mission's input; dead slots are copied.
+def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta, M2, P2,
+                  copy_dead):
+    """Time update (13) of every live slot (B, C) under its mission's input, written into M2, P2.
 
     The operations of :func:`momp_opt.estimation.ekf.ekf_predict_stacked` (with
     :func:`momp_opt.models.transition_mean_stacked` / ``transition_cov_stacked`` /
-    ``process_noise_blocks_stacked``), in the same order. F = I + sum_k t_vals[k] e_{t_rows[k]}
-    e_{t_cols[k]}^T (:func:`momp_opt.models.transition_pairs`).
+    ``process_noise_blocks_stacked``), in the same order: A = F S, then F S F^T = A + (A's column q)
+    t_val on each pair's column r, + Q_fixed, + Q_c(u) on the (position, velocity) blocks, then
+    symmetrised. F = I + sum_k t_vals[k] e_{t_rows[k]} e_{t_cols[k]}^T
+    (:func:`momp_opt.models.transition_pairs`; no pair's row is another's column). Every entry of
+    row i of F S F^T depends on row i of A alone, so each row is finished in one pass; Q_fixed is
+    added where it is non-zero (adding its zeros changed no value).
 
-    Returns new arrays (B, C, n) and (B, C, n, n).
+    M2 (B, C, n) and P2 (B, C, n, n) receive the live slots; dead slots are copied from M, P when
+    ``copy_dead`` and left untouched otherwise (the lockstep engine never reads them, and copying
+    them was a large share of a padded batch's time). M2, P2 must not overlap M, P.
     """
     B, C, n = M.shape
-    M2 = np.empty_like(M)
-    P2 = np.empty_like(P)
     npair = t_rows.shape[0]
     half = 0.5 * T * T
-    A = np.empty((n, n))
+    pair_of = np.full(n, -1, dtype=np.int64)  # the pair whose row is i, or -1
+    for k in range(npair):
+        pair_of[t_rows[k]] = k
+    q_start = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        cnt = 0
+        for j in range(n):
+            if Q_fixed[i, j] != 0.0:
+                cnt += 1
+        q_start[i + 1] = q_start[i] + cnt
+    q_cols = np.empty(q_start[n], dtype=np.int64)  # row i's columns where Q_fixed is non-zero
+    for i in range(n):
+        t = q_start[i]
+        for j in range(n):
+            if Q_fixed[i, j] != 0.0:
+                q_cols[t] = j
+                t += 1
     for b in range(B):
         c_, s_ = cos_t[b], sin_t[b]
         ax = a[b] * c_
@@ -68,8 +89,9 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
             S = P[b, c]
             O = P2[b, c]
             if not alive[b, c]:
-                y[:] = x
-                O[:, :] = S
+                if copy_dead:
+                    y[:] = x
+                    O[:, :] = S
                 continue
             y[:] = x
             for k in range(npair):
@@ -78,17 +100,24 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
             y[1] += half * ay
             y[2] += T * ax
             y[3] += T * ay
-            A[:, :] = S
-            for k in range(npair):
-                r, q, v = t_rows[k], t_cols[k], t_vals[k]
-                for j in range(n):
-                    A[r, j] = S[r, j] + v * S[q, j]
-            O[:, :] = A
-            for k in range(npair):
-                r, q, v = t_rows[k], t_cols[k], t_vals[k]
-                for i in range(n):
-                    O[i, r] = A[i, r] + v * A[i, q]
-            O += Q_fixed
+            for i in range(n):
+                Oi = O[i]
+                Si = S[i]
+                k = pair_of[i]
+                if k >= 0:  # row i of A = F S
+                    v = t_vals[k]
+                    Sq = S[t_cols[k]]
+                    for j in range(n):
+                        Oi[j] = Si[j] + v * Sq[j]
+                else:
+                    for j in range(n):
+                        Oi[j] = Si[j]
+                for k2 in range(npair):  # column r of A F^T, from row i of A
+                    r = t_rows[k2]
+                    Oi[r] = Oi[r] + t_vals[k2] * Oi[t_cols[k2]]
+                for t in range(q_start[i], q_start[i + 1]):
+                    j = q_cols[t]
+                    Oi[j] += Q_fixed[i, j]
             for bi in (0, 2):
                 for bj in (0, 2):
                     m = pv[bi // 2, bj // 2]
@@ -97,7 +126,6 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
                     O[bi + 1, bj] += m * qxy
                     O[bi + 1, bj + 1] += m * qyy
             _symmetrise(O)
-    return M2, P2
 
 
 @njit(cache=True)
@@ -129,37 +157,37 @@ def _add_products(out, base, Ft, V, sign):
 
 
 @njit(cache=True, error_model="numpy")
-def joseph_update_slots(M, P, alive, nu, H, R_diag):
-    """Joseph-form measurement update of every live slot, with NIS and log det S.
+def joseph_update_rows(M, P, rows, nu, H, R_diag, M2, P2):
+    """Joseph-form measurement update of the listed slots, with NIS and log det S.
 
-    For each live slot: S = sym(H P H^T) + R, K = P H^T S^-1, mean + K nu and
+    For each slot: S = sym(H P H^T) + R, K = P H^T S^-1, mean + K nu and
     P+ = A - (A H^T) K^T + K R K^T with A = P - K H P (the update of
     :func:`momp_opt.estimation.gsf.joseph_update_stacked`), then symmetrised. The zeros of H (the
     pseudorange Jacobian (14) has six non-zeros per row of 4 + 4 m columns) are skipped.
 
     Parameters
     ----------
-    M : (B, C, n), P : (B, C, n, n) the predicted slots; alive : (B, C) bool
-    nu : (B, C, p) innovations, H : (B, C, p, n) Jacobians (read at live slots only)
+    M : (B, C, n), P : (B, C, n, n) the predicted slots
+    rows : (R,) int, the flat indices b * C + c of the slots to update (the live ones)
+    nu : (R, p) innovations, H : (R, p, n) Jacobians, one per listed slot
     R_diag : (p,)
+    M2 : (B, C, n), P2 : (B, C, n, n)
+        Receive the posteriors of the listed slots (zeros for a failed one); other slots are not
+        touched. They must not overlap M, P.
 
     Returns
     -------
-    M2, P2 : (B, C, n), (B, C, n, n)
-        Posteriors at live slots, zeros elsewhere.
-    nis, logdet : (B, C)
-        nu^T S^-1 nu and log det S at live slots (0 elsewhere).
-    failed : (B, C) bool
-        Live slots whose S is not positive definite (posterior left at zero) or whose result is not
-        finite.
+    nis, logdet : (R,)
+        nu^T S^-1 nu and log det S of each listed slot.
+    failed : (R,) bool
+        Slots whose S is not positive definite or whose result is not finite.
     """
     B, C, n = M.shape
-    p = nu.shape[2]
-    M2 = np.empty_like(M)
-    P2 = np.empty_like(P)
-    nis = np.zeros((B, C))
-    logdet = np.zeros((B, C))
-    failed = np.zeros((B, C), dtype=np.bool_)
+    nrow = rows.shape[0]
+    p = nu.shape[1]
+    nis = np.zeros(nrow)
+    logdet = np.zeros(nrow)
+    failed = np.zeros(nrow, dtype=np.bool_)
     HP = np.empty((p, n))
     S = np.empty((p, p))
     L = np.empty((p, p))
@@ -171,121 +199,118 @@ def joseph_update_slots(M, P, alive, nu, H, R_diag):
     Gt = np.empty((p, n))
     nzc = np.empty((p, n), dtype=np.int64)
     nzn = np.empty(p, dtype=np.int64)
-    for b in range(B):
-        for c in range(C):
-            if not alive[b, c]:  # dead and failed slots hold zeros
-                M2[b, c, :] = 0.0
-                P2[b, c, :, :] = 0.0
-                continue
-            Pc = P[b, c]
-            Hc = H[b, c]
+    for r in range(nrow):
+        b = rows[r] // C
+        c = rows[r] - b * C
+        Pc = P[b, c]
+        Hc = H[r]
+        x = M[b, c]
+        y = M2[b, c]
+        O = P2[b, c]
+        for j in range(p):
+            cnt = 0
+            for k in range(n):
+                if Hc[j, k] != 0.0:
+                    nzc[j, cnt] = k
+                    cnt += 1
+            nzn[j] = cnt
+        for j in range(p):
+            HPj = HP[j]
+            for l in range(n):
+                HPj[l] = 0.0
+            for t in range(nzn[j]):
+                k = nzc[j, t]
+                h = Hc[j, k]
+                Pk = Pc[k]
+                for l in range(n):
+                    HPj[l] += h * Pk[l]
+        _times_sparse_transpose(S, HP, Hc, nzc, nzn)  # H P H^T
+        for i in range(p):
+            for j in range(i + 1, p):
+                u = 0.5 * (S[i, j] + S[j, i])
+                S[i, j] = u
+                S[j, i] = u
+            S[i, i] += R_diag[i]
+        # Cholesky S = L L^T (a non-positive pivot fails the slot, as numpy's cholesky raises).
+        ok = True
+        for j in range(p):
+            d = S[j, j]
+            for k in range(j):
+                d -= L[j, k] * L[j, k]
+            if not d > 0.0:
+                ok = False
+                break
+            L[j, j] = np.sqrt(d)
+            for i in range(j + 1, p):
+                s = S[i, j]
+                for k in range(j):
+                    s -= L[i, k] * L[j, k]
+                L[i, j] = s / L[j, j]
+        if not ok:
+            failed[r] = True
+            y[:] = 0.0
+            O[:, :] = 0.0
+            continue
+        ld = 0.0
+        for j in range(p):
+            ld += np.log(L[j, j])
+        logdet[r] = 2.0 * ld
+        # S^-1 = L^-T L^-1 (L^-1 by forward substitution).
+        for j in range(p):
+            for i in range(p):
+                Li[i, j] = 0.0
+            Li[j, j] = 1.0 / L[j, j]
+            for i in range(j + 1, p):
+                s = 0.0
+                for k in range(j, i):
+                    s -= L[i, k] * Li[k, j]
+                Li[i, j] = s / L[i, i]
+        for i in range(p):
+            for j in range(i, p):
+                s = 0.0
+                for k in range(j, p):
+                    s += Li[k, i] * Li[k, j]
+                Si[i, j] = s
+                Si[j, i] = s
+        for i in range(p):  # innermost loops run along contiguous rows (they vectorise)
+            Ki = Kt[i]
+            for l in range(n):
+                Ki[l] = 0.0
             for j in range(p):
-                cnt = 0
-                for k in range(n):
-                    if Hc[j, k] != 0.0:
-                        nzc[j, cnt] = k
-                        cnt += 1
-                nzn[j] = cnt
-            for j in range(p):
+                f = Si[i, j]
                 HPj = HP[j]
                 for l in range(n):
-                    HPj[l] = 0.0
-                for t in range(nzn[j]):
-                    k = nzc[j, t]
-                    h = Hc[j, k]
-                    Pk = Pc[k]
-                    for l in range(n):
-                        HPj[l] += h * Pk[l]
-            _times_sparse_transpose(S, HP, Hc, nzc, nzn)  # H P H^T
-            for i in range(p):
-                for j in range(i + 1, p):
-                    u = 0.5 * (S[i, j] + S[j, i])
-                    S[i, j] = u
-                    S[j, i] = u
-                S[i, i] += R_diag[i]
-            # Cholesky S = L L^T (a non-positive pivot fails the slot, as numpy's cholesky raises).
-            ok = True
+                    Ki[l] += f * HPj[l]
+        q = 0.0
+        for i in range(p):
+            s = 0.0
             for j in range(p):
-                d = S[j, j]
-                for k in range(j):
-                    d -= L[j, k] * L[j, k]
-                if not d > 0.0:
-                    ok = False
-                    break
-                L[j, j] = np.sqrt(d)
-                for i in range(j + 1, p):
-                    s = S[i, j]
-                    for k in range(j):
-                        s -= L[i, k] * L[j, k]
-                    L[i, j] = s / L[j, j]
-            if not ok:
-                failed[b, c] = True
-                M2[b, c, :] = 0.0
-                P2[b, c, :, :] = 0.0
-                continue
-            ld = 0.0
+                s += Si[i, j] * nu[r, j]
+            q += nu[r, i] * s
+        nis[r] = q
+        for l in range(n):
+            s = x[l]
             for j in range(p):
-                ld += np.log(L[j, j])
-            logdet[b, c] = 2.0 * ld
-            # S^-1 = L^-T L^-1 (L^-1 by forward substitution).
-            for j in range(p):
-                for i in range(p):
-                    Li[i, j] = 0.0
-                Li[j, j] = 1.0 / L[j, j]
-                for i in range(j + 1, p):
-                    s = 0.0
-                    for k in range(j, i):
-                        s -= L[i, k] * Li[k, j]
-                    Li[i, j] = s / L[i, i]
-            for i in range(p):
-                for j in range(i, p):
-                    s = 0.0
-                    for k in range(j, p):
-                        s += Li[k, i] * Li[k, j]
-                    Si[i, j] = s
-                    Si[j, i] = s
-            for i in range(p):  # innermost loops run along contiguous rows (they vectorise)
-                Ki = Kt[i]
-                for l in range(n):
-                    Ki[l] = 0.0
-                for j in range(p):
-                    f = Si[i, j]
-                    HPj = HP[j]
-                    for l in range(n):
-                        Ki[l] += f * HPj[l]
-            q = 0.0
-            for i in range(p):
-                s = 0.0
-                for j in range(p):
-                    s += Si[i, j] * nu[b, c, j]
-                q += nu[b, c, i] * s
-            nis[b, c] = q
-            x = M[b, c]
-            y = M2[b, c]
-            for l in range(n):
-                s = x[l]
-                for j in range(p):
-                    s += Kt[j, l] * nu[b, c, j]
-                y[l] = s
-            _add_products(A, Pc, Kt, HP, -1.0)  # A = P - K (H P)
-            _times_sparse_transpose(AH, A, Hc, nzc, nzn)
-            for j in range(p):
-                for i in range(n):
-                    Gt[j, i] = Kt[j, i] * R_diag[j] - AH[i, j]
-            O = P2[b, c]
-            _add_products(O, A, Gt, Kt, 1.0)  # A + (K R - A H^T) K^T
-            _symmetrise(O)
-            # x - x is 0 for a finite x and NaN otherwise: a branch-free pass finds any inf or NaN.
-            finite = (logdet[b, c] - logdet[b, c] == 0.0) & (q - q == 0.0)
+                s += Kt[j, l] * nu[r, j]
+            y[l] = s
+        _add_products(A, Pc, Kt, HP, -1.0)  # A = P - K (H P)
+        _times_sparse_transpose(AH, A, Hc, nzc, nzn)
+        for j in range(p):
             for i in range(n):
-                finite &= y[i] - y[i] == 0.0
-                for l in range(n):
-                    finite &= O[i, l] - O[i, l] == 0.0
-            if not finite:
-                failed[b, c] = True
-                y[:] = 0.0
-                O[:, :] = 0.0
-    return M2, P2, nis, logdet, failed
+                Gt[j, i] = Kt[j, i] * R_diag[j] - AH[i, j]
+        _add_products(O, A, Gt, Kt, 1.0)  # A + (K R - A H^T) K^T
+        _symmetrise(O)
+        # x - x is 0 for a finite x and NaN otherwise: a branch-free pass finds any inf or NaN.
+        finite = (logdet[r] - logdet[r] == 0.0) & (q - q == 0.0)
+        for i in range(n):
+            finite &= y[i] - y[i] == 0.0
+            for l in range(n):
+                finite &= O[i, l] - O[i, l] == 0.0
+        if not finite:
+            failed[r] = True
+            y[:] = 0.0
+            O[:, :] = 0.0
+    return nis, logdet, failed
 
 
 @njit(cache=True)
@@ -295,6 +320,8 @@ def moment_match_slots(W, M, P):
     The same operations in the same order: a row whose only non-zero weight is exactly 1 is that
     component (covariance symmetrised); otherwise mean = sum_c w_c m_c and
     cov = sym(sum_c w_c (P_c + e_c e_c^T)), e_c = m_c - mean, summed one component after another.
+    Slots of weight 0 are skipped (adding their exact zeros changed no bit), so whatever they hold
+    is never read.
 
     Returns (B, n), (B, n, n).
     """
@@ -321,20 +348,34 @@ def moment_match_slots(W, M, P):
                 for j in range(n):
                     O[i, j] = 0.5 * (P[b, slot, i, j] + P[b, slot, j, i])
             continue
-        for i in range(n):
-            m[i] = W[b, 0] * M[b, 0, i]
-        for c in range(1, C):
-            w = W[b, c]
-            for i in range(n):
-                m[i] = m[i] + w * M[b, c, i]
+        first = True  # slots of weight 0 are skipped (x + 0.0 == x): their contents are never read
         for c in range(C):
             w = W[b, c]
+            if w == 0.0:
+                continue
+            if first:
+                for i in range(n):
+                    m[i] = w * M[b, c, i]
+                first = False
+            else:
+                for i in range(n):
+                    m[i] = m[i] + w * M[b, c, i]
+        if first:  # no weight at all: the zero mixture, as summing zeros gives
+            m[:] = 0.0
+            O[:, :] = 0.0
+            continue
+        first = True
+        for c in range(C):
+            w = W[b, c]
+            if w == 0.0:
+                continue
             for i in range(n):
                 e[i] = M[b, c, i] - m[i]
-            if c == 0:
+            if first:
                 for i in range(n):
                     for j in range(n):
                         O[i, j] = w * (P[b, c, i, j] + e[i] * e[j])
+                first = False
             else:
                 for i in range(n):
                     for j in range(n):

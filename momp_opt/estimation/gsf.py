@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from momp_opt.config import GSFSettings
-from momp_opt.estimation._gsf_kernels import joseph_update_slots, predict_slots
+from momp_opt.estimation._gsf_kernels import joseph_update_rows, predict_slots
 from momp_opt.estimation.ekf import (
     Gaussian,
     linearize_pseudoranges_stacked,
@@ -150,6 +150,7 @@ def normalize_weights(W: np.ndarray) -> np.ndarray:
 def gsf_predict_stacked(
     model: SystemModel, means: np.ndarray, covs: np.ndarray, alive: np.ndarray,
     a: np.ndarray, cos_t: np.ndarray, sin_t: np.ndarray,
+    out: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Time update (13) of every live component of B missions (C slots each) under its mission's input.
 
@@ -160,10 +161,14 @@ def gsf_predict_stacked(
     covs : (B, C, n, n)
     alive : (B, C) bool, the slots holding a component
     a, cos_t, sin_t : (B,) the missions' inputs
+    out : (means, covs), optional
+        C-contiguous float arrays of the same shapes, not overlapping the inputs, to write the live
+        slots into; their dead slots are left as they are (not copied). The lockstep engine passes
+        its spare buffers, so a step allocates nothing and never touches a dead slot.
 
     Returns
     -------
-    means, covs : new arrays of the same shapes (dead slots unchanged)
+    means, covs : ``out``, or new arrays of the same shapes (dead slots copied from the inputs)
 
     Notes
     -----
@@ -172,9 +177,23 @@ def gsf_predict_stacked(
     """
     rows, cols, vals = transition_pairs(model)
     f = np.ascontiguousarray
-    return predict_slots(f(means, dtype=float), f(covs, dtype=float), f(alive, dtype=bool), f(a, dtype=float),
-                         f(cos_t, dtype=float), f(sin_t, dtype=float), rows, cols, vals, model.Q_fixed,
-                         model.pv_kernel, float(model.T), float(model.q_a), float(model.q_theta))
+    means, covs = f(means, dtype=float), f(covs, dtype=float)
+    M2, P2 = (np.empty_like(means), np.empty_like(covs)) if out is None else _checked_out(out, means, covs)
+    predict_slots(means, covs, f(alive, dtype=bool), f(a, dtype=float), f(cos_t, dtype=float),
+                  f(sin_t, dtype=float), rows, cols, vals, model.Q_fixed, model.pv_kernel, float(model.T),
+                  float(model.q_a), float(model.q_theta), M2, P2, out is None)
+    return M2, P2
+
+
+def _checked_out(out, means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The output buffers of a stacked GSF step, checked: shapes, C order, no overlap with the inputs."""
+    M2, P2 = out
+    for buf, src in ((M2, means), (P2, covs)):
+        if (buf.shape != src.shape or buf.dtype != np.float64 or not buf.flags.c_contiguous
+                or np.shares_memory(buf, means) or np.shares_memory(buf, covs)):
+            raise ValueError(f"gsf: an output buffer of shape {buf.shape} must be a separate C-contiguous float "
+                             f"array of shape {src.shape}")
+    return M2, P2
 
 
 def joseph_update_stacked(
@@ -279,11 +298,12 @@ def gsf_update_stacked(
     model: SystemModel, R: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray,
     alive: np.ndarray, z: np.ndarray, anchor_state: np.ndarray, weight_floor: float, linearise=None,
     jacobian_sop_positions: np.ndarray | None = None, iterations: int = 1,
+    out: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update (14) of B missions' mixtures: one Joseph EKF per component, likelihood weights.
 
     Each live component i is updated by the paper's Joseph-form EKF (the compiled
-    :func:`momp_opt.estimation._gsf_kernels.joseph_update_slots`, equal to
+    :func:`momp_opt.estimation._gsf_kernels.joseph_update_rows`, equal to
     :func:`joseph_update_stacked` to rounding) and reweighted
     by its predictive likelihood, w_i <- w_i N(nu_i; 0, S_i) / sum_j w_j N(nu_j; 0, S_j), computed as
     log w_i - (nis_i + log det S_i) / 2 (the common (2 pi)^(-p/2) cancels). Components whose weight
@@ -312,11 +332,14 @@ def gsf_update_stacked(
     iterations : int
         Gauss-Newton relinearisations of each component's update (:func:`iterated_linearisation`);
         1 is the EKF's; the likelihood weight uses the last linearisation's innovation.
+    out : (means, covs), optional
+        Buffers as :func:`gsf_predict_stacked`'s ``out``: the live posteriors are written into them
+        and every other slot is left as it is (garbage the caller never reads, as its weight is 0).
 
     Returns
     -------
     weights, means, covs, alive
-        The posterior mixtures (new arrays).
+        The posterior mixtures (new arrays, or ``out``; without ``out`` dead slots hold zeros).
     nis : (B,)
         sum_i w_i(k|k-1) nis_i, the components' NIS averaged with the predictive weights (NaN for a
         failed mission).
@@ -338,14 +361,14 @@ def gsf_update_stacked(
     except np.linalg.LinAlgError:  # a singular S while iterating: those rows fail in the update below
         nu_r, H_r = iterated_linearisation(linearise, R_diag, m_rows, P_rows, z[owner], anchor_state[owner],
                                            sop_rows, 1)
-    p = nu_r.shape[1]
-    nu = np.zeros((B * C, p))
-    H = np.zeros((B * C, p, n))
-    nu[rows], H[rows] = nu_r, H_r
-    new_means, new_covs, nis_s, logdet_s, failed_s = joseph_update_slots(
-        np.ascontiguousarray(means, dtype=float), np.ascontiguousarray(covs, dtype=float),
-        np.ascontiguousarray(alive, dtype=bool), nu.reshape(B, C, p), H.reshape(B, C, p, n), R_diag)
-    nis_r, logdet, failed = nis_s.reshape(-1)[rows], logdet_s.reshape(-1)[rows], failed_s.reshape(-1)[rows]
+    means, covs = np.ascontiguousarray(means, dtype=float), np.ascontiguousarray(covs, dtype=float)
+    if out is None:
+        new_means, new_covs = np.zeros_like(means), np.zeros_like(covs)
+    else:
+        new_means, new_covs = _checked_out(out, means, covs)
+    nis_r, logdet, failed = joseph_update_rows(
+        means, covs, rows, np.ascontiguousarray(nu_r, dtype=float), np.ascontiguousarray(H_r, dtype=float), R_diag,
+        new_means, new_covs)
     loglik = np.full(B * C, -np.inf)
     loglik[rows] = np.where(failed, -np.inf, -0.5 * (nis_r + logdet))
     nis_slot = np.zeros(B * C)
@@ -370,8 +393,10 @@ def gsf_update_stacked(
     prior_w = np.where(alive, weights, 0.0)
     nis = _sequential_sum(prior_w * nis_slot.reshape(B, C))
     nis[~ok] = np.nan
-    new_means[~live] = 0.0
-    new_covs[~live] = 0.0
+    if out is None:
+        pruned = rows[~live.reshape(-1)[rows]]
+        new_means.reshape(B * C, n)[pruned] = 0.0
+        new_covs.reshape(B * C, n, n)[pruned] = 0.0
     return W, new_means, new_covs, live, nis
 
 
@@ -534,14 +559,17 @@ def reduce_stacked(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """:func:`runnalls_reduce` of each mission's live components, written back to its first slots in order.
 
-    Shapes as :func:`gsf_update_stacked`'s; ``first`` (B, C, n) the first estimates, if kept.
+    Shapes as :func:`gsf_update_stacked`'s; ``first`` (B, C, n) the first estimates, if kept. Returns
+    new arrays, or the inputs themselves when no mission has anything to merge.
     """
+    counts = alive.sum(axis=1)
+    due = (counts >= 2) & ((threshold > 0.0) | (counts > max_components))
+    if not due.any():  # nothing to merge: the inputs as they are (no copy of the slots)
+        return weights, means, covs, alive, first
     W, M, P, A = weights.copy(), means.copy(), covs.copy(), alive.copy()
     F = None if first is None else first.copy()
-    for b in range(W.shape[0]):
+    for b in np.flatnonzero(due):
         idx = np.flatnonzero(A[b])
-        if idx.size < 2 or (threshold <= 0.0 and idx.size <= max_components):
-            continue
         w, m, c, f = runnalls_reduce(W[b, idx], M[b, idx], P[b, idx], threshold, max_components,
                                      None if F is None else F[b, idx])
         W[b], M[b], P[b], A[b] = 0.0, 0.0, 0.0, False

@@ -202,8 +202,13 @@ class _GSFBank:
     """B stacked Gaussian-sum beliefs: components as one more stacked axis (C slots per mission).
 
     The same kernels as :class:`momp_opt.estimation.gsf.GaussianSumFilter` (its B = 1 case), with
-    each mission's live components kept in order in its first slots, so sums over components give
-    the bits of the one-mission filter. ``mean``/``cov`` are the moment-matched beliefs.
+    each mission's live components kept in order, so sums over components give the bits of the
+    one-mission filter. ``mean``/``cov`` are the moment-matched beliefs.
+
+    Dead slots (weight 0, ``A`` False) hold whatever was there: every reader skips them. The time
+    and measurement updates write the live slots into a spare pair of buffers, which then swaps with
+    the current one, so a step allocates no (B, C, n, n) array and touches no dead slot; the
+    predicted mixture stays intact until the next prediction, for a mission whose update failed.
     """
 
     def __init__(self, model: SystemModel, R: np.ndarray, priors: list, settings):
@@ -217,7 +222,14 @@ class _GSFBank:
         self.P = np.stack([g.covs for g in mixtures])
         self.A = np.ones(self.W.shape, dtype=bool)
         self.updates = 0
+        self._spare: tuple[np.ndarray, np.ndarray] | None = None
         self._moments()
+
+    def _spare_for(self, M: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The spare buffers, (re)allocated when the slots changed shape (missions ended, compaction)."""
+        if self._spare is None or self._spare[1].shape != P.shape:
+            self._spare = (np.empty_like(M), np.empty_like(P))
+        return self._spare
 
     def _moments(self) -> None:
         self.mean, self.cov = moment_match(self.W, self.M, self.P)
@@ -243,11 +255,14 @@ class _GSFBank:
         self.mean, self.cov = self.mean[keep], self.cov[keep]
 
     def predict(self, a, cos_t, sin_t) -> None:
-        self.M, self.P = gsf_predict_stacked(self.model, self.M, self.P, self.A, a, cos_t, sin_t)
+        out = self._spare_for(self.M, self.P)
+        self._spare = (self.M, self.P)
+        self.M, self.P = gsf_predict_stacked(self.model, self.M, self.P, self.A, a, cos_t, sin_t, out=out)
 
     def update(self, z, anchor):
         W, M, P, A, nis = gsf_update_stacked(self.model, self.R, self.W, self.M, self.P, self.A, z, anchor,
-                                             self.s.weight_floor, iterations=self.s.iterations)
+                                             self.s.weight_floor, iterations=self.s.iterations,
+                                             out=self._spare_for(self.M, self.P))
         self.updates += 1
         if merge_due(self.updates, self.s.merge_interval):
             W, M, P, A, _ = reduce_stacked(W, M, P, A, self.s.merge_threshold, self.s.max_components)
@@ -267,6 +282,8 @@ class _GSFBank:
             W, M, P, A, mean, cov = W[keep], M[keep], P[keep], A[keep], mean[keep], cov[keep]
         if A.size and A.sum(axis=1).max() < 0.75 * A.shape[1]:  # drop slots no mission uses any more
             W, M, P, A = compact_slots(W, M, P, alive=A)
+        if P is self._spare[1]:  # the update's buffers become the current ones; the predicted, the spare
+            self._spare = (self.M, self.P)
         self.W, self.M, self.P, self.A = W, M, P, A
         self.mean, self.cov = mean, cov
 
