@@ -266,17 +266,20 @@ def mixture_indicator_condition(
     float (m^2) for one mixture, else an array of shape (...).
     """
     S = np.asarray(Sigma_r, dtype=float)
-    w, _, S, present = _mixture_arrays(weights, np.zeros(S.shape[:-1]), S, np.zeros(S.shape[-1]))
-    if S.shape[-1] != POSITION_DIM:
-        raise ValueError(f"mixture_indicator_condition: planar positions expected, got Sigma_r {S.shape}")
-    if w.shape[-1] == 1:  # one Gaussian: (48) itself, bit for bit
+    raw = np.asarray(weights, dtype=float)
+    if raw.ndim < 1 or S.shape[:-2] != raw.shape or S.shape[-2:] != (POSITION_DIM, POSITION_DIM):
+        raise ValueError(f"mixture_indicator_condition: weights (..., C) and planar Sigma_r (..., C, 2, 2) "
+                         f"expected, got shapes {raw.shape} and {S.shape}")
+    if raw.shape[-1] == 1:  # one Gaussian: (48) itself, bit for bit
+        _, _, S, _ = _mixture_arrays(weights, np.zeros(S.shape[:-1]), S, np.zeros(S.shape[-1]))
         return indicator_condition(S[..., 0, :, :], d, alpha, kappa)
-    # The sums run one present (w > 0) component after another (compiled), so padding slots change no bit.
-    lam = np.asarray(lambda_max(S))
-    C = w.shape[-1]
-    raw = np.asarray(weights, dtype=float).reshape(-1, C)
-    s = mixture_indicator_rows(np.ascontiguousarray(raw), np.ascontiguousarray(lam.reshape(-1, C)),
-                               float(d) ** 2, float(kappa), eta_alpha(alpha, POSITION_DIM)).reshape(w.shape[:-1])
+    # The sums run one present (w > 0) component after another (compiled), so padding slots change no
+    # bit; lambda_max of an absent slot (whatever it holds) is never read.
+    with np.errstate(invalid="ignore", over="ignore"):
+        lam = np.asarray(lambda_max(S))
+    C = raw.shape[-1]
+    s = mixture_indicator_rows(np.ascontiguousarray(raw.reshape(-1, C)), np.ascontiguousarray(lam.reshape(-1, C)),
+                               float(d) ** 2, float(kappa), eta_alpha(alpha, POSITION_DIM)).reshape(raw.shape[:-1])
     return float(s) if np.ndim(s) == 0 else s
 
 

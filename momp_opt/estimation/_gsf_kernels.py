@@ -129,6 +129,19 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
 
 
 @njit(cache=True)
+def sequential_row_sums(W):
+    """Sum of each row of (B, C), left to right: ((W[b, 0] + W[b, 1]) + W[b, 2]) + ..."""
+    B, C = W.shape
+    out = np.empty(B)
+    for b in range(B):
+        s = W[b, 0]
+        for c in range(1, C):
+            s = s + W[b, c]
+        out[b] = s
+    return out
+
+
+@njit(cache=True)
 def _times_sparse_transpose(out, X, H, nzc, nzn):
     """out = X H^T for X (r, n) and H (p, n) whose row j is non-zero only at columns nzc[j, :nzn[j]]."""
     for i in range(X.shape[0]):

@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from momp_opt.config import GSFSettings
-from momp_opt.estimation._gsf_kernels import joseph_update_rows, predict_slots
+from momp_opt.estimation._gsf_kernels import joseph_update_rows, predict_slots, sequential_row_sums
 from momp_opt.estimation.ekf import (
     Gaussian,
     linearize_pseudoranges_stacked,
@@ -136,10 +136,7 @@ def split_prior(prior: Gaussian, n_sops: int, sop_split: int, uav_split: int, sp
 
 def _sequential_sum(W: np.ndarray) -> np.ndarray:
     """sum over the last axis of (B, C), one column at a time (the same bits whatever C's padding)."""
-    total = W[:, 0].copy()
-    for c in range(1, W.shape[1]):
-        total = total + W[:, c]
-    return total
+    return sequential_row_sums(np.ascontiguousarray(W, dtype=float))
 
 
 def normalize_weights(W: np.ndarray) -> np.ndarray:
