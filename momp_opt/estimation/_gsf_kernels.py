@@ -38,6 +38,23 @@ def _symmetrise(O):
 
 
 @njit(cache=True)
+def _symmetrise_finite(O):
+    """:func:`_symmetrise` of O in place, returning whether every entry of the result is finite."""
+    n = O.shape[0]
+    finite = True
+    for i in range(n):
+        for j in range(i + 1, n):
+            u = 0.5 * (O[i, j] + O[j, i])
+            O[i, j] = u
+            O[j, i] = u
+            finite &= u - u == 0.0
+        u = 0.5 * (O[i, i] + O[i, i])
+        O[i, i] = u
+        finite &= u - u == 0.0
+    return finite
+
+
+@njit(cache=True)
 def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta, M2, P2,
                   copy_dead):
     """Time update (13) of every live slot (B, C) under its mission's input, written into M2, P2.
@@ -312,13 +329,10 @@ def joseph_update_rows(M, P, rows, nu, H, R_diag, M2, P2):
             for i in range(n):
                 Gt[j, i] = Kt[j, i] * R_diag[j] - AH[i, j]
         _add_products(O, A, Gt, Kt, 1.0)  # A + (K R - A H^T) K^T
-        _symmetrise(O)
-        # x - x is 0 for a finite x and NaN otherwise: a branch-free pass finds any inf or NaN.
-        finite = (logdet[r] - logdet[r] == 0.0) & (q - q == 0.0)
+        # x - x is 0 for a finite x and NaN otherwise: a branch-free test finds any inf or NaN.
+        finite = _symmetrise_finite(O) & (logdet[r] - logdet[r] == 0.0) & (q - q == 0.0)
         for i in range(n):
             finite &= y[i] - y[i] == 0.0
-            for l in range(n):
-                finite &= O[i, l] - O[i, l] == 0.0
         if not finite:
             failed[r] = True
             y[:] = 0.0
