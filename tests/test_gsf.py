@@ -260,6 +260,21 @@ def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
         assert sizes[0] > 1 and sizes[-1] == 1
 
 
+def test_lockstep_gsf_with_missions_ending_apart_equals_run_mission(paper):
+    """Missions that declare at different steps leave the batch mid-flight (its slots shrink, the spare
+    buffers are reallocated, dead slots hold stale components): each still gets run_mission's bits."""
+    sc = paper.replace(timeout=30.0, d=100.0).with_estimator(kind="gsf", gsf={"sop_split": 3, "uav_split": 1})
+    missions = [("adaptive", 1), ("naive", 2), ("momp", 3), ("adaptive", 4)]
+    batch = run_lockstep(sc, missions)
+    assert len({r.steps for r in batch}) == len(missions) and all(r.status == "declared" for r in batch)
+    for (strategy, seed), res in zip(missions, batch, strict=True):
+        ref = run_mission(sc, strategy, seed, record=False)
+        assert res.status == ref.status and res.steps == ref.steps
+        np.testing.assert_array_equal(res.final_estimated_position, ref.final_estimated_position)
+        np.testing.assert_array_equal(res.nees_state, ref.nees_state)
+        np.testing.assert_array_equal(res.nis, ref.nis)
+
+
 def test_bad_gsf_settings_name_the_field(paper):
     for field, value in (("sop_split", 2), ("uav_split", 0), ("split_spread", 1.0), ("weight_floor", 1.0),
                          ("merge_threshold", -1.0), ("merge_interval", 0), ("jacobians", "last"), ("bogus", 1),
