@@ -9,7 +9,7 @@ fingerprint means every mission ended exactly as before.
 With ``--profile`` it also prints where the time went (cProfile, the functions with the most own
 time, as a share of the batch). With ``estimator.kind = "gsf"`` it also prints how many components
 the missions keep alive over time (the mean over the missions still flying, and the mean over all
-mission-steps).
+mission-steps), and how many padded component slots the batch held per mission meanwhile.
 
 Usage::
 
