@@ -239,6 +239,16 @@ def test_position_components_of_a_gaussian_is_one_component(paper):
     np.testing.assert_array_equal(g.cov, b.cov)
 
 
+def _assert_each_equals_run_mission(sc, missions, batch):
+    """Each lockstep result has the status, steps, final estimate, NEES and NIS of run_mission, bit for bit."""
+    for (strategy, seed), res in zip(missions, batch, strict=True):
+        ref = run_mission(sc, strategy, seed, record=False)
+        assert res.status == ref.status and res.steps == ref.steps
+        np.testing.assert_array_equal(res.final_estimated_position, ref.final_estimated_position)
+        np.testing.assert_array_equal(res.nees_state, ref.nees_state)
+        np.testing.assert_array_equal(res.nis, ref.nis)
+
+
 @pytest.mark.parametrize("gsf", [{}, {"merge_threshold": 1e-3, "merge_interval": 5, "max_components": 20},
                                  {"collapse_nonlinearity": 0.15}])  # naive 2 and momp 3 collapse mid-flight
 def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
@@ -247,12 +257,7 @@ def test_lockstep_gsf_equals_run_mission_bit_for_bit(paper, gsf):
     missions = [("adaptive", 1), ("naive", 2), ("momp", 3)]
     batch = run_lockstep(sc, missions)
     alone = run_lockstep(sc, missions[1:2])
-    for (strategy, seed), res in zip(missions, batch, strict=True):
-        ref = run_mission(sc, strategy, seed, record=False)
-        assert res.status == ref.status and res.steps == ref.steps
-        np.testing.assert_array_equal(res.final_estimated_position, ref.final_estimated_position)
-        np.testing.assert_array_equal(res.nees_state, ref.nees_state)
-        np.testing.assert_array_equal(res.nis, ref.nis)
+    _assert_each_equals_run_mission(sc, missions, batch)
     np.testing.assert_array_equal(alone[0].nees_state, batch[1].nees_state)
     if gsf.get("collapse_nonlinearity"):  # the case is the one meant: a collapse in the batch, not at k = 0
         sizes = []
@@ -267,12 +272,7 @@ def test_lockstep_gsf_with_missions_ending_apart_equals_run_mission(paper):
     missions = [("adaptive", 1), ("naive", 2), ("momp", 3), ("adaptive", 4)]
     batch = run_lockstep(sc, missions)
     assert len({r.steps for r in batch}) == len(missions) and all(r.status == "declared" for r in batch)
-    for (strategy, seed), res in zip(missions, batch, strict=True):
-        ref = run_mission(sc, strategy, seed, record=False)
-        assert res.status == ref.status and res.steps == ref.steps
-        np.testing.assert_array_equal(res.final_estimated_position, ref.final_estimated_position)
-        np.testing.assert_array_equal(res.nees_state, ref.nees_state)
-        np.testing.assert_array_equal(res.nis, ref.nis)
+    _assert_each_equals_run_mission(sc, missions, batch)
 
 
 def test_bad_gsf_settings_name_the_field(paper):

@@ -78,20 +78,15 @@ def predict_slots(M, P, alive, a, cos_t, sin_t, t_rows, t_cols, t_vals, Q_fixed,
     pair_of = np.full(n, -1, dtype=np.int64)  # the pair whose row is i, or -1
     for k in range(npair):
         pair_of[t_rows[k]] = k
+    q_cols = np.empty(n * n, dtype=np.int64)  # row i's columns where Q_fixed is non-zero: q_start[i]..
     q_start = np.zeros(n + 1, dtype=np.int64)
+    t = 0
     for i in range(n):
-        cnt = 0
-        for j in range(n):
-            if Q_fixed[i, j] != 0.0:
-                cnt += 1
-        q_start[i + 1] = q_start[i] + cnt
-    q_cols = np.empty(q_start[n], dtype=np.int64)  # row i's columns where Q_fixed is non-zero
-    for i in range(n):
-        t = q_start[i]
         for j in range(n):
             if Q_fixed[i, j] != 0.0:
                 q_cols[t] = j
                 t += 1
+        q_start[i + 1] = t
     for b in range(B):
         c_, s_ = cos_t[b], sin_t[b]
         ax = a[b] * c_
