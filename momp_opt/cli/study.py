@@ -37,6 +37,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     rs.add_argument("--export", default=None,
                     help="write one Monte Carlo directory (summary.json, runs.csv, consistency.npz) per cell here")
     rs.add_argument("--json", action="store_true", help="print the summaries as JSON instead of tables")
+    rs.add_argument("--compare", default=None, metavar="AXIS",
+                    help="instead of per-cell tables: pool the missions per solver, estimator or horizon over the "
+                         "environments and test each against the reference on paired missions (McNemar, Holm)")
+    rs.add_argument("--reference", default=None, metavar="LEVEL",
+                    help="with --compare: the level the others are tested against (default: the first stored)")
     rs.set_defaults(func=cmd_results)
 
 
@@ -108,7 +113,14 @@ def _print_tables(store) -> None:
 def cmd_results(args: argparse.Namespace) -> int:
     """``momp results``: print per-cell tables and optionally export."""
     from momp_opt.study import ResultStore, StoreError, cell_summaries, export_cells
+    from momp_opt.study.compare import COMPARE_AXES, CompareError, compare_missions, format_comparison
 
+    if args.compare is not None and args.compare not in COMPARE_AXES:
+        print(f"momp: --compare {args.compare!r}: must be one of {', '.join(COMPARE_AXES)}", file=sys.stderr)
+        return 2
+    if args.reference is not None and args.compare is None:
+        print("momp: --reference needs --compare AXIS", file=sys.stderr)
+        return 2
     try:
         store = ResultStore(args.db, create=False)
     except StoreError as exc:
@@ -119,7 +131,16 @@ def cmd_results(args: argparse.Namespace) -> int:
             print(f"momp: {args.db}: the database holds no missions yet (nothing to show or export)",
                   file=sys.stderr)
             return 1
-        if args.json:
+        if args.compare is not None:
+            try:
+                rank = {c["config_hash"]: i for i, c in enumerate(store.cells())}
+                rows = sorted(store.missions(), key=lambda r: rank.get(r["config_hash"], len(rank)))  # sweep order
+                doc = compare_missions(rows, args.compare, args.reference)
+            except CompareError as exc:
+                print(f"momp: {exc}", file=sys.stderr)
+                return 2
+            print(dumps_json(doc) if args.json else format_comparison(doc))
+        elif args.json:
             print(dumps_json([res.summary for res in cell_summaries(store)]))
         else:
             _print_tables(store)

@@ -1,0 +1,126 @@
+"""Paired comparison of stored missions along one axis (``momp results DB --compare AXIS``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from momp_opt.cli import main
+from momp_opt.study import ResultStore, clopper_pearson_lower, wilson_interval
+from momp_opt.study.compare import CompareError, compare_missions, format_comparison, pairing_key
+
+
+def _row(env, solver, seed, success, declared=None, vary="", strategy="adaptive", radius=300.0, t=200.0):
+    """A stored mission row of environment ``env`` (None: a plain scenario), ``declared`` defaulting to ``success``."""
+    declared = success if declared is None else declared
+    scen = "paper_sim" if env is None else f"paper_sim-env{env:03d}"
+    cell = "|".join([scen, solver, "N1", "ekf", *([vary] if vary else [])])
+    return {"cell": cell, "config_hash": cell, "environment": env, "strategy": strategy, "seed": seed,
+            "solver": solver, "horizon": 1, "estimator": "ekf", "status": "declared" if declared else "timeout",
+            "success": success, "declared": declared, "declared_success": declared and success,
+            "end_time": t if not declared else 100.0 + seed, "certified_radius": radius + seed}
+
+
+def _family(rng, n_env=3, n_seed=15):
+    rows = []
+    for env in range(n_env):
+        for seed in range(n_seed):
+            rows.append(_row(env, "grid", seed, bool(rng.random() < 0.3), declared=bool(rng.random() < 0.4)))
+            rows.append(_row(env, "long-horizon", seed, bool(rng.random() < 0.5)))
+    return rows
+
+
+def test_pooled_counts_and_tests_match_an_independent_computation():
+    rows = _family(np.random.default_rng(3))
+    doc = compare_missions(rows, "solver")
+    assert doc["reference"] == "grid"
+    ref, other = doc["strategies"]["adaptive"]["levels"]
+    for entry, solver in ((ref, "grid"), (other, "long-horizon")):
+        mine = [r for r in rows if r["solver"] == solver]
+        k = sum(r["success"] for r in mine)
+        assert entry["missions"] == len(mine) == 45 and entry["success"] == k
+        assert entry["success_ci95"] == list(wilson_interval(k, len(mine)))
+        declared = [r for r in mine if r["declared"]]
+        right = sum(r["success"] for r in declared)
+        assert entry["declared"] == len(declared)
+        assert entry["declared_precision_lower95"] == pytest.approx(clopper_pearson_lower(right, len(declared)))
+        timeouts = [r["certified_radius"] for r in mine if r["status"] == "timeout"]
+        assert entry["median_radius_timeouts_m"] == pytest.approx(np.median(timeouts))
+    # McNemar on the 45 pairs, recomputed here from the discordant pairs with scipy's binomial test
+    by = {(r["environment"], r["seed"], r["solver"]): r["success"] for r in rows}
+    won = sum(by[(e, s, "long-horizon")] and not by[(e, s, "grid")] for e in range(3) for s in range(15))
+    lost = sum(by[(e, s, "grid")] and not by[(e, s, "long-horizon")] for e in range(3) for s in range(15))
+    t = other["vs_reference"]
+    assert (t["only_first"], t["only_second"]) == (won, lost) and other["pairs"] == 45
+    assert t["p_value"] == pytest.approx(stats.binomtest(won, won + lost, 0.5).pvalue)
+    assert other["p_holm"] == pytest.approx(t["p_value"])  # one level tested: Holm changes nothing
+    envs = doc["strategies"]["adaptive"]["environments"]
+    assert sorted(envs) == ["env000", "env001", "env002"]
+    assert sum(envs[e]["grid"][0] for e in envs) == ref["success"]
+
+
+def test_only_missions_that_differ_in_the_axis_alone_are_paired():
+    rows = [_row(0, "grid", 0, True), _row(0, "sqp", 0, False),
+            _row(0, "grid", 1, False, vary="uav.q_a=0.1"), _row(0, "sqp", 1, True, vary="uav.q_a=0.2"),
+            _row(1, "sqp", 0, True)]  # no grid mission in environment 1
+    doc = compare_missions(rows, "solver")
+    ref, sqp = doc["strategies"]["adaptive"]["levels"]
+    assert sqp["missions"] == 3 and sqp["pairs"] == 1  # only (env 0, seed 0, no field varied)
+    assert (sqp["vs_reference"]["only_first"], sqp["vs_reference"]["only_second"]) == (0, 1)
+    assert pairing_key(rows[0], "solver") == pairing_key(rows[1], "solver")
+    assert pairing_key(rows[2], "solver") != pairing_key(rows[3], "solver")
+    assert pairing_key(rows[0], "solver") != pairing_key(rows[4], "solver")
+
+
+def test_holm_over_several_levels_and_strategies_kept_apart():
+    rng = np.random.default_rng(0)
+    rows = []
+    for seed in range(40):
+        for solver, p in (("grid", 0.2), ("sqp", 0.8), ("ipopt", 0.25)):
+            for strategy in ("naive", "adaptive"):
+                rows.append(_row(None, solver, seed, bool(rng.random() < p), strategy=strategy))
+    doc = compare_missions(rows, "solver", reference="grid")
+    assert list(doc["strategies"]) == ["naive", "adaptive"]
+    for part in doc["strategies"].values():
+        levels = part["levels"]
+        assert [e["level"] for e in levels] == ["grid", "sqp", "ipopt"]
+        assert all(e["missions"] == 40 for e in levels)
+        p = sorted(e["vs_reference"]["p_value"] for e in levels[1:])
+        holm = sorted(e["p_holm"] for e in levels[1:])
+        assert holm[0] == pytest.approx(min(1.0, 2 * p[0]))
+        assert holm[1] == pytest.approx(max(holm[0], p[1]))
+        assert list(part["environments"]) == ["-"]
+    text = format_comparison(doc)
+    assert "Adaptive MOMP" in text and "ipopt" in text and "per environment" not in text
+
+
+def test_a_bad_axis_or_reference_is_an_error_naming_it():
+    rows = [_row(0, "grid", 0, True)]
+    with pytest.raises(CompareError, match="'strategy'"):
+        compare_missions(rows, "strategy")
+    with pytest.raises(CompareError, match="'sqp'.*stored: grid"):
+        compare_missions(rows, "solver", reference="sqp")
+
+
+def test_cli_compares_a_stored_family_and_rejects_bad_options(tmp_path, capsys):
+    rows = _family(np.random.default_rng(1), n_env=2, n_seed=5)
+    db = tmp_path / "family.sqlite"
+    with ResultStore(db) as store:
+        for i, r in enumerate(rows):
+            store.add_cell(r["config_hash"], sweep="s", label=r["cell"], solver=r["solver"], horizon=1,
+                           estimator="ekf", scenario=r["cell"].split("|")[0], environment=r["environment"],
+                           raw_config={})
+            store.add_mission(f"k{i}", {**r, "sweep": "s", "scenario": r["cell"].split("|")[0]})
+    assert main(["results", str(db), "--compare", "solver"]) == 0
+    out = capsys.readouterr().out
+    assert "solver compared with 'grid'" in out and "env001" in out
+    lines = out.splitlines()
+    assert lines[3].startswith("grid ") and lines[3].rstrip().endswith("-")  # the reference: no test
+    assert lines[4].startswith("long-horizon ") and "(II) +" in lines[4]
+    assert main(["results", str(db), "--compare", "planner"]) == 2
+    assert "--compare 'planner'" in capsys.readouterr().err
+    assert main(["results", str(db), "--compare", "solver", "--reference", "sqp"]) == 2
+    assert "--reference 'sqp'" in capsys.readouterr().err
+    assert main(["results", str(db), "--reference", "grid"]) == 2
+    assert "--reference needs --compare" in capsys.readouterr().err
