@@ -19,7 +19,9 @@ def _row(env, solver, seed, success, declared=None, vary="", strategy="adaptive"
     return {"cell": cell, "config_hash": cell, "environment": env, "strategy": strategy, "seed": seed,
             "solver": solver, "horizon": 1, "estimator": "ekf", "status": "declared" if declared else "timeout",
             "success": success, "declared": declared, "declared_success": declared and success,
-            "end_time": t if not declared else 100.0 + seed, "certified_radius": radius + seed}
+            "end_time": t if not declared else 100.0 + seed, "certified_radius": radius + seed,
+            "final_distance": 10.0 * seed + (env or 0), "final_error": 3.0 + seed % 4, "final_nees": 0.5 * seed,
+            "fallback_steps": seed % 3 if solver != "grid" else 0}
 
 
 def _family(rng, n_env=3, n_seed=15):
@@ -47,6 +49,10 @@ def test_pooled_counts_and_tests_match_an_independent_computation():
         assert entry["declared_precision_lower95"] == pytest.approx(clopper_pearson_lower(right, len(declared)))
         timeouts = [r["certified_radius"] for r in mine if r["status"] == "timeout"]
         assert entry["median_radius_timeouts_m"] == pytest.approx(np.median(timeouts))
+        for key in ("final_distance", "final_error", "final_nees"):
+            assert entry[f"median_{key}" + ("" if key == "final_nees" else "_m")] == pytest.approx(
+                np.median([r[key] for r in mine]))
+        assert entry["fallback_steps"] == sum(r["fallback_steps"] for r in mine)
     # McNemar on the 45 pairs, recomputed here from the discordant pairs with scipy's binomial test
     by = {(r["environment"], r["seed"], r["solver"]): r["success"] for r in rows}
     won = sum(by[(e, s, "long-horizon")] and not by[(e, s, "grid")] for e in range(3) for s in range(15))

@@ -6,9 +6,10 @@ module pairs the missions that differ only in the compared axis (same environmen
 setting, strategy and seed), pools them over the environments of a family, and reports per level:
 both success definitions (Table II's and Section V's) with Wilson intervals, the declared precision
 with its one-sided Clopper-Pearson 95 % lower bound, timeouts, the median certified radius d* of the
-timeouts (how close they came), and exact McNemar tests against the reference level on the paired
-missions, Holm-adjusted over the levels compared with it. It reads rows only (no store, no files),
-so it works on any list of :data:`momp_opt.study.store.MISSION_COLUMNS` rows.
+timeouts (how close they came), the medians of the final distance, estimate error and NEES, the
+steps a failed solver's fallback planned, and exact McNemar tests against the reference level on the
+paired missions, Holm-adjusted over the levels compared with it. It reads rows only (no store, no
+files), so it works on any list of :data:`momp_opt.study.store.MISSION_COLUMNS` rows.
 """
 
 from __future__ import annotations
@@ -55,6 +56,11 @@ def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     radii = [float(r["certified_radius"]) for r in timeouts if r.get("certified_radius") is not None]
     radii = [x for x in radii if np.isfinite(x)]
     times = [float(r["end_time"]) for r in declared if r.get("end_time") is not None]
+
+    def median(key: str) -> float:
+        values = [float(r[key]) for r in rows if r.get(key) is not None and np.isfinite(float(r[key]))]
+        return float(np.median(values)) if values else float("nan")
+
     return {
         "missions": n,
         "success": success,
@@ -68,6 +74,10 @@ def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "timeouts": len(timeouts),
         "median_radius_timeouts_m": float(np.median(radii)) if radii else float("nan"),
         "mean_declared_time_s": float(np.mean(times)) if times else float("nan"),
+        "median_final_distance_m": median("final_distance"),
+        "median_final_error_m": median("final_error"),
+        "median_final_nees": median("final_nees"),
+        "fallback_steps": int(sum(int(r.get("fallback_steps") or 0) for r in rows)),
         "environments": len({r["environment"] for r in rows}),
     }
 
@@ -142,6 +152,14 @@ def _pct(x: float) -> str:
     return "-" if not np.isfinite(x) else f"{100 * x:.1f}%"
 
 
+def _metres(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.1f} m"
+
+
+def _number(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.2f}"
+
+
 def format_comparison(doc: dict[str, Any]) -> str:
     """The comparison of :func:`compare_missions` as text: one table per strategy, then success per environment."""
     lines: list[str] = []
@@ -153,7 +171,8 @@ def format_comparison(doc: dict[str, Any]) -> str:
         w = max([12, *(len(e["level"]) + 2 for e in entries)])
         head = (f"{'level':<{w}}{'missions':>9}{'success (II)':>14}{'95% CI':>16}{'success (V)':>13}{'declared':>10}"
                 f"{'precision':>11}{'prec. >=':>10}{'timeouts':>10}{'d* timeouts':>13}{'decl. time':>12}"
-                f"{'pairs':>7}  vs reference: (II) +won/-lost, p (Holm); (V) +won/-lost, p")
+                f"{'distance':>10}{'error':>9}{'NEES':>7}{'fallbacks':>10}{'pairs':>7}"
+                "  vs reference: (II) +won/-lost, p (Holm); (V) +won/-lost, p")
         lines += [head, "-" * len(head)]
         for e in entries:
             lo, hi = e["success_ci95"]
@@ -170,7 +189,9 @@ def format_comparison(doc: dict[str, Any]) -> str:
                 f"{_pct(e['declared_success_rate']):>13}{e['declared']:>10d}{_pct(e['declared_precision']):>11}"
                 f"{_pct(e['declared_precision_lower95']):>10}{e['timeouts']:>10d}"
                 f"{('-' if not np.isfinite(radius) else f'{radius:.1f} m'):>13}"
-                f"{('-' if not np.isfinite(tdecl) else f'{tdecl:.1f} s'):>12}{e['pairs']:>7d}  {test}"
+                f"{('-' if not np.isfinite(tdecl) else f'{tdecl:.1f} s'):>12}"
+                f"{_metres(e['median_final_distance_m']):>10}{_metres(e['median_final_error_m']):>9}"
+                f"{_number(e['median_final_nees']):>7}{e['fallback_steps']:>10d}{e['pairs']:>7d}  {test}"
             )
         envs = part["environments"]
         if len(envs) > 1:
@@ -185,7 +206,9 @@ def format_comparison(doc: dict[str, Any]) -> str:
         lines.append("")
     lines += ["Success (II): true final position within d, whatever the status (Table II). Success (V): declared",
               "and within d. prec. >=: one-sided 95 % Clopper-Pearson lower bound of the declared precision.",
-              "d* timeouts: median certified radius of the timeouts. Tests: exact McNemar on the missions paired",
-              "with the reference (+won/-lost: pairs only this level / only the reference succeeded); Holm over",
-              "the levels compared with it."]
+              "d* timeouts: median certified radius of the timeouts. distance, error, NEES: medians over the",
+              "missions of the true final distance to the waypoint, of the final position estimate's error and",
+              "of its NEES. fallbacks: steps a failed solver's fallback planned. Tests: exact McNemar on the",
+              "missions paired with the reference (+won/-lost: pairs only this level / only the reference",
+              "succeeded); Holm over the levels compared with it."]
     return "\n".join(lines)
