@@ -7,8 +7,15 @@ import pytest
 from scipy import stats
 
 from momp_opt.cli import main
-from momp_opt.study import ResultStore, clopper_pearson_lower, wilson_interval
-from momp_opt.study.compare import CompareError, compare_missions, format_comparison, pairing_key
+from momp_opt.study import (
+    CompareError,
+    ResultStore,
+    clopper_pearson_lower,
+    compare_missions,
+    format_comparison,
+    wilson_interval,
+)
+from momp_opt.study.compare import pairing_key
 
 
 def _row(env, solver, seed, success, declared=None, vary="", strategy="adaptive", radius=300.0, t=200.0):

@@ -112,8 +112,16 @@ def _print_tables(store) -> None:
 
 def cmd_results(args: argparse.Namespace) -> int:
     """``momp results``: print per-cell tables and optionally export."""
-    from momp_opt.study import ResultStore, StoreError, cell_summaries, export_cells
-    from momp_opt.study.compare import COMPARE_AXES, CompareError, compare_missions, format_comparison
+    from momp_opt.study import (
+        COMPARE_AXES,
+        CompareError,
+        ResultStore,
+        StoreError,
+        cell_summaries,
+        compare_missions,
+        export_cells,
+        format_comparison,
+    )
 
     if args.compare is not None and args.compare not in COMPARE_AXES:
         print(f"momp: --compare {args.compare!r}: must be one of {', '.join(COMPARE_AXES)}", file=sys.stderr)
