@@ -831,7 +831,9 @@ class LongHorizonPlanner:
         f = f / self.d2
         wvars = ca.vertcat(ca.vec(U), ca.vec(Z)) if multiple else ca.vec(U)
         nlp = {"x": wvars, "p": params, "f": f, "g": ca.vertcat(*g)}
-        opts: dict = {"print_time": False, "calc_lam_p": False, "error_on_fail": False}
+        # A NaN in an evaluation fails the solve, which plan() counts and falls back from; CasADi's own
+        # warning line per failure would only flood a sweep's stderr.
+        opts: dict = {"print_time": False, "calc_lam_p": False, "error_on_fail": False, "show_eval_warnings": False}
         if s.solver == "ipopt":
             opts.update({"ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": s.max_iter,
                          "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
