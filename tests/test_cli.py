@@ -129,7 +129,7 @@ def test_missing_config_file_exit_code_2(tmp_path, capsys):
     ["run", "cfg.toml", "--strategy", "greedy"],
     ["run", "cfg.toml"],
 ])
-def test_bad_arguments_are_usage_errors(argv):
+def test_bad_arguments_are_usage_errors(argv, capsys):
     # argparse rejects malformed values (SystemExit 2); a strategy name is checked after --plugin
     # modules load, before the config is read (exit status 2, one line)
     try:
@@ -137,3 +137,5 @@ def test_bad_arguments_are_usage_errors(argv):
     except SystemExit as info:
         code = info.code
     assert code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err

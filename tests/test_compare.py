@@ -109,11 +109,24 @@ def test_holm_over_several_levels_and_strategies_kept_apart():
 
 
 def test_a_bad_axis_or_reference_is_an_error_naming_it():
-    rows = [_row(0, "grid", 0, True)]
+    rows = [_row(0, "grid", 0, True), _row(0, "sqp", 0, False)]
     with pytest.raises(CompareError, match="'strategy'"):
         compare_missions(rows, "strategy")
-    with pytest.raises(CompareError, match="'sqp'.*stored: grid"):
-        compare_missions(rows, "solver", reference="sqp")
+    with pytest.raises(CompareError, match="'ipopt'.*stored: grid, sqp"):
+        compare_missions(rows, "solver", reference="ipopt")
+    with pytest.raises(CompareError, match="one horizon only \\(N1\\), so there is nothing to compare"):
+        compare_missions(rows, "horizon")
+
+
+def test_horizon_reference_in_either_spelling_and_strategies_in_table_ii_order():
+    rows = [{**_row(None, "sqp", s, s % 2 == 0, strategy=st), "horizon": h,
+             "cell": f"paper_sim|sqp|N{h}|ekf"} for h in (1, 3) for st in ("adaptive", "naive") for s in range(6)]
+    for ref in ("3", "N3"):
+        doc = compare_missions(rows, "horizon", reference=ref)
+        assert doc["reference"] == "N3"
+        assert [e["level"] for e in doc["strategies"]["adaptive"]["levels"]] == ["N3", "N1"]
+        assert doc["strategies"]["adaptive"]["levels"][1]["pairs"] == 6
+    assert list(doc["strategies"]) == ["naive", "adaptive"]
 
 
 def test_cli_compares_a_stored_family_and_rejects_bad_options(tmp_path, capsys):
@@ -137,3 +150,5 @@ def test_cli_compares_a_stored_family_and_rejects_bad_options(tmp_path, capsys):
     assert "--reference 'sqp'" in capsys.readouterr().err
     assert main(["results", str(db), "--reference", "grid"]) == 2
     assert "--reference needs --compare" in capsys.readouterr().err
+    assert main(["results", str(db), "--compare", "estimator"]) == 2  # one estimator stored
+    assert "one estimator only (ekf)" in capsys.readouterr().err

@@ -123,3 +123,19 @@ def test_export_csv_and_parquet(tmp_path):
     assert table.num_rows == 3
     assert table.column("final_error").to_pylist() == [0.0, 1.0, 2.0]
     assert table.column("seed").to_pylist() == [0, 1, 2]
+
+
+def test_a_reader_reports_a_wrong_file_without_talking_of_writing(tmp_path):
+    empty = tmp_path / "empty.sqlite"
+    empty.write_bytes(b"")
+    with pytest.raises(StoreError, match="is an empty file, not a momp-opt results database") as info:
+        ResultStore(empty, create=False)
+    assert "writ" not in str(info.value) and empty.stat().st_size == 0
+    text = tmp_path / "runs.csv"
+    text.write_text("key,seed\n")
+    with pytest.raises(StoreError, match="not an SQLite database") as info:
+        ResultStore(text, create=False)
+    assert "overwrite" not in str(info.value)
+    with pytest.raises(StoreError, match="refusing to overwrite it"):
+        ResultStore(text)
+    assert text.read_text() == "key,seed\n"

@@ -44,6 +44,10 @@ class ArgumentParser(argparse.ArgumentParser):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
+    def error(self, message: str):
+        """One line naming the argument and the value, exit status 2 (argparse would print the usage block first)."""
+        self.exit(2, f"{self.prog}: error: {message} ({self.prog} -h lists the options)\n")
+
 
 
 
@@ -216,7 +220,7 @@ def _cmd_mc(args, scenario) -> int:
         res.write(rescue)
         return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); the results were saved "
                     f"to {rescue} instead", 1)
-    print(f"\nwrote {out / 'summary.json'} and {out / 'runs.csv'}")
+    print(f"\nwrote {out / 'summary.json'}, {out / 'runs.csv'} and {out / 'consistency.npz'}")
     return 0
 
 

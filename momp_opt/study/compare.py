@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from momp_opt.study.metrics import clopper_pearson_lower, holm_adjust, mcnemar_exact, wilson_interval
+from momp_opt.study.results import strategy_order
 from momp_opt.study.tables import LABELS
 
 #: Axes a comparison can run along, and the position of each in a cell label
@@ -93,7 +94,8 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
         ``certified_radius``), e.g. :meth:`momp_opt.study.store.ResultStore.missions`.
     axis : {"solver", "horizon", "estimator"}
     reference : str, optional
-        The level the others are tested against (default: the first level stored).
+        The level the others are tested against (default: the first level stored); for the
+        horizon, ``N3`` or ``3``.
 
     Returns
     -------
@@ -108,18 +110,24 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
     Raises
     ------
     CompareError
-        If ``axis`` is not one of :data:`COMPARE_AXES`, or ``reference`` is not a stored level.
+        If ``axis`` is not one of :data:`COMPARE_AXES`, if the rows hold fewer than two levels of it,
+        or if ``reference`` is not a stored level.
     """
     if axis not in COMPARE_AXES:
         raise CompareError(f"--compare {axis!r}: must be one of {', '.join(COMPARE_AXES)}")
     levels = list(dict.fromkeys(axis_level(r, axis) for r in rows))
+    if len(levels) < 2:
+        raise CompareError(f"--compare {axis}: the missions stored have one {axis} only "
+                           f"({', '.join(levels) or 'none'}), so there is nothing to compare")
+    if reference is not None and axis == "horizon" and reference.isdigit():
+        reference = f"N{int(reference)}"  # --horizon's spelling of the same level
     if reference is None:
-        reference = levels[0] if levels else ""
+        reference = levels[0]
     elif reference not in levels:
         raise CompareError(f"--reference {reference!r}: no stored mission has {axis} = {reference!r} "
                            f"(stored: {', '.join(levels) or 'none'})")
     order = [reference] + [lv for lv in levels if lv != reference]
-    strategies = list(dict.fromkeys(str(r["strategy"]) for r in rows))
+    strategies = sorted(dict.fromkeys(str(r["strategy"]) for r in rows), key=strategy_order)
     out: dict[str, Any] = {"axis": axis, "reference": reference, "strategies": {}}
     for strategy in strategies:
         mine = [r for r in rows if str(r["strategy"]) == strategy]

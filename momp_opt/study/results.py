@@ -135,7 +135,7 @@ def cell_summaries(store: Any, seeds: Sequence[int] | None = None) -> list[CellR
                 if wanted is None or r["seed"] in wanted]
         if not rows:
             continue
-        strategies = sorted(dict.fromkeys(r["strategy"] for r in rows), key=_strategy_order)
+        strategies = sorted(dict.fromkeys(r["strategy"] for r in rows), key=strategy_order)
         rows.sort(key=lambda r: (r["seed"], strategies.index(r["strategy"])))
         scenario = scenario_from_dict(cell["raw_config"], source=cell["source"] or "")
         seed_values = sorted({r["seed"] for r in rows})
@@ -161,7 +161,7 @@ def export_cells(store: Any, out_dir: str | Path) -> list[Path]:
     return paths
 
 
-def _strategy_order(name: str) -> tuple[int, str]:
+def strategy_order(name: str) -> tuple[int, str]:
     """Registered strategies in registry order, then any other stored name alphabetically."""
     names = STRATEGIES.names()
     return (names.index(name), "") if name in names else (len(names), name)

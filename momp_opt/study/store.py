@@ -99,14 +99,17 @@ class ResultStore:
     def __init__(self, path: str | Path, create: bool = True):
         self.path = Path(path)
         self._absent: list[str] = []  # ADDED_COLUMNS this (read-only) database lacks
+        self._writing = create
         if self.path.is_dir():
             raise StoreError(f"results database {str(self.path)!r} is a directory, not a file")
         exists = self.path.exists()
         if not exists and not create:
             raise StoreError(f"results database {str(self.path)!r} does not exist")
         fresh = not exists or self.path.stat().st_size == 0
+        if fresh and not create:
+            raise StoreError(f"results database {str(self.path)!r} is an empty file, not a momp-opt results database")
         if not fresh:
-            _check_sqlite_header(self.path)
+            _check_sqlite_header(self.path, writing=create)
         if create:
             _check_writable(self.path)
         try:
@@ -202,15 +205,19 @@ class ResultStore:
         finally:
             fh.close()
 
+    def _refusal(self) -> str:
+        """What a schema error adds when the store was opened to write (a reader only reports)."""
+        return "; refusing to write to it" if self._writing else ""
+
     def _check_schema(self) -> None:
         tables = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         if "meta" not in tables:
             raise StoreError(f"{str(self.path)!r} is an SQLite database but not a momp-opt results database "
-                             f"(tables: {sorted(tables) or 'none'}); refusing to write to it")
+                             f"(tables: {sorted(tables) or 'none'}){self._refusal()}")
         meta = dict(self._conn.execute("SELECT key, value FROM meta").fetchall())
         if meta.get("format") != FORMAT_NAME:
             raise StoreError(f"{str(self.path)!r} is not a momp-opt results database "
-                             f"(meta.format = {meta.get('format')!r}); refusing to write to it")
+                             f"(meta.format = {meta.get('format')!r}){self._refusal()}")
         if meta.get("schema_version") != str(SCHEMA_VERSION):
             raise StoreError(f"{str(self.path)!r} has schema version {meta.get('schema_version')!r}; "
                              f"this momp-opt reads version {SCHEMA_VERSION}")
@@ -379,14 +386,15 @@ def _sql_value(v: Any) -> Any:
     return v
 
 
-def _check_sqlite_header(path: Path) -> None:
+def _check_sqlite_header(path: Path, writing: bool = True) -> None:
     try:
         with open(path, "rb") as fh:
             head = fh.read(16)
     except OSError as exc:
         raise StoreError(f"results database {str(path)!r} cannot be read: {exc.strerror}") from exc
     if head != b"SQLite format 3\x00":
-        raise StoreError(f"{str(path)!r} exists and is not an SQLite database; refusing to overwrite it")
+        raise StoreError(f"{str(path)!r} exists and is not an SQLite database"
+                         + ("; refusing to overwrite it" if writing else " (not a momp-opt results database)"))
 
 
 def _check_writable(path: Path) -> None:
