@@ -213,6 +213,8 @@ def test_runs_csv_summary_and_table(mc):
         assert {"declared_success_rate", "declared_success_ci95", "declared_precision_lower95",
                 "median_certified_radius_m", "median_certified_radius_timeout_m"} <= set(m)
     text = format_table(summary)
+    undefined = [not np.isfinite(m["nees_in_band_fraction"]) for m in summary["strategies"].values()]
+    assert ("NEES in band: the share" in text) == any(undefined)  # the legend says why a '-' is there
     second = text.split("\n\n")[2].splitlines()
     assert second[0].split()[:4] == ["Strategy", "Within", "d", "[%]"]
     assert all(len(line) <= 120 for line in second)

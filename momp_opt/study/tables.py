@@ -43,6 +43,9 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append("FRMSE / FRMSD without the missions ending more than 1 km off (lost): "
                  + "; ".join(f"{LABELS.get(n, n)} {m['frmse_m_excl_lost']:.1f} / {m['frmsd_m_excl_lost']:.1f} m "
                              f"({m['lost']} lost)" for n, m in summary["strategies"].items()))
+    if any(not np.isfinite(m.get("nees_in_band_fraction", float("nan"))) for m in summary["strategies"].values()):
+        lines.append("NEES in band: the share of time steps whose NEES averaged over the missions lies in its 95 % "
+                     "chi-square band; - where fewer than 10 missions were flying at every step.")
     lines.append("")
     lines += _success_table(summary, w)
     if summary.get("paired"):
