@@ -46,6 +46,7 @@ from momp_opt.plots.study import (
     solver_gap_figure,
     success_figure,
 )
+from momp_opt.study.compare import COMPARE_AXES, axis_level, compare_missions
 
 REPORT_NAME = "report.html"
 
@@ -225,6 +226,39 @@ def _notes_html(notes: Sequence[str]) -> list[str]:
             f"the following files would have given.</p><ul>{items}</ul></div>"]
 
 
+def comparison_tables(cells: Sequence[ResultsCell]) -> list[str]:
+    """Per axis (solver, estimator, horizon) with two or more levels among the cells: the missions pooled per
+    level and paired with the reference's (:func:`momp_opt.study.compare.compare_missions`), as HTML tables."""
+    rows = [r for c in cells for r in c.runs if r.get("strategy") is not None and r.get("seed") is not None]
+    out = []
+    for axis in COMPARE_AXES:
+        if len({axis_level(r, axis) for r in rows if r.get(axis) is not None}) < 2:
+            continue
+        doc = compare_missions([r for r in rows if r.get(axis) is not None], axis)
+        body = []
+        for strategy, part in doc["strategies"].items():
+            for e in part["levels"]:
+                lo, hi = e["success_ci95"]
+                a, b = e.get("vs_reference"), e.get("vs_reference_declared")
+                body.append([
+                    strategy_label(strategy), e["level"], _fmt(e["missions"]), _pct(e["success_rate"], lo, hi),
+                    _pct(e["declared_success_rate"]), _fmt(e["declared"]), _pct(e["declared_precision"]),
+                    _pct(e["declared_precision_lower95"]), _fmt(e["timeouts"]),
+                    _fmt(e["median_radius_timeouts_m"], 1), _fmt(e["median_final_distance_m"], 1),
+                    _fmt(e["median_final_nees"]), _fmt(e["pairs"]),
+                    "–" if a is None else f"+{a['only_first']}/-{a['only_second']}",
+                    "–" if a is None else f"{a['p_value']:.3g} ({e['p_holm']:.3g})",
+                    "–" if b is None else f"+{b['only_first']}/-{b['only_second']}, {b['p_value']:.3g}",
+                ])
+        out.append(f"<p>Along the <strong>{axis}</strong>, against <code>{html.escape(doc['reference'])}</code>:</p>")
+        out.append(_table(f"compare-{axis}", [
+            "strategy", axis, "missions", "success (II)", "success (V)", "declared", "declared precision",
+            "precision ≥", "timeouts", "median d* of timeouts [m]", "median final distance [m]",
+            "median final NEES", "pairs", "vs reference: success (II)", "p (Holm)",
+            "vs reference: success (V), p"], body, text_cols=2))
+    return out
+
+
 def render_report(cells: Sequence[ResultsCell], title: str, source: str,
                   solver_rows: Sequence[dict] | None = None) -> str:
     """The report as an HTML string (see :func:`write_report`)."""
@@ -280,6 +314,19 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         "<p>Exact McNemar tests on success between strategies flown on the same seeds "
         "(common random numbers).</p>",
         paired_table(cells),
+    ]
+    comparisons = comparison_tables(cells)
+    if comparisons:
+        parts += [
+            "<h2>Paired comparisons across cells</h2>",
+            "<p>The missions of each solver, estimator or look-ahead horizon, pooled over the cells and "
+            "environments, each paired with the reference's mission that differs only in it (the same "
+            "environment, other settings, strategy and seed; <code>momp results DB --compare AXIS</code>). "
+            "Exact McNemar tests on the pairs (+won/-lost: pairs only this level / only the reference "
+            "succeeded), Holm-adjusted over the levels compared with the reference.</p>",
+            *comparisons,
+        ]
+    parts += [
         "<h2>Figures</h2>",
     ]
     parts += [_figure_html(fid, png, caption) for fid, png, caption in figures]

@@ -152,3 +152,21 @@ def test_cli_compares_a_stored_family_and_rejects_bad_options(tmp_path, capsys):
     assert "--reference needs --compare" in capsys.readouterr().err
     assert main(["results", str(db), "--compare", "estimator"]) == 2  # one estimator stored
     assert "one estimator only (ekf)" in capsys.readouterr().err
+
+
+def test_the_report_of_a_store_with_two_solvers_has_the_paired_comparison(tmp_path):
+    from momp_opt.report import comparison_tables
+
+    class Cell:  # the part of a ResultsCell comparison_tables reads
+        def __init__(self, runs):
+            self.runs = runs
+
+    rows = _family(np.random.default_rng(2), n_env=2, n_seed=5)
+    intro, html_table = comparison_tables([Cell([r for r in rows if r["solver"] == s])
+                                           for s in ("grid", "long-horizon")])  # one axis varies: one table
+    assert "<strong>solver</strong>" in intro and "grid" in intro
+    doc = compare_missions(rows, "solver")
+    lh = doc["strategies"]["adaptive"]["levels"][1]
+    assert 'id="compare-solver"' in html_table
+    assert f"+{lh['vs_reference']['only_first']}/-{lh['vs_reference']['only_second']}" in html_table
+    assert comparison_tables([Cell([r for r in rows if r["solver"] == "grid"])]) == []  # one solver: no table

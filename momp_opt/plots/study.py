@@ -90,10 +90,11 @@ def cell_tick_labels(cells: Sequence[ResultsCell]) -> list[str]:
 
 
 def _common_note(ax: Axes, cells: Sequence[ResultsCell]) -> None:
+    """What every cell shares, above the title: a figure suptitle, so constrained layout makes room for
+    it (an annotation at a fixed offset overlapped two-line titles)."""
     common = common_label_parts(cells)
     if common:
-        ax.annotate("all cells: " + " | ".join(common), (0.0, 1.0), xycoords="axes fraction", xytext=(0, 16),
-                    textcoords="offset points", fontsize=7, color="0.35", va="bottom")
+        ax.figure.suptitle("all cells: " + " | ".join(common), x=0.01, ha="left", fontsize=7, color="0.35")
 
 
 def bar_positions(cells: Sequence[ResultsCell]) -> tuple[dict[str, list[tuple[int, float]]], dict[int, float]]:

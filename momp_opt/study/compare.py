@@ -35,15 +35,31 @@ class CompareError(ValueError):
 def axis_level(row: dict[str, Any], axis: str) -> str:
     """The value of ``axis`` for one mission row, as it appears in the cell label (``N<h>`` for a horizon)."""
     if axis == "horizon":
-        return f"N{row['horizon']}"
+        return f"N{int(float(row['horizon']))}"  # runs.csv reads numbers back as float
     return str(row[axis])
 
 
 def pairing_key(row: dict[str, Any], axis: str) -> tuple[str, str, int]:
-    """What two missions share when they differ only in ``axis``: the rest of the cell label, strategy, seed."""
-    parts = str(row["cell"]).split("|")
-    del parts[COMPARE_AXES[axis]]
-    return "|".join(parts), str(row["strategy"]), int(row["seed"])
+    """What two missions share when they differ only in ``axis``: the rest of the cell label, strategy, seed.
+
+    A row without a sweep's cell label (a plain ``momp mc`` directory) is keyed by its scenario,
+    environment and the other two axes instead.
+    """
+    parts = str(row.get("cell") or "").split("|")
+    if len(parts) > max(COMPARE_AXES.values()):
+        del parts[COMPARE_AXES[axis]]
+    else:
+        parts = [str(row.get("scenario")), str(row.get("environment"))] + [
+            axis_level(row, other) for other in COMPARE_AXES if other != axis]
+    return "|".join(parts), str(row["strategy"]), int(float(row["seed"]))
+
+
+def _as_float(value: Any) -> float:
+    """A stored number as float; NaN for a missing one (NULL in a store, an empty field of ``runs.csv``)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return float("nan")
 
 
 def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -54,12 +70,11 @@ def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     declared = [r for r in rows if bool(r["declared"])]
     right = sum(bool(r["success"]) for r in declared)
     timeouts = [r for r in rows if r["status"] == "timeout"]
-    radii = [float(r["certified_radius"]) for r in timeouts if r.get("certified_radius") is not None]
-    radii = [x for x in radii if np.isfinite(x)]
-    times = [float(r["end_time"]) for r in declared if r.get("end_time") is not None]
+    radii = [x for r in timeouts if np.isfinite(x := _as_float(r.get("certified_radius")))]
+    times = [x for r in declared if np.isfinite(x := _as_float(r.get("end_time")))]
 
     def median(key: str) -> float:
-        values = [float(r[key]) for r in rows if r.get(key) is not None and np.isfinite(float(r[key]))]
+        values = [x for r in rows if np.isfinite(x := _as_float(r.get(key)))]
         return float(np.median(values)) if values else float("nan")
 
     return {
@@ -78,7 +93,7 @@ def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "median_final_distance_m": median("final_distance"),
         "median_final_error_m": median("final_error"),
         "median_final_nees": median("final_nees"),
-        "fallback_steps": int(sum(int(r.get("fallback_steps") or 0) for r in rows)),
+        "fallback_steps": int(sum(x for r in rows if np.isfinite(x := _as_float(r.get("fallback_steps"))))),
         "environments": len({r["environment"] for r in rows}),
     }
 
