@@ -170,3 +170,18 @@ def test_the_report_of_a_store_with_two_solvers_has_the_paired_comparison(tmp_pa
     assert 'id="compare-solver"' in html_table
     assert f"+{lh['vs_reference']['only_first']}/-{lh['vs_reference']['only_second']}" in html_table
     assert comparison_tables([Cell([r for r in rows if r["solver"] == "grid"])]) == []  # one solver: no table
+
+
+def test_rows_read_back_from_runs_csv_compare_like_stored_ones():
+    # runs.csv gives numbers back as float and a missing value as an empty field; a plain `momp mc`
+    # directory has no sweep cell label, so its missions pair by scenario, environment and the other axes
+    rows = _family(np.random.default_rng(4), n_env=2, n_seed=4)
+    csv_rows = [{**r, "horizon": float(r["horizon"]), "seed": float(r["seed"]), "cell": "",
+                 "scenario": r["cell"].split("|")[0],
+                 "certified_radius": "" if r["seed"] == 0 else r["certified_radius"]} for r in rows]
+    a, b = compare_missions(rows, "solver"), compare_missions(csv_rows, "solver")
+    for ea, eb in zip(a["strategies"]["adaptive"]["levels"], b["strategies"]["adaptive"]["levels"], strict=True):
+        assert eb["pairs"] == ea["pairs"] == 8 and eb["success"] == ea["success"]
+        assert eb.get("vs_reference") == ea.get("vs_reference")
+        mine = [r for r in rows if r["solver"] == ea["level"] and r["status"] == "timeout" and r["seed"] != 0]
+        assert eb["median_radius_timeouts_m"] == pytest.approx(np.median([r["certified_radius"] for r in mine]))
