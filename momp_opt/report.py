@@ -229,7 +229,8 @@ def _notes_html(notes: Sequence[str]) -> list[str]:
 def comparison_tables(cells: Sequence[ResultsCell]) -> list[str]:
     """Per axis (solver, estimator, horizon) with two or more levels among the cells: the missions pooled per
     level and paired with the reference's (:func:`momp_opt.study.compare.compare_missions`), as HTML tables."""
-    rows = [r for c in cells for r in c.runs if r.get("strategy") is not None and r.get("seed") is not None]
+    rows = [{**r, "cell_name": c.label} for c in cells for r in c.runs
+            if r.get("strategy") is not None and r.get("seed") is not None]
     out = []
     for axis in COMPARE_AXES:
         if len({axis_level(r, axis) for r in rows if r.get(axis) is not None}) < 2:

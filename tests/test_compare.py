@@ -159,7 +159,7 @@ def test_the_report_of_a_store_with_two_solvers_has_the_paired_comparison(tmp_pa
 
     class Cell:  # the part of a ResultsCell comparison_tables reads
         def __init__(self, runs):
-            self.runs = runs
+            self.runs, self.label = runs, runs[0]["cell"]
 
     rows = _family(np.random.default_rng(2), n_env=2, n_seed=5)
     intro, html_table = comparison_tables([Cell([r for r in rows if r["solver"] == s])
@@ -177,6 +177,7 @@ def test_rows_read_back_from_runs_csv_compare_like_stored_ones():
     # directory has no sweep cell label, so its missions pair by scenario, environment and the other axes
     rows = _family(np.random.default_rng(4), n_env=2, n_seed=4)
     csv_rows = [{**r, "horizon": float(r["horizon"]), "seed": float(r["seed"]), "cell": "",
+                 "environment": float(r["environment"]),
                  "scenario": r["cell"].split("|")[0],
                  "certified_radius": "" if r["seed"] == 0 else r["certified_radius"]} for r in rows]
     a, b = compare_missions(rows, "solver"), compare_missions(csv_rows, "solver")
@@ -185,3 +186,28 @@ def test_rows_read_back_from_runs_csv_compare_like_stored_ones():
         assert eb.get("vs_reference") == ea.get("vs_reference")
         mine = [r for r in rows if r["solver"] == ea["level"] and r["status"] == "timeout" and r["seed"] != 0]
         assert eb["median_radius_timeouts_m"] == pytest.approx(np.median([r["certified_radius"] for r in mine]))
+    assert b["strategies"]["adaptive"]["environments"] == a["strategies"]["adaptive"]["environments"]
+    plain = compare_missions([{**r, "environment": ""} for r in csv_rows if r["environment"] == 0.0], "solver")
+    assert list(plain["strategies"]["adaptive"]["environments"]) == ["-"]  # a plain scenario's runs.csv
+
+
+def test_cells_of_one_level_that_would_share_reference_missions_are_levels_of_their_own():
+    # a study's directories: no cell label, several gsf variants on the same seeds as the one ekf cell;
+    # pooling the variants would pair each ekf mission three times
+    rows = []
+    for seed in range(12):
+        rows.append({**_row(None, "grid", seed, seed % 3 == 0), "estimator": "ekf", "cell": "", "config_hash": "e",
+                     "cell_name": "ekf"})
+        for variant in ("gsf-243", "gsf-27"):
+            rows.append({**_row(None, "grid", seed, seed % 2 == 0), "estimator": "gsf", "cell": "",
+                         "config_hash": variant, "cell_name": variant})
+    doc = compare_missions(rows, "estimator")
+    levels = doc["strategies"]["adaptive"]["levels"]
+    assert [e["level"] for e in levels] == ["ekf", "gsf (gsf-243)", "gsf (gsf-27)"]
+    assert [e["pairs"] for e in levels] == [12, 12, 12] and [e["missions"] for e in levels] == [12, 12, 12]
+    won = sum(s % 2 == 0 and s % 3 != 0 for s in range(12))
+    lost = sum(s % 3 == 0 and s % 2 != 0 for s in range(12))
+    assert (levels[1]["vs_reference"]["only_first"], levels[1]["vs_reference"]["only_second"]) == (won, lost)
+    two_cells = [r for r in rows if r["config_hash"] != "gsf-27"]  # one cell per level: plain names
+    assert [e["level"] for e in compare_missions(two_cells, "estimator")["strategies"]["adaptive"]["levels"]] == [
+        "ekf", "gsf"]

@@ -14,7 +14,7 @@ files), so it works on any list of :data:`momp_opt.study.store.MISSION_COLUMNS` 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -62,6 +62,12 @@ def _as_float(value: Any) -> float:
         return float("nan")
 
 
+def _environment(row: dict[str, Any]) -> int | None:
+    """A row's family environment index, or None (a plain scenario: NULL in a store, empty in ``runs.csv``)."""
+    x = _as_float(row.get("environment"))
+    return int(x) if np.isfinite(x) else None
+
+
 def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Success (both definitions), declarations, precision and timeouts of one level's missions."""
     n = len(rows)
@@ -94,8 +100,33 @@ def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "median_final_error_m": median("final_error"),
         "median_final_nees": median("final_nees"),
         "fallback_steps": int(sum(x for r in rows if np.isfinite(x := _as_float(r.get("fallback_steps"))))),
-        "environments": len({r["environment"] for r in rows}),
+        "environments": len({_environment(r) for r in rows}),
     }
+
+
+def _cell_identity(row: dict[str, Any]) -> str:
+    return str(row.get("config_hash") or row.get("cell") or row.get("cell_name") or "")
+
+
+def _level_names(rows: Sequence[dict[str, Any]], axis: str) -> Callable[[dict[str, Any]], str]:
+    """The level each row counts under: its ``axis`` value, or that value and its cell's name where two cells
+    of one value would pair with the same reference mission (cells differing in a setting the cell label
+    does not name, e.g. directories of one study). Pooling those would count one reference mission twice."""
+    cells: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for r in rows:
+        cells.setdefault(axis_level(r, axis), {}).setdefault(_cell_identity(r), []).append(r)
+    names: dict[tuple[str, str], str] = {}
+    for value, members in cells.items():
+        seen: set = set()
+        shared = False
+        for group in members.values():
+            keys = {pairing_key(r, axis) for r in group}
+            shared |= bool(keys & seen)
+            seen |= keys
+        for ident, group in members.items():
+            name = group[0].get("cell_name") or group[0].get("cell") or ident[:8]
+            names[(value, ident)] = f"{value} ({name})" if shared else value
+    return lambda r: names[(axis_level(r, axis), _cell_identity(r))]
 
 
 def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str | None = None) -> dict[str, Any]:
@@ -111,6 +142,12 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
     reference : str, optional
         The level the others are tested against (default: the first level stored); for the
         horizon, ``N3`` or ``3``.
+
+    A level is a value of ``axis``. Where several cells of one value would pair with the same
+    reference mission (they differ in a setting the rows' cell label does not name, as the
+    directories of one study do), each such cell is a level of its own, named ``value (cell)``
+    (the row's ``cell_name``, else its ``cell`` label, else its config hash), so that no reference
+    mission is counted twice.
 
     Returns
     -------
@@ -130,7 +167,8 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
     """
     if axis not in COMPARE_AXES:
         raise CompareError(f"--compare {axis!r}: must be one of {', '.join(COMPARE_AXES)}")
-    levels = list(dict.fromkeys(axis_level(r, axis) for r in rows))
+    level_of = _level_names(rows, axis)
+    levels = list(dict.fromkeys(level_of(r) for r in rows))
     if len(levels) < 2:
         raise CompareError(f"--compare {axis}: the missions stored have one {axis} only "
                            f"({', '.join(levels) or 'none'}), so there is nothing to compare")
@@ -146,7 +184,7 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
     out: dict[str, Any] = {"axis": axis, "reference": reference, "strategies": {}}
     for strategy in strategies:
         mine = [r for r in rows if str(r["strategy"]) == strategy]
-        by_level = {lv: [r for r in mine if axis_level(r, axis) == lv] for lv in order}
+        by_level = {lv: [r for r in mine if level_of(r) == lv] for lv in order}
         ref_by_key = {pairing_key(r, axis): r for r in by_level[reference]}
         entries = []
         for lv in order:
@@ -163,10 +201,10 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
         for e, p in zip(tested, holm_adjust([e["vs_reference"]["p_value"] for e in tested]), strict=True):
             e["p_holm"] = p
         envs: dict[str, dict[str, list[int]]] = {}
-        for env in sorted({r["environment"] for r in mine}, key=lambda e: (e is None, e if e is not None else 0)):
-            name = "-" if env is None else f"env{int(env):03d}"
-            envs[name] = {lv: [sum(bool(r["success"]) for r in by_level[lv] if r["environment"] == env),
-                               sum(1 for r in by_level[lv] if r["environment"] == env)] for lv in order}
+        for env in sorted({_environment(r) for r in mine}, key=lambda e: (e is None, e if e is not None else 0)):
+            name = "-" if env is None else f"env{env:03d}"
+            envs[name] = {lv: [sum(bool(r["success"]) for r in by_level[lv] if _environment(r) == env),
+                               sum(1 for r in by_level[lv] if _environment(r) == env)] for lv in order}
         out["strategies"][strategy] = {"levels": entries, "environments": envs}
     return out
 
