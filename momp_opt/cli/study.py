@@ -113,18 +113,21 @@ def _print_tables(store) -> None:
 def cmd_results(args: argparse.Namespace) -> int:
     """``momp results``: print per-cell tables and optionally export."""
     from momp_opt.study import (
-        COMPARE_AXES,
         CompareError,
         ResultStore,
         StoreError,
         cell_summaries,
+        check_axis,
         compare_missions,
         export_cells,
         format_comparison,
     )
 
-    if args.compare is not None and args.compare not in COMPARE_AXES:
-        print(f"momp: --compare {args.compare!r}: must be one of {', '.join(COMPARE_AXES)}", file=sys.stderr)
+    try:
+        if args.compare is not None:
+            check_axis(args.compare)  # before the store is opened
+    except CompareError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
         return 2
     if args.reference is not None and args.compare is None:
         print("momp: --reference needs --compare AXIS", file=sys.stderr)

@@ -6,7 +6,7 @@ Layers, each importing only those before it: ``families`` and ``store`` (no stud
 ``montecarlo`` (a one-cell sweep) on top. The names below are re-exported.
 """
 
-from momp_opt.study.compare import COMPARE_AXES, CompareError, compare_missions, format_comparison
+from momp_opt.study.compare import COMPARE_AXES, CompareError, check_axis, compare_missions, format_comparison
 from momp_opt.study.engine import SweepInterrupted, SweepOutcome, code_version, run_sweep
 from momp_opt.study.executors import EXECUTORS, SCHEDULER_TIMEOUT_S, SchedulerUnreachable
 from momp_opt.study.families import FamilySpec, family_from_dict
@@ -52,7 +52,7 @@ from momp_opt.study.tables import LABELS, PAPER_TABLE_II, format_table
 from momp_opt.study.units import MissionOutput, WorkUnit, execute_unit, make_units
 
 __all__ = [
-    "COMPARE_AXES", "CompareError", "compare_missions", "format_comparison",
+    "COMPARE_AXES", "CompareError", "check_axis", "compare_missions", "format_comparison",
     "DEFAULT_BATCH_SIZE", "EXECUTORS", "LABELS", "LOST_DISTANCE_M", "MAX_SEEDS_PER_SWEEP", "MISSION_COLUMNS",
     "PAPER_TABLE_II", "RUN_COLUMNS", "SCHEDULER_TIMEOUT_S", "SERIES_KEYS", "SERIES_STRIDE", "Cell", "CellResult",
     "FamilySpec", "MissionOutput", "MonteCarloResult", "ResultStore", "ResultsError", "SchedulerUnreachable",

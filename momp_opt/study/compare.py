@@ -32,6 +32,12 @@ class CompareError(ValueError):
     """The comparison cannot be made (an unknown axis or reference level); the message says which."""
 
 
+def check_axis(axis: str) -> None:
+    """Raise :class:`CompareError` unless ``axis`` is one of :data:`COMPARE_AXES`."""
+    if axis not in COMPARE_AXES:
+        raise CompareError(f"--compare {axis!r}: must be one of {', '.join(COMPARE_AXES)}")
+
+
 def axis_level(row: dict[str, Any], axis: str) -> str:
     """The value of ``axis`` for one mission row, as it appears in the cell label (``N<h>`` for a horizon)."""
     if axis == "horizon":
@@ -165,8 +171,7 @@ def compare_missions(rows: Sequence[dict[str, Any]], axis: str, reference: str |
         If ``axis`` is not one of :data:`COMPARE_AXES`, if the rows hold fewer than two levels of it,
         or if ``reference`` is not a stored level.
     """
-    if axis not in COMPARE_AXES:
-        raise CompareError(f"--compare {axis!r}: must be one of {', '.join(COMPARE_AXES)}")
+    check_axis(axis)
     level_of = _level_names(rows, axis)
     levels = list(dict.fromkeys(level_of(r) for r in rows))
     if len(levels) < 2:
@@ -213,12 +218,12 @@ def _pct(x: float) -> str:
     return "-" if not np.isfinite(x) else f"{100 * x:.1f}%"
 
 
+def _fixed(x: float, digits: int, unit: str = "") -> str:
+    return "-" if not np.isfinite(x) else f"{x:.{digits}f}{unit}"
+
+
 def _metres(x: float) -> str:
-    return "-" if not np.isfinite(x) else f"{x:.1f} m"
-
-
-def _number(x: float) -> str:
-    return "-" if not np.isfinite(x) else f"{x:.2f}"
+    return _fixed(x, 1, " m")
 
 
 def format_comparison(doc: dict[str, Any]) -> str:
@@ -238,8 +243,6 @@ def format_comparison(doc: dict[str, Any]) -> str:
         for e in entries:
             lo, hi = e["success_ci95"]
             ci = f"[{100 * lo:.1f}, {100 * hi:.1f}]" if np.isfinite(lo) else "-"
-            radius = e["median_radius_timeouts_m"]
-            tdecl = e["mean_declared_time_s"]
             test = "-"
             if "vs_reference" in e:
                 a, b = e["vs_reference"], e["vs_reference_declared"]
@@ -249,10 +252,9 @@ def format_comparison(doc: dict[str, Any]) -> str:
                 f"{e['level']:<{w}}{e['missions']:>9d}{_pct(e['success_rate']):>14}{ci:>16}"
                 f"{_pct(e['declared_success_rate']):>13}{e['declared']:>10d}{_pct(e['declared_precision']):>11}"
                 f"{_pct(e['declared_precision_lower95']):>10}{e['timeouts']:>10d}"
-                f"{('-' if not np.isfinite(radius) else f'{radius:.1f} m'):>13}"
-                f"{('-' if not np.isfinite(tdecl) else f'{tdecl:.1f} s'):>12}"
+                f"{_metres(e['median_radius_timeouts_m']):>13}{_fixed(e['mean_declared_time_s'], 1, ' s'):>12}"
                 f"{_metres(e['median_final_distance_m']):>10}{_metres(e['median_final_error_m']):>9}"
-                f"{_number(e['median_final_nees']):>7}{e['fallback_steps']:>10d}{e['pairs']:>7d}  {test}"
+                f"{_fixed(e['median_final_nees'], 2):>7}{e['fallback_steps']:>10d}{e['pairs']:>7d}  {test}"
             )
         envs = part["environments"]
         if len(envs) > 1:
