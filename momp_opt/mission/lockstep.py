@@ -434,8 +434,12 @@ def run_lockstep(
     total_updates = sum(args[1] + 1 for args in finish_args.values())
     for i, (strategy, seed) in enumerate(missions):
         status, k_i, x_i, m_i, c_i, comps = finish_args[i]
+        # d* is of the final belief's own components, as run_mission's (its position_components): a
+        # Gaussian sum certifies by its mixture bound, not by its moment-matched Gaussian. The EKF
+        # banks give None, mission_result's one-Gaussian default, which is run_mission's too.
         results[i] = mission_result(
             sc, strategy, seed, planner.name, status, k_i, x_i, m_i, c_i, int(infeasible[i]), 0,
             wall * (k_i + 1) / total_updates, nees_pos[i], nees_full[i], nis_series[i],
+            final_components=comps,
         )
     return results  # type: ignore[return-value]
