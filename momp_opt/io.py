@@ -9,7 +9,10 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Iterable, Sequence
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,4 +66,41 @@ def write_csv(path: str | Path, rows: Iterable[dict[str, Any]], columns: Sequenc
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
-        w.writerows(rows)
+        w.writerows({k: _csv_cell(v) for k, v in r.items()} for r in rows)
+
+
+def _csv_cell(value: Any) -> Any:
+    """A missing number is an empty cell, as SQLite's NULL exports: never the text ``nan``."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    return value
+
+
+def write_files(out_dir: str | Path, writers: dict[str, Callable[[Path], Any]]) -> Path:
+    """Write several files into ``out_dir`` all or nothing: ``writers[name](path)`` writes each.
+
+    They are written into a staging directory inside ``out_dir`` and moved into place only when all
+    have been written, so a write that fails (a full disk, say) leaves ``out_dir`` as it was, and
+    never a truncated ``runs.csv`` beside an old ``summary.json``. The staging directory is removed
+    either way.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".momp-writing-", dir=out))
+    try:
+        for name, write in writers.items():
+            write(stage / name)
+        for name in writers:
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return out
+
+
+def write_file(path: str | Path, write: Callable[[Path], Any]) -> Path:
+    """Write one file whole or not at all (:func:`write_files` for a single file)."""
+    p = Path(path)
+    write_files(p.parent, {p.name: write})
+    return p

@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from momp_opt.io import write_file
 from momp_opt.plots._common import (
     MissingDataWarning,
     ResultsCell,
@@ -405,6 +406,4 @@ def write_report(
         names = sorted({str(c.summary.get("scenario", "")) for c in cells} - {""})
         title = f"momp study report: {', '.join(names) or Path(source_dir).name}"
     text = render_report(cells, title, str(source_dir), solver_rows)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
-    return path
+    return write_file(path, lambda p: p.write_text(text, encoding="utf-8"))  # whole or not at all

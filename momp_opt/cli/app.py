@@ -6,6 +6,7 @@ the subcommands of :data:`COMMAND_MODULES` add theirs."""
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -148,12 +149,17 @@ def fail(message: str, status: int = 2) -> int:
     return status
 
 
-def check_destination(out: Path, marker: str, force: bool) -> str | None:
+def check_destination(out: Path | str, marker: str, force: bool) -> str | None:
     """Why results cannot be written into directory ``out`` (None if they can), checked before work.
 
-    ``out`` must be a directory or not exist; one that already holds ``marker`` (an earlier run's
-    results) is refused unless ``force``; and it must be writable (probed by creating a file).
+    ``out`` must be named (``--out ''`` would be the current directory, mixing results with other
+    files; ``--out .`` says so explicitly), be a directory or not exist; one that already holds
+    ``marker`` (an earlier run's results) is refused unless ``force``; and it must be writable
+    (probed by creating a file).
     """
+    if not str(out).strip():
+        return "--out '': an empty path; name the results directory (--out . for the current one)"
+    out = Path(out)
     if out.exists() and not out.is_dir():
         return f"--out {out}: exists and is not a directory"
     if (out / marker).exists() and not force:
@@ -165,6 +171,27 @@ def check_destination(out: Path, marker: str, force: bool) -> str | None:
             pass
     except OSError as exc:
         return f"--out {out}: cannot write there ({exc.strerror or exc})"
+    return None
+
+
+def check_output_file(path: str, option: str) -> str | None:
+    """Why file ``path`` cannot be written (None if it can), checked before work.
+
+    It must not be a directory, its directory must exist or be creatable (no file in the way), and
+    a file must be creatable there (probed: root may write where ``os.access`` says no, and
+    ``/proc`` or a read-only mount refuse what it allows).
+    """
+    if not path:
+        return f"{option}: an empty path"
+    p = Path(path)
+    if p.is_dir():
+        return f"{option} {path}: is a directory"
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".momp-write-probe-"):
+            pass
+    except OSError as exc:
+        return f"{option} {path}: cannot write there ({exc.strerror or exc})"
     return None
 
 
@@ -194,8 +221,8 @@ def _cmd_mc(args, scenario) -> int:
         make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:
         return fail(str(exc))
+    problem = check_destination(args.out, "summary.json", args.force)
     out = Path(args.out)
-    problem = check_destination(out, "summary.json", args.force)
     if problem:
         return fail(problem)
     try:
@@ -207,7 +234,7 @@ def _cmd_mc(args, scenario) -> int:
     except SchedulerUnreachable as exc:
         return fail(str(exc))
     except SweepInterrupted as exc:
-        return fail(str(exc), 130)
+        return fail(str(exc), exc.status)
     res.summary["wall_time_s"] = res.wall_time
     print(f"{scenario.name}: {args.runs} runs x {len(args.strategies)} strategies, seed {args.seed}, "
           f"solver {args.solver}, horizon {args.horizon}, estimator {scenario.estimator.kind}, "
@@ -216,16 +243,15 @@ def _cmd_mc(args, scenario) -> int:
     try:
         res.write(out)
     except OSError as exc:
-        rescue = Path(tempfile.mkdtemp(prefix="momp-mc-"))
-        res.write(rescue)
-        return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); the results were saved "
-                    f"to {rescue} instead", 1)
+        kept = f"; the missions are stored in {args.db}" if args.db else ""
+        return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); "
+                    f"{_rescue(res.write, 'momp-mc-')}{kept}", 1)
     print(f"\nwrote {out / 'summary.json'}, {out / 'runs.csv'} and {out / 'consistency.npz'}")
     return 0
 
 
 def _cmd_run(args, scenario) -> int:
-    from momp_opt.io import write_csv
+    from momp_opt.io import write_csv, write_files
     from momp_opt.mission import run_mission
     from momp_opt.solvers.base import make_planner
 
@@ -233,9 +259,9 @@ def _cmd_run(args, scenario) -> int:
         planner = make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:
         return fail(str(exc))
-    out = Path(args.out) if args.out else None
+    out = Path(args.out) if args.out is not None else None
     if out is not None:
-        problem = check_destination(out, "mission.json", args.force)
+        problem = check_destination(args.out, "mission.json", args.force)
         if problem:
             return fail(problem)
     res = run_mission(scenario, args.strategy, args.seed, planner=planner)
@@ -244,20 +270,31 @@ def _cmd_run(args, scenario) -> int:
     if out is None:
         return 0
 
-    def write(where: Path) -> None:
-        (where / "mission.json").write_text(dumps_json(row))
-        cols = res.record.as_columns()
-        n = len(cols["t"])
-        write_csv(where / "steps.csv", ({k: float(v[i]) for k, v in cols.items()} for i in range(n)))
+    cols = res.record.as_columns()
+    steps = [{k: float(v[i]) for k, v in cols.items()} for i in range(len(cols["t"]))]
+
+    def write(where: Path) -> None:  # both files or neither (write_files)
+        write_files(where, {"mission.json": lambda p: p.write_text(dumps_json(row)),
+                            "steps.csv": lambda p: write_csv(p, steps)})
 
     try:
         write(out)
     except OSError as exc:
-        rescue = Path(tempfile.mkdtemp(prefix="momp-run-"))
-        write(rescue)
-        return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); the mission was saved "
-                    f"to {rescue} instead", 1)
+        return fail(f"--out {out}: writing failed after the run ({exc.strerror or exc}); "
+                    f"{_rescue(write, 'momp-run-')}", 1)
     print(f"wrote {out / 'mission.json'} and {out / 'steps.csv'}", file=sys.stderr)
     return 0
 
 
+def _rescue(write, prefix: str) -> str:
+    """Write the results into a new temporary directory instead; say where (or why not, the last resort)."""
+    try:
+        rescue = Path(tempfile.mkdtemp(prefix=prefix))
+    except OSError as exc:
+        return f"no temporary directory could be made either ({exc.strerror or exc}): the results are lost"
+    try:
+        write(rescue)
+    except OSError as exc:
+        shutil.rmtree(rescue, ignore_errors=True)
+        return f"writing them to {rescue} failed too ({exc.strerror or exc}): the results are lost"
+    return f"the results were saved to {rescue} instead"

@@ -318,6 +318,17 @@ def _cmd_report(args) -> int:
 def _report_from_database(db: Path, args) -> int:
     """``momp report DB``: the report of every cell of a results database, read from the store."""
     from momp_opt.report import write_report
+    from momp_opt.study import ResultStore, StoreError
+
+    try:
+        with ResultStore(db, create=False) as store:
+            empty = store.count() == 0
+    except StoreError as exc:
+        print(f"momp: {exc}", file=sys.stderr)
+        return 2
+    if empty:  # as momp results says it: a valid database with nothing in it yet is no bad input
+        print(f"momp: {db}: the database holds no missions yet (nothing to show or export)", file=sys.stderr)
+        return 1
 
     path = write_report(db, args.out, title=args.title or f"momp-opt results: {db.name}",
                         solver_csv=args.solver_csv)

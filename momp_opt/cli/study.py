@@ -76,19 +76,19 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"momp: --db: {exc}", file=sys.stderr)
         return 2
     with store:
-        _warn_code_versions(store)
         try:
+            _warn_code_versions(store)
             outcome = run_sweep(spec, store=store, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                                 progress=not args.no_progress)
+            print(f"{outcome.skipped} missions already stored, {outcome.ran} run now ({outcome.errors} raised), "
+                  f"{outcome.wall_time:.1f} s wall", file=sys.stderr)
+            _print_tables(store)
         except SweepInterrupted as exc:
             print(f"momp: {exc}", file=sys.stderr)
-            return 130
-        except (StoreError, SchedulerUnreachable) as exc:
+            return exc.status
+        except (StoreError, SchedulerUnreachable) as exc:  # a full disk can show on any read or write
             print(f"momp: {exc}", file=sys.stderr)
             return 2
-        print(f"{outcome.skipped} missions already stored, {outcome.ran} run now ({outcome.errors} raised), "
-              f"{outcome.wall_time:.1f} s wall", file=sys.stderr)
-        _print_tables(store)
     return 0
 
 
@@ -132,6 +132,10 @@ def cmd_results(args: argparse.Namespace) -> int:
     if args.reference is not None and args.compare is None:
         print("momp: --reference needs --compare AXIS", file=sys.stderr)
         return 2
+    problem = _export_problem(args)
+    if problem:
+        print(f"momp: {problem}", file=sys.stderr)
+        return 2
     try:
         store = ResultStore(args.db, create=False)
     except StoreError as exc:
@@ -155,15 +159,39 @@ def cmd_results(args: argparse.Namespace) -> int:
             print(dumps_json([res.summary for res in cell_summaries(store)]))
         else:
             _print_tables(store)
-        if args.csv:
-            print(f"wrote {store.export_csv(args.csv)}", file=sys.stderr)
-        if args.parquet:
-            try:
+        option = ""
+        try:
+            if args.csv:
+                option = f"--csv {args.csv}"
+                print(f"wrote {store.export_csv(args.csv)}", file=sys.stderr)
+            if args.parquet:
+                option = f"--parquet {args.parquet}"
                 print(f"wrote {store.export_parquet(args.parquet)}", file=sys.stderr)
-            except StoreError as exc:
-                print(f"momp: {exc}", file=sys.stderr)
-                return 2
-        if args.export:
-            for p in export_cells(store, args.export):
-                print(f"wrote {p}", file=sys.stderr)
+            if args.export:
+                option = f"--export {args.export}"
+                for p in export_cells(store, args.export):
+                    print(f"wrote {p}", file=sys.stderr)
+        except StoreError as exc:
+            print(f"momp: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:  # checked before, but a disk can fill meanwhile; the file is not left half-written
+            print(f"momp: {option}: writing failed ({exc.strerror or exc}); nothing was written there",
+                  file=sys.stderr)
+            return 1
     return 0
+
+
+def _export_problem(args: argparse.Namespace) -> str | None:
+    """Why an export target of ``momp results`` cannot be written (None if all can), before any work."""
+    from momp_opt.cli.app import check_destination, check_output_file
+
+    for option, path in (("--csv", args.csv), ("--parquet", args.parquet)):
+        if path is not None:
+            problem = check_output_file(path, option)
+            if problem:
+                return problem
+    if args.export is not None:
+        problem = check_destination(args.export, "", force=True)
+        if problem:
+            return problem.replace("--out", "--export", 1)
+    return None

@@ -66,7 +66,7 @@ def _read_rows(path: Path) -> list[dict]:
     for r in rows:
         r["seed"] = int(r["seed"])
         r["success"] = r["success"] == "True"
-        r["final_nees"] = float(r["final_nees"])
+        r["final_nees"] = float(r["final_nees"]) if r["final_nees"] != "" else float("nan")  # NaN is written empty
     return rows
 
 

@@ -19,6 +19,7 @@ from typing import Any
 from momp_opt.config import (
     scenario_to_dict,
 )
+from momp_opt.process import stop_name, stop_status
 from momp_opt.study import executors
 from momp_opt.study.executors import EXECUTORS
 from momp_opt.study.spec import SweepSpec, mission_key
@@ -27,7 +28,17 @@ from momp_opt.study.units import MissionOutput, make_units
 
 
 class SweepInterrupted(RuntimeError):
-    """Raised when a sweep is interrupted (Ctrl-C); every finished mission is already stored."""
+    """Raised when a sweep is interrupted (Ctrl-C, SIGTERM, SIGHUP); every finished mission is already stored.
+
+    Attributes
+    ----------
+    status : int
+        The exit status a command stopping for it returns: 128 + the signal (130 for Ctrl-C).
+    """
+
+    def __init__(self, message: str, status: int = 130):
+        super().__init__(message)
+        self.status = status
 
 
 def code_version() -> str:
@@ -158,28 +169,44 @@ def _run_pending(spec: SweepSpec, db: Any, jobs: int, executor: str, scheduler: 
             rows.append(row | {"_" + k: v for k, v in out.series.items()})
         bar(len(rows))
 
+    def on_note(message: str) -> None:
+        bar(f"momp: {message}")
+
     try:
-        executors.run_units(units, jobs, executor, scheduler, on_done)
+        executors.run_units(units, jobs, executor, scheduler, on_done, on_note)
     except KeyboardInterrupt as exc:
         bar(None)
-        raise SweepInterrupted(f"interrupted after {len(rows)} of {len(pending)} pending missions; "
-                               "they are stored — rerun the same command to resume") from exc
+        if db is None:
+            kept = "nothing is stored without a results database (--db makes a run resumable)"
+        else:
+            kept = (f"those and the {len(tasks) - len(pending)} stored before are kept in {db.path} — rerun the same "
+                    "command to resume")
+        raise SweepInterrupted(f"stopped by {stop_name(exc)} after {len(rows)} of {len(pending)} pending "
+                               f"missions; {kept}", stop_status(exc)) from exc
     bar(None)
     return SweepOutcome(spec, len(tasks), len(tasks) - len(pending), len(rows), errors,
                         time.perf_counter() - started, rows)
 
 
-def _progress(progress: bool | Callable[[int, int], None], total: int) -> Callable[[int | None], None]:
-    if callable(progress):
-        return lambda done: None if done is None else progress(done, total)
-    if not progress or total == 0:
-        return lambda done: None
+def _progress(progress: bool | Callable[[int, int], None], total: int) -> Callable[[int | str | None], None]:
+    """``update(done)``: progress; ``update(None)``: close the bar; ``update(text)``: a line on stderr."""
+
+    def plain(done: int | str | None) -> None:
+        if isinstance(done, str):
+            print(done, file=sys.stderr)
+        elif done is not None and callable(progress):
+            progress(done, total)
+
+    if callable(progress) or not progress or total == 0:
+        return plain
     from tqdm import tqdm
 
     bar = tqdm(total=total, unit="mission", file=sys.stderr, dynamic_ncols=True)
 
-    def update(done: int | None) -> None:
-        if done is None:
+    def update(done: int | str | None) -> None:
+        if isinstance(done, str):
+            bar.write(done, file=sys.stderr)  # above the bar, which is redrawn below it
+        elif done is None:
             bar.close()
         else:
             bar.update(done - bar.n)

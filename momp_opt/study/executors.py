@@ -6,38 +6,167 @@ numbers, so the executor and the worker count do not change any result.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import traceback
+from collections import deque
 from collections.abc import Callable, Sequence
+from typing import Any
 
-from momp_opt.process import BLAS_THREAD_ENV, configure_process
-from momp_opt.study.units import MissionOutput, WorkUnit, execute_unit
+from momp_opt.process import BLAS_THREAD_ENV, configure_process, init_worker
+from momp_opt.study.store import WORKER_DIED
+from momp_opt.study.units import (
+    MissionOutput,
+    WorkUnit,
+    execute_unit,
+    lost_unit_outputs,
+    unit_error_outputs,
+)
 
 EXECUTORS = ("local", "dask")
 
 
 def run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: str | None,
-              on_done: Callable[[list[MissionOutput]], None]) -> None:
+              on_done: Callable[[list[MissionOutput]], None],
+              on_note: Callable[[str], None] | None = None) -> None:
     """Run ``units`` with ``executor`` on ``jobs`` workers, calling ``on_done(outputs)`` as each finishes.
 
-    ``on_done`` runs in this process (where the results store is), in completion order.
+    ``on_done`` runs in this process (where the results store is), in completion order. A unit that
+    raises outside its missions (a plugin that fails to import in a worker, say) comes back as error
+    rows for its missions; the others go on.
+
+    A local worker that dies (the out-of-memory killer, a ``kill -9``) breaks the process pool: the
+    units in flight at that moment are re-flown afterwards one at a time, each in a fresh worker, so
+    that only the unit that kills its worker alone is charged; its missions come back as error rows
+    starting with :data:`momp_opt.study.store.WORKER_DIED` (a rerun flies them again). ``on_note``
+    gets one line per such event. On Ctrl-C or SIGTERM the workers are killed before the
+    interruption propagates: nothing flies on after the command has stopped.
     """
+    note = on_note or (lambda message: None)
     if executor == "dask":
         _run_dask(units, jobs, scheduler, on_done)
         return
     if jobs == 1:
         for u in units:
-            on_done(execute_unit(u))
+            on_done(_execute_guarded(u))
         return
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    lost = _run_pool(list(units), jobs, window=jobs, on_done=on_done)
+    if not lost:
+        return
+    note(f"{_lost_reason(lost)}; re-flying the {len(lost)} unit(s) in flight one at a time, each in a fresh worker")
+    for unit, reason in _run_pool([u for u, _ in lost], 1, window=1, on_done=on_done):
+        outputs = lost_unit_outputs(unit, f"{reason}, twice: the second time flying this unit alone")
+        note(f"{reason} flying {_unit_label(unit)} alone: its {len(unit.missions)} mission(s) are recorded "
+             "as errors (a rerun flies them again)")
+        on_done(outputs)
 
-    pool = ProcessPoolExecutor(max_workers=jobs, initializer=configure_process)
+
+def _execute_guarded(unit: WorkUnit) -> list[MissionOutput]:
+    """:func:`execute_unit`, with a unit-level exception turned into error rows (in-process path)."""
     try:
-        futures = [pool.submit(execute_unit, u) for u in units]
-        for fut in as_completed(futures):
-            on_done(fut.result())
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
+        return execute_unit(unit)
+    except Exception:
+        return unit_error_outputs(unit, traceback.format_exc())
+
+
+def _run_pool(units: list[WorkUnit], jobs: int, window: int,
+              on_done: Callable[[list[MissionOutput]], None]) -> list[tuple[WorkUnit, str]]:
+    """Fly ``units`` on a process pool of ``jobs`` workers with at most ``window`` units in flight.
+
+    Returns the units that were in flight when a worker died, each with the reason; the others are
+    finished (``on_done`` called). A broken pool is replaced by a fresh one for the units not yet
+    started. Keeping the window at the worker count bounds who is in flight, hence who is suspect.
+    """
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    queue = deque(units)
+    lost: list[tuple[WorkUnit, str]] = []
+    while queue:
+        pool = ProcessPoolExecutor(max_workers=min(jobs, len(queue)), initializer=init_worker,
+                                   initargs=(os.getpid(),))
+        inflight: dict[Any, WorkUnit] = {}
+        workers: dict[int, Any] = {}
+        try:
+            broken = False
+            while (queue or inflight) and not broken:
+                while queue and len(inflight) < window:
+                    unit = queue.popleft()
+                    inflight[pool.submit(execute_unit, unit)] = unit
+                    workers.update(pool._processes or {})  # to name a dead worker's signal afterwards
+                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    unit = inflight.pop(fut)
+                    try:
+                        outputs = fut.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        inflight[fut] = unit
+                        continue
+                    except Exception as exc:  # raised outside the missions, e.g. unpicklable
+                        outputs = unit_error_outputs(unit, "".join(traceback.format_exception(exc)))
+                    on_done(outputs)
+            if broken:
+                wait(inflight)  # the pool fails the rest at once; any that finished first are kept
+                reason = _death_reason(workers)
+                for fut, unit in inflight.items():
+                    if fut.exception() is None:
+                        on_done(fut.result())
+                    else:
+                        lost.append((unit, reason))
+        except BaseException:
+            _kill_workers(pool)
+            raise
+        pool.shutdown(wait=True, cancel_futures=True)
+    return lost
+
+
+def _kill_workers(pool: Any) -> None:
+    """SIGKILL every worker of ``pool`` and reap them: they hold nothing that is not stored."""
+    procs = list((pool._processes or {}).values())
+    for proc in procs:
+        with contextlib.suppress(OSError, AttributeError, ValueError):
+            proc.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        with contextlib.suppress(OSError, AttributeError, ValueError, AssertionError):
+            proc.join(timeout=5)
+
+
+def _death_reason(workers: dict[int, Any]) -> str:
+    """``"a worker process died (SIGKILL: ...)"`` from the exit codes of the pool's workers."""
+    import signal
+
+    codes = []
+    for proc in workers.values():
+        with contextlib.suppress(OSError, AttributeError, ValueError, AssertionError):
+            proc.join(timeout=1)
+        code = getattr(proc, "exitcode", None)
+        if code not in (None, 0):
+            codes.append(code)
+    if not codes:
+        return WORKER_DIED
+    code = codes[0]
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        what = f"{name}: killed, e.g. by the out-of-memory killer" if -code == signal.SIGKILL else name
+    else:
+        what = f"exit status {code}"
+    return f"{WORKER_DIED} ({what})"
+
+
+def _lost_reason(lost: list[tuple[WorkUnit, str]]) -> str:
+    return lost[0][1]
+
+
+def _unit_label(unit: WorkUnit) -> str:
+    seeds = [seed for _, _, seed in unit.missions]
+    strategies = sorted({s for _, s, _ in unit.missions})
+    span = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {min(seeds)}-{max(seeds)}"
+    return f"{unit.scenario.name} {'/'.join(strategies)} {unit.solver} N{unit.horizon} {span}"
 
 
 SCHEDULER_TIMEOUT_S = 10

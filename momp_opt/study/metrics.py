@@ -147,8 +147,9 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
     """
     n = len(rows)
     ok = [r for r in rows if r["status"] != "error"]
-    status = np.array([r["status"] for r in ok])
-    success = np.array([bool(r["success"]) for r in ok])
+    # explicit dtypes: with every mission an error (``ok`` empty) the arrays must still be of these kinds
+    status = np.array([r["status"] for r in ok], dtype=object)
+    success = np.array([bool(r["success"]) for r in ok], dtype=bool)
     end_time = np.array([r["end_time"] for r in ok], dtype=float)
     mission_time = np.where(status == STATUS_DIVERGED, scenario.timeout, end_time)
     err = np.array([r["final_error"] for r in ok], dtype=float)
@@ -185,6 +186,7 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
         "timeout_rate": float((status == STATUS_TIMEOUT).mean()) if n_ok else float("nan"),
         "diverged": int((status == STATUS_DIVERGED).sum()),
         "errors": n - n_ok,
+        "first_error": _last_line(next((r.get("error") for r in rows if r["status"] == "error"), None)),
         "mean_final_nees": float(finite_nees.mean()) if finite_nees.size else float("nan"),
         "median_final_nees": float(np.median(finite_nees)) if finite_nees.size else float("nan"),
         # Share of 1-s time points where the run-averaged position NEES is inside its two-sided 95 %
@@ -223,8 +225,9 @@ def summarize(
     names = list(strategies)
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
-            sa = {r["seed"]: bool(r.get("success", False)) for r in by_strategy[a]}
-            sb = {r["seed"]: bool(r.get("success", False)) for r in by_strategy[b]}
+            # a mission that raised has no outcome: its seed is left out of the pairs
+            sa = {r["seed"]: bool(r.get("success", False)) for r in by_strategy[a] if r["status"] != "error"}
+            sb = {r["seed"]: bool(r.get("success", False)) for r in by_strategy[b] if r["status"] != "error"}
             common = sorted(set(sa) & set(sb))
             paired[f"{a}_vs_{b}"] = mcnemar_exact([sa[k] for k in common], [sb[k] for k in common])
     return {
@@ -252,6 +255,12 @@ def scenario_sha256(scenario: Scenario) -> str:
 def _number(value: Any) -> float:
     """A row's number as float: NaN for None (NULL in a store, a column absent from an old row) or ""."""
     return float("nan") if value is None or value == "" else float(value)
+
+
+def _last_line(text: str | None) -> str:
+    """The last non-empty line of a traceback (the exception and its message), or "" for none."""
+    lines = [line.strip() for line in (text or "").splitlines() if line.strip()]
+    return lines[-1] if lines else ""
 
 
 def _nanmedian(a: np.ndarray) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 from momp_opt.config import (
     scenario_from_dict,
 )
-from momp_opt.io import dumps_json, write_csv
+from momp_opt.io import dumps_json, write_csv, write_files
 from momp_opt.registry import STRATEGIES
 from momp_opt.study.metrics import consistency_series, summarize
 from momp_opt.study.spec import safe_name
@@ -52,12 +52,14 @@ class MonteCarloResult:
         ``consistency.npz`` holds, per strategy and statistic, a (runs, time) array (NaN after a
         mission ended) and the time axis ``t``, for NEES-over-time plots.
         """
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(dumps_json(self.summary))
-        write_csv(out / "runs.csv", self.rows, columns=RUN_COLUMNS)
-        np.savez_compressed(out / "consistency.npz", **consistency_series(self.rows))
-        return out
+        summary = dumps_json(self.summary)
+        series = consistency_series(self.rows)
+        # all three or none: a failed write (full disk) leaves no partial results in out_dir
+        return write_files(out_dir, {
+            "summary.json": lambda p: p.write_text(summary),
+            "runs.csv": lambda p: write_csv(p, self.rows, columns=RUN_COLUMNS),
+            "consistency.npz": lambda p: np.savez_compressed(p, **series),
+        })
 
 
 class ResultsError(ValueError):
@@ -87,9 +89,14 @@ def read_summary(path: str | Path) -> dict[str, Any]:
         raise ResultsError(f"{p}: cannot be read ({exc})") from exc
     except json.JSONDecodeError as exc:
         raise ResultsError(f"{p}: not valid JSON, truncated or corrupt ({exc.msg} at line {exc.lineno})") from exc
+    except RecursionError:  # the decoder recurses per nesting level; no summary nests more than 4
+        raise ResultsError(f"{p}: not a momp-opt summary (arrays or objects nested too deeply to read)") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("strategies"), dict):
         raise ResultsError(f"{p}: not a momp-opt summary (no 'strategies' table)")
-    doc["strategies"] = _nan_for_null(doc["strategies"])
+    try:
+        doc["strategies"] = _nan_for_null(doc["strategies"])
+    except RecursionError:  # nested just shallowly enough for the decoder, not for the recursion here
+        raise ResultsError(f"{p}: not a momp-opt summary (field 'strategies' nests too deeply)") from None
     if doc.get("wall_time_s", 0.0) is None:
         doc["wall_time_s"] = float("nan")
     return doc

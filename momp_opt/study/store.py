@@ -30,19 +30,22 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import io
 import json
 import os
 import socket
 import sqlite3
 import time
+import urllib.parse
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from momp_opt.io import write_csv
+from momp_opt.io import write_csv, write_file
+from momp_opt.process import keep_from_workers, release_from_workers
 
 FORMAT_NAME = "momp-opt-results"
 SCHEMA_VERSION = 1
@@ -64,6 +67,10 @@ ADDED_COLUMNS: tuple[str, ...] = ("declared_success", "certified_radius", "reach
                                    "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
                                    "replan_median_ms")
 _BOOL_COLUMNS = ("declared", "success", "declared_success")
+#: How the error of a mission lost with its worker process starts. Such a row is not a result of the
+#: mission (it may fly fine with more memory), so a rerun flies it again and replaces the row.
+WORKER_DIED = "worker process died"
+_LOST_ROW = f"status = 'error' AND error LIKE '{WORKER_DIED}%'"  # SQL condition of such a row
 
 
 class StoreError(RuntimeError):
@@ -81,6 +88,22 @@ def _decode_arrays(blob: bytes | None) -> dict[str, np.ndarray]:
         return {}
     with np.load(io.BytesIO(blob)) as z:
         return {k: z[k] for k in z.files}
+
+
+def _sqlite_errors(method: Callable) -> Callable:
+    """Turn an ``sqlite3.Error`` of a store method into one :class:`StoreError` line naming the database.
+
+    A full disk may first show as "disk I/O error" on a read (SQLite cannot extend its WAL index).
+    """
+
+    @functools.wraps(method)
+    def wrapper(self: ResultStore, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.Error as exc:
+            raise StoreError(_sqlite_problem(self.path, exc)) from exc
+
+    return wrapper
 
 
 class ResultStore:
@@ -112,21 +135,50 @@ class ResultStore:
             _check_sqlite_header(self.path, writing=create)
         if create:
             _check_writable(self.path)
+        if not create:
+            self._open_for_reading()
+            return
         try:
             self._conn = sqlite3.connect(str(self.path), timeout=60.0)
         except sqlite3.Error as exc:
             raise StoreError(_sqlite_problem(self.path, exc)) from exc
         try:
-            if create:
-                self._open_for_writing(fresh)
-            else:
-                self._check_schema()
+            self._open_for_writing(fresh)
         except sqlite3.DatabaseError as exc:
             self._conn.close()
             raise StoreError(_sqlite_problem(self.path, exc)) from exc
         except StoreError:
             self._conn.close()
             raise
+
+    def _open_for_reading(self) -> None:
+        """Open read-only (``mode=ro``): a reader never creates, changes or locks out anything.
+
+        A database in WAL mode needs its ``-shm`` index, which SQLite cannot create on a read-only
+        filesystem or a full disk ("unable to open database file", "disk I/O error"). There nobody
+        can be writing the file either, so it is then read as immutable.
+        """
+        uri = f"file:{urllib.parse.quote(str(self.path.resolve()))}"
+        problem: sqlite3.Error | None = None
+        for mode in ("?mode=ro", "?mode=ro&immutable=1"):
+            try:
+                self._conn = sqlite3.connect(uri + mode, uri=True, timeout=60.0)
+            except sqlite3.Error as exc:
+                problem = exc
+                continue
+            try:
+                self._check_schema()
+                return
+            except StoreError:
+                self._conn.close()
+                raise
+            except sqlite3.OperationalError as exc:  # the -shm index could not be made: try immutable
+                self._conn.close()
+                problem = exc
+            except sqlite3.DatabaseError as exc:
+                self._conn.close()
+                raise StoreError(_sqlite_problem(self.path, exc)) from exc
+        raise StoreError(_sqlite_problem(self.path, problem)) from problem
 
     # ------------------------------------------------------------------ schema
 
@@ -187,15 +239,15 @@ class ResultStore:
             fh = open(lock_path, "a+")
         except OSError as exc:
             raise StoreError(f"cannot create the lock file {str(lock_path)!r}: {exc.strerror}") from exc
+        keep_from_workers(fh.fileno())  # a forked worker closes it: the lock ends with this process
         try:
             try:
                 fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 fh.seek(0)
-                holder = fh.read().strip() or "another process"
                 if on_wait is not None:
-                    on_wait(f"{self.path} is being written by {holder}; waiting for it to finish "
-                            "(its missions will then be skipped here)")
+                    on_wait(f"{self.path} is being written by {_describe_holder(fh.read().strip(), lock_path)}; "
+                            "waiting for it to finish (its missions will then be skipped here)")
                 fcntl.flock(fh, fcntl.LOCK_EX)
             fh.seek(0)
             fh.truncate()
@@ -203,6 +255,7 @@ class ResultStore:
             fh.flush()
             yield
         finally:
+            release_from_workers(fh.fileno())
             fh.close()
 
     def _refusal(self) -> str:
@@ -247,6 +300,7 @@ class ResultStore:
 
     # ------------------------------------------------------------------ writing
 
+    @_sqlite_errors
     def add_cell(self, config_hash: str, *, sweep: str, label: str, solver: str, horizon: int, estimator: str,
                  scenario: str, environment: int | None, raw_config: Mapping[str, Any], source: str = "") -> None:
         """Record a sweep cell (idempotent: an existing ``config_hash`` is kept)."""
@@ -281,6 +335,8 @@ class ResultStore:
         blob = _encode_arrays(series) if series else None
         try:
             with self._conn:
+                # a mission lost with its worker is not a result: a rerun's row replaces it
+                self._conn.execute(f"DELETE FROM missions WHERE key = ? AND {_LOST_ROW}", (key,))
                 cur = self._conn.execute(
                     f"INSERT OR IGNORE INTO missions (key, {', '.join(MISSION_COLUMNS)}, series) "
                     f"VALUES ({', '.join('?' * (len(MISSION_COLUMNS) + 2))})",
@@ -291,24 +347,36 @@ class ResultStore:
                     self._conn.execute("INSERT OR REPLACE INTO trajectories VALUES (?, ?)",
                                        (key, _encode_arrays(record)))
         except sqlite3.Error as exc:
-            raise StoreError(f"{_sqlite_problem(self.path, exc)}; mission {key} was not stored, the "
-                             f"{self.count()} stored before it are kept — rerun to resume") from exc
+            try:
+                kept = f"the {self.count()} stored before it are kept"
+            except StoreError:  # the same fault may refuse the count too
+                kept = "those stored before it are kept"
+            raise StoreError(f"{_sqlite_problem(self.path, exc)}; mission {key} was not stored, {kept} — "
+                             "rerun to resume") from exc
         return inserted
 
     # ------------------------------------------------------------------ reading
 
+    @_sqlite_errors
     def completed_keys(self) -> set[str]:
-        """Keys of every stored mission (errors included: a raising mission is not retried)."""
-        return {r[0] for r in self._conn.execute("SELECT key FROM missions")}
+        """Keys of every stored mission (errors included: a raising mission is not retried).
 
+        Missions lost with their worker process (:data:`WORKER_DIED`) are left
+        out: they did not fail, they were not flown to the end, so a rerun flies them again.
+        """
+        return {r[0] for r in self._conn.execute(f"SELECT key FROM missions WHERE NOT ({_LOST_ROW})")}
+
+    @_sqlite_errors
     def code_versions(self) -> set[str]:
         """Distinct code versions of the stored missions."""
         return {r[0] for r in self._conn.execute("SELECT DISTINCT code_version FROM missions") if r[0] is not None}
 
+    @_sqlite_errors
     def count(self) -> int:
         """Number of stored missions."""
         return int(self._conn.execute("SELECT COUNT(*) FROM missions").fetchone()[0])
 
+    @_sqlite_errors
     def cells(self) -> list[dict[str, Any]]:
         """Every cell, in insertion order, with its raw config decoded."""
         cur = self._conn.execute("SELECT * FROM cells ORDER BY rowid")
@@ -320,6 +388,7 @@ class ResultStore:
             out.append(d)
         return out
 
+    @_sqlite_errors
     def missions(self, cell: str | None = None, series: bool = False) -> list[dict[str, Any]]:
         """Mission rows, ordered by (cell, seed, strategy, id).
 
@@ -348,6 +417,7 @@ class ResultStore:
             rows.append(d)
         return rows
 
+    @_sqlite_errors
     def trajectory(self, key: str) -> dict[str, np.ndarray] | None:
         """The stored per-step record of mission ``key``, or None."""
         r = self._conn.execute("SELECT record FROM trajectories WHERE key = ?", (key,)).fetchone()
@@ -356,11 +426,9 @@ class ResultStore:
     # ------------------------------------------------------------------ export
 
     def export_csv(self, path: str | Path) -> Path:
-        """All mission rows (no blobs) to CSV."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        write_csv(p, self.missions(), columns=["key", *MISSION_COLUMNS])
-        return p
+        """All mission rows (no blobs) to CSV, whole or not at all (:func:`momp_opt.io.write_file`)."""
+        rows = self.missions()
+        return write_file(path, lambda p: write_csv(p, rows, columns=["key", *MISSION_COLUMNS]))
 
     def export_parquet(self, path: str | Path) -> Path:
         """All mission rows (no blobs) to Parquet (needs ``pyarrow``: ``pip install momp-opt[parquet]``)."""
@@ -372,10 +440,7 @@ class ResultStore:
         rows = self.missions()
         columns = ["key", *MISSION_COLUMNS]
         table = pa.table({c: [r[c] for r in rows] for c in columns})
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(table, p)
-        return p
+        return write_file(path, lambda p: pq.write_table(table, p))
 
 
 def _sql_value(v: Any) -> Any:
@@ -384,6 +449,49 @@ def _sql_value(v: Any) -> Any:
     if isinstance(v, bool):
         return int(v)
     return v
+
+
+def _describe_holder(written: str, lock_path: Path) -> str:
+    """Who holds the writer lock: the line its holder wrote, checked against the processes alive.
+
+    A holder that has exited cannot hold a ``flock``; if the lock is taken anyway, the processes that
+    keep it (orphaned workers of a killed sweep of an older momp-opt, which kept the descriptor) are
+    found in ``/proc`` and named, so the user knows what to stop.
+    """
+    parts = written.split()
+    holder = written or "another process"
+    if len(parts) >= 4 and parts[0] == "pid" and parts[1].isdigit() and parts[3] == socket.gethostname():
+        pid = int(parts[1])
+        if not _alive(pid):
+            keepers = [p for p in _processes_with_open(lock_path) if p != os.getpid()]
+            listed = ", ".join(map(str, keepers)) if keepers else "unknown processes"
+            holder = (f"processes {listed}, left running by pid {pid} which has exited "
+                      f"(stop them with kill {' '.join(map(str, keepers))})" if keepers else
+                      f"{listed} (pid {pid}, which wrote the lock, has exited)")
+    return holder
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _processes_with_open(path: Path) -> list[int]:
+    """PIDs of the processes with ``path`` open (Linux ``/proc``; empty elsewhere or if unreadable)."""
+    target = str(path.resolve())
+    found = []
+    for entry in Path("/proc").glob("[0-9]*"):
+        try:
+            if any(os.readlink(fd) == target for fd in (entry / "fd").iterdir()):
+                found.append(int(entry.name))
+        except OSError:
+            continue
+    return sorted(found)
 
 
 def _check_sqlite_header(path: Path, writing: bool = True) -> None:
@@ -419,6 +527,8 @@ def _sqlite_problem(path: Path, exc: sqlite3.Error) -> str:
         return f"results database {str(path)!r} is read-only ({text}); choose another --db"
     if "disk is full" in text or "database or disk is full" in text:
         return f"results database {str(path)!r}: the disk is full ({text})"
+    if "disk I/O error" in text:
+        return f"results database {str(path)!r}: {text} (is the disk full?)"
     if "unable to open" in text:
         return f"results database {str(path)!r} cannot be opened ({text})"
     return f"{str(path)!r} is not a readable SQLite database: {text}"

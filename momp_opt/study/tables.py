@@ -33,15 +33,21 @@ def format_table(summary: dict[str, Any]) -> str:
     for name, m in summary["strategies"].items():
         lo, hi = m["success_ci95"]
         lines.append(
-            f"{LABELS.get(name, name):<{w}}{m['mean_time_s']:>9.2f}{m['frmse_m']:>11.2f}{m['frmsd_m']:>11.2f}"
-            f"{100 * m['success_rate']:>13.1f}{f'[{100 * lo:.1f}, {100 * hi:.1f}]':>15}"
-            f"{100 * m['declared_rate']:>9.1f}%{_pct(m['declared_precision']):>10}"
-            f"{100 * m['timeout_rate']:>8.1f}%{m['diverged']:>9d}{m['median_final_nees']:>9.2f}"
+            f"{LABELS.get(name, name):<{w}}{_metres(m['mean_time_s']):>9}{_metres(m['frmse_m']):>11}"
+            f"{_metres(m['frmsd_m']):>11}{_pct_plain(m['success_rate']):>13}{_interval([lo, hi]):>15}"
+            f"{_pct(m['declared_rate']):>10}{_pct(m['declared_precision']):>10}"
+            f"{_pct(m['timeout_rate']):>9}{m['diverged']:>9d}{_metres(m['median_final_nees']):>9}"
             f"{_pct(m.get('nees_in_band_fraction', float('nan'))):>13}"
         )
     lines.append("")
+    failed = {n: m for n, m in summary["strategies"].items() if m.get("errors")}
+    if failed:
+        lines.append("Missions that raised (rows with status 'error' and their traceback; the metrics above leave "
+                     "them out): " + "; ".join(f"{LABELS.get(n, n)} {m['errors']} of {m['runs']}"
+                                                + (f" ({m['first_error']})" if m.get("first_error") else "")
+                                                for n, m in failed.items()))
     lines.append("FRMSE / FRMSD without the missions ending more than 1 km off (lost): "
-                 + "; ".join(f"{LABELS.get(n, n)} {m['frmse_m_excl_lost']:.1f} / {m['frmsd_m_excl_lost']:.1f} m "
+                 + "; ".join(f"{LABELS.get(n, n)} {_one(m['frmse_m_excl_lost'])} / {_one(m['frmsd_m_excl_lost'])} m "
                              f"({m['lost']} lost)" for n, m in summary["strategies"].items()))
     if any(not np.isfinite(m.get("nees_in_band_fraction", float("nan"))) for m in summary["strategies"].values()):
         lines.append("NEES in band: the share of time steps whose NEES averaged over the missions lies in its 95 % "
@@ -99,3 +105,7 @@ def _metres(x: float | None) -> str:
 
 def _pct(x: float) -> str:
     return "  -" if not np.isfinite(x) else f"{100 * x:.1f}%"
+
+
+def _one(x: float | None) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.1f}"

@@ -22,6 +22,7 @@ from momp_opt.models import SystemModel
 from momp_opt.registry import load_plugins
 from momp_opt.solvers.base import make_planner
 from momp_opt.study.spec import SERIES_KEYS, SERIES_STRIDE, Cell, SweepSpec, mission_key
+from momp_opt.study.store import WORKER_DIED
 
 
 @dataclass(frozen=True)
@@ -57,10 +58,24 @@ def _output(key: str, result: Any, solver: str, horizon: int, trajectories: bool
     return MissionOutput(key, row, series, record)
 
 
-def _error_output(key: str, strategy: str, seed: int, solver: str, horizon: int) -> MissionOutput:
+def _error_output(key: str, strategy: str, seed: int, solver: str, horizon: int,
+                  error: str | None = None) -> MissionOutput:
     row = {"seed": seed, "strategy": strategy, "solver": solver, "horizon": horizon, "status": "error",
-           "error": traceback.format_exc()}
+           "error": traceback.format_exc() if error is None else error}
     return MissionOutput(key, row, {})
+
+
+def unit_error_outputs(unit: WorkUnit, error: str) -> list[MissionOutput]:
+    """Error rows (status ``error``, text ``error``) for every mission of ``unit``."""
+    return [_error_output(key, strategy, seed, unit.solver, unit.horizon, error)
+            for key, strategy, seed in unit.missions]
+
+
+def lost_unit_outputs(unit: WorkUnit, reason: str) -> list[MissionOutput]:
+    """Error rows for the missions of a unit whose worker process died; ``reason`` starts with :data:`WORKER_DIED`."""
+    if not reason.startswith(WORKER_DIED):
+        raise ValueError(f"reason: must start with {WORKER_DIED!r}, got {reason!r}")
+    return unit_error_outputs(unit, reason)
 
 
 def execute_unit(unit: WorkUnit) -> list[MissionOutput]:
