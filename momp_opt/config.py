@@ -59,6 +59,16 @@ LONG_HORIZON_TRANSCRIPTIONS = ("multiple", "single")
 MAX_GRID_CANDIDATES = 50_000
 # Seeds are stored as SQLite INTEGERs (signed 64 bit).
 MAX_SEED = 2**63 - 1
+# Unknown SOPs of one scenario (the ``[[sop]]`` array, and a family's ``n_sops``). The estimated
+# state has 6 + 4m entries and every step updates its (6 + 4m)^2 covariance, so a step costs O(m^3):
+# 64 SOPs (a 262-state filter) is sixteen times the largest family studied (n_sops = [1, 4]).
+MAX_SOPS = 64
+# A mission draws its noise for every step up to the timeout and allocates its per-step series and
+# record before it starts (mission_memory_bytes); a timeout whose arrays exceed this is refused on
+# load instead of failing in the allocation. 64 MiB is 13,500 s of paper_sim (T = 0.1 s, three
+# SOPs), four times the longest timeouts studied (3,000 s); a lockstep batch holds up to
+# batch_size missions' noise at once.
+MAX_MISSION_BYTES = 64 * 2**20
 
 
 FILE_FIELD = "<file>"  # ConfigError.field_path of a file that cannot be read as TOML at all
@@ -622,7 +632,11 @@ def _check_keys(table: Any, allowed: set[str], path: str) -> None:
 def _real(value: Any, path: str, *, positive: bool = False, nonnegative: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(path, "must be a number", value)
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # a TOML integer beyond any float, e.g. 10**400 (not shown: it may be very long)
+        raise ConfigError(path, f"must be finite (an integer of {len(str(abs(value))):,} digits is beyond any "
+                          "floating-point number)") from None
     if not math.isfinite(x):
         raise ConfigError(path, "must be finite", value)
     if positive and x <= 0:
@@ -630,6 +644,77 @@ def _real(value: Any, path: str, *, positive: bool = False, nonnegative: bool = 
     if nonnegative and x < 0:
         raise ConfigError(path, "must be non-negative", value)
     return x
+
+
+def mission_memory_bytes(n_steps: int, n_sops: int) -> int:
+    """Bytes one mission allocates before its first step, for ``n_steps`` steps and ``n_sops`` SOPs.
+
+    What :func:`momp_opt.mission.run_mission` draws and allocates up front, all float64: the
+    process noise (K, 8 + 2m) and measurement noise (K + 1, m + 1) of
+    :class:`momp_opt.mission.truth.MissionNoise`, the three NEES / NIS series (K + 1,) and the
+    per-step record (K + 1 rows of 23 + 6m numbers and a bool,
+    :func:`momp_opt.mission.record.allocate_record`). The lockstep engine holds two copies of the
+    noise but no record, which is less for every m.
+
+    Parameters
+    ----------
+    n_steps : int
+        K, the timeout in steps (:attr:`Scenario.n_steps`).
+    n_sops : int
+        m, the number of unknown SOPs.
+
+    Returns
+    -------
+    int
+    """
+    K, m = int(n_steps), int(n_sops)
+    noise = 8 * (K * (8 + 2 * m) + (K + 1) * (m + 1))
+    series = 8 * 3 * (K + 1)
+    record = (K + 1) * (8 * (23 + 6 * m) + 1)
+    return noise + series + record
+
+
+def _bytes(n: float) -> str:
+    if not math.isfinite(n):
+        return "an unbounded amount"
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20)):
+        if n >= size:
+            return f"{n / size:,.1f}".removesuffix(".0") + f" {unit}"
+    return f"{n / 2**10:,.1f}".removesuffix(".0") + " KiB"
+
+
+def check_mission_memory(T: float, timeout: float, n_sops: int, path: str = "scenario.timeout",
+                         value: Any = dataclasses.MISSING) -> None:
+    """Refuse a timeout whose pre-allocated arrays (:func:`mission_memory_bytes`) exceed :data:`MAX_MISSION_BYTES`.
+
+    Parameters
+    ----------
+    T, timeout : float
+        Sampling interval and timeout (s); the mission has ``round(timeout / T)`` steps.
+    n_sops : int
+        Unknown SOPs of the scenario (the largest a family draws, for a family).
+    path : str
+        Field the error names.
+    value : Any, optional
+        Value the error shows (default: ``timeout``).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``path``, the value, the memory needed and the largest accepted timeout.
+    """
+    ratio = timeout / T  # inf for e.g. T = 1e-300, timeout = 1e300: refused like any other excess
+    steps = int(round(ratio)) if math.isfinite(ratio) else None
+    need = math.inf if steps is None else mission_memory_bytes(steps, n_sops)
+    if need <= MAX_MISSION_BYTES:
+        return
+    per_step = mission_memory_bytes(1, n_sops) - mission_memory_bytes(0, n_sops)
+    largest = (MAX_MISSION_BYTES - mission_memory_bytes(0, n_sops)) // per_step
+    shown = "over 1e308" if steps is None else f"{steps:,}"
+    raise ConfigError(path, f"{shown} steps of T = {T:g} s would make one mission with {n_sops} unknown SOPs "
+                      f"allocate {_bytes(need)} of noise and records before its first step (limit "
+                      f"{_bytes(MAX_MISSION_BYTES)}); the largest accepted timeout for this scenario is "
+                      f"{largest * T:,.6g} s", timeout if value is dataclasses.MISSING else value)
 
 
 def _integer(value: Any, path: str, minimum: int) -> int:
@@ -980,6 +1065,10 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
         raise ConfigError("sop", "must be an array of tables ([[sop]])", sop_tables)
     if len(sop_tables) < 1:
         raise ConfigError("sop", "at least one unknown SOP is required", sop_tables)
+    if len(sop_tables) > MAX_SOPS:
+        raise ConfigError("sop", f"{len(sop_tables)} unknown SOPs; at most {MAX_SOPS} (every step updates a "
+                          "(6 + 4m)^2 covariance)", len(sop_tables))
+    check_mission_memory(T, timeout, len(sop_tables))
 
     anchor_table = _take(raw, "anchor", "")
     return Scenario(
@@ -1049,6 +1138,66 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(FILE_FIELD, f"not valid TOML: {exc}", str(p)) from exc
+    except RecursionError:  # tomllib parses nested arrays recursively: a few hundred levels exhaust the stack
+        depth, line, key = deepest_nesting(text)
+        where = f"line {line}" + (f" ({key})" if key else "")
+        raise ConfigError(FILE_FIELD, f"{where}: arrays or inline tables nested {depth:,} levels deep, too deep to "
+                          "read (no field nests more than 3)", str(p)) from None
+
+
+def deepest_nesting(text: str) -> tuple[int, int, str]:
+    """Where a TOML document's arrays and inline tables nest deepest, for the error of a document too deep to parse.
+
+    A plain scan of the brackets outside strings and comments (so it never recurses).
+
+    Parameters
+    ----------
+    text : str
+        A TOML document (or a single TOML value).
+
+    Returns
+    -------
+    depth : int
+        The deepest nesting of ``[``/``{`` within one value (a table header counts 1).
+    line : int
+        The 1-based line where that depth is first reached.
+    key : str
+        The dotted key of the value there (its ``[table]`` header and key), or ``""`` if none is found.
+    """
+    depth = best = 0
+    line = best_line = 1
+    table = key = best_key = ""
+    line_start, i, n = 0, 0, len(text)
+    while i < n:
+        c = text[i]
+        if c == "\n":
+            line, line_start = line + 1, i + 1
+        elif c == "#":
+            end = text.find("\n", i)
+            i = n if end < 0 else end
+            continue
+        elif c in "\"'":
+            quote = c * 3 if text.startswith(c * 3, i) else c
+            j = i + len(quote)
+            while j < n and not text.startswith(quote, j):
+                j += 2 if c == '"' and text[j] == "\\" else 1
+            line += text.count("\n", i, j)
+            i = j + len(quote)
+            continue
+        elif c in "[{":
+            if depth == 0 and c == "[" and not text[line_start:i].strip():  # a [table] or [[table]] header
+                end = text.find("\n", i)
+                table, key = text[i:n if end < 0 else end].split("#")[0].strip().strip("[]").strip(), ""
+            depth += 1
+            if depth > best:
+                best, best_line, best_key = depth, line, key
+        elif c in "]}":
+            depth = max(depth - 1, 0)
+        elif c == "=" and depth == 0:
+            key = text[line_start:i].strip()
+            key = f"{table}.{key}" if table else key
+        i += 1
+    return best, best_line, best_key
 
 
 SCENARIO_TABLES = ("scenario", "mission", "uav", "anchor", "planner", "estimator", "stopping")
@@ -1081,13 +1230,17 @@ def set_field(doc: dict[str, Any], dotted: str, value: Any, where: str | None = 
         raise ConfigError(where, "must be <table>.<field>, e.g. planner.stop_inflation")
     if head == "sop" or head.startswith("sop["):
         sops = doc.get("sop", [])
+        if not isinstance(sops, list) or not all(isinstance(t, dict) for t in sops):
+            raise ConfigError("sop", "must be an array of tables ([[sop]])", type(sops).__name__)
         if head == "sop":
             targets = sops
         else:
-            try:
-                targets = [sops[int(head[4:-1])]]
-            except (ValueError, IndexError) as exc:
-                raise ConfigError(where, f"no such SOP (the scenario has {len(sops)})") from exc
+            index = head[4:-1].strip()
+            # digits only: Python would read sop[-1] as the last SOP, and the index names a position
+            if not head.endswith("]") or not (index.isascii() and index.isdigit()) or int(index) >= len(sops):
+                valid = f"sop[0] to sop[{len(sops) - 1}]" if sops else "none"
+                raise ConfigError(where, f"no such SOP {head}: the scenario has {len(sops)} ({valid})")
+            targets = [sops[int(index)]]
         for t in targets:
             t[key] = value
         return
@@ -1110,6 +1263,9 @@ def parse_assignment(text: str) -> tuple[str, Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:  # see load_toml; the value itself is not shown (it may be megabytes)
+        raise ConfigError(f"--set {dotted}", f"the value nests arrays {deepest_nesting(raw)[0]:,} levels deep, too "
+                          "deep to read (no field nests more than 3)") from None
     return dotted, value
 
 

@@ -348,3 +348,64 @@ def test_paper_experiment_matches_table_III():
 def test_stop_inflation_below_one(raw, value):
     raw["planner"]["stop_inflation"] = value
     _expect_error(raw, "planner.stop_inflation")
+
+
+# ----------------------------------------------------------------------------- stated size limits
+
+
+@pytest.mark.parametrize("m", [1, 3, 7])
+def test_mission_memory_bytes_counts_what_a_mission_allocates(m):
+    """The bound's arithmetic is the arrays run_mission draws and allocates before its first step."""
+    from momp_opt.config import mission_memory_bytes
+    from momp_opt.mission.record import allocate_record
+    from momp_opt.mission.truth import MissionNoise
+
+    raw = load_raw()
+    raw["sop"] = [dict(raw["sop"][j % 3]) for j in range(m)]
+    raw["scenario"]["timeout"] = 3.0
+    sc = scenario_from_dict(raw)
+    K = sc.n_steps
+    noise = MissionNoise.from_seed(0, sc)
+    rec = allocate_record(K + 1, m)
+    allocated = (noise.process.nbytes + noise.measurement.nbytes + 3 * 8 * (K + 1)
+                 + sum(getattr(rec, f).nbytes for f in rec.__dataclass_fields__))
+    assert mission_memory_bytes(K, m) == allocated
+
+
+def test_largest_timeout_stated_is_accepted_and_one_step_more_is_not(raw):
+    from momp_opt.config import MAX_MISSION_BYTES, mission_memory_bytes
+
+    raw["scenario"]["timeout"] = 1e6
+    with pytest.raises(ConfigError, match="scenario.timeout") as info:
+        scenario_from_dict(raw)
+    largest = float(str(info.value).split("timeout for this scenario is ")[1].split(" s")[0].replace(",", ""))
+    raw["scenario"]["timeout"] = largest
+    sc = scenario_from_dict(raw)
+    assert mission_memory_bytes(sc.n_steps, sc.n_sops) <= MAX_MISSION_BYTES
+    assert sc.timeout >= 3000.0  # the studies' longest timeouts stay well inside the bound
+    raw["scenario"]["timeout"] = largest + sc.T
+    _expect_error(raw, "scenario.timeout", contains="MiB of noise and records")
+
+
+def test_too_many_sops(raw):
+    from momp_opt.config import MAX_SOPS
+
+    raw["sop"] = [dict(raw["sop"][0], name=f"s{j}") for j in range(MAX_SOPS)]
+    assert scenario_from_dict(raw).n_sops == MAX_SOPS
+    raw["sop"].append(dict(raw["sop"][0], name="one-more"))
+    _expect_error(raw, "sop", contains=f"at most {MAX_SOPS}")
+
+
+def test_deepest_nesting_skips_strings_and_comments():
+    from momp_opt.config import deepest_nesting
+
+    text = 'a = "[[[[" # [[[[\n[t]\nb = [[1, \'[[[\'], {x = [2]}]\nc = """\n[[[[[\n"""\n'
+    assert deepest_nesting(text) == (3, 3, "t.b")
+
+
+@pytest.mark.parametrize("head", ["sop[-1]", "sop[3]", "sop[x]", "sop[1", "sop[\uff11]"])
+def test_set_field_refuses_sop_indices_outside_the_list(head):
+    from momp_opt.config import set_field
+
+    with pytest.raises(ConfigError, match=r"sop\[0\] to sop\[2\]"):
+        set_field(load_raw(), f"{head}.measurement_variance", 1.0)

@@ -147,12 +147,27 @@ def test_family_environments_reproducible_and_in_range():
     [({"n_sops": [3, 2]}, "family.n_sops"), ({"environments": 0}, "family.environments"),
      ({"waypoint_distance": [-1.0, 5.0]}, "family.waypoint_distance"), ({"sop_region": {"x": [0, 1]}},
                                                                          "family.sop_region"),
-     ({"colour": 1}, "family.colour")],
+     ({"colour": 1}, "family.colour"), ({"environments": 10_001}, "family.environments"),
+     ({"n_sops": [1, 65]}, "family.n_sops"), ({"n_sops": [True, 2]}, "family.n_sops")],
 )
 def test_bad_family_fields_are_named(change, field):
     with pytest.raises(ConfigError) as info:
         family_from_dict({**FAMILY, **change})
     assert info.value.field_path == field
+
+
+def test_cells_are_counted_as_a_product_before_any_is_built(monkeypatch):
+    """The limit counts the axes (solver x horizon pairs the expansion keeps) without validating a cell."""
+    from momp_opt.study import spec as spec_module
+
+    built = []
+    monkeypatch.setattr(spec_module, "Cell", lambda *a, **k: built.append(a))
+    vary = {"planner": {"stop_inflation": [1.0 + i / 100 for i in range(50)]}}
+    with pytest.raises(ConfigError, match=r"= 10,050 cells, more than the limit of 10,000") as info:
+        sweep_from_dict(_doc(vary=vary, solvers=["grid", "sqp"], horizons=[1, 2]) | {"family": FAMILY | {
+            "environments": 67}})  # 50 values x 67 environments x 3 pairs (grid N1, sqp N1, sqp N2)
+    assert "sweep.solvers x sweep.horizons (3)" in str(info.value) and not built
+    assert info.value.field_path == "family.environments"  # the axis with the most values
 
 
 def test_sweep_over_a_family_has_one_cell_per_environment():

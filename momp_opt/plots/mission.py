@@ -162,6 +162,9 @@ def load_run(path: str | Path) -> MissionResult | StepRecord:
         raise ResultsError(f"{meta}: unreadable ({exc})") from exc
     except json.JSONDecodeError as exc:
         raise ResultsError(f"{meta}: not valid JSON, truncated? ({exc})") from exc
+    except RecursionError:  # the decoder recurses per nesting level; a mission.json is one flat table
+        raise ResultsError(f"{meta}: not a table of mission fields (arrays or objects nested too deeply to read)") \
+            from None
     if not isinstance(row, dict):
         raise ResultsError(f"{meta}: not a table")
     absent = [k for k in _MISSION_FIELDS if k not in row]

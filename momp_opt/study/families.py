@@ -27,7 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from momp_opt.config import ConfigError, Scenario, scenario_from_dict, scenario_to_dict
+from momp_opt.config import MAX_SOPS, ConfigError, Scenario, scenario_from_dict, scenario_to_dict
+
+# Environments of one family: each is a scenario validated (and, in a sweep, a cell hashed) up front,
+# about 1 ms apiece, so 10,000 is 10 s of validation and 500 times the families studied (20).
+MAX_ENVIRONMENTS = 10_000
 
 _RANGE_FIELDS = ("waypoint_distance", "uav_prior_scale", "sop_prior_scale", "measurement_variance")
 
@@ -126,15 +130,18 @@ def family_from_dict(table: Mapping[str, Any], path: str = "family") -> FamilySp
         if key not in table:
             raise ConfigError(f"{path}.{key}", "is required")
     environments = table["environments"]
-    if not isinstance(environments, int) or isinstance(environments, bool) or environments < 1:
-        raise ConfigError(f"{path}.environments", "must be a positive integer", environments)
+    if not isinstance(environments, int) or isinstance(environments, bool) or not 1 <= environments <= MAX_ENVIRONMENTS:
+        raise ConfigError(f"{path}.environments", f"must be an integer in [1, {MAX_ENVIRONMENTS:,}]", environments)
     seed = table.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"{path}.seed", "must be a non-negative integer", seed)
     n_sops = table["n_sops"]
-    if (not isinstance(n_sops, list) or len(n_sops) != 2 or not all(isinstance(v, int) for v in n_sops)
-            or not 1 <= n_sops[0] <= n_sops[1]):
-        raise ConfigError(f"{path}.n_sops", "must be [min, max] integers with 1 <= min <= max", n_sops)
+    if (not isinstance(n_sops, list) or len(n_sops) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in n_sops)
+            or not 1 <= n_sops[0] <= n_sops[1] <= MAX_SOPS):
+        # the scenario's own bound on its [[sop]] array: every drawn environment must pass it too
+        raise ConfigError(f"{path}.n_sops", f"must be [min, max] integers with 1 <= min <= max <= {MAX_SOPS} (the "
+                          "most unknown SOPs a scenario may have)", n_sops)
     region = table["sop_region"]
     if not isinstance(region, Mapping) or set(region) != {"x", "y"}:
         raise ConfigError(f"{path}.sop_region", "must be a table {x = [min, max], y = [min, max]}", region)

@@ -14,6 +14,7 @@ import copy
 import hashlib
 import itertools
 import json
+import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from momp_opt.config import (
     STRATEGY_NAMES,
     ConfigError,
     Scenario,
+    check_mission_memory,
     load_toml,
     scenario_from_dict,
     scenario_to_dict,
@@ -48,6 +50,11 @@ DEFAULT_BATCH_SIZE = 100  # lockstep missions per unit: 0.35-0.4 ms per mission-
 
 # A sweep's seeds are held in memory as a list; a million per sweep is far beyond any published study.
 MAX_SEEDS_PER_SWEEP = 1_000_000
+
+# Every cell is a scenario validated and hashed before any mission runs, about 1 ms apiece: 10,000
+# cells is 10 s of validation, 250 times the largest shipped sweep (40 cells). Counted as a product
+# of the axes before any cell is built.
+MAX_CELLS_PER_SWEEP = 10_000
 
 
 # A sweep name becomes a file name (results/<name>.sqlite): no path separators, no "..".
@@ -236,6 +243,7 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
         if key == "estimator.kind":
             raise ConfigError("sweep.vary.estimator.kind", "use sweep.estimators to vary the estimator", values)
     family = family_from_dict(raw["family"]) if "family" in raw else None
+    _check_cell_count(vary, estimators, family.environments if family else 1, solvers, horizons)
 
     # Scenario variants: every combination of the varied fields and the estimators (validated now).
     variants: list[tuple[dict[str, Any], Scenario]] = []
@@ -254,6 +262,8 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
             else:
                 prefix = "sweep.vary." if exc.field_path in changes else "sweep.vary -> "
             raise ConfigError(prefix + exc.field_path, exc.reason, exc.value) from exc
+        if family is not None:  # an environment may have up to n_sops[1] SOPs, each one more noise stream
+            check_mission_memory(sc.T, sc.timeout, family.n_sops[1], path="family.n_sops", value=list(family.n_sops))
         variants.append((changes, sc))
 
     cells: list[Cell] = []
@@ -280,6 +290,21 @@ def sweep_from_dict(raw: Mapping[str, Any], base_dir: str | Path = ".", source: 
     return SweepSpec(name=name, cells=tuple(cells), strategies=tuple(strategies), seeds=tuple(seeds),
                      batch_size=batch_size, trajectories=trajectories, skipped=tuple(dict.fromkeys(skipped)),
                      source=source, plugins=tuple(plugins))
+
+
+def _check_cell_count(vary: Mapping[str, list[Any]], estimators: Sequence[str], environments: int,
+                      solvers: Sequence[str], horizons: Sequence[int]) -> None:
+    """Refuse more than :data:`MAX_CELLS_PER_SWEEP` cells, counted as the product of the axes (nothing is built)."""
+    pairs = sum(1 for s in solvers for h in horizons if not (s == "grid" and h != 1))  # as the expansion skips
+    axes = [(f"sweep.vary.{k}", len(v)) for k, v in vary.items()]
+    axes += [("sweep.estimators", len(estimators)), ("family.environments", environments),
+             ("sweep.solvers x sweep.horizons", pairs)]
+    cells = math.prod(n for _, n in axes)
+    if cells > MAX_CELLS_PER_SWEEP:
+        largest = max(axes, key=lambda a: a[1])  # the field named: the axis with the most values
+        shown = " x ".join(f"{name} ({n:,})" for name, n in axes if n > 1)
+        raise ConfigError(largest[0], f"{shown} = {cells:,} cells, more than the limit of {MAX_CELLS_PER_SWEEP:,} "
+                          "per sweep", largest[1])
 
 
 def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
