@@ -170,6 +170,13 @@ def test_unreachable_scheduler_is_one_line(monkeypatch, capsys, tmp_path):
     assert "tcp://127.0.0.1:9" in err[0] and "no mission was run" in err[0]
 
 
+@pytest.mark.parametrize("command", ["report", "plot study"])
+def test_summary_nested_too_deeply_is_one_line(command, tmp_path, capsys):
+    code, err = run_cli([*command.split(), str(CORPUS / "deep_results"), "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and len(err) == 1, err
+    assert "deep_results/summary.json" in err[0] and "nested too deeply" in err[0]
+
+
 def test_truncated_summary_names_the_file():
     with pytest.raises(results.ResultsError, match="summary.json.*not valid JSON"):
         results.read_summary(CORPUS / "truncated_results")
