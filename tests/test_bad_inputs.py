@@ -228,3 +228,20 @@ def test_a_figure_destination_is_checked_before_any_work(argv, needle, capsys, m
     monkeypatch.setattr(mission, "fly_missions", lambda *a, **k: pytest.fail("flew before checking --out"))
     code, err = run_cli(argv, capsys)
     assert code == 2 and len(err) == 1 and needle in err[0], err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["plot", "--dpi", "100000", "study", str(CORPUS), "--out", "x"], "--dpi: expected an integer from 1 to 1,200"),
+    (["plot", "study", str(CORPUS), "--out", "x", "--dpi", "100000"], "--dpi: expected an integer from 1 to 1,200"),
+    (["plot", "mission", str(PAPER_SIM), "--out", "x.png", "--dpi", "0"], "--dpi: expected an integer from 1"),
+    (["plot", "bounds", str(PAPER_SIM), "--out", "x.png", "--samples", "1000000000"],
+     "--samples: expected an integer from 1 to 1,000"),
+    (["plot", "experiment", str(PAPER_SIM), "--runs", "1000000000000"], "--runs: expected an integer from 0 to "
+                                                                        "1,000,000"),
+])
+def test_figure_size_options_are_bounded_in_the_argument_type(argv, needle, capsys):
+    """A size option beyond its bound is an argparse error (one line, status 2) before anything is drawn."""
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert exc.value.code == 2 and len(err) == 1 and needle in err[0], err

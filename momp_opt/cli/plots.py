@@ -23,12 +23,22 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from momp_opt.cli.types import integer_in
 from momp_opt.cli.types import nonnegative as _nonnegative
 from momp_opt.cli.types import positive as _positive
 from momp_opt.cli.types import strategies as _strategies
 from momp_opt.config import ConfigError, load_scenario
 
 DEFAULT_DPI = 130
+# Print resolution. The image is rasterised in memory: a 20-inch-wide study figure at 1,200 dpi is
+# already 24,000 x 5,200 pixels (0.5 GB); 100,000 dpi would need terabytes.
+MAX_DPI = 1200
+# Covariances per evaluated step of ``plot bounds`` (the paper draws 20); each is an array row.
+MAX_BOUND_SAMPLES = 1000
+# Missions of ``plot experiment --runs``, as ``momp mc --runs`` (study.MAX_SEEDS_PER_SWEEP).
+MAX_EXPERIMENT_RUNS = 1_000_000
+
+_dpi_type = integer_in(1, MAX_DPI, "the image is drawn in memory")
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -338,9 +348,9 @@ def _report_from_database(db: Path, args) -> int:
 
 def _dpi(p: argparse.ArgumentParser) -> None:
     """``--dpi`` after the figure type too (``momp plot study DIR --dpi 90``); it overrides one given before."""
-    p.add_argument("--dpi", type=_positive, default=argparse.SUPPRESS,
-                   help=f"image resolution, dots per inch (default: {DEFAULT_DPI}, or the value given before "
-                        "the figure type)")
+    p.add_argument("--dpi", type=_dpi_type, default=argparse.SUPPRESS,
+                   help=f"image resolution, dots per inch, at most {MAX_DPI:,} (default: {DEFAULT_DPI}, or the "
+                        "value given before the figure type)")
 
 
 def _mission_source(p: argparse.ArgumentParser, default_strategies: str = "naive,momp,adaptive") -> None:
@@ -361,7 +371,7 @@ def _bounds_options(p: argparse.ArgumentParser) -> None:
                    help="epsilon of the target N(r_t, eps^2 I), eq. (19), as in Section IV-B")
     p.add_argument("--p-lower", type=_positive_float, default=1e-4,
                    help="p of (29), the covariance floor, as in Section IV-B")
-    p.add_argument("--samples", type=_positive, default=20, help="covariances per step")
+    p.add_argument("--samples", type=integer_in(1, MAX_BOUND_SAMPLES), default=20, help="covariances per step")
     p.add_argument("--stride", type=_positive, default=10, help="evaluate every N steps")
     p.add_argument("--bounds-seed", type=_nonnegative, default=0, help="seed of the covariance samples")
 
@@ -383,7 +393,8 @@ def add_commands(subparsers) -> None:
     plot = subparsers.add_parser("plot", help="figures of the paper and of the studies (PNG)",
                                  description="Figures of the paper and of the studies. 'momp plot FIGURE -h' "
                                              "lists a figure's options.", formatter_class=HelpFormatter)
-    plot.add_argument("--dpi", type=_positive, default=DEFAULT_DPI, help="image resolution, dots per inch")
+    plot.add_argument("--dpi", type=_dpi_type, default=DEFAULT_DPI,
+                      help=f"image resolution, dots per inch, at most {MAX_DPI:,}")
     sub = plot.add_subparsers(dest="figure", required=True, metavar="FIGURE")
 
     p = _sub(sub, "mission", "Figs. 5-7: one seed, strategies side by side", _cmd_mission)
@@ -436,7 +447,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--seed", type=_nonnegative, default=0, help="seed of the mission drawn in the figure")
     p.add_argument("--strategies", type=_strategies, default=_strategies("naive,adaptive"),
                    help="comma-separated (default: naive,adaptive)")
-    p.add_argument("--runs", type=_nonnegative, default=0, help="also a Monte Carlo over this many seeds")
+    p.add_argument("--runs", type=integer_in(0, MAX_EXPERIMENT_RUNS), default=0,
+                   help="also a Monte Carlo over this many seeds")
     p.add_argument("--mc-seed", type=_nonnegative, default=0, help="first Monte Carlo seed")
     p.add_argument("--figure", default="results/experiment/fig10_experiment.png", help="output image")
     p.add_argument("--table", default=None, help="also write the markdown table here (default: stdout only)")

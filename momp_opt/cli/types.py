@@ -45,5 +45,30 @@ def integer_at_least(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def integer_in(minimum: int, maximum: int, why: str = "") -> Callable[[str], int]:
+    """argparse type: an integer in [``minimum``, ``maximum``], with an error naming the value and the range.
+
+    Parameters
+    ----------
+    minimum, maximum : int
+        The accepted range, inclusive.
+    why : str, optional
+        What the upper bound protects, appended to the error (e.g. ``"a larger image exhausts memory"``).
+    """
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = minimum - 1
+        if not minimum <= v <= maximum:
+            reason = f" ({why})" if why else ""
+            raise argparse.ArgumentTypeError(f"expected an integer from {minimum:,} to {maximum:,}{reason}, got "
+                                             f"{text!r}")
+        return v
+
+    return parse
+
+
 positive = integer_at_least(1)
 nonnegative = integer_at_least(0)
