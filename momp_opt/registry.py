@@ -123,6 +123,9 @@ def load_plugins(modules: Sequence[str]) -> None:
                 _import_file(Path(name))
             else:
                 importlib.import_module(name)
+        except SystemExit as exc:  # sys.exit() at import would end the command silently with its status
+            raise PluginError(f"--plugin {name}: cannot import it (it called sys.exit({exc.code!r}) while being "
+                              "imported)") from exc
         except Exception as exc:  # any failure of user code must become one clear line
             raise PluginError(f"--plugin {name}: cannot import it ({type(exc).__name__}: {exc})") from exc
 

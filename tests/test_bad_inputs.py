@@ -77,6 +77,10 @@ CASES = {
     "family of too many SOPs": (["sweep", str(CORPUS / "sweep_many_sops.toml")], ["family.n_sops", "64", "1000"]),
     "family beyond the mission memory": (["sweep", str(CORPUS / "sweep_family_memory.toml")],
                                          ["family.n_sops", "64 unknown SOPs", "1,372.5 s"]),
+    "--plugin that calls sys.exit": (["mc", str(PAPER_SIM), "--runs", "1", "--plugin", str(CORPUS / "plugin_exits.py")],
+                                     ["--plugin", "plugin_exits.py", "sys.exit(3)"]),
+    "sweep --plugin that calls sys.exit": (["sweep", str(PAPER_SIM.parent / "sweeps" / "smoke.toml"), "--plugin",
+                                            str(CORPUS / "plugin_exits.py")], ["plugin_exits.py", "sys.exit(3)"]),
     "results of a missing database": (["results", str(CORPUS / "nope.sqlite")], ["nope.sqlite", "does not exist"]),
     "results of a directory": (["results", str(CORPUS)], ["bad_inputs", "is a directory"]),
 }
@@ -245,3 +249,23 @@ def test_figure_size_options_are_bounded_in_the_argument_type(argv, needle, caps
         main(argv)
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert exc.value.code == 2 and len(err) == 1 and needle in err[0], err
+
+
+@pytest.mark.parametrize("command", ["report", "plot study"])
+def test_truncated_runs_csv_counts_the_fields_it_has(command, tmp_path, capsys):
+    code, err = run_cli([*command.split(), str(CORPUS / "truncated_runs"), "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and len(err) == 1, err
+    assert err[0] == f"momp: {CORPUS / 'truncated_runs' / 'runs.csv'}: line 3: 21 fields where the header has 37 " \
+                     "(truncated?)"
+
+
+@pytest.mark.parametrize("name, message", [
+    ("huge_grid.toml", "not a solver comparison results.csv (column 'solver' missing)"),
+    ("deep_results/summary.json", "not a solver comparison results.csv (column 'solver' missing)"),
+    ("not_utf8.toml", "not a solver comparison results.csv (not UTF-8 text"),
+    ("truncated_runs", "cannot be read"),
+])
+def test_plot_solvers_on_another_file_names_it(name, message, tmp_path, capsys):
+    code, err = run_cli(["plot", "solvers", str(CORPUS / name), "--out", str(tmp_path / "s.png")], capsys)
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"momp: {CORPUS / name}: {message}"), err

@@ -8,7 +8,7 @@ import math
 import warnings
 import zipfile
 import zlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -271,6 +271,19 @@ def _parse_value(key: str, text: str) -> Any:
         return _BOOL.get(text, text)
 
 
+def row_width_problem(row: Mapping[str | None, Any], header: Sequence[str]) -> str | None:
+    """``"21 fields where the header has 37 (truncated?)"`` for a ``csv.DictReader`` row of the wrong width, else None.
+
+    DictReader pads a short row with ``None`` values under the header's keys and gathers a long row's
+    extra fields in a list under the key ``None``, so ``len(row)`` is the header's width either way:
+    the fields are counted from the values.
+    """
+    if None not in row and None not in row.values():
+        return None
+    n = sum(v is not None for k, v in row.items() if k is not None) + len(row.get(None) or ())
+    return f"{n} fields where the header has {len(header)} ({'truncated' if n < len(header) else 'damaged'}?)"
+
+
 def read_runs_csv(path: str | Path, required: Sequence[str] = RUNS_CSV_REQUIRED) -> list[dict[str, Any]]:
     """Rows of a ``runs.csv`` with typed values (see :class:`ResultsCell`).
 
@@ -291,9 +304,9 @@ def read_runs_csv(path: str | Path, required: Sequence[str] = RUNS_CSV_REQUIRED)
                 raise ResultsError(f"{path}: column {absent[0]!r} missing")
             rows = []
             for row in reader:
-                if None in row or any(v is None for v in row.values()):
-                    raise ResultsError(f"{path}: line {reader.line_num}: {len(row) - (None in row)} fields "
-                                       f"where the header has {len(reader.fieldnames)} (truncated?)")
+                problem = row_width_problem(row, reader.fieldnames)
+                if problem:
+                    raise ResultsError(f"{path}: line {reader.line_num}: {problem}")
                 rows.append({k: _parse_value(k, v) for k, v in row.items()})
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ResultsError(f"{path}: unreadable ({exc})") from exc

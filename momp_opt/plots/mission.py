@@ -25,6 +25,7 @@ from momp_opt.plots._common import (
     ellipse_axes,
     fit_legend,
     new_figure,
+    row_width_problem,
     strategy_label,
     warn_missing,
 )
@@ -73,14 +74,15 @@ def record_from_steps_csv(path: str | Path) -> StepRecord:
         with open(path, newline="") as fh:
             reader = csv.DictReader(fh)
             rows = list(reader)
+            fields = reader.fieldnames or []
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ResultsError(f"{path}: unreadable ({exc})") from exc
     if not rows:
         raise ResultsError(f"{path}: no rows")
     for i, r in enumerate(rows):
-        if None in r or any(v is None for v in r.values()):
-            raise ResultsError(f"{path}: line {i + 2}: row has {len(r) - (None in r)} fields where the header has "
-                               f"{len(rows[0])} (truncated?)")
+        problem = row_width_problem(r, fields)
+        if problem:
+            raise ResultsError(f"{path}: line {i + 2}: row has {problem}")
     try:
         cols = {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
     except ValueError as exc:

@@ -27,6 +27,7 @@ from momp_opt.plots._common import (
     ResultsError,
     fit_legend,
     new_figure,
+    row_width_problem,
     strategy_color,
     strategy_label,
     warn_missing,
@@ -534,12 +535,39 @@ def nees_figure(
 
 
 def read_solver_comparison(path: str | Path) -> list[dict[str, Any]]:
-    """Rows of ``studies/solver_comparison.py``'s ``results.csv`` (solver, gap_rel, time_ms, ...)."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for key in ("solver", "gap_rel", "time_ms"):
-        if rows and key not in rows[0]:
-            raise ValueError(f"{path}: column {key!r} missing")
+    """Rows of ``studies/solver_comparison.py``'s ``results.csv`` (solver, gap_rel, time_ms, ...).
+
+    Raises
+    ------
+    ResultsError
+        Naming the file: unreadable or not text, no header, a column missing, no rows, or a row with
+        more or fewer fields than the header.
+    """
+    path = Path(path)
+    what = "not a solver comparison results.csv"
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            header = reader.fieldnames or []
+            # the header first: a file of another kind (a TOML, a JSON) is named as such, not as empty
+            absent = [key for key in ("solver", "gap_rel", "time_ms") if key not in header]
+            if absent:
+                raise ResultsError(f"{path}: {what} (column {absent[0]!r} missing)")
+            rows = []
+            for row in reader:
+                problem = row_width_problem(row, header)
+                if problem:
+                    raise ResultsError(f"{path}: line {reader.line_num}: {problem}")
+                rows.append(row)
+    except OSError as exc:
+        raise ResultsError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise ResultsError(f"{path}: {what} (not UTF-8 text: byte {exc.start} is 0x{exc.object[exc.start]:02x})") \
+            from exc
+    except csv.Error as exc:
+        raise ResultsError(f"{path}: {what} ({exc})") from exc
+    if not rows:
+        raise ResultsError(f"{path}: no rows (only the header)")
     return rows
 
 
