@@ -205,6 +205,28 @@ def test_help_states_defaults_and_has_no_markup(capsys):
     assert "(default: 500)" in text and "(default: results/mc)" in text and "(default: grid)" in text
 
 
+def _help_commands() -> list[list[str]]:
+    from momp_opt.studies import STUDIES
+
+    figures = ["mission", "indicator", "bounds", "figures", "study", "nees", "solvers", "experiment"]
+    return ([[], ["mc"], ["run"], ["sweep"], ["results"], ["plot"], ["report"], ["study"]]
+            + [["plot", f] for f in figures] + [["study", s] for s in STUDIES])
+
+
+@pytest.mark.parametrize("command", _help_commands(), ids=lambda c: " ".join(c) or "momp")
+def test_help_states_each_default_once(command, capsys):
+    """No option's help reads "(default 0) (default: 0)": a default the text states is not appended again."""
+    import re
+
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert exc.value.code == 0
+    assert not re.findall(r"\(default[^()]*\)[^()]{0,3}\(default", text), text
+    if command[:1] == ["study"] and command[1:]:
+        assert "(default: " in text  # every study states its defaults
+
+
 def test_version(capsys):
     from momp_opt import __version__
 

@@ -24,18 +24,15 @@ import time
 from pathlib import Path
 
 from momp_opt.config import load_scenario
+from momp_opt.studies import HelpFormatter
 from momp_opt.study import ResultStore, cell_summaries, run_sweep, single_cell_sweep
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout holding configs/ and results/
 
 
-class _RawDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The module docstring as written, and every option's default."""
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=_RawDefaults)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--config", default=str(REPO / "configs" / "paper_sim.toml"))
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--strategies", default="naive,momp,adaptive")

@@ -41,6 +41,7 @@ from momp_opt.estimation.gsf import gsf_predict_stacked, gsf_update_stacked, spl
 from momp_opt.io import dumps_json
 from momp_opt.mission import StepEvent, run_mission
 from momp_opt.models import SystemModel
+from momp_opt.studies import HelpFormatter
 from momp_opt.studies.certificate import parse_variant
 
 
@@ -146,7 +147,7 @@ def table2_times(scenarios: Sequence[tuple[str, Scenario]], runs: int, jobs: int
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML (default: %(default)s)")
     p.add_argument("--components", default="1,27,243", help="components per mission (default: %(default)s)")
     p.add_argument("--missions", default="1,50", help="missions per batch (default: %(default)s)")

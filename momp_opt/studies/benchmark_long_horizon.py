@@ -31,6 +31,7 @@ from momp_opt.config import ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.mission import run_mission
 from momp_opt.solvers.long_horizon import LongHorizonPlanner
+from momp_opt.studies import HelpFormatter
 
 
 class _Timed(LongHorizonPlanner):
@@ -67,7 +68,7 @@ def replan_times(config: str, horizon: float, block: float, seeds: list[int], ti
 def main(argv: list[str] | None = None) -> int:
     """``momp study benchmark-long-horizon`` (options: ``--help``)."""
     p = argparse.ArgumentParser(prog="momp study benchmark-long-horizon", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML (default: %(default)s)")
     p.add_argument("--horizons", default="5,10,20,40", help="horizons in seconds (default: %(default)s)")
     p.add_argument("--block", type=float, default=1.0, help="block length, s (default: %(default)s)")

@@ -46,6 +46,7 @@ from momp_opt.config import STRATEGY_NAMES, Scenario, load_scenario
 from momp_opt.mission import MissionResult, run_mission
 from momp_opt.mission.lockstep import run_lockstep
 from momp_opt.solvers.base import make_planner
+from momp_opt.studies import HelpFormatter
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 TABLE2_RUNS = 500
@@ -154,7 +155,7 @@ def _same(a: MissionResult, b: MissionResult) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                 formatter_class=HelpFormatter)
     ap.add_argument("config", nargs="?", default=DEFAULT_CONFIG)
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)

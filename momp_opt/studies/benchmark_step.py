@@ -52,6 +52,7 @@ from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.strategies import Strategy
+from momp_opt.studies import HelpFormatter
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 GRIDS = ((5, 24), (10, 36), (20, 72), (40, 144))
@@ -257,11 +258,11 @@ def markdown(rows: list[dict]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("config", nargs="?", default=DEFAULT_CONFIG, help=f"scenario TOML (default {DEFAULT_CONFIG})")
-    ap.add_argument("--seed", type=int, default=0, help="mission seed of the recorded beliefs (default 0)")
-    ap.add_argument("--beliefs", type=int, default=50, help="number of belief snapshots (default 50)")
-    ap.add_argument("--budget", type=float, default=2.0, help="time budget per benchmark row, s (default 2)")
+                                formatter_class=HelpFormatter)
+    ap.add_argument("config", nargs="?", default=DEFAULT_CONFIG, help="scenario TOML")
+    ap.add_argument("--seed", type=int, default=0, help="mission seed of the recorded beliefs")
+    ap.add_argument("--beliefs", type=int, default=50, help="number of belief snapshots")
+    ap.add_argument("--budget", type=float, default=2.0, help="time budget per benchmark row, s")
     ap.add_argument("--json", metavar="PATH", help="also write the numbers to this JSON file")
     args = ap.parse_args(argv)
 

@@ -41,6 +41,7 @@ import numpy as np
 from momp_opt.config import ConfigError, Scenario, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.solvers.base import make_planner
+from momp_opt.studies import HelpFormatter
 from momp_opt.study import (
     LABELS,
     clopper_pearson_lower,
@@ -215,15 +216,11 @@ def _maybe(x: float, fmt: str, unit: str = "") -> str:
     return "-" if not math.isfinite(x) else f"{x:{fmt}}{unit}"
 
 
-class _RawDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The module docstring as written, and every option's default."""
-
-
 def main(argv: list[str] | None = None, *, name: str = "certificate", doc: str | None = None,
          default_variants: tuple[str, ...] = DEFAULT_VARIANTS, default_runs: int = 500,
          default_out: str = "results/certificate") -> int:
     """``momp study certificate`` (and, with other defaults, studies built on it: ``horizon-v2``)."""
-    p = argparse.ArgumentParser(prog=f"momp study {name}", description=doc or __doc__, formatter_class=_RawDefaults)
+    p = argparse.ArgumentParser(prog=f"momp study {name}", description=doc or __doc__, formatter_class=HelpFormatter)
     p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML")
     p.add_argument("--runs", type=int, default=default_runs, help="seeds per variant")
     p.add_argument("--seed", type=int, default=0, help="first seed (run i uses seed + i)")

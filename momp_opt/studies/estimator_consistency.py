@@ -35,6 +35,7 @@ import numpy as np
 from scipy import stats
 
 from momp_opt.config import Scenario, load_scenario
+from momp_opt.studies import HelpFormatter
 from momp_opt.study import LABELS, mcnemar_exact, read_summary, run_monte_carlo
 
 CALIBRATION_SEED_OFFSET = 1_000_000  # calibration seeds never overlap evaluation seeds
@@ -80,12 +81,8 @@ def calibrate_inflation(rows: list[dict], strategy: str) -> float:
     return max(1.0, float(np.quantile(nees, 0.95) / stats.chi2.ppf(0.95, 2)))
 
 
-class _RawDefaults(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """The module docstring as written, and every option's default."""
-
-
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=_RawDefaults)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     p.add_argument("--config", default="configs/paper_sim.toml")
     p.add_argument("--runs", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
@@ -98,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="estimators whose measured kappa is evaluated on --runs seeds (default: all of --calibrate)")
     p.add_argument("--kappas", default="",
                    help="also evaluate these fixed inflations (comma-separated) for the --calibrate estimators")
-    p.add_argument("--kappa-runs", type=int, default=None, help="seeds for the --kappas runs (default --runs)")
-    p.add_argument("--jobs", type=int, default=None)
+    p.add_argument("--kappa-runs", type=int, default=None, help="seeds for the --kappas runs (default: --runs)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--out", default="results/estimator_consistency")
     p.add_argument("--reuse-ekf", default=None,
                    help="a finished `momp mc` output directory on the same config and seeds to use as the EKF rows")

@@ -51,6 +51,7 @@ import numpy as np
 from scipy import stats
 
 from momp_opt.config import Scenario, load_scenario
+from momp_opt.studies import HelpFormatter
 from momp_opt.study import mcnemar_exact, read_summary, run_monte_carlo, scenario_sha256
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout holding configs/ and results/
@@ -412,7 +413,7 @@ def plot(table: list[dict], path: Path) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--config", default=str(DEFAULT_CONFIG))
     p.add_argument("--runs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)

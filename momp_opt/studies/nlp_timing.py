@@ -59,6 +59,7 @@ from momp_opt.models import SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import NLPPlanner, NLPStats
+from momp_opt.studies import HelpFormatter
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 
@@ -230,7 +231,7 @@ def time_grid(planner: GridPlanner, problems: list[PlanningProblem], repeat: int
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print (and with ``--out`` write) the markdown table."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     ap.add_argument("--config", default=DEFAULT_CONFIG)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--strategy", default="adaptive")

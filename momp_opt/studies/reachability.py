@@ -75,6 +75,7 @@ from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_bound
 from momp_opt.strategies import Strategy
+from momp_opt.studies import HelpFormatter
 from momp_opt.study.spec import load_sweep
 
 #: Radii of the circles of via points around the waypoint, m.
@@ -265,7 +266,7 @@ def _print_rows(rows: list[dict], family: bool) -> None:
 def main(argv: list[str] | None = None) -> int:
     """``momp study reachability`` (options: ``--help``)."""
     p = argparse.ArgumentParser(prog="momp study reachability", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--config", default="configs/paper_sim.toml", help="scenario TOML (default: %(default)s)")
     p.add_argument("--family", default=None, help="a sweep TOML with a [family] table: search every environment")
     p.add_argument("--arrivals", default="40,60,80,100,120", help="arrival times, s (default: %(default)s)")

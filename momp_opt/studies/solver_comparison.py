@@ -70,6 +70,7 @@ from momp_opt.solvers.base import PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner
 from momp_opt.solvers.scp import SCPPlanner
+from momp_opt.studies import HelpFormatter
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout holding configs/ and results/
 DEFAULT_CONFIG = REPO / "configs" / "paper_sim.toml"
@@ -676,7 +677,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--config", default=str(DEFAULT_CONFIG))
     p.add_argument("--strategy", default="adaptive")
     p.add_argument("--seeds", default="0-5", help="missions to record, e.g. 0-5 or 1,4,7")
@@ -687,7 +688,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nlp", default="ipopt,sqp",
                    help="NLP solvers to evaluate, ipopt, sqp and/or scp (comma-separated, may be empty)")
     p.add_argument("--out", default="results/solver_comparison")
-    p.add_argument("--beliefs", default=None, help="beliefs file (default OUT/beliefs.npz)")
+    p.add_argument("--beliefs", default=None, help="beliefs file (default: OUT/beliefs.npz)")
     p.add_argument("--record", action="store_true", help="only the record step (reuses an existing file)")
     p.add_argument("--force-record", action="store_true", help="re-record even if the beliefs file exists")
     return p
