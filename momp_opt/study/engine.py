@@ -21,7 +21,7 @@ from momp_opt.config import (
 )
 from momp_opt.process import stop_name, stop_status
 from momp_opt.study import executors
-from momp_opt.study.executors import EXECUTORS
+from momp_opt.study.executors import EXECUTORS, SchedulerUnreachable
 from momp_opt.study.spec import SweepSpec, mission_key
 from momp_opt.study.store import ResultStore
 from momp_opt.study.units import MissionOutput, make_units
@@ -118,6 +118,9 @@ def run_sweep(
     if executor not in EXECUTORS:
         raise ValueError(f"executor: must be one of {list(EXECUTORS)}, got {executor!r}")
     if scheduler:
+        problem = executors.scheduler_problem(scheduler)
+        if problem:
+            raise SchedulerUnreachable(problem)
         executor = "dask"
     if jobs is not None and (not isinstance(jobs, int) or jobs < 1):
         raise ValueError(f"jobs: must be a positive integer, got {jobs!r}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import traceback
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -170,6 +171,20 @@ def _unit_label(unit: WorkUnit) -> str:
 
 
 SCHEDULER_TIMEOUT_S = 10
+_SCHEDULER_ADDRESS = re.compile(r"^(?:(?:tcp|tls|ws|wss|ucx|inproc)://)?(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})$")
+
+
+def scheduler_problem(address: str) -> str | None:
+    """Why ``address`` is no Dask scheduler address (None if it looks like one), before connecting.
+
+    ``[PROTOCOL://]HOST:PORT`` with a port in 1-65535: Dask would otherwise spend its whole connect
+    timeout before saying so.
+    """
+    m = _SCHEDULER_ADDRESS.match(address.strip())
+    if m is None or not 1 <= int(m.group(1)) <= 65535:
+        return (f"--scheduler {address!r}: not a scheduler address; expected [tcp://]HOST:PORT, "
+                "e.g. tcp://127.0.0.1:8786")
+    return None
 
 
 class SchedulerUnreachable(RuntimeError):

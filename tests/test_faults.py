@@ -1,0 +1,382 @@
+"""Fault injection: a killed or failing run never hangs the next, never costs the others, loses nothing.
+
+Each case runs the real ``momp`` command in a subprocess (a kill must hit the real process tree),
+interrupts or breaks it, then reruns the same command: the rerun must finish (a timeout here is the
+hang users saw), store every mission exactly once, and give the summaries of an uninterrupted run.
+
+- kill -9 / SIGTERM of the main process at start-up, mid-run and near the end, for ``momp sweep``
+  and ``momp mc --db``: its workers die with it (none may outlive it: they held the writer lock);
+- kill -9 of one worker: the lost units are re-flown, the run finishes;
+- a strategy that kills its own worker: only its missions become error rows, a rerun retries them;
+- Ctrl-C while importing, SIGTERM: one line, no traceback;
+- a full disk at several free sizes (tmpfs; skipped where this process may not mount);
+- a strategy whose missions all raise: rows with their error, tables, exports and the report go on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import PAPER_SIM
+
+from momp_opt.cli import main
+from momp_opt.study import ResultStore, cell_summaries, load_sweep, run_sweep
+
+PLUGINS = Path(__file__).parent / "plugins"
+SEEDS = 10
+STRATEGIES = ("naive", "momp")
+TOTAL = SEEDS * len(STRATEGIES)
+
+
+def _sweep_text(name: str = "faults") -> str:
+    # one mission per unit, 30-s missions on a coarse grid: ~0.1-0.3 s each, many kill points
+    return (f'[sweep]\nname = "{name}"\nscenario = "{PAPER_SIM}"\nstrategies = {list(STRATEGIES)!r}\n'
+            f'seeds = {{start = 0, count = {SEEDS}}}\nbatch_size = 1\n[sweep.vary]\n"scenario.timeout" = [30.0]\n'
+            '"planner.n_accel" = [5]\n"planner.n_heading" = [16]\n').replace("'", '"')
+
+
+@pytest.fixture(scope="module")
+def sweep_file(tmp_path_factory) -> Path:
+    f = tmp_path_factory.mktemp("faults") / "faults.toml"
+    f.write_text(_sweep_text())
+    return f
+
+
+@pytest.fixture(scope="module")
+def reference(sweep_file) -> str:
+    """The summaries of an uninterrupted run of the sweep (in-process, one worker)."""
+    db = sweep_file.with_name("reference.sqlite")
+    run_sweep(load_sweep(sweep_file), store=db, jobs=1, progress=False)
+    return _summaries(db)
+
+
+def _summaries(db: Path) -> str:
+    with ResultStore(db, create=False) as st:
+        return json.dumps([r.summary for r in cell_summaries(st)], sort_keys=True, default=str)
+
+
+def _counts(db: Path) -> tuple[int, int]:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10)
+    try:
+        return con.execute("SELECT COUNT(*), COUNT(DISTINCT key) FROM missions").fetchone()
+    finally:
+        con.close()
+
+
+def _stored(db: Path) -> int:
+    if not db.exists():
+        return 0
+    try:
+        return _counts(db)[0]
+    except sqlite3.Error:  # not created yet, or being created
+        return 0
+
+
+def _momp(*args: str) -> list[str]:
+    return [sys.executable, "-m", "momp_opt.cli", *args]
+
+
+def _children(pid: int) -> list[int]:
+    """PIDs whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie (a dead process its new parent has not reaped)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _start(cmd: list[str], cwd: Path, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env=env)
+
+
+def _wait_until(predicate, timeout: float = 120.0, step: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step)
+    return False
+
+
+def _error_lines(stderr: str) -> list[str]:
+    assert "Traceback" not in stderr, stderr
+    return [line for line in stderr.splitlines() if line.startswith("momp:")]
+
+
+def _rerun_equals_reference(cmd: list[str], cwd: Path, db: Path, reference: str) -> subprocess.CompletedProcess:
+    rerun = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)  # a hang fails here
+    assert rerun.returncode == 0, rerun.stderr
+    assert "waiting" not in rerun.stderr, rerun.stderr  # nobody held the lock
+    assert _counts(db) == (TOTAL, TOTAL)
+    assert _summaries(db) == reference
+    return rerun
+
+
+# ---------------------------------------------------------------------- the main process killed
+
+
+KILL_POINTS = {"start-up": 0, "mid-run": 4, "near the end": TOTAL - 4}
+
+
+@pytest.mark.parametrize(("point", "signum"), [("start-up", signal.SIGKILL), ("mid-run", signal.SIGKILL),
+                                               ("mid-run", signal.SIGTERM), ("near the end", signal.SIGTERM)])
+def test_killed_sweep_leaves_no_worker_and_the_rerun_finishes(sweep_file, reference, tmp_path, signum, point):
+    db = tmp_path / "x.sqlite"
+    cmd = _momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress")
+    proc = _start(cmd, tmp_path)
+    try:
+        if KILL_POINTS[point] == 0:
+            assert _wait_until(lambda: bool(_children(proc.pid)) or proc.poll() is not None, 60), "no worker started"
+        else:
+            assert _wait_until(lambda: _stored(db) >= KILL_POINTS[point] or proc.poll() is not None)
+        workers = _children(proc.pid)
+        os.kill(proc.pid, signum)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if proc.returncode == 0:
+        pytest.skip("the sweep finished before it could be killed (a very fast machine)")
+    assert workers, "the sweep had no worker process to check"
+    assert _wait_until(lambda: not any(map(_running, workers)), 10), f"workers {workers} outlived their parent"
+    if signum == signal.SIGTERM:
+        assert proc.returncode == 143
+        lines = _error_lines(err)
+        assert len(lines) == 1 and "stopped by SIGTERM" in lines[0] and "rerun the same command" in lines[0], err
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    kept = _stored(db)
+    rerun = _rerun_equals_reference(cmd, tmp_path, db, reference)
+    assert f"{kept} missions already stored, {TOTAL - kept} run now" in rerun.stderr
+
+
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "SIGTERM"])
+def test_killed_monte_carlo_with_db_leaves_no_worker_and_the_rerun_finishes(tmp_path, signum):
+    db = tmp_path / "mc.sqlite"
+
+    def cmd(out: str) -> list[str]:
+        return _momp("mc", str(PAPER_SIM), "--runs", str(SEEDS), "--strategies", ",".join(STRATEGIES), "--jobs", "2",
+                     "--set", "scenario.timeout=30", "--set", "planner.n_accel=5", "--set", "planner.n_heading=16",
+                     "--db", str(db), "--out", out, "--no-progress")
+
+    proc = _start(cmd("first"), tmp_path)
+    try:
+        assert _wait_until(lambda: bool(_children(proc.pid)) or proc.poll() is not None, 60)
+        assert _wait_until(lambda: _stored(db) >= 2 or proc.poll() is not None)
+        workers = _children(proc.pid)
+        os.kill(proc.pid, signum)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if proc.returncode == 0:
+        pytest.skip("the Monte Carlo finished before it could be killed (a very fast machine)")
+    assert _wait_until(lambda: not any(map(_running, workers)), 10), f"workers {workers} outlived their parent"
+    rerun = subprocess.run(cmd("second"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert _counts(db) == (TOTAL, TOTAL)
+    reference = subprocess.run(cmd("reference") + ["--jobs", "1"], cwd=tmp_path, capture_output=True, text=True,
+                               timeout=300)  # from the complete database: the same missions, read back
+    assert reference.returncode == 0, reference.stderr
+    first = json.loads((tmp_path / "second" / "summary.json").read_text())
+    again = json.loads((tmp_path / "reference" / "summary.json").read_text())
+    first.pop("wall_time_s"), again.pop("wall_time_s")
+    assert first == again
+
+
+# ---------------------------------------------------------------------- a worker killed
+
+
+def test_a_killed_worker_costs_only_a_rerun_of_its_units(sweep_file, reference, tmp_path):
+    db = tmp_path / "x.sqlite"
+    cmd = _momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress")
+    proc = _start(cmd, tmp_path)
+    try:
+        assert _wait_until(lambda: _stored(db) >= 4 or proc.poll() is not None)
+        workers = _children(proc.pid)
+        assert workers, "no worker to kill"
+        os.kill(workers[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if "worker process died" not in err:
+        pytest.skip("the sweep finished before its worker could be killed")
+    assert proc.returncode == 0, err
+    lines = _error_lines(err)
+    assert len(lines) == 1 and "SIGKILL" in lines[0] and "re-flying" in lines[0], err
+    assert f"0 missions already stored, {TOTAL} run now (0 raised)" in err
+    assert _counts(db) == (TOTAL, TOTAL)
+    assert _summaries(db) == reference
+
+
+def test_a_mission_that_kills_its_worker_alone_is_an_error_row_and_costs_nobody_else(tmp_path):
+    db = tmp_path / "x.sqlite"
+    f = tmp_path / "killer.toml"
+    f.write_text(_sweep_text("killer").replace('["naive", "momp"]', '["naive", "kills-its-worker"]')
+                 .replace("count = 10", "count = 3"))
+    cmd = _momp("sweep", str(f), "--db", str(db), "--jobs", "2", "--no-progress", "--plugin",
+                str(PLUGINS / "kills_its_worker.py"))
+    first = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert "Traceback" not in first.stderr
+    assert "6 run now (3 raised)" in first.stderr
+    with ResultStore(db, create=False) as st:
+        rows = st.missions()
+    assert len(rows) == 6
+    killed = [r for r in rows if r["strategy"] == "kills-its-worker"]
+    assert all(r["status"] == "error" and r["error"].startswith("worker process died (SIGKILL") for r in killed)
+    assert all(r["status"] != "error" for r in rows if r["strategy"] == "naive")
+    # a worker's death is not the mission's result: a rerun flies them again (and replaces the rows)
+    second = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert "3 missions already stored, 3 run now (3 raised)" in second.stderr
+    assert _counts(db) == (6, 6)
+
+
+# ---------------------------------------------------------------------- interrupted before any work
+
+
+def test_ctrl_c_while_importing_prints_one_line(tmp_path):
+    marker = tmp_path / "importing"
+    env = dict(os.environ, MOMP_TEST_IMPORT_MARKER=str(marker), MOMP_TEST_IMPORT_SLEEP="30")
+    proc = _start(_momp("mc", str(PAPER_SIM), "--runs", "1", "--out", "o", "--plugin",
+                        str(PLUGINS / "slow_import.py")), tmp_path, env=env)
+    try:
+        assert _wait_until(marker.exists, 60)
+        os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130
+    assert err.strip() == "momp: stopped by Ctrl-C"
+
+
+def test_ctrl_c_without_db_does_not_claim_anything_is_stored(tmp_path):
+    proc = _start(_momp("mc", str(PAPER_SIM), "--runs", "6", "--jobs", "2", "--out", "o", "--no-progress"), tmp_path)
+    try:
+        assert _wait_until(lambda: bool(_children(proc.pid)) or proc.poll() is not None, 60)
+        time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    lines = _error_lines(err)
+    assert len(lines) == 1 and "nothing is stored" in lines[0] and "rerun" not in lines[0], err
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+# ---------------------------------------------------------------------- a full disk
+
+
+def _mount_small_disk(where: Path, size: str) -> None:
+    where.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({done.stderr.strip() or 'mount failed'})")
+
+
+@pytest.mark.parametrize("size", ["16k", "64k", "256k"])
+def test_a_full_disk_gives_one_line_and_keeps_what_is_stored(sweep_file, reference, tmp_path, size):
+    disk = tmp_path / "disk"
+    _mount_small_disk(disk, size)
+    try:
+        db = disk / "x.sqlite"
+        run = subprocess.run(_momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress"),
+                             cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        lines = _error_lines(run.stderr)
+        if run.returncode == 0:
+            assert not lines, run.stderr  # it fitted
+        else:
+            assert run.returncode == 2 and len(lines) == 1, run.stderr
+            assert "x.sqlite" in lines[0] and ("full" in lines[0] or "disk I/O" in lines[0]), run.stderr
+        kept = _stored(db)
+        if kept:  # what is stored can be read on the full disk
+            shown = subprocess.run(_momp("results", str(db), "--json"), capture_output=True, text=True, timeout=120)
+            assert shown.returncode == 0, shown.stderr
+        moved = tmp_path / "moved.sqlite"
+        if db.exists() and db.stat().st_size:
+            shutil.copy(db, moved)
+            if db.with_name("x.sqlite-wal").exists():  # committed missions the full disk kept from a checkpoint
+                shutil.copy(db.with_name("x.sqlite-wal"), tmp_path / "moved.sqlite-wal")
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+    cmd = _momp("sweep", str(sweep_file), "--db", str(moved), "--jobs", "2", "--no-progress")
+    rerun = _rerun_equals_reference(cmd, tmp_path, moved, reference)
+    assert f"{kept} missions already stored" in rerun.stderr
+
+
+def test_monte_carlo_final_write_on_a_full_disk_leaves_no_partial_results(tmp_path, capsys):
+    disk = tmp_path / "disk"
+    _mount_small_disk(disk, "8k")
+    try:
+        code = main(["mc", str(PAPER_SIM), "--runs", "2", "--set", "scenario.timeout=3", "--jobs", "1",
+                     "--out", str(disk / "o"), "--no-progress"])
+        err = capsys.readouterr().err
+        lines = _error_lines(err)
+        assert code == 1 and len(lines) == 1 and "saved to" in lines[0], err
+        assert [p.name for p in (disk / "o").iterdir()] == []  # nothing half-written beside the rescue
+        rescue = Path(lines[0].split("saved to ")[1].split(" instead")[0])
+        assert sorted(p.name for p in rescue.iterdir()) == ["consistency.npz", "runs.csv", "summary.json"]
+        shutil.rmtree(rescue)
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+
+
+# ---------------------------------------------------------------------- missions that all raise
+
+
+def test_a_strategy_whose_missions_all_raise_is_summarised_and_exported(tmp_path, capsys):
+    plugin = str(PLUGINS / "always_raises.py")
+    db = tmp_path / "raise.sqlite"
+    args = ["mc", str(PAPER_SIM), "--runs", "2", "--set", "scenario.timeout=3", "--jobs", "1", "--no-progress",
+            "--plugin", plugin, "--strategies", "always-raises,naive"]
+    assert main([*args, "--out", str(tmp_path / "plain")]) == 0
+    out = capsys.readouterr().out
+    assert "always-raises 2 of 2" in out and "PluginFault" in out
+    summary = json.loads((tmp_path / "plain" / "summary.json").read_text())
+    assert summary["strategies"]["always-raises"]["errors"] == 2
+    assert summary["strategies"]["naive"]["errors"] == 0 and summary["strategies"]["naive"]["runs"] == 2
+    assert summary["paired"]["always-raises_vs_naive"]["both"] + summary["paired"]["always-raises_vs_naive"][
+        "neither"] == 0  # a mission that raised pairs with nothing
+    runs = (tmp_path / "plain" / "runs.csv").read_text()
+    assert runs.count(",always-raises,") == 2 and "nan" not in runs
+
+    assert main([*args, "--out", str(tmp_path / "stored"), "--db", str(db)]) == 0
+    capsys.readouterr()
+    assert main(["results", str(db)]) == 0
+    assert "always-raises 2 of 2" in capsys.readouterr().out
+    assert main(["results", str(db), "--json", "--csv", str(tmp_path / "all.csv"), "--export",
+                 str(tmp_path / "cells")]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc[0]["strategies"]["always-raises"]["errors"] == 2
+    assert (tmp_path / "all.csv").read_text().count("PluginFault") >= 2
+    assert main(["report", str(db), "--out", str(tmp_path / "report.html")]) == 0
+    assert (tmp_path / "report.html").stat().st_size > 0
