@@ -43,7 +43,9 @@ NLP_HESSIANS = ("auto", "exact", "limited-memory")
 #: How the SCP planner solves its convex subproblem (``planner.scp.backend``).
 SCP_BACKENDS = ("direct", "cvxpy")
 #: Sub-tables of ``[planner]``: one settings table per local solver.
-PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon")
+PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon", "rollout")
+#: Candidate policies the rollout planner may score besides the greedy's own (``planner.rollout.candidates``).
+ROLLOUT_CANDIDATES = ("direct", "inform", "mix")
 #: NLP solvers of the long-horizon planner (``planner.long_horizon.solver``).
 LONG_HORIZON_SOLVERS = ("sqp", "ipopt")
 #: Objectives of the long-horizon planner (``planner.long_horizon.objective``).
@@ -308,6 +310,64 @@ class LongHorizonSettings:
 
 
 @dataclass(frozen=True)
+class RolloutSettings:
+    """Settings of the rollout planner ``rollout`` (``[planner.rollout]``; :mod:`momp_opt.solvers.rollout`).
+
+    Defaults chosen on calibration seeds >= 10000 (``docs/results/rollout.md``).
+
+    Attributes
+    ----------
+    epoch_steps : int
+        Steps T between decisions; the chosen candidate policy is flown until the next decision.
+    scenarios : int
+        K: truths drawn from the posterior, the same K (with their noise) for every candidate.
+    horizon : float
+        Truncation depth of a rollout, s (cut at the mission's timeout); an undeclared rollout ends
+        with the terminal cost.
+    stride : int
+        The rollouts run at the interval stride T with the pseudorange variances divided by stride
+        (one update carries the information of stride epochs); 1 simulates every epoch.
+    coarse_grid : (int, int)
+        [n_accel, n_heading] of the greedy grid inside the rollouts.
+    candidates : tuple of str
+        Candidate policies besides the greedy's own (always scored): ``"direct"`` (J1 only under
+        the strategy's speed limit (8)/(41)), ``"inform"`` (J2 only), ``"mix"`` (w1 = 1, w2 = each
+        of ``mix_weights``).
+    mix_weights : tuple of float
+        The w2 of the ``"mix"`` candidates (J1 and J2 both in m^2).
+    safeguard_z : float
+        Deviate from the greedy only when the paired mean improvement over the K scenarios exceeds
+        this many standard errors (``inf``: never deviate).
+    wrong_penalty : float
+        Cost added to a rollout that declares with its truth farther than d from the waypoint, s.
+    timeout_penalty : float
+        Cost added to a rollout that reaches the mission's timeout undeclared, s.
+    terminal_info : float
+        Terminal cost of a truncated rollout: remaining distance / v_max plus this many seconds
+        per unit of max(0, s) / d^2, s the condition (48).
+    arrival : bool
+        When no scenario of any candidate declares before the timeout, fly to the waypoint (J1
+        under (41)) instead.
+    seed : int
+        Mixed into the planner's generator (itself derived from the belief and the step).
+    """
+
+    epoch_steps: int = 10
+    scenarios: int = 8
+    horizon: float = 60.0
+    stride: int = 5
+    coarse_grid: tuple[int, int] = (6, 24)
+    candidates: tuple[str, ...] = ("direct",)
+    mix_weights: tuple[float, ...] = ()
+    safeguard_z: float = 1.0
+    wrong_penalty: float = 200.0
+    timeout_penalty: float = 100.0
+    terminal_info: float = 20.0
+    arrival: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class PlannerSettings:
     """Settings of the greedy planners (Section IV-C).
 
@@ -352,6 +412,8 @@ class PlannerSettings:
         ``[planner.scp]``: the SCP planner.
     long_horizon : LongHorizonSettings
         ``[planner.long_horizon]``: the long-horizon planner.
+    rollout : RolloutSettings
+        ``[planner.rollout]``: the rollout planner.
     """
 
     n_accel: int = 20
@@ -366,6 +428,7 @@ class PlannerSettings:
     nlp: NLPSettings = field(default_factory=NLPSettings)
     scp: SCPSettings = field(default_factory=SCPSettings)
     long_horizon: LongHorizonSettings = field(default_factory=LongHorizonSettings)
+    rollout: RolloutSettings = field(default_factory=RolloutSettings)
 
 
 @dataclass(frozen=True)
@@ -854,6 +917,7 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
         nlp=_parse_nlp(table.get("nlp", {}), f"{path}.nlp"),
         scp=_parse_scp(table.get("scp", {}), f"{path}.scp"),
         long_horizon=_parse_long_horizon(table.get("long_horizon", {}), f"{path}.long_horizon"),
+        rollout=_parse_rollout(table.get("rollout", {}), f"{path}.rollout"),
     )
 
 
@@ -941,6 +1005,56 @@ def _parse_long_horizon(table: Any, path: str) -> LongHorizonSettings:
         best_effort_margin=nonneg("best_effort_margin"), arrival_horizon=pos("arrival_horizon"),
         arrival_radius=optional("arrival_radius"), arrival_margin=margin,
         inform_distance_weight=nonneg("inform_distance_weight"), sop_clearance=nonneg("sop_clearance"),
+    )
+
+
+def _parse_rollout(table: Any, path: str) -> RolloutSettings:
+    """``[planner.rollout]``: :class:`RolloutSettings`, every field checked, errors naming the field."""
+    d = RolloutSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(RolloutSettings)}, path)
+
+    def pos(name: str) -> float:
+        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", positive=True)
+
+    def nonneg(name: str) -> float:
+        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", nonnegative=True)
+
+    candidates = _take(table, "candidates", path, list(d.candidates))
+    if (isinstance(candidates, (str, bytes)) or not isinstance(candidates, Sequence)
+            or any(c not in ROLLOUT_CANDIDATES for c in candidates) or len(set(candidates)) != len(candidates)):
+        raise ConfigError(f"{path}.candidates", f"must be a list of distinct names from {list(ROLLOUT_CANDIDATES)}",
+                          candidates)
+    mix = _take(table, "mix_weights", path, list(d.mix_weights))
+    if isinstance(mix, (str, bytes)) or not isinstance(mix, Sequence) or len(mix) > 16:
+        raise ConfigError(f"{path}.mix_weights", "must be a list of at most 16 positive numbers", mix)
+    mix = tuple(_real(w, f"{path}.mix_weights[{i}]", positive=True) for i, w in enumerate(mix))
+    if ("mix" in candidates) != bool(mix):
+        raise ConfigError(f"{path}.mix_weights", "must be non-empty exactly when candidates has \"mix\"", list(mix))
+    z = _take(table, "safeguard_z", path, d.safeguard_z)
+    # inf is the documented "never deviate"; any other value must be a finite non-negative number
+    z = math.inf if isinstance(z, float) and z == math.inf else _real(z, f"{path}.safeguard_z", nonnegative=True)
+    scenarios = _integer(_take(table, "scenarios", path, d.scenarios), f"{path}.scenarios", 2)
+    if scenarios > 256:
+        raise ConfigError(f"{path}.scenarios", "at most 256 (each scenario is a stacked rollout per candidate)",
+                          scenarios)
+    horizon = pos("horizon")
+    if horizon > 10_000.0:
+        raise ConfigError(f"{path}.horizon", "at most 10,000 s", horizon)
+    stride = _integer(_take(table, "stride", path, d.stride), f"{path}.stride", 1)
+    if stride > 100:
+        raise ConfigError(f"{path}.stride", "at most 100 steps", stride)
+    epoch = _integer(_take(table, "epoch_steps", path, d.epoch_steps), f"{path}.epoch_steps", 1)
+    if epoch > 100_000:
+        raise ConfigError(f"{path}.epoch_steps", "at most 100,000 steps", epoch)
+    seed = _integer(_take(table, "seed", path, d.seed), f"{path}.seed", 0)
+    if seed >= 2**63:
+        raise ConfigError(f"{path}.seed", "must be below 2**63", seed)
+    return RolloutSettings(
+        epoch_steps=epoch, scenarios=scenarios, horizon=horizon, stride=stride,
+        coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
+        candidates=tuple(candidates), mix_weights=mix, safeguard_z=z, wrong_penalty=nonneg("wrong_penalty"),
+        timeout_penalty=nonneg("timeout_penalty"), terminal_info=nonneg("terminal_info"),
+        arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
     )
 
 
