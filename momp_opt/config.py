@@ -311,7 +311,7 @@ class LongHorizonSettings:
 
 @dataclass(frozen=True)
 class RolloutSettings:
-    """Settings of the rollout planner ``rollout`` (``[planner.rollout]``; :mod:`momp_opt.solvers.rollout`).
+    """Settings of the rollout planner ``rollout`` (``[planner.rollout]``; :mod:`momp_opt.mission.rollout`).
 
     Defaults chosen on calibration seeds >= 10000 (``docs/results/rollout.md``).
 

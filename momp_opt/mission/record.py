@@ -101,13 +101,22 @@ _UAV_NAMES = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
 #: Keys of :attr:`MissionResult.planner_report`, columns of runs.csv and of the results store.
 PLANNER_REPORT_KEYS: tuple[str, ...] = (
     "reach_certifiable", "reach_radius", "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
-    "replan_median_ms",
+    "replan_median_ms", "rollout_deviation_share", "rollout_arrival_share", "rollout_predicted_time",
+    "rollout_prediction_error",
 )
 
 
-def planner_report(planner: object) -> dict:
-    """:data:`PLANNER_REPORT_KEYS` of a planner that has ``reachability`` / ``stats`` (NaN otherwise)."""
+def planner_report(planner: object, end_time: float = math.nan) -> dict:
+    """:data:`PLANNER_REPORT_KEYS` of a planner that has ``reachability`` / ``stats`` (NaN otherwise).
+
+    A planner with ``rollout_report(end_time)`` (the rollout planner) adds its ``rollout_*`` keys:
+    the share of decisions that left the greedy or switched to arrival, the declaration time its
+    first decision predicted, and the mean of (predicted - ``end_time``) over its decisions.
+    """
     out: dict = {}
+    rollout = getattr(planner, "rollout_report", None)
+    if rollout is not None:
+        out.update(rollout(end_time))
     reach = getattr(planner, "reachability", None)
     if reach is not None:
         c = reach.certifiable
@@ -273,7 +282,7 @@ def mission_result(
         steps=int(k),
         wall_time=wall_time,
         certified_radius=certified,
-        planner_report=planner_report(planner) if planner is not None else {},
+        planner_report=planner_report(planner, sc.T * k) if planner is not None else {},
         nees_position=nees_pos[: k + 1].copy(),
         nees_state=nees_full[: k + 1].copy(),
         nis=nis_series[: k + 1].copy(),

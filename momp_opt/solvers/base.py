@@ -45,6 +45,14 @@ class PlanningProblem:
     certify : bool
         Whether the strategy stops by the certificate (42) (False for naive), so that a
         mission-level planner plans for it.
+    k : int or None
+        The step index (t = k T), for mission-level planners (None: not given; the loop fills it).
+    strategy : Strategy or None
+        The mission's strategy (weights (53), cap (41), stopping rule (42)), for planners that
+        simulate it (the rollout planner); None: not given.
+    belief : Gaussian or GaussianMixture or None
+        The estimator's full belief x_hat(k|k) (a mixture's components, where ``mean``/``cov`` are
+        its moments); None: not given.
     """
 
     mean: np.ndarray
@@ -55,6 +63,9 @@ class PlanningProblem:
     v_limit: float
     speed_capped: bool | None = None
     certify: bool = True
+    k: int | None = None
+    strategy: Any = None
+    belief: Any = None
 
 
 @dataclass(frozen=True)

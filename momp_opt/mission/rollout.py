@@ -1,0 +1,486 @@
+"""Safeguarded rollout over the greedy planner, scored on truths sampled from the posterior (issue 25).
+
+One step of policy improvement (Bertsekas, Tsitsiklis & Wu 1997) on the paper's greedy grid search
+of (40) (Section IV-C, :class:`~momp_opt.solvers.grid.GridPlanner`). Every ``epoch_steps`` steps
+the planner scores a few candidate *policies* — the greedy's own (always), "direct" (J1 only under
+the strategy's speed limit (8)/(41)), "inform" (J2 only), w1 J1 + w2 J2 at other w2 — each held
+until the next decision and followed by the greedy, in closed loop, on K truths drawn from the
+current posterior (the full joint state (13); a mixture's draws come from the mixture), each with
+its own process and measurement noise, the same K for every candidate (common random numbers).
+A rollout ends at the certificate (42) (Theorem IV.2) of its own on-board EKF (13)-(14), at the
+mission's timeout, or at a truncation depth with a terminal cost. Its cost is the time to the
+declaration, plus a penalty when the declaration is wrong (the scenario's truth is farther than
+d from the waypoint: the planner must not learn to declare early) or the timeout is reached.
+
+Safeguard: the planner leaves the greedy only when the paired mean improvement over the K
+scenarios exceeds ``safeguard_z`` standard errors. Arrival: when no scenario of any candidate
+declares before the timeout, it flies to the waypoint (J1 under the cap (41)) so that a timeout
+ends there, not on an information tour.
+
+The rollouts are one stacked batch (candidates x scenarios rows) through the kernels of the
+lockstep engine: :func:`~momp_opt.estimation.ekf.ekf_predict_stacked` /
+:func:`~momp_opt.estimation.ekf.ekf_update_stacked`, :meth:`GridPlanner.plan_stacked` on a coarse
+grid, :meth:`~momp_opt.mission.truth.TruthSimulator.step_stacked` / ``measure_stacked``. They run at
+the interval ``stride`` T with the pseudorange variances of (12) divided by ``stride``: one update
+carries the information of ``stride`` epochs, ``stride`` times fewer kernel calls.
+
+The draws are seeded from the belief's bytes, the step index and ``planner.rollout.seed``, so a
+mission's result depends on nothing but the mission (not on ``--jobs``). :func:`make` is the
+registry factory of ``rollout``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from momp_opt import criteria
+from momp_opt.config import Scenario
+from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
+from momp_opt.estimation.mixture import GaussianMixture
+from momp_opt.mission.step import next_anchor_state
+from momp_opt.mission.truth import MissionNoise, TruthSimulator
+from momp_opt.models import POS, SystemModel
+from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
+from momp_opt.solvers.grid import GridPlanner
+from momp_opt.strategies import Strategy, make_strategy
+
+GREEDY = "greedy"
+ARRIVAL = "arrival"
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A candidate policy: the weights of w1 J1 + w2 J2 of (40) it plans with, each step, on the grid.
+
+    ``w1``/``w2`` None: the strategy's own weights (the greedy). The speed limit is always the
+    strategy's (8)/(41), so every candidate satisfies the same constraints as the greedy.
+    """
+
+    name: str
+    w1: float | None = None
+    w2: float | None = None
+
+
+@dataclass
+class RolloutStats:
+    """What the planner did in one mission.
+
+    Attributes
+    ----------
+    plan_seconds : list of float
+        Wall time of each decision (the rollouts), s — the ``replans`` / ``replan_median_ms`` columns.
+    decision_times : list of float
+        t = k T of each decision, s.
+    chosen : list of str
+        The candidate flown after each decision.
+    predicted : list of float
+        Each decision's predicted declaration time of the chosen candidate: t plus the mean over
+        the K scenarios of its rollout time (the terminal estimate where truncated, the timeout
+        where undeclared), s.
+    declared_share : list of float
+        Share of the chosen candidate's scenarios that declared within the rollout.
+    """
+
+    plan_seconds: list[float] = field(default_factory=list)
+    decision_times: list[float] = field(default_factory=list)
+    chosen: list[str] = field(default_factory=list)
+    predicted: list[float] = field(default_factory=list)
+    declared_share: list[float] = field(default_factory=list)
+
+    def report(self, end_time: float = math.nan) -> dict:
+        """The ``rollout_*`` keys of :data:`momp_opt.mission.record.PLANNER_REPORT_KEYS`, ending at ``end_time``."""
+        n = len(self.chosen)
+        if n == 0:
+            return {}
+        predicted = np.asarray(self.predicted)
+        return {
+            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL) for c in self.chosen) / n,
+            "rollout_arrival_share": sum(c == ARRIVAL for c in self.chosen) / n,
+            "rollout_predicted_time": float(predicted[0]),
+            "rollout_prediction_error": float(np.mean(predicted - end_time)),
+        }
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The outcome of one decision (:meth:`RolloutPlanner.decide`).
+
+    Attributes
+    ----------
+    index : int
+        Candidate flown (into :attr:`RolloutPlanner.candidates`), or -1 for arrival.
+    costs : (C, K) ndarray
+        Rollout cost of candidate c on scenario s, s.
+    times : (C, K) ndarray
+        Its time part (no penalties), s from the decision.
+    declared : (C, K) bool
+        Whether the rollout declared.
+    wrong : (C, K) bool
+        Whether it declared with its truth farther than d from the waypoint.
+    truths : (C, K, n) ndarray
+        The initial truths of the rows (the same K for every candidate).
+    """
+
+    index: int
+    costs: np.ndarray
+    times: np.ndarray
+    declared: np.ndarray
+    wrong: np.ndarray
+    truths: np.ndarray
+
+
+def rollout_scenario(scenario: Scenario, stride: int) -> Scenario:
+    """The scenario the rollouts simulate: interval stride T, pseudorange variances of (12) divided by stride.
+
+    The averaged pseudorange of ``stride`` epochs has variance sigma^2 / stride (independent noise
+    of (12)), so one update at stride T carries about the information of ``stride`` updates at T;
+    the dynamics (1)-(11) are the continuous-time models sampled at stride T.
+    """
+    if stride == 1:
+        return scenario
+    scale = 1.0 / stride
+    anchor = dataclasses.replace(scenario.anchor, measurement_variance=scenario.anchor.measurement_variance * scale)
+    sops = tuple(dataclasses.replace(s, measurement_variance=s.measurement_variance * scale) for s in scenario.sops)
+    return scenario.replace(T=scenario.T * stride, anchor=anchor, sops=sops)
+
+
+class RolloutPlanner:
+    """Safeguarded rollout of the greedy grid planner on K sampled truths (module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its ``[planner.rollout]`` (:class:`momp_opt.config.RolloutSettings`) configures the planner.
+    model : SystemModel, optional
+        The scenario's model (13), if already built.
+    """
+
+    name = "rollout"
+
+    def __init__(self, scenario: Scenario, model: SystemModel | None = None):
+        sc = scenario
+        s = sc.planner.rollout
+        self.scenario = sc
+        self.settings = s
+        self.model = model if model is not None else SystemModel.from_scenario(sc)
+        self.grid = GridPlanner(sc, model=self.model)  # the greedy as the mission flies it
+        self.sc_r = rollout_scenario(sc, s.stride)
+        self.model_r = self.model if s.stride == 1 else SystemModel.from_scenario(self.sc_r)
+        self.grid_r = GridPlanner(self.sc_r, *s.coarse_grid, model=self.model_r)
+        self.R_r = np.diag(self.sc_r.measurement_variances)
+        # The truth simulator's constants only (step_stacked / measure_stacked take the noise as arguments).
+        empty = MissionNoise(np.zeros(sc.state_dim), np.zeros((0, 6 + 2 * (sc.n_sops + 1))),
+                             np.zeros((0, sc.n_sops + 1)))
+        self.truth_r = TruthSimulator(self.sc_r, self.model_r, empty)
+        cands = [Candidate(GREEDY)]
+        for name in s.candidates:
+            if name == "direct":
+                cands.append(Candidate("direct", 1.0, 0.0))
+            elif name == "inform":
+                cands.append(Candidate("inform", 0.0, 1.0))
+            else:  # "mix": one candidate per weight
+                cands += [Candidate(f"mix{w:g}", 1.0, w) for w in s.mix_weights]
+        self.candidates: tuple[Candidate, ...] = tuple(cands)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the mission: the decision clock, the chosen candidate, the statistics."""
+        self._calls = 0
+        self._next = 0
+        self._active = 0
+        self.stats = RolloutStats()
+        self.last_decision: Decision | None = None
+
+    def rollout_report(self, end_time: float) -> dict:
+        """The ``rollout_*`` report columns of this mission (:meth:`RolloutStats.report`)."""
+        return self.stats.report(end_time)
+
+    # -- the planner protocol ------------------------------------------------------------------
+
+    def plan(self, problem: PlanningProblem) -> PlanResult:
+        """u(k): at a decision epoch score the candidates by rollouts; fly the chosen one's grid plan.
+
+        Every input is the full grid's plan of (40) under the problem's speed limit (8)/(41), so
+        the constraints hold at every step; with the greedy chosen it is the grid planner's own
+        input, bit for bit.
+        """
+        k = problem.k if problem.k is not None else self._calls
+        self._calls += 1
+        if k >= self._next:
+            started = time.perf_counter()
+            decision = self.decide(problem, k)
+            self._active = decision.index
+            self._next = k + self.settings.epoch_steps
+            st = self.stats
+            st.plan_seconds.append(time.perf_counter() - started)
+            st.decision_times.append(k * self.scenario.T)
+            c = max(decision.index, 0)  # arrival's prediction: the direct candidate's, else the greedy's
+            if decision.index < 0:
+                c = next((i for i, cand in enumerate(self.candidates) if cand.name == "direct"), 0)
+            st.chosen.append(ARRIVAL if decision.index < 0 else self.candidates[decision.index].name)
+            st.predicted.append(k * self.scenario.T + float(np.mean(decision.times[c])))
+            st.declared_share.append(float(np.mean(decision.declared[c])))
+        return self._act(problem)
+
+    def _act(self, problem: PlanningProblem) -> PlanResult:
+        if self._active < 0:  # arrival: J1 to the estimated waypoint under the cap (41), holding near it
+            cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max,
+                                     self.scenario.v_max)
+            return self.grid.plan(dataclasses.replace(problem, w1=1.0, w2=0.0, v_limit=min(problem.v_limit, cap)))
+        cand = self.candidates[self._active]
+        if cand.w1 is None:
+            return self.grid.plan(problem)
+        return self.grid.plan(dataclasses.replace(problem, w1=cand.w1, w2=cand.w2))
+
+    # -- a decision ----------------------------------------------------------------------------
+
+    def _strategy(self, problem: PlanningProblem) -> Strategy:
+        if problem.strategy is not None:
+            return problem.strategy
+        # Outside run_mission: the strategy inferred from what the problem says of it.
+        name = "naive" if not problem.certify else "adaptive" if problem.speed_capped else "momp"
+        return make_strategy(name, self.scenario)
+
+    def generator(self, problem: PlanningProblem, k: int) -> np.random.Generator:
+        """The decision's generator: from the belief's bytes, the step and the setting's seed (not the process)."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(np.ascontiguousarray(problem.mean, dtype=float).tobytes())
+        h.update(np.ascontiguousarray(problem.cov, dtype=float).tobytes())
+        words = np.frombuffer(h.digest(), dtype=np.uint32).tolist()
+        return np.random.default_rng(np.random.SeedSequence([self.settings.seed, int(k), *words]))
+
+    def draw_truths(self, problem: PlanningProblem, rng: np.random.Generator, K: int) -> np.ndarray:
+        """K joint states (13) drawn from the posterior: N(mean, cov), or from the mixture's components."""
+        bel = problem.belief
+        if isinstance(bel, GaussianMixture):
+            comp = rng.choice(bel.weights.size, size=K, p=bel.weights / bel.weights.sum())
+            xi = rng.standard_normal((K, problem.mean.size))
+            return np.stack([bel.means[c] + _factor(bel.covs[c]) @ xi[i] for i, c in enumerate(comp)])
+        xi = rng.standard_normal((K, problem.mean.size))
+        return problem.mean + xi @ _factor(problem.cov).T
+
+    def decide(self, problem: PlanningProblem, k: int) -> Decision:
+        """Score every candidate on the same K sampled scenarios and apply the safeguard and arrival rules.
+
+        Returns
+        -------
+        Decision
+            ``index`` is the candidate whose paired mean cost beats the greedy's by more than
+            ``safeguard_z`` standard errors (the best such), else 0 (the greedy); -1 (arrival) when
+            ``arrival`` is on, the rollouts reach the timeout and none of them declared.
+        """
+        s, sc = self.settings, self.scenario
+        strat = self._strategy(problem)
+        C, K = len(self.candidates), s.scenarios
+        t0 = k * sc.T
+        T_r = self.sc_r.T
+        remaining = sc.timeout - t0
+        n_roll = max(1, int(math.ceil(min(s.horizon, remaining) / T_r - 1e-9)))
+        to_timeout = t0 + n_roll * T_r >= sc.timeout - 1e-9
+        rng = self.generator(problem, k)
+        truths = self.draw_truths(problem, rng, K)
+        m = sc.n_sops
+        # Common random numbers: the scenario s's noise is the same for every candidate (row c K + s).
+        xi = rng.standard_normal((K, n_roll, 6 + 2 * (m + 1)))
+        eps = rng.standard_normal((K, n_roll, m + 1))
+        anchor0 = np.asarray(problem.anchor_state, dtype=float).copy()
+        anchor0[2] -= sc.T * anchor0[3]  # the anchor at k (the problem gives its mean at k + 1)
+        times, declared, wrong, alive_left = self.simulate(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
+                                                           remaining, to_timeout)
+        times, declared, wrong = (a.reshape(C, K) for a in (times, declared, wrong))
+        costs = times + s.wrong_penalty * wrong + s.timeout_penalty * alive_left.reshape(C, K)
+        index = self._safeguard(costs)
+        if s.arrival and to_timeout and not declared.any():
+            index = -1
+        decision = Decision(index, costs, times, declared, wrong, np.broadcast_to(truths, (C, K, truths.shape[1])))
+        self.last_decision = decision
+        return decision
+
+    def _safeguard(self, costs: np.ndarray) -> int:
+        """The best candidate if its paired mean improvement over the greedy exceeds z standard errors, else 0."""
+        z = self.settings.safeguard_z
+        if costs.shape[0] == 1 or math.isinf(z):
+            return 0
+        diff = costs[1:] - costs[0]  # paired on the scenarios (common random numbers)
+        mean = diff.mean(axis=1)
+        se = diff.std(axis=1, ddof=1) / math.sqrt(costs.shape[1])
+        best = int(np.argmin(mean))
+        if mean[best] < 0.0 and -mean[best] > z * se[best]:
+            return best + 1
+        return 0
+
+    def simulate(
+        self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
+        xi: np.ndarray, eps: np.ndarray, remaining: float, to_timeout: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fly all candidates x scenarios rollouts in one stacked batch (row c K + s).
+
+        Each row's on-board EKF starts from the mission's belief (mean, cov), its truth from
+        ``truths[s]``; candidate c's weights for the first ``ceil(epoch_steps / stride)`` steps, then
+        the strategy's (53); the strategy's limit (8)/(41) throughout; the certificate (42) on its
+        belief after each update.
+
+        Returns
+        -------
+        times : (C K,) time to the declaration, or to the end of the rollout plus the terminal
+            estimate, or to the timeout, s
+        declared, wrong : (C K,) bool
+        timed_out : (C K,) bool, reached the mission's timeout undeclared (or its filter failed)
+        """
+        s, sc = self.settings, self.scenario
+        C, K = len(self.candidates), truths.shape[0]
+        B = C * K
+        n_roll = xi.shape[1]
+        T_r = self.sc_r.T
+        macro = int(math.ceil(s.epoch_steps / s.stride))
+        ids = np.arange(B)
+        scen = ids % K
+        cw1 = np.array([np.nan if c.w1 is None else c.w1 for c in self.candidates])[ids // K]
+        cw2 = np.array([np.nan if c.w2 is None else c.w2 for c in self.candidates])[ids // K]
+        X = truths[scen].copy()
+        A = np.tile(anchor0, (B, 1))
+        M = np.tile(mean, (B, 1))
+        P = np.tile(cov, (B, 1, 1))
+        times = np.full(B, np.nan)
+        declared = np.zeros(B, dtype=bool)
+        wrong = np.zeros(B, dtype=bool)
+        timed_out = np.zeros(B, dtype=bool)
+        wp = sc.waypoint
+        for j in range(n_roll):
+            ind = criteria.indicator_condition(P[:, POS, POS], sc.d, sc.alpha, sc.planner.stop_inflation)
+            w1, w2 = _base_weights(strat, ind)
+            if j < macro:  # the candidate's macro-action
+                own = ~np.isnan(cw1[ids])
+                w1 = np.where(own, cw1[ids], w1)
+                w2 = np.where(own, cw2[ids], w2)
+            v_limit = _velocity_limits(strat, M[:, POS], sc)
+            plan = self.grid_r.plan_stacked(M, P, next_anchor_state(A, T_r), w1, w2, v_limit)
+            X, A = self.truth_r.step_stacked(X, A, xi[scen[ids], j], plan.a, plan.cos_t, plan.sin_t)
+            M, P = ekf_predict_stacked(self.model_r, M, P, plan.a, plan.cos_t, plan.sin_t)
+            z = self.truth_r.measure_stacked(X, A, eps[scen[ids], j])
+            M, P, failed = _update(self.model_r, self.R_r, M, P, z, A)
+            t = (j + 1) * T_r
+            done = _stops(strat, M, P, sc) & ~failed
+            if done.any():
+                r = ids[done]
+                times[r] = t
+                declared[r] = True
+                err = X[done][:, POS] - wp
+                wrong[r] = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) > sc.d
+            if failed.any():  # a rollout whose filter failed counts as a timeout
+                r = ids[failed]
+                times[r] = remaining
+                timed_out[r] = True
+            keep = ~(done | failed)
+            if not keep.all():
+                ids, X, A, M, P = ids[keep], X[keep], A[keep], M[keep], P[keep]
+            if not ids.size:
+                break
+        if ids.size:  # undeclared at the end of the rollout
+            if to_timeout:
+                err = X[:, POS] - wp
+                times[ids] = remaining + np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
+                timed_out[ids] = True
+            else:  # truncated: the terminal cost, distance at v_max plus the information still missing
+                err = M[:, POS] - wp
+                ind = criteria.indicator_condition(P[:, POS, POS], sc.d, sc.alpha, sc.planner.stop_inflation)
+                info = np.maximum(ind, 0.0) / sc.d**2 if getattr(strat, "name", "") != "naive" else 0.0
+                times[ids] = (n_roll * T_r + np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
+                              + s.terminal_info * info)
+        return times, declared, wrong, timed_out
+
+
+def _factor(P: np.ndarray) -> np.ndarray:
+    """L with L L^T = P (Cholesky, or an eigen-factor for a semidefinite P)."""
+    try:
+        return np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (P + P.T))
+        return V * np.sqrt(np.clip(w, 0.0, None))
+
+
+def _base_weights(strat: Strategy, ind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The strategy's (w1, w2) of (40)/(53) for each row's condition (48) value ``ind``."""
+    if type(strat) is Strategy and not (strat.name == "adaptive" and strat.scenario.planner.weight_mode != "indicator"):
+        if strat.name == "naive":
+            return np.ones_like(ind), np.zeros_like(ind)
+        if strat.name == "momp":
+            return np.ones_like(ind), np.ones_like(ind)
+        w1 = (ind <= 0.0).astype(float)  # adaptive MOMP, the indicator (53)
+        return w1, 1.0 - w1
+    w = np.array([strat.weights(float(v)) for v in ind]).reshape(-1, 2)  # a plugin's or the sigmoid's weights
+    return w[:, 0].copy(), w[:, 1].copy()
+
+
+def _velocity_limits(strat: Strategy, r_hat: np.ndarray, sc: Scenario) -> np.ndarray:
+    """The strategy's speed limit of (8): v'_max of (41) per row where capped, else v_max."""
+    if type(strat).velocity_limit is not Strategy.velocity_limit:
+        return np.array([strat.velocity_limit(r) for r in r_hat])
+    if not strat.speed_capped:
+        return np.full(r_hat.shape[0], sc.v_max)
+    e = r_hat - sc.waypoint
+    return np.minimum(np.sqrt(np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2) * sc.a_max), sc.v_max)
+
+
+def _stops(strat: Strategy, M: np.ndarray, P: np.ndarray, sc: Scenario) -> np.ndarray:
+    """The strategy's stopping test per row: the certificate (42) (after (48)), or naive's radius.
+
+    The paper's first-passage rule at the scenario's alpha (a ``confirm`` or ``spending`` rule of
+    the mission is not simulated).
+    """
+    r_hat = M[:, POS]
+    if getattr(strat, "name", "") == "naive":
+        e = r_hat - sc.waypoint
+        return np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2) <= sc.planner.naive_declare_radius
+    S = P[:, POS, POS]
+    kappa = sc.planner.stop_inflation
+    ind = criteria.indicator_condition(S, sc.d, sc.alpha, kappa)
+    out = np.zeros(M.shape[0], dtype=bool)
+    rows = np.flatnonzero(ind <= 0.0)
+    if rows.size:
+        bound = np.asarray(criteria.stopping_bound(r_hat[rows], S[rows], sc.waypoint, sc.d))
+        if kappa != 1.0:
+            bound = np.maximum(bound, criteria.stopping_bound(r_hat[rows], kappa * S[rows], sc.waypoint, sc.d))
+        out[rows] = bound <= sc.alpha
+    return out
+
+
+def _update(model, R, M, P, z, A):
+    """Stacked EKF update (14); rows whose innovation covariance is singular or that go non-finite are ``failed``."""
+    try:
+        M2, P2, _ = ekf_update_stacked(model, R, M, P, z, A)
+        failed = ~(np.isfinite(M2).all(axis=1) & np.isfinite(P2).all(axis=(1, 2)))
+        return M2, P2, failed
+    except np.linalg.LinAlgError:
+        pass
+    M2, P2 = M.copy(), P.copy()
+    failed = np.zeros(M.shape[0], dtype=bool)
+    for r in range(M.shape[0]):
+        try:
+            m, c, _ = ekf_update_stacked(model, R, M[r:r + 1], P[r:r + 1], z[r:r + 1], A[r:r + 1])
+        except np.linalg.LinAlgError:
+            failed[r] = True
+            continue
+        M2[r], P2[r] = m[0], c[0]
+        failed[r] = not (np.isfinite(m).all() and np.isfinite(c).all())
+    return M2, P2, failed
+
+
+def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:
+    """The registry factory of ``rollout``: :class:`RolloutPlanner` with ``[planner.rollout]``.
+
+    Raises
+    ------
+    ValueError
+        For a horizon other than 1 (the look-ahead is ``planner.rollout.horizon``, in seconds).
+    """
+    if horizon != 1:
+        raise ValueError(f"horizon: the rollout planner's look-ahead is planner.rollout.horizon (s); "
+                         f"--horizon must be 1, got {horizon}")
+    return RolloutPlanner(scenario, model=model)

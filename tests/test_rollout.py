@@ -1,0 +1,210 @@
+"""The rollout planner (issue 25): safeguarded rollout of the greedy grid on sampled truths.
+
+Short timeouts, coarse grids and few scenarios keep every test fast.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from conftest import PAPER_SIM
+
+from momp_opt import criteria
+from momp_opt.cli import main
+from momp_opt.config import ConfigError, load_scenario_with
+from momp_opt.mission import run_mission
+from momp_opt.mission.rollout import RolloutPlanner
+from momp_opt.models import POS, accel_vector
+from momp_opt.solvers.base import PlanningProblem, make_planner
+from momp_opt.strategies import Strategy
+
+FAST = ["planner.n_accel=5", "planner.n_heading=16", "planner.rollout.scenarios=3", "planner.rollout.horizon=6",
+        "planner.rollout.coarse_grid=[3, 8]", "planner.rollout.epoch_steps=10"]
+
+
+def scenario(*sets: str, timeout: float = 6.0):
+    return load_scenario_with(PAPER_SIM, [*FAST, f"scenario.timeout={timeout}", *sets])
+
+
+def _same_mission(a, b) -> None:
+    """Every field of two MissionResults but the wall time, the solver name and the planner's report."""
+    for f in dataclasses.fields(a):
+        if f.name in ("wall_time", "solver", "planner_report", "record"):
+            continue
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert np.array_equal(x, y, equal_nan=True), f.name
+        else:
+            assert x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y)), f.name
+    for name in ("truth", "estimate", "input", "position_cov"):
+        assert np.array_equal(getattr(a.record, name), getattr(b.record, name), equal_nan=True), name
+
+
+@pytest.mark.parametrize("strategy", ["adaptive", "momp"])
+def test_with_only_the_greedy_candidate_it_flies_the_grid_mission_bit_for_bit(strategy):
+    """(arrival off: in 6 s no rollout certifies, so arrival would take over, as it should.)"""
+    sc = scenario("planner.rollout.candidates=[]", "planner.rollout.arrival=false")
+    planner = make_planner("rollout", sc)
+    got = run_mission(sc, strategy, 3, planner=planner, record=True)
+    ref = run_mission(sc, strategy, 3, record=True)
+    _same_mission(got, ref)
+    assert planner.stats.chosen and set(planner.stats.chosen) == {"greedy"}
+    assert got.planner_report["rollout_deviation_share"] == 0.0
+
+
+def test_with_the_safeguard_at_infinity_it_never_deviates():
+    sc = scenario('planner.rollout.candidates=["direct", "inform"]', "planner.rollout.safeguard_z=inf",
+                  "planner.rollout.arrival=false")
+    planner = make_planner("rollout", sc)
+    got = run_mission(sc, "adaptive", 4, planner=planner, record=True)
+    _same_mission(got, run_mission(sc, "adaptive", 4, record=True))
+    assert len(planner.stats.chosen) == 6 and set(planner.stats.chosen) == {"greedy"}
+    # the rollouts did run: three candidates' costs on the same three scenarios
+    assert planner.last_decision.costs.shape == (3, 3)
+
+
+def test_constraint_8_and_the_speed_cap_41_hold_at_every_step():
+    sc = scenario('planner.rollout.candidates=["direct", "inform", "mix"]', "planner.rollout.mix_weights=[30.0]",
+                  "planner.rollout.safeguard_z=0.0", timeout=8.0)
+    planner = make_planner("rollout", sc)
+    seen = []
+
+    def check(e):
+        p = e.problem
+        assert p.v_limit == criteria.speed_cap(p.mean[POS], sc.waypoint, sc.a_max, sc.v_max)  # adaptive: (41)
+        ok = criteria.satisfies_constraints(np.array(e.plan.a), accel_vector(e.plan.a, e.plan.theta),
+                                            p.mean[2:4], sc.T, sc.a_max, p.v_limit)
+        # (8) holds, or no input can satisfy it (the cap shrank faster than a_max T brakes) and the
+        # planner brakes, as the grid does
+        assert bool(ok) or not (e.plan.feasible or planner.grid.feasible(p).any()), e.k
+        seen.append(e.k)
+
+    run_mission(sc, "adaptive", 5, planner=planner, on_step=check)
+    assert len(seen) == 80
+    assert set(planner.stats.chosen) - {"greedy"}, "z = 0 should have left the greedy at least once"
+
+
+def test_the_scenarios_are_the_same_for_every_candidate():
+    """Common random numbers: for naive, "direct" is the greedy's own policy (w = (1, 0)), so its rollout
+    costs equal the greedy's scenario by scenario, although they differ between scenarios."""
+    sc = scenario('planner.rollout.candidates=["direct", "inform"]', "planner.rollout.scenarios=6",
+                  "planner.naive_declare_radius=60.0", timeout=60.0)
+    planner = RolloutPlanner(sc)
+    events = []
+    run_mission(sc, "naive", 6, on_step=lambda e: events.append(e) if e.k == 30 else None)
+    decision = planner.decide(events[0].problem, 30)
+    costs = decision.costs
+    assert np.array_equal(costs[0], costs[1])
+    assert np.unique(costs[0]).size > 1 and not np.array_equal(costs[0], costs[2])
+    assert (decision.truths == decision.truths[0]).all()
+    # and a decision is a function of the mission: the same again
+    again = RolloutPlanner(sc).decide(events[0].problem, 30)
+    assert np.array_equal(again.costs, costs)
+
+
+class Tourist(Strategy):
+    """A base policy that never heads for the waypoint: J2 only, always (certificate (42) to stop)."""
+
+    def weights(self, indicator_value):
+        return 0.0, 1.0
+
+
+def test_a_candidate_that_certifies_sooner_in_every_scenario_is_chosen():
+    """Near the waypoint with (48) met but (42) not yet: the tourist base policy flies off at speed and
+    never certifies; "direct" (held for the whole rollout) stays and certifies, in every scenario."""
+    sc = scenario('planner.rollout.candidates=["direct"]', "planner.rollout.scenarios=4",
+                  "planner.rollout.epoch_steps=100", "planner.rollout.horizon=10", timeout=200.0)
+    events = []
+    run_mission(sc, "adaptive", 10007, on_step=events.append)
+    # heading in: (48) holds, (42) not yet, some 80 m out
+    e = next(e for e in events if e.indicator <= 0.0
+             and np.linalg.norm(e.problem.mean[POS] - sc.waypoint) < 90.0)
+    assert e.stop.bound > 0.5
+    tourist = Tourist("adaptive", sc, True)
+    problem = dataclasses.replace(e.problem, strategy=tourist, w1=0.0, w2=1.0)
+    planner = RolloutPlanner(sc)
+    decision = planner.decide(problem, e.k)
+    assert (decision.costs[1] < decision.costs[0]).all(), decision.costs
+    assert decision.declared[1].all() and decision.index == 1
+    assert planner.plan(problem).a is not None and planner.stats.chosen == ["direct"]
+
+
+def test_the_safeguard_needs_z_standard_errors():
+    planner = RolloutPlanner(scenario('planner.rollout.candidates=["direct"]'))
+    better = np.array([[10.0, 12.0, 11.0, 13.0], [9.0, 11.5, 10.0, 12.5]])  # paired: always better
+    assert planner._safeguard(better) == 1
+    noisy = np.array([[10.0, 12.0, 11.0, 13.0], [0.0, 30.0, 0.0, 14.0]])  # better on average, by < 1 SE
+    assert planner._safeguard(noisy) == 0
+
+
+def test_arrival_when_no_candidate_certifies_before_the_timeout():
+    """d = 1 m is out of reach in 3 s: every decision switches to arrival (J1 under (41))."""
+    sc = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', timeout=3.0)
+    planner = make_planner("rollout", sc)
+    res = run_mission(sc, "adaptive", 2, planner=planner)
+    assert res.status == "timeout" and set(planner.stats.chosen) == {"arrival"}
+    assert res.planner_report["rollout_arrival_share"] == 1.0
+    assert math.isfinite(res.certified_radius)
+
+
+def test_a_problem_without_mission_context_still_plans():
+    sc = scenario('planner.rollout.candidates=["direct"]')
+    from momp_opt.mission.truth import MissionNoise, initial_belief
+
+    bel = initial_belief(sc, MissionNoise.from_seed(0, sc))
+    problem = PlanningProblem(bel.mean, bel.cov, np.asarray(sc.anchor.state, dtype=float), 0.0, 1.0, sc.v_max,
+                              speed_capped=True)
+    planner = make_planner("rollout", sc)
+    out = planner.plan(problem)
+    assert out.feasible and len(planner.stats.chosen) == 1
+
+
+def test_jobs_1_and_2_give_identical_runs(tmp_path):
+    sets = [*FAST, "scenario.timeout=3", 'planner.rollout.candidates=["direct"]', "planner.rollout.safeguard_z=0"]
+    rows = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"j{jobs}"
+        argv = ["mc", str(PAPER_SIM), "--runs", "3", "--seed", "1", "--solver", "rollout", "--strategies",
+                "adaptive", "--jobs", str(jobs), "--no-progress", "--out", str(out)]
+        for s in sets:
+            argv += ["--set", s]
+        assert main(argv) == 0
+        with open(out / "runs.csv", newline="") as f:
+            rows[jobs] = list(csv.DictReader(f))
+    assert len(rows[1]) == 3
+    for a, b in zip(rows[1], rows[2], strict=True):
+        differ = [c for c in a if c not in ("wall_time", "finished_at", "replan_median_ms") and a[c] != b[c]]
+        assert not differ, differ
+        assert a["solver"] == "rollout" and float(a["replans"]) == 3 and a["rollout_deviation_share"] != ""
+
+
+@pytest.mark.parametrize(("assignment", "field"), [
+    ("planner.rollout.scenarios=1", "planner.rollout.scenarios"),
+    ("planner.rollout.candidates=[\"toward\"]", "planner.rollout.candidates"),
+    ("planner.rollout.mix_weights=[0.0]", "planner.rollout.mix_weights"),
+    ("planner.rollout.safeguard_z=-1", "planner.rollout.safeguard_z"),
+    ("planner.rollout.horizon=0", "planner.rollout.horizon"),
+    ("planner.rollout.stride=0", "planner.rollout.stride"),
+    ("planner.rollout.epoch_steps=1.5", "planner.rollout.epoch_steps"),
+    ("planner.rollout.coarse_grid=[6]", "planner.rollout.coarse_grid"),
+    ("planner.rollout.wrong_penalty=-5", "planner.rollout.wrong_penalty"),
+    ("planner.rollout.arrival=1", "planner.rollout.arrival"),
+    ("planner.rollout.nope=1", "planner.rollout.nope"),
+])
+def test_bad_rollout_settings_are_refused_naming_the_field(assignment, field):
+    with pytest.raises(ConfigError) as info:
+        load_scenario_with(PAPER_SIM, [assignment])
+    message = str(info.value)
+    assert field in message and "\n" not in message
+
+
+def test_the_cli_refuses_a_bad_rollout_value_in_one_line(tmp_path, capsys):
+    argv = ["mc", str(PAPER_SIM), "--runs", "1", "--solver", "rollout", "--set", "planner.rollout.scenarios=0",
+            "--no-progress", "--out", str(tmp_path / "x")]
+    assert main(argv) != 0
+    err = capsys.readouterr().err.strip()
+    assert "planner.rollout.scenarios" in err and len(err.splitlines()) == 1
