@@ -6,6 +6,7 @@ Monte Carlo and the command line can all use it without importing each other.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -87,15 +88,22 @@ def write_files(out_dir: str | Path, writers: dict[str, Callable[[Path], Any]]) 
     either way.
     """
     out = Path(out_dir)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".momp-writing-", dir=out))
     try:
-        for name, write in writers.items():
-            write(stage / name)
-        for name in writers:
-            os.replace(stage / name, out / name)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        stage = Path(tempfile.mkdtemp(prefix=".momp-writing-", dir=out))
+        try:
+            for name, write in writers.items():
+                write(stage / name)
+            for name in writers:
+                os.replace(stage / name, out / name)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+    except BaseException:
+        if created:  # leave no empty directory behind either
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
     return out
 
 

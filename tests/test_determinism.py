@@ -130,11 +130,11 @@ def test_summary_and_consistency_are_identical_whatever_the_batching(flown):
 
 
 def _as_csv(value) -> str:
-    """A mission.json value as runs.csv writes it (JSON null is NaN; floats by repr)."""
+    """A mission.json value as runs.csv writes it (JSON null is a missing number: an empty cell; floats by repr)."""
     if value is None:
-        return "nan"
+        return ""
     if isinstance(value, float):
-        return "nan" if math.isnan(value) else repr(value)
+        return "" if math.isnan(value) else repr(value)
     return str(value)
 
 

@@ -295,6 +295,18 @@ def test_ctrl_c_without_db_does_not_claim_anything_is_stored(tmp_path):
 # ---------------------------------------------------------------------- a full disk
 
 
+def _fill(path: Path) -> None:
+    """Write ``path`` until its disk is full."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT)
+    try:
+        while True:
+            os.write(fd, b"\0" * 1024)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def _mount_small_disk(where: Path, size: str) -> None:
     where.mkdir()
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True,
@@ -380,3 +392,75 @@ def test_a_strategy_whose_missions_all_raise_is_summarised_and_exported(tmp_path
     assert (tmp_path / "all.csv").read_text().count("PluginFault") >= 2
     assert main(["report", str(db), "--out", str(tmp_path / "report.html")]) == 0
     assert (tmp_path / "report.html").stat().st_size > 0
+
+
+# ---------------------------------------------------------------------- read-only and unwritable places
+
+
+@pytest.fixture(scope="module")
+def small_db(tmp_path_factory) -> Path:
+    """A results database of 4 short missions."""
+    db = tmp_path_factory.mktemp("small") / "small.sqlite"
+    assert main(["mc", str(PAPER_SIM), "--runs", "2", "--strategies", "naive,adaptive", "--set", "scenario.timeout=3",
+                 "--jobs", "1", "--no-progress", "--db", str(db), "--out", str(db.with_name("out"))]) == 0
+    return db
+
+
+def _read_only_copy(small_db: Path, tmp_path: Path) -> tuple[Path, Path]:
+    src, mnt = tmp_path / "src", tmp_path / "ro"
+    src.mkdir()
+    mnt.mkdir()
+    shutil.copy(small_db, src / "small.sqlite")
+    done = subprocess.run(["mount", "--bind", str(src), str(mnt)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot bind-mount here ({done.stderr.strip() or 'mount failed'})")
+    subprocess.run(["mount", "-o", "remount,ro,bind", str(mnt)], check=True)
+    return src, mnt
+
+
+def test_a_database_on_a_read_only_filesystem_is_read(small_db, tmp_path, capsys):
+    _, mnt = _read_only_copy(small_db, tmp_path)
+    try:
+        assert main(["results", str(mnt / "small.sqlite"), "--json"]) == 0
+        read_only = capsys.readouterr().out
+        assert main(["results", str(small_db), "--json"]) == 0
+        assert read_only == capsys.readouterr().out
+        assert main(["report", str(mnt / "small.sqlite"), "--out", str(tmp_path / "r.html")]) == 0
+        assert sorted(p.name for p in mnt.iterdir()) == ["small.sqlite"]  # a reader created nothing
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+@pytest.mark.parametrize("option", ["--csv", "--parquet", "--export"])
+def test_export_targets_are_checked_before_any_work(small_db, tmp_path, capsys, option):
+    in_the_way = tmp_path / "a_file"
+    in_the_way.write_text("x")
+    targets = {"/proc": "/proc/x.out", "a file in the way": str(in_the_way / "x.out")}
+    if option != "--export":
+        targets["a directory"] = str(tmp_path)
+    _, mnt = _read_only_copy(small_db, tmp_path)
+    try:
+        targets["a read-only directory"] = str(mnt / "x.out")
+        for what, target in targets.items():
+            code = main(["results", str(small_db), option, target])
+            err = capsys.readouterr().err
+            lines = _error_lines(err)
+            assert code == 2 and len(lines) == 1 and option in lines[0] and target in lines[0], (what, err)
+        assert sorted(p.name for p in mnt.iterdir()) == ["small.sqlite"]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+@pytest.mark.parametrize("option", ["--csv", "--export"])
+def test_an_export_onto_a_full_disk_leaves_nothing_half_written(small_db, tmp_path, capsys, option):
+    disk = tmp_path / "disk"
+    _mount_small_disk(disk, "64k")
+    try:
+        _fill(disk / "filler")  # an empty file still fits (the probe passes); no byte of the export does
+        code = main(["results", str(small_db), option, str(disk / "x")])
+        lines = _error_lines(capsys.readouterr().err)
+        assert code == 1 and len(lines) == 1 and "writing failed" in lines[0] and "nothing was written" in lines[0]
+        leftovers = [p for p in disk.rglob("*") if p.name != "filler"]
+        assert leftovers == [] or (option == "--export" and leftovers == [disk / "x"])  # the directory named
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)

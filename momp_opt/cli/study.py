@@ -183,7 +183,7 @@ def cmd_results(args: argparse.Namespace) -> int:
 
 def _export_problem(args: argparse.Namespace) -> str | None:
     """Why an export target of ``momp results`` cannot be written (None if all can), before any work."""
-    from momp_opt.cli.app import check_destination, check_output_file
+    from momp_opt.cli.destinations import check_destination, check_output_file
 
     for option, path in (("--csv", args.csv), ("--parquet", args.parquet)):
         if path is not None:
