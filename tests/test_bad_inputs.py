@@ -83,6 +83,19 @@ CASES = {
                                             str(CORPUS / "plugin_exits.py")], ["plugin_exits.py", "sys.exit(3)"]),
     "results of a missing database": (["results", str(CORPUS / "nope.sqlite")], ["nope.sqlite", "does not exist"]),
     "results of a directory": (["results", str(CORPUS)], ["bad_inputs", "is a directory"]),
+    "--out empty": (["mc", str(PAPER_SIM), "--runs", "1", "--out", ""], ["--out ''", "empty path"]),
+    "run --out empty": (["run", str(PAPER_SIM), "--strategy", "naive", "--out", ""], ["--out ''", "empty path"]),
+    "--scheduler not an address": (["mc", str(PAPER_SIM), "--runs", "1", "--out", "/tmp/momp-bad-input-scheduler",
+                                    "--scheduler", "not-an-address"], ["--scheduler 'not-an-address'", "HOST:PORT"]),
+    "--scheduler port out of range": (["sweep", str(PAPER_SIM.parent / "sweeps" / "smoke.toml"), "--db",
+                                       "/tmp/momp-bad-input-scheduler.sqlite", "--scheduler", "tcp://host:99999"],
+                                      ["--scheduler 'tcp://host:99999'"]),
+    "--csv into /proc": (["results", str(CORPUS / "empty_results.sqlite"), "--csv", "/proc/x.csv"],
+                         ["--csv /proc/x.csv", "cannot write there"]),
+    "--parquet a directory": (["results", str(CORPUS / "empty_results.sqlite"), "--parquet", str(CORPUS)],
+                              ["--parquet", "is a directory"]),
+    "--export through a file": (["results", str(CORPUS / "empty_results.sqlite"), "--export",
+                                 str(CORPUS / "README.md" / "x")], ["--export", "README.md"]),
 }
 
 
@@ -186,11 +199,14 @@ def test_truncated_summary_names_the_file():
         results.read_summary(CORPUS / "truncated_results")
 
 
-def test_results_of_an_empty_database_says_so(tmp_path, capsys):
-    db = tmp_path / "empty.sqlite"
-    ResultStore(db).close()
-    code, err = run_cli(["results", str(db)], capsys)
-    assert code == 1 and len(err) == 1 and "holds no missions" in err[0] and "empty.sqlite" in err[0]
+@pytest.mark.parametrize("command", [["results"], ["report", "--out", "report.html"]])
+def test_an_empty_database_says_so_alike_in_results_and_report(command, tmp_path, capsys, monkeypatch):
+    """A valid database with no mission yet is no bad input: status 1 and the same line from both readers."""
+    monkeypatch.chdir(tmp_path)
+    db = CORPUS / "empty_results.sqlite"
+    code, err = run_cli([command[0], str(db), *command[1:]], capsys)
+    assert code == 1 and err == [f"momp: {db}: the database holds no missions yet (nothing to show or export)"]
+    assert not (tmp_path / "report.html").exists()
 
 
 def test_help_states_defaults_and_has_no_markup(capsys):

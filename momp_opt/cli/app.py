@@ -166,6 +166,7 @@ def _cmd_mc(args, scenario) -> int:
         format_table,
         run_monte_carlo,
     )
+    from momp_opt.study.executors import scheduler_problem
 
     if args.runs > MAX_SEEDS_PER_SWEEP:
         return fail(f"--runs {args.runs}: at most {MAX_SEEDS_PER_SWEEP:,} missions per strategy")
@@ -176,7 +177,8 @@ def _cmd_mc(args, scenario) -> int:
         make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:
         return fail(str(exc))
-    problem = check_destination(args.out, "summary.json", args.force)
+    problem = (scheduler_problem(args.scheduler) if args.scheduler else None) or check_destination(
+        args.out, "summary.json", args.force)
     out = Path(args.out)
     if problem:
         return fail(problem)

@@ -48,6 +48,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``momp sweep``: validate everything, then run what is not yet stored."""
     from momp_opt.study import ResultStore, SchedulerUnreachable, StoreError, SweepInterrupted, load_sweep, run_sweep
+    from momp_opt.study.executors import scheduler_problem
 
     try:
         args.plugins = absolute_plugins(args.plugins)
@@ -61,6 +62,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 2
     if args.plugins:
         spec = dataclasses.replace(spec, plugins=tuple(dict.fromkeys([*spec.plugins, *args.plugins])))
+    problem = scheduler_problem(args.scheduler) if args.scheduler else None
+    if problem:  # before the database is created
+        print(f"momp: {problem}", file=sys.stderr)
+        return 2
     db_path = Path(args.db) if args.db else Path("results") / f"{spec.name}.sqlite"
     print(f"sweep {spec.name}: {len(spec.cells)} cells x {len(spec.strategies)} strategies x {len(spec.seeds)} "
           f"seeds = {spec.n_missions} missions -> {db_path}", file=sys.stderr)
