@@ -136,7 +136,7 @@ def metrics_table(cells: Sequence[ResultsCell]) -> str:
     """Table II metrics and the extra columns, one row per cell and strategy."""
     header = ["cell", "strategy", "success [95 % CI]", "mean time [s]", "FRMSE [m]", "FRMSD [m]",
               "FRMSD excl. lost [m]", "lost", "declared", "declared precision [95 % CI]", "timeout", "diverged",
-              "median final NEES", "NEES in band"]
+              "raised", "median final NEES", "NEES in band"]
     rows = []
     for c in cells:
         for s in c.strategies:
@@ -148,8 +148,18 @@ def metrics_table(cells: Sequence[ResultsCell]) -> str:
                          _fmt(m.get("frmsd_m_excl_lost"), 1), _fmt(m.get("lost")),
                          _pct(m.get("declared_rate", math.nan)), _pct(prec, plo, phi),
                          _pct(m.get("timeout_rate", math.nan)), _fmt(m.get("diverged")),
-                         _fmt(m.get("median_final_nees")), _pct(m.get("nees_in_band_fraction", math.nan))])
+                         _raised(m), _fmt(m.get("median_final_nees")),
+                         _pct(m.get("nees_in_band_fraction", math.nan))])
     return _table("metrics", header, rows, text_cols=2)
+
+
+def _raised(m: dict[str, Any]) -> str:
+    """Missions that raised (left out of the other columns), with the first error's last line."""
+    n = m.get("errors") or 0
+    if not n:
+        return _fmt(n)
+    first = m.get("first_error") or ""
+    return f"{n} of {m.get('runs')}" + (f": {first}" if first else "")
 
 
 def certificate_table(cells: Sequence[ResultsCell]) -> str:

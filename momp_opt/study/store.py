@@ -387,7 +387,11 @@ class ResultStore:
         out = []
         for r in cur.fetchall():
             d = dict(zip(names, r, strict=True))
-            d["raw_config"] = json.loads(d["raw_config"])
+            try:
+                d["raw_config"] = json.loads(d["raw_config"])
+            except (ValueError, RecursionError) as exc:  # written by momp it is neither; a damaged file may be
+                raise StoreError(f"{str(self.path)!r}: cell {d['config_hash']}: its stored scenario is not "
+                                 f"readable JSON ({type(exc).__name__})") from exc
             out.append(d)
         return out
 
