@@ -154,12 +154,23 @@ def metrics_table(cells: Sequence[ResultsCell]) -> str:
 
 
 def _raised(m: dict[str, Any]) -> str:
-    """Missions that raised (left out of the other columns), with the first error's last line."""
+    """Missions that raised (left out of the other columns): ``n of runs``, or 0."""
     n = m.get("errors") or 0
-    if not n:
-        return _fmt(n)
-    first = m.get("first_error") or ""
-    return f"{n} of {m.get('runs')}" + (f": {first}" if first else "")
+    return f"{n} of {m.get('runs')}" if n else _fmt(n)
+
+
+def raised_notes(cells: Sequence[ResultsCell]) -> list[str]:
+    """One line per cell and strategy whose missions raised: how many, and the first error's last line."""
+    notes = []
+    for c in cells:
+        for s in c.strategies:
+            m = c.summary["strategies"][s]
+            if m.get("errors"):
+                first = m.get("first_error") or "no error text stored"
+                notes.append(f"{c.label}, {strategy_label(s)}: {m['errors']} of {m.get('runs')} missions raised "
+                             f"and are left out of the metrics (first: {first}); their rows keep the traceback "
+                             "(momp results DB --csv F, column error).")
+    return notes
 
 
 def certificate_table(cells: Sequence[ResultsCell]) -> str:
@@ -312,6 +323,7 @@ def render_report(cells: Sequence[ResultsCell], title: str, source: str,
         "1 km off. NEES in band: share of time points where the run-averaged position NEES lies in its "
         "95 % chi-square band.</p>",
         metrics_table(cells),
+        *[f'<p class="note">{html.escape(n)}</p>' for n in raised_notes(cells)],
         "<h2>Success and the certificate</h2>",
         "<p>Two definitions of success: <em>within d at the end</em> is Table II's (the true final position "
         "within d of the waypoint, whatever the mission's status; the success column above), <em>declared and "

@@ -391,7 +391,8 @@ def test_a_strategy_whose_missions_all_raise_is_summarised_and_exported(tmp_path
     assert doc[0]["strategies"]["always-raises"]["errors"] == 2
     assert (tmp_path / "all.csv").read_text().count("PluginFault") >= 2
     assert main(["report", str(db), "--out", str(tmp_path / "report.html")]) == 0
-    assert (tmp_path / "report.html").stat().st_size > 0
+    page = (tmp_path / "report.html").read_text()
+    assert "always-raises: 2 of 2 missions raised" in page and "PluginFault" in page
 
 
 # ---------------------------------------------------------------------- read-only and unwritable places

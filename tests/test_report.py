@@ -177,7 +177,7 @@ def test_report_tables_fit_the_page(sweep_dir):
     cells[0].label = "paper_sim|grid|N1|ekf|planner.stop_inflation=1.0"
     text = metrics_table(cells)
     numbers = re.findall(r"<td>(.*?)</td>", text)
-    assert len(numbers) == 12 * sum(len(c.strategies) for c in cells)  # 14 columns, 2 of them text
+    assert len(numbers) == 13 * sum(len(c.strategies) for c in cells)  # 15 columns, 2 of them text
     intervals = 0
     for cell in numbers:
         own, n = re.subn(r' <span class="ci">\[[0-9.]+, [0-9.]+\]</span>', "", cell)
