@@ -147,7 +147,8 @@ def _death_reason(workers: dict[int, Any]) -> str:
             codes.append(code)
     if not codes:
         return WORKER_DIED
-    code = codes[0]
+    # a broken pool SIGTERMs its surviving workers itself: the one that died first is the other code
+    code = min(codes, key=lambda c: (c == -signal.SIGTERM, c != -signal.SIGKILL))
     if code < 0:
         try:
             name = signal.Signals(-code).name
