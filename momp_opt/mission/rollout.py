@@ -74,7 +74,7 @@ class RolloutStats:
     Attributes
     ----------
     plan_seconds : list of float
-        Wall time of each decision (the rollouts), s — the ``replans`` / ``replan_median_ms`` columns.
+        Wall time of each decision that ran rollouts, s — the ``replans`` / ``replan_median_ms`` columns.
     decision_times : list of float
         t = k T of each decision, s.
     chosen : list of str
@@ -82,7 +82,7 @@ class RolloutStats:
     predicted : list of float
         Each decision's predicted declaration time of the chosen candidate: t plus the mean over
         the K scenarios of its rollout time (the terminal estimate where truncated, the timeout
-        where undeclared), s.
+        where undeclared), s; NaN where nothing was to choose and no rollout ran.
     declared_share : list of float
         Share of the chosen candidate's scenarios that declared within the rollout.
     """
@@ -98,12 +98,13 @@ class RolloutStats:
         n = len(self.chosen)
         if n == 0:
             return {}
-        predicted = np.asarray(self.predicted)
+        predicted = np.asarray(self.predicted)  # NaN at decisions with nothing to choose (no rollouts)
+        first = predicted[np.isfinite(predicted)]
         return {
             "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL) for c in self.chosen) / n,
             "rollout_arrival_share": sum(c == ARRIVAL for c in self.chosen) / n,
-            "rollout_predicted_time": float(predicted[0]),
-            "rollout_prediction_error": float(np.mean(predicted - end_time)),
+            "rollout_predicted_time": float(first[0]) if first.size else math.nan,
+            "rollout_prediction_error": float(np.mean(first - end_time)) if first.size else math.nan,
         }
 
 
@@ -212,7 +213,17 @@ class RolloutPlanner:
         """
         k = problem.k if problem.k is not None else self._calls
         self._calls += 1
-        if k >= self._next:
+        if k >= self._next and self._same_as_greedy(problem):
+            # Nothing to choose: every candidate plans with the greedy's weights now (they could differ
+            # only if the weights (53) switched before the next decision), and arrival would too.
+            self._active = 0
+            self._next = k + self.settings.epoch_steps
+            st = self.stats  # plan_seconds times the rollouts only
+            st.decision_times.append(k * self.scenario.T)
+            st.chosen.append(GREEDY)
+            st.predicted.append(math.nan)
+            st.declared_share.append(math.nan)
+        elif k >= self._next:
             started = time.perf_counter()
             decision = self.decide(problem, k)
             self._active = decision.index
@@ -227,6 +238,15 @@ class RolloutPlanner:
             st.predicted.append(k * self.scenario.T + float(np.mean(decision.times[c])))
             st.declared_share.append(float(np.mean(decision.declared[c])))
         return self._act(problem)
+
+    def _same_as_greedy(self, problem: PlanningProblem) -> bool:
+        """Whether every candidate, and arrival where enabled, would fly the greedy's plan of this step."""
+        if any(c.w1 is not None and (c.w1, c.w2) != (problem.w1, problem.w2) for c in self.candidates):
+            return False
+        if not self.settings.arrival:
+            return True
+        cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max, self.scenario.v_max)
+        return (problem.w1, problem.w2) == (1.0, 0.0) and problem.v_limit <= cap
 
     def _act(self, problem: PlanningProblem) -> PlanResult:
         if self._active < 0:  # arrival: J1 to the estimated waypoint under the cap (41), holding near it
