@@ -334,7 +334,7 @@ class RolloutSettings:
         the strategy's speed limit (8)/(41)), ``"inform"`` (J2 only), ``"mix"`` (w1 = 1, w2 = each
         of ``mix_weights``).
     mix_weights : tuple of float
-        The w2 of the ``"mix"`` candidates (J1 and J2 both in m^2).
+        The w2 of the ``"mix"`` candidates (J1 and J2 both in m^2); read only with ``"mix"``.
     safeguard_z : float
         Deviate from the greedy only when the paired mean improvement over the K scenarios exceeds
         this many standard errors (``inf``: never deviate).
@@ -357,8 +357,8 @@ class RolloutSettings:
     horizon: float = 60.0
     stride: int = 5
     coarse_grid: tuple[int, int] = (6, 24)
-    candidates: tuple[str, ...] = ("direct",)
-    mix_weights: tuple[float, ...] = ()
+    candidates: tuple[str, ...] = ("direct", "inform", "mix")
+    mix_weights: tuple[float, ...] = (30.0,)
     safeguard_z: float = 1.0
     wrong_penalty: float = 200.0
     timeout_penalty: float = 100.0
@@ -1028,8 +1028,8 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     if isinstance(mix, (str, bytes)) or not isinstance(mix, Sequence) or len(mix) > 16:
         raise ConfigError(f"{path}.mix_weights", "must be a list of at most 16 positive numbers", mix)
     mix = tuple(_real(w, f"{path}.mix_weights[{i}]", positive=True) for i, w in enumerate(mix))
-    if ("mix" in candidates) != bool(mix):
-        raise ConfigError(f"{path}.mix_weights", "must be non-empty exactly when candidates has \"mix\"", list(mix))
+    if "mix" in candidates and not mix:
+        raise ConfigError(f"{path}.mix_weights", "must be non-empty when candidates has \"mix\"", list(mix))
     z = _take(table, "safeguard_z", path, d.safeguard_z)
     # inf is the documented "never deviate"; any other value must be a finite non-negative number
     z = math.inf if isinstance(z, float) and z == math.inf else _real(z, f"{path}.safeguard_z", nonnegative=True)

@@ -185,7 +185,8 @@ def test_jobs_1_and_2_give_identical_runs(tmp_path):
 @pytest.mark.parametrize(("assignment", "field"), [
     ("planner.rollout.scenarios=1", "planner.rollout.scenarios"),
     ("planner.rollout.candidates=[\"toward\"]", "planner.rollout.candidates"),
-    ("planner.rollout.mix_weights=[0.0]", "planner.rollout.mix_weights"),
+    ("planner.rollout.mix_weights=[0.0]", "planner.rollout.mix_weights[0]"),
+    ("planner.rollout.mix_weights=[]", "planner.rollout.mix_weights"),
     ("planner.rollout.safeguard_z=-1", "planner.rollout.safeguard_z"),
     ("planner.rollout.horizon=0", "planner.rollout.horizon"),
     ("planner.rollout.stride=0", "planner.rollout.stride"),
