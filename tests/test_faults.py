@@ -141,8 +141,10 @@ def _rerun_equals_reference(cmd: list[str], cwd: Path, db: Path, reference: str)
 KILL_POINTS = {"start-up": 0, "mid-run": 4, "near the end": TOTAL - 4}
 
 
-@pytest.mark.parametrize(("point", "signum"), [("start-up", signal.SIGKILL), ("mid-run", signal.SIGKILL),
-                                               ("mid-run", signal.SIGTERM), ("near the end", signal.SIGTERM)])
+@pytest.mark.parametrize(("point", "signum"), [
+    pytest.param(point, signum, id=f"{point}-{signal.Signals(signum).name}")
+    for point, signum in [("start-up", signal.SIGKILL), ("mid-run", signal.SIGKILL), ("mid-run", signal.SIGTERM),
+                          ("near the end", signal.SIGTERM)]])
 def test_killed_sweep_leaves_no_worker_and_the_rerun_finishes(sweep_file, reference, tmp_path, signum, point):
     db = tmp_path / "x.sqlite"
     cmd = _momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress")
