@@ -22,8 +22,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("objectives", "criteria", "_criteria_kernels"),
     ("strategies",),
     ("solvers",),
-    ("mission", "simulation", "lockstep"),
-    ("study", "montecarlo", "sweep"),
+    ("mission",),
+    ("study",),
     ("plots",),
     ("report",),
     ("studies",),
@@ -136,16 +136,18 @@ def test_importing_the_package_has_no_side_effects():
     assert out.returncode == 0, out.stderr
 
 
-COMPATIBILITY_SHIMS = {"momp_opt.simulation", "momp_opt.lockstep", "momp_opt.montecarlo", "momp_opt.sweep"}
+REMOVED_SHIMS = ("simulation", "lockstep", "montecarlo", "sweep")
 
 
-def test_the_package_does_not_use_its_compatibility_shims():
-    """The old import paths are kept for user code only; the package and its tests use the new ones."""
-    users = sorted((name, dep) for name, deps in graph().items() for dep in deps
-                   if dep in COMPATIBILITY_SHIMS and name not in COMPATIBILITY_SHIMS)
-    assert not users, users
-    tests = Path(__file__).parent
-    for path in [*tests.rglob("*.py")]:
+def test_the_old_top_level_reexports_are_gone():
+    """momp_opt.simulation, .lockstep, .montecarlo and .sweep re-exported momp_opt.mission and
+    momp_opt.study under paths no released version had; they are removed, and nothing imports them."""
+    for name in REMOVED_SHIMS:
+        assert not (PACKAGE / f"{name}.py").exists(), name
+    root = PACKAGE.parent
+    for path in [*PACKAGE.rglob("*.py"), *(root / "tests").rglob("*.py"), *(root / "studies").rglob("*.py"),
+                 *(root / "benchmarks").rglob("*.py"), *(root / "examples").rglob("*.py")]:
         text = path.read_text()
-        for shim in COMPATIBILITY_SHIMS:
-            assert f"from {shim} import" not in text, (path.name, shim)
+        for name in REMOVED_SHIMS:
+            for form in (f"from momp_opt.{name} import", f"import momp_opt.{name}\n", f"from momp_opt import {name}\n"):
+                assert form not in text, (path.name, form)
