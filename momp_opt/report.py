@@ -368,9 +368,11 @@ def report_path(out: str | Path) -> Path:
     Raises
     ------
     ValueError
-        If ``out`` names an existing file that is not ``.html``/``.htm`` (nothing is overwritten).
+        If ``out`` is empty or names an existing file that is not ``.html``/``.htm`` (nothing is overwritten).
     """
     text = str(out)
+    if not text.strip():  # Path("") is the current directory: an empty --out would write ./report.html
+        raise ValueError("--out '': an empty path; name the page (*.html) or a directory")
     path = Path(out)
     if path.is_dir() or text.endswith(("/", "\\")):
         return path / REPORT_NAME

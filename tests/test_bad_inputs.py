@@ -85,6 +85,14 @@ CASES = {
     "results of a directory": (["results", str(CORPUS)], ["bad_inputs", "is a directory"]),
     "--out empty": (["mc", str(PAPER_SIM), "--runs", "1", "--out", ""], ["--out ''", "empty path"]),
     "run --out empty": (["run", str(PAPER_SIM), "--strategy", "naive", "--out", ""], ["--out ''", "empty path"]),
+    "mc --db empty": (["mc", str(PAPER_SIM), "--runs", "1", "--db", ""], ["--db ''", "empty path"]),
+    "sweep --db empty": (["sweep", str(PAPER_SIM.parent / "sweeps" / "smoke.toml"), "--db", ""],
+                         ["--db ''", "empty path"]),
+    "report --out empty": (["report", str(CORPUS / "empty_results.sqlite"), "--out", ""], ["--out ''", "empty path"]),
+    "--export empty": (["results", str(CORPUS / "empty_results.sqlite"), "--export", ""],
+                       ["--export ''", "empty path", "--export ."]),
+    "--csv through a file": (["results", str(CORPUS / "empty_results.sqlite"), "--csv",
+                              str(CORPUS / "README.md" / "x.csv")], ["--csv", "README.md' is a file, not a directory"]),
     "--scheduler not an address": (["mc", str(PAPER_SIM), "--runs", "1", "--out", "/tmp/momp-bad-input-scheduler",
                                     "--scheduler", "not-an-address"], ["--scheduler 'not-an-address'", "HOST:PORT"]),
     "--scheduler port out of range": (["sweep", str(PAPER_SIM.parent / "sweeps" / "smoke.toml"), "--db",
@@ -254,7 +262,10 @@ def test_version(capsys):
 def test_check_destination_probe_leaves_nothing(tmp_path):
     out = tmp_path / "new" / "dir"
     assert app.check_destination(out, "summary.json", force=False) is None
-    assert out.is_dir() and list(out.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []  # the directories made for the probe are gone: a failed run leaves none
+    (tmp_path / "there").mkdir()
+    assert app.check_destination(tmp_path / "there", "summary.json", force=False) is None
+    assert (tmp_path / "there").is_dir() and list((tmp_path / "there").iterdir()) == []
 
 
 @pytest.mark.parametrize("argv, needle", [

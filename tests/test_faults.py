@@ -356,7 +356,7 @@ def test_monte_carlo_final_write_on_a_full_disk_leaves_no_partial_results(tmp_pa
         err = capsys.readouterr().err
         lines = _error_lines(err)
         assert code == 1 and len(lines) == 1 and "saved to" in lines[0], err
-        assert [p.name for p in (disk / "o").iterdir()] == []  # nothing half-written beside the rescue
+        assert list(disk.iterdir()) == []  # nothing half-written beside the rescue, not even the directory
         rescue = Path(lines[0].split("saved to ")[1].split(" instead")[0])
         assert sorted(p.name for p in rescue.iterdir()) == ["consistency.npz", "runs.csv", "summary.json"]
         shutil.rmtree(rescue)
@@ -467,3 +467,24 @@ def test_an_export_onto_a_full_disk_leaves_nothing_half_written(small_db, tmp_pa
         assert leftovers == [] or (option == "--export" and leftovers == [disk / "x"])  # the directory named
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_a_dask_sweep_stopped_by_sigterm_says_one_line_and_resumes_locally(sweep_file, reference, tmp_path):
+    pytest.importorskip("distributed")
+    db = tmp_path / "x.sqlite"
+    proc = _start(_momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--executor", "dask",
+                        "--no-progress"), tmp_path)
+    try:
+        assert _wait_until(lambda: _stored(db) >= 2 or proc.poll() is not None)
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if proc.returncode == 0:
+        pytest.skip("the sweep finished before it could be stopped")
+    assert proc.returncode == 143
+    assert [line for line in err.splitlines() if not line.startswith("sweep ")] == _error_lines(err), err
+    assert len(_error_lines(err)) == 1 and "stopped by SIGTERM" in err  # no Dask warning or traceback
+    _rerun_equals_reference(_momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress"),
+                            tmp_path, db, reference)

@@ -12,7 +12,7 @@ import tempfile
 from pathlib import Path
 
 from momp_opt.cli import plots, studies, study
-from momp_opt.cli.destinations import check_destination
+from momp_opt.cli.destinations import check_destination, empty_path_problem
 from momp_opt.cli.types import nonnegative as _nonnegative
 from momp_opt.cli.types import positive as _positive
 from momp_opt.cli.types import strategies as _strategies
@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--force", action="store_true", help="replace the results already in --out")
     mc.add_argument("--no-progress", action="store_true", help="no progress bar")
     mc.add_argument("--db", default=None,
-                    help="results database: store every mission as it ends and skip stored ones (resume)")
+                    help="results database: store every mission as its work unit ends (a lockstep batch of up to "
+                         "100 missions, or one) and skip stored ones (resume)")
     mc.add_argument("--executor", choices=["local", "dask"], default="local", help="process pool or Dask")
     mc.add_argument("--scheduler", default=None, help="address of a running Dask scheduler, tcp://HOST:PORT")
 
@@ -177,8 +178,9 @@ def _cmd_mc(args, scenario) -> int:
         make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:
         return fail(str(exc))
-    problem = (scheduler_problem(args.scheduler) if args.scheduler else None) or check_destination(
-        args.out, "summary.json", args.force)
+    problem = ((scheduler_problem(args.scheduler) if args.scheduler else None)
+               or empty_path_problem(args.db, "--db", "results database")
+               or check_destination(args.out, "summary.json", args.force))
     out = Path(args.out)
     if problem:
         return fail(problem)
@@ -197,6 +199,11 @@ def _cmd_mc(args, scenario) -> int:
           f"solver {args.solver}, horizon {args.horizon}, estimator {scenario.estimator.kind}, "
           f"{res.wall_time:.1f} s wall")
     print(format_table(res.summary))
+    raised = {s: m["errors"] for s, m in res.summary["strategies"].items() if m.get("errors")}
+    if raised:  # the run goes on and writes its results; say so where a script's log will show it
+        print(f"momp: {sum(raised.values())} of {args.runs * len(args.strategies)} missions raised ("
+              + ", ".join(f"{s} {n}" for s, n in raised.items()) + "); their rows in runs.csv carry the traceback",
+              file=sys.stderr)
     try:
         res.write(out)
     except OSError as exc:

@@ -47,6 +47,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``momp sweep``: validate everything, then run what is not yet stored."""
+    from momp_opt.cli.destinations import empty_path_problem
     from momp_opt.study import ResultStore, SchedulerUnreachable, StoreError, SweepInterrupted, load_sweep, run_sweep
     from momp_opt.study.executors import scheduler_problem
 
@@ -62,7 +63,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 2
     if args.plugins:
         spec = dataclasses.replace(spec, plugins=tuple(dict.fromkeys([*spec.plugins, *args.plugins])))
-    problem = scheduler_problem(args.scheduler) if args.scheduler else None
+    problem = (scheduler_problem(args.scheduler) if args.scheduler else None) or empty_path_problem(
+        args.db, "--db", "results database (omit --db for results/<sweep name>.sqlite)")
     if problem:  # before the database is created
         print(f"momp: {problem}", file=sys.stderr)
         return 2
@@ -196,7 +198,7 @@ def _export_problem(args: argparse.Namespace) -> str | None:
             if problem:
                 return problem
     if args.export is not None:
-        problem = check_destination(args.export, "", force=True)
+        problem = check_destination(args.export, "", force=True, option="--export")
         if problem:
-            return problem.replace("--out", "--export", 1)
+            return problem
     return None

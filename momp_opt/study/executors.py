@@ -7,11 +7,15 @@ numbers, so the executor and the worker count do not change any result.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import re
+import signal
+import threading
 import traceback
+import warnings
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from momp_opt.process import BLAS_THREAD_ENV, configure_process, init_worker
@@ -136,7 +140,6 @@ def _kill_workers(pool: Any) -> None:
 
 def _death_reason(workers: dict[int, Any]) -> str:
     """``"a worker process died (SIGKILL: ...)"`` from the exit codes of the pool's workers."""
-    import signal
 
     codes = []
     for proc in workers.values():
@@ -196,6 +199,7 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
               on_done: Callable[[list[MissionOutput]], None]) -> None:
     try:
         from distributed import Client, LocalCluster, as_completed
+        from distributed.scheduler import KilledWorker
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise RuntimeError("--executor dask needs dask.distributed: pip install 'momp-opt[cluster]'") from exc
     cluster = None
@@ -207,17 +211,55 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
             raise SchedulerUnreachable(f"--scheduler {scheduler}: no Dask scheduler answered within "
                                        f"{SCHEDULER_TIMEOUT_S} s ({reason}); no mission was run") from exc
     else:
-        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
-                               env=BLAS_THREAD_ENV)
+        # Its processes ignore Ctrl-C (inherited through their exec: a terminal's SIGINT reaches the whole
+        # process group, and each Dask process would print its traceback); closing the cluster stops them.
+        # Its logs below ERROR and its warnings (a dashboard port in use) are no concern of a sweep's user.
+        with warnings.catch_warnings(), _sigint_ignored():
+            warnings.simplefilter("ignore")
+            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   env=BLAS_THREAD_ENV, silence_logs=logging.ERROR)
         client = Client(cluster)
     try:
         # Workers of a running cluster were started by someone else: their BLAS is already loaded,
         # but the allocator setting still applies (run on every worker before any mission).
         client.run(configure_process)
-        futures = [client.submit(execute_unit, u, pure=False) for u in units]
+        futures = {client.submit(execute_unit, u, pure=False): u for u in units}
         for fut in as_completed(futures):
-            on_done(fut.result())
+            unit = futures[fut]
+            try:
+                outputs = fut.result()
+            except KilledWorker as exc:  # Dask retried it on other workers already
+                outputs = lost_unit_outputs(unit, f"{WORKER_DIED} (Dask gave up on it: {str(exc).splitlines()[0]})")
+            except Exception as exc:  # raised outside the missions
+                outputs = unit_error_outputs(unit, "".join(traceback.format_exception(exc)))
+            on_done(outputs)
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        with _quiet_logs("distributed"):  # workers removed while tasks ran: warnings on a stop
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored while inside (for processes started meanwhile), in the main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
+def _quiet_logs(name: str) -> Iterator[None]:
+    """Logger ``name`` at ERROR while inside, its level restored after."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)

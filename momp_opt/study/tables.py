@@ -59,6 +59,10 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.append("Paired exact McNemar tests on success (same seeds):")
         for key, t in summary["paired"].items():
             a, b = key.split("_vs_")
+            pairs = sum(t.get(k, 0) for k in ("both", "neither", "only_first", "only_second"))
+            if pairs == 0 and "both" in t:  # every seed of one of them raised: nothing to test
+                lines.append(f"  {LABELS.get(a, a)} vs {LABELS.get(b, b)}: no seed where both flew to the end")
+                continue
             lines.append(f"  {LABELS.get(a, a)} vs {LABELS.get(b, b)}: only first {t['only_first']}, "
                          f"only second {t['only_second']}, p = {t['p_value']:.3g}")
     return "\n".join(lines)
