@@ -126,6 +126,23 @@ def _error_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if line.startswith("momp:")]
 
 
+def _signal_when(proc: subprocess.Popen, ready, signum: int, group: bool = False,
+                 timeout: float = 60.0) -> tuple[list[int], str]:
+    """Once ``ready()`` (or the process has ended), send ``signum`` to ``proc`` (its process group if
+    ``group``, as a terminal's Ctrl-C does) and collect its stderr; returns the PIDs of the children it
+    had just before. The process is killed if anything here fails."""
+    try:
+        assert _wait_until(lambda: ready() or proc.poll() is not None), "the condition to stop on never came"
+        workers = _children(proc.pid)
+        if proc.poll() is None:
+            (os.killpg if group else os.kill)(proc.pid, signum)
+        _, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return workers, err
+
+
 def _rerun_equals_reference(cmd: list[str], cwd: Path, db: Path, reference: str) -> subprocess.CompletedProcess:
     rerun = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)  # a hang fails here
     assert rerun.returncode == 0, rerun.stderr
@@ -149,17 +166,10 @@ def test_killed_sweep_leaves_no_worker_and_the_rerun_finishes(sweep_file, refere
     db = tmp_path / "x.sqlite"
     cmd = _momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress")
     proc = _start(cmd, tmp_path)
-    try:
-        if KILL_POINTS[point] == 0:
-            assert _wait_until(lambda: bool(_children(proc.pid)) or proc.poll() is not None, 60), "no worker started"
-        else:
-            assert _wait_until(lambda: _stored(db) >= KILL_POINTS[point] or proc.poll() is not None)
-        workers = _children(proc.pid)
-        os.kill(proc.pid, signum)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    if KILL_POINTS[point] == 0:
+        workers, err = _signal_when(proc, lambda: bool(_children(proc.pid)), signum)
+    else:
+        workers, err = _signal_when(proc, lambda: _stored(db) >= KILL_POINTS[point], signum)
     if proc.returncode == 0:
         pytest.skip("the sweep finished before it could be killed (a very fast machine)")
     assert workers, "the sweep had no worker process to check"
@@ -185,15 +195,7 @@ def test_killed_monte_carlo_with_db_leaves_no_worker_and_the_rerun_finishes(tmp_
                      "--db", str(db), "--out", out, "--no-progress")
 
     proc = _start(cmd("first"), tmp_path)
-    try:
-        assert _wait_until(lambda: bool(_children(proc.pid)) or proc.poll() is not None, 60)
-        assert _wait_until(lambda: _stored(db) >= 2 or proc.poll() is not None)
-        workers = _children(proc.pid)
-        os.kill(proc.pid, signum)
-        proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    workers, _ = _signal_when(proc, lambda: _stored(db) >= 2, signum)
     if proc.returncode == 0:
         pytest.skip("the Monte Carlo finished before it could be killed (a very fast machine)")
     assert _wait_until(lambda: not any(map(_running, workers)), 10), f"workers {workers} outlived their parent"
@@ -267,27 +269,14 @@ def test_ctrl_c_while_importing_prints_one_line(tmp_path):
     env = dict(os.environ, MOMP_TEST_IMPORT_MARKER=str(marker), MOMP_TEST_IMPORT_SLEEP="30")
     proc = _start(_momp("mc", str(PAPER_SIM), "--runs", "1", "--out", "o", "--plugin",
                         str(PLUGINS / "slow_import.py")), tmp_path, env=env)
-    try:
-        assert _wait_until(marker.exists, 60)
-        os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    _, err = _signal_when(proc, marker.exists, signal.SIGINT, group=True)  # a terminal's Ctrl-C
     assert proc.returncode == 130
     assert err.strip() == "momp: stopped by Ctrl-C"
 
 
 def test_ctrl_c_without_db_does_not_claim_anything_is_stored(tmp_path):
     proc = _start(_momp("mc", str(PAPER_SIM), "--runs", "6", "--jobs", "2", "--out", "o", "--no-progress"), tmp_path)
-    try:
-        assert _wait_until(lambda: bool(_children(proc.pid)) or proc.poll() is not None, 60)
-        time.sleep(0.5)
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    _, err = _signal_when(proc, lambda: bool(_children(proc.pid)), signal.SIGINT, group=True)
     assert proc.returncode == 130, err
     lines = _error_lines(err)
     assert len(lines) == 1 and "nothing is stored" in lines[0] and "rerun" not in lines[0], err
@@ -474,13 +463,7 @@ def test_a_dask_sweep_stopped_by_sigterm_says_one_line_and_resumes_locally(sweep
     db = tmp_path / "x.sqlite"
     proc = _start(_momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--executor", "dask",
                         "--no-progress"), tmp_path)
-    try:
-        assert _wait_until(lambda: _stored(db) >= 2 or proc.poll() is not None)
-        os.kill(proc.pid, signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    _, err = _signal_when(proc, lambda: _stored(db) >= 2, signal.SIGTERM)
     if proc.returncode == 0:
         pytest.skip("the sweep finished before it could be stopped")
     assert proc.returncode == 143
