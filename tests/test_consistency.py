@@ -68,7 +68,7 @@ def test_sigma_point_filters_are_more_consistent_than_the_ekf():
     """Over 50 seeds of the paper's models, the UKF's and CKF's mean position NEES is closer to 2.
 
     The iterated EKF is deliberately absent: measured on these models it is *less* consistent than
-    the EKF (see README, "An honest certificate").
+    the EKF (see docs/results/estimator_consistency.md).
     """
     seeds = range(50)
     ekf = _mean_position_nees("ekf", seeds, 60)

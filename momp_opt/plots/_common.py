@@ -172,7 +172,7 @@ class ResultsCell:
         ``summary["label"]`` if present (a sweep cell), else the directory name.
     path : Path
     summary : dict
-        The ``summary.json`` document (schema in the README).
+        The ``summary.json`` document (schema in docs/usage.md).
     runs : list of dict
         Rows of ``runs.csv`` with numbers as float, ``success``/``declared`` as bool; empty if absent.
     consistency : dict of arrays
