@@ -41,8 +41,10 @@ from momp_opt.plots.study import (
     declared_precision_lower,
     declared_success_interval,
     frmsd_figure,
+    integrity_figure,
     mission_time_figure,
     nees_figure,
+    radius_coverage,
     read_solver_comparison,
     solver_gap_figure,
     success_figure,
@@ -177,7 +179,8 @@ def certificate_table(cells: Sequence[ResultsCell]) -> str:
     """Both success definitions, the declared precision and its lower bound, and the certified radius d*."""
     header = ["cell", "strategy", "success: within d at the end (Table II) [95 % CI]",
               "success: declared and within d (Section V) [95 % CI]", "declared precision [95 % CI]",
-              "declared precision >= (95 % Clopper-Pearson)", "median d* [m]", "median d* of the timeouts [m]"]
+              "declared precision >= (95 % Clopper-Pearson)", "median d* [m]", "median d* of the timeouts [m]",
+              "d* covers the truth [95 % CI]"]
     rows = []
     for c in cells:
         for s in c.strategies:
@@ -187,7 +190,7 @@ def certificate_table(cells: Sequence[ResultsCell]) -> str:
             rows.append([c.label, strategy_label(s), _pct(m.get("success_rate", math.nan), lo, hi),
                          _pct(*declared_success_interval(c, s)), _pct(prec, plo, phi),
                          _pct(declared_precision_lower(c, s)), _fmt(m.get("median_certified_radius_m")),
-                         _fmt(m.get("median_certified_radius_timeout_m"))])
+                         _fmt(m.get("median_certified_radius_timeout_m")), _pct(*radius_coverage(c, s)[:3])])
     return _table("certificate", header, rows, text_cols=2)
 
 
@@ -232,6 +235,11 @@ def report_figures(
     if any(c.runs for c in cells):
         specs.append(("fig-mission-time", lambda: mission_time_figure(cells),
                       "Mission time per cell and strategy (timeouts counted at the timeout)."))
+    if any(c.runs and any(r.get("certified_radius") not in (None, "") for r in c.runs) for c in cells):
+        specs.append(("fig-integrity", lambda: integrity_figure(cells),
+                      "Integrity diagram: each mission's true final distance against its certified radius d*; "
+                      "missions in the shaded triangle ended outside the radius their belief certified (an honest "
+                      "belief: at most alpha of them)."))
     if any(c.consistency for c in cells):
         specs.append(("fig-nees", lambda: nees_figure(cells),
                       "Run-averaged position NEES over time with its two-sided 95 % chi-square band "

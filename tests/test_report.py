@@ -147,7 +147,8 @@ def test_report_of_a_sweep_holds_every_table_and_figure(sweep_dir, tmp_path):
             assert row[col] == f"{100 * m['success_rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
             assert row[header.index("mean time [s]")] == f"{m['mean_time_s']:.2f}"
     assert len(page.tables["paired"]) == 1 + len(cells)  # one pair per cell
-    assert page.figures == ["fig-success", "fig-declared-precision", "fig-frmsd", "fig-mission-time", "fig-nees"]
+    assert page.figures == ["fig-success", "fig-declared-precision", "fig-frmsd", "fig-mission-time", "fig-integrity",
+                            "fig-nees"]
     assert len(page.images) == len(page.figures)
     _check_images(page)
 

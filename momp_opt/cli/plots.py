@@ -235,6 +235,7 @@ def _cmd_study(args) -> int:
         alpha_targets,
         declared_precision_figure,
         frmsd_figure,
+        integrity_figure,
         mission_time_figure,
         nees_figure,
         success_figure,
@@ -252,6 +253,8 @@ def _cmd_study(args) -> int:
         _say(save_figure(mission_time_figure(cells), out / "mission_time.png", dpi=args.dpi))
     if any(c.consistency for c in cells):
         _say(save_figure(nees_figure(cells), out / "nees.png", dpi=args.dpi))
+    if any(c.runs and any(r.get("certified_radius") not in (None, "") for r in c.runs) for c in cells):
+        _say(save_figure(integrity_figure(cells), out / "integrity.png", dpi=args.dpi))
     return 0
 
 

@@ -32,7 +32,7 @@ from momp_opt.plots._common import (
     strategy_label,
     warn_missing,
 )
-from momp_opt.study import clopper_pearson_lower, wilson_interval
+from momp_opt.study import certified_radius_coverage, clopper_pearson_lower, wilson_interval
 
 _DESCRIPTORS = ("solver", "horizon", "estimator", "scenario")
 _ORDER = ("scenario", "solver", "horizon", "estimator")  # order in a tick label
@@ -377,6 +377,83 @@ def mission_time_figure(cells: Sequence[ResultsCell]) -> Figure:
     ax.grid(True, axis="y", alpha=0.3)
     _legend_below(fig, ax)
     _common_note(ax, cells)
+    return fig
+
+
+def radius_coverage(cell: ResultsCell, strategy: str) -> tuple[float, float, float, int]:
+    """Coverage of the certified radius d* and its 95 % Wilson interval, (rate, lo, hi, n).
+
+    From ``runs.csv`` (:func:`momp_opt.study.certified_radius_coverage` on the rows), else the summary's
+    ``d_star_coverage``; NaN where neither records it (results from before the column).
+    """
+    if cell.runs:
+        cov = certified_radius_coverage([r for r in cell.rows(strategy) if r.get("status") != "error"])
+        lo, hi = cov["ci95"]
+        return cov["rate"], lo, hi, cov["n"]
+    m = cell.summary["strategies"][strategy]
+    lo, hi = (m.get("d_star_coverage_ci95") or [math.nan, math.nan])[:2]
+    rate = m.get("d_star_coverage")
+    return (math.nan if rate is None else float(rate), _nan(lo), _nan(hi), int(m.get("d_star_coverage_missions") or 0))
+
+
+def _nan(x: Any) -> float:
+    return math.nan if x is None else float(x)
+
+
+def integrity_figure(cells: Sequence[ResultsCell]) -> Figure:
+    """Integrity diagram (Stanford style): each mission's true final distance to the waypoint against its d*.
+
+    One panel per strategy, the missions of every cell pooled. Above the diagonal the truth lies
+    within the certified radius d* of (42) (Theorem IV.2); the shaded triangle below it is where the
+    truth is outside d* — integrity failures, counted in the panel's title. An honest belief keeps at
+    most alpha of the missions there. Dotted lines: the mission's d.
+
+    Raises
+    ------
+    ValueError
+        If no cell has a runs.csv with the ``certified_radius`` column.
+    """
+    strategies = list(dict.fromkeys(s for c in cells for s in c.strategies))
+    data = {}
+    for s in strategies:
+        pts = [(c.column(s, "final_distance"), c.column(s, "certified_radius")) for c in cells
+               if c.runs and s in c.strategies]
+        pairs = [(x, y) for x, y in pts if x.size and x.size == y.size]
+        if pairs:
+            data[s] = (np.concatenate([x for x, _ in pairs]), np.concatenate([y for _, y in pairs]))
+    if not data:
+        raise ValueError("cells: no runs.csv with final_distance and certified_radius in any results directory")
+    d_values = sorted({float(c.summary.get("scenario_config", {}).get("mission", {}).get("d", math.nan))
+                       for c in cells} - {math.nan})
+    fig = new_figure(3.6 * len(data) + 0.6, 4.0)
+    axes = np.atleast_1d(fig.subplots(1, len(data), sharex=True, sharey=True))
+    finite = np.concatenate([np.concatenate(v) for v in data.values()])
+    finite = finite[np.isfinite(finite) & (finite > 0)]
+    lo, hi = (max(float(finite.min()) / 1.5, 1e-2), float(finite.max()) * 1.5) if finite.size else (1.0, 1e3)
+    for i, (ax, (s, (dist, radius))) in enumerate(zip(axes, data.items(), strict=True)):
+        ok = np.isfinite(dist) & np.isfinite(radius)
+        dist, radius = dist[ok], radius[ok]
+        outside = dist > radius
+        ax.fill_between([lo, hi], [lo, lo], [lo, hi], color="tab:red", alpha=0.12, lw=0, gid="outside_region")
+        ax.plot([lo, hi], [lo, hi], color="0.3", lw=0.8)
+        ax.scatter(dist[~outside], np.maximum(radius[~outside], lo), s=9, color=strategy_color(s, i), alpha=0.6,
+                   lw=0, gid=f"covered_{s}")
+        ax.scatter(dist[outside], np.maximum(radius[outside], lo), s=14, color="tab:red", marker="x", lw=0.9,
+                   gid=f"outside_{s}")
+        for d in d_values:
+            ax.axvline(d, color="0.5", ls=":", lw=0.8)
+            ax.axhline(d, color="0.5", ls=":", lw=0.8)
+        n = int(ok.sum())
+        share = f"{100 * outside.sum() / n:.1f} %" if n else "-"
+        ax.set_title(f"{strategy_label(s)}: truth outside d* in {int(outside.sum())} of {n} ({share})", fontsize=9)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        ax.set_xlabel("true final distance to the waypoint [m]")
+        ax.grid(True, which="major", alpha=0.3)
+    axes[0].set_ylabel("certified radius d* at the end [m]")
+    _common_note(axes[0], cells)
     return fig
 
 

@@ -12,6 +12,7 @@ from momp_opt.study.executors import EXECUTORS, SCHEDULER_TIMEOUT_S, SchedulerUn
 from momp_opt.study.families import FamilySpec, family_from_dict
 from momp_opt.study.metrics import (
     LOST_DISTANCE_M,
+    certified_radius_coverage,
     clopper_pearson_lower,
     consistency_series,
     holm_adjust,
@@ -57,6 +58,7 @@ __all__ = [
     "PAPER_TABLE_II", "RUN_COLUMNS", "SCHEDULER_TIMEOUT_S", "SERIES_KEYS", "SERIES_STRIDE", "Cell", "CellResult",
     "FamilySpec", "MissionOutput", "MonteCarloResult", "ResultStore", "ResultsError", "SchedulerUnreachable",
     "StoreError", "SweepInterrupted", "SweepOutcome", "SweepSpec", "WorkUnit", "cell_label", "cell_summaries",
+    "certified_radius_coverage",
     "clopper_pearson_lower", "code_version", "config_hash", "consistency_series", "execute_unit", "export_cells",
     "family_from_dict", "format_table", "holm_adjust", "load_sweep", "make_units", "mcnemar_exact", "mission_key",
     "read_summary",

@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from momp_opt.study.metrics import clopper_pearson_lower, holm_adjust, mcnemar_exact, wilson_interval
+from momp_opt.study.metrics import (
+    certified_radius_coverage,
+    clopper_pearson_lower,
+    holm_adjust,
+    mcnemar_exact,
+    wilson_interval,
+)
 from momp_opt.study.results import strategy_order
 from momp_opt.study.tables import LABELS
 
@@ -89,8 +95,12 @@ def _level_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         values = [x for r in rows if np.isfinite(x := _as_float(r.get(key)))]
         return float(np.median(values)) if values else float("nan")
 
+    coverage = certified_radius_coverage(rows)
     return {
         "missions": n,
+        "d_star_coverage": coverage["rate"],
+        "d_star_coverage_ci95": coverage["ci95"],
+        "d_star_coverage_timeouts": certified_radius_coverage(timeouts)["rate"],
         "success": success,
         "success_rate": success / n if n else float("nan"),
         "success_ci95": list(wilson_interval(success, n)),
@@ -236,7 +246,8 @@ def format_comparison(doc: dict[str, Any]) -> str:
                      f"on paired missions (same environment, other settings, seed), {n_env} environment(s)")
         w = max([12, *(len(e["level"]) + 2 for e in entries)])
         head = (f"{'level':<{w}}{'missions':>9}{'success (II)':>14}{'95% CI':>16}{'success (V)':>13}{'declared':>10}"
-                f"{'precision':>11}{'prec. >=':>10}{'timeouts':>10}{'d* timeouts':>13}{'decl. time':>12}"
+                f"{'precision':>11}{'prec. >=':>10}{'timeouts':>10}{'d* timeouts':>13}{'d* covers':>11}"
+                f"{'decl. time':>12}"
                 f"{'distance':>10}{'error':>9}{'NEES':>7}{'fallbacks':>10}{'pairs':>7}"
                 "  vs reference: (II) +won/-lost, p (Holm); (V) +won/-lost, p")
         lines += [head, "-" * len(head)]
@@ -252,7 +263,8 @@ def format_comparison(doc: dict[str, Any]) -> str:
                 f"{e['level']:<{w}}{e['missions']:>9d}{_pct(e['success_rate']):>14}{ci:>16}"
                 f"{_pct(e['declared_success_rate']):>13}{e['declared']:>10d}{_pct(e['declared_precision']):>11}"
                 f"{_pct(e['declared_precision_lower95']):>10}{e['timeouts']:>10d}"
-                f"{_metres(e['median_radius_timeouts_m']):>13}{_fixed(e['mean_declared_time_s'], 1, ' s'):>12}"
+                f"{_metres(e['median_radius_timeouts_m']):>13}{_pct(e['d_star_coverage']):>11}"
+                f"{_fixed(e['mean_declared_time_s'], 1, ' s'):>12}"
                 f"{_metres(e['median_final_distance_m']):>10}{_metres(e['median_final_error_m']):>9}"
                 f"{_fixed(e['median_final_nees'], 2):>7}{e['fallback_steps']:>10d}{e['pairs']:>7d}  {test}"
             )
@@ -269,7 +281,8 @@ def format_comparison(doc: dict[str, Any]) -> str:
         lines.append("")
     lines += ["Success (II): true final position within d, whatever the status (Table II). Success (V): declared",
               "and within d. prec. >=: one-sided 95 % Clopper-Pearson lower bound of the declared precision.",
-              "d* timeouts: median certified radius of the timeouts. distance, error, NEES: medians over the",
+              "d* timeouts: median certified radius of the timeouts. d* covers: share of the missions truly",
+              "within their final d* (an honest belief: >= 1 - alpha). distance, error, NEES: medians over the",
               "missions of the true final distance to the waypoint, of the final position estimate's error and",
               "of its NEES. fallbacks: steps a failed solver's fallback planned. Tests: exact McNemar on the",
               "missions paired with the reference (+won/-lost: pairs only this level / only the reference",

@@ -95,6 +95,28 @@ def holm_adjust(p_values: Sequence[float]) -> list[float]:
     return out.tolist()
 
 
+def certified_radius_coverage(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Coverage of the certified radius: the share of missions whose true final distance is within their final d*.
+
+    d* is the smallest d the final belief certifies at 1 - alpha by (42) (Theorem IV.2): an honest
+    belief keeps the truth within d* in at least 1 - alpha of all missions, declared or not. Rows
+    without a finite d* or final distance (diverged, raised, stored before the column existed) are
+    left out of ``n`` and counted in ``without_radius``.
+
+    Returns
+    -------
+    dict
+        ``covered``, ``n``, ``rate`` (NaN when n = 0), ``ci95`` (Wilson) and ``without_radius``.
+    """
+    radius = np.array([_number(r.get("certified_radius")) for r in rows], dtype=float)
+    distance = np.array([_number(r.get("final_distance")) for r in rows], dtype=float)
+    ok = np.isfinite(radius) & np.isfinite(distance)
+    n = int(ok.sum())
+    covered = int((distance[ok] <= radius[ok]).sum())
+    return {"covered": covered, "n": n, "rate": covered / n if n else float("nan"),
+            "ci95": list(wilson_interval(covered, n)), "without_radius": len(rows) - n}
+
+
 def series_matrix(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:
     """Stack one consistency series over missions into (runs, time), NaN-padded."""
     series = [np.asarray(r.get("_" + key, []), dtype=float) for r in rows]
@@ -144,9 +166,14 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
     at the end, the smallest d the final belief certifies at 1 - alpha (diverged missions, NaN, left
     out), ``median_certified_radius_timeout_m`` the same over the timeouts: how close the missions
     that never declared came. Both are NaN for rows without the column (results stored before it).
+    ``d_star_coverage`` (with ``_ci95``, Wilson, and ``_missions``, its denominator) is the share of the
+    missions whose true final distance is within that d* (:func:`certified_radius_coverage`): an
+    honest belief keeps it at >= 1 - alpha; ``d_star_coverage_timeout`` the same over the timeouts.
     """
     n = len(rows)
     ok = [r for r in rows if r["status"] != "error"]
+    coverage = certified_radius_coverage(ok)
+    coverage_timeouts = certified_radius_coverage([r for r in ok if r["status"] == STATUS_TIMEOUT])
     # explicit dtypes: with every mission an error (``ok`` empty) the arrays must still be of these kinds
     status = np.array([r["status"] for r in ok], dtype=object)
     success = np.array([bool(r["success"]) for r in ok], dtype=bool)
@@ -183,6 +210,11 @@ def strategy_metrics(rows: Sequence[dict[str, Any]], scenario: Scenario) -> dict
         "declared_success_ci95": [dlo, dhi],
         "median_certified_radius_m": _nanmedian(certified),
         "median_certified_radius_timeout_m": _nanmedian(certified[status == STATUS_TIMEOUT]),
+        "d_star_coverage": coverage["rate"],
+        "d_star_coverage_ci95": coverage["ci95"],
+        "d_star_coverage_missions": coverage["n"],
+        "d_star_coverage_timeout": coverage_timeouts["rate"],
+        "d_star_coverage_timeout_ci95": coverage_timeouts["ci95"],
         "timeout_rate": float((status == STATUS_TIMEOUT).mean()) if n_ok else float("nan"),
         "diverged": int((status == STATUS_DIVERGED).sum()),
         "errors": n - n_ok,

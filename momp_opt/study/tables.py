@@ -88,6 +88,11 @@ def _success_table(summary: dict[str, Any], w: int) -> list[str]:
         "Clopper-Pearson lower bound of the declared precision. d*: the smallest d the final belief certifies at",
         "1 - alpha by (42), median over the missions (diverged left out) and over the timeouts.",
     ]
+    if any("d_star_coverage" in m for m in summary["strategies"].values()):
+        lines.append("d* covers the truth [%] (missions truly within their final d*; an honest belief: >= 1 - alpha), "
+                     "95 % Wilson interval:")
+        lines += [f"  {LABELS.get(n, n):<{w}}{_pct_plain(m.get('d_star_coverage')):>6} "
+                  f"{_interval(m.get('d_star_coverage_ci95'))}" for n, m in summary["strategies"].items()]
     return lines
 
 
@@ -107,8 +112,8 @@ def _metres(x: float | None) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{x:.2f}"
 
 
-def _pct(x: float) -> str:
-    return "  -" if not np.isfinite(x) else f"{100 * x:.1f}%"
+def _pct(x: float | None) -> str:
+    return "  -" if x is None or not np.isfinite(x) else f"{100 * x:.1f}%"
 
 
 def _one(x: float | None) -> str:
