@@ -28,7 +28,7 @@ from momp_opt.registry import STRATEGIES
 
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
-ESTIMATOR_KINDS = ("ekf", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "oracle-ekf")
+ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "oracle-ekf")
 #: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
 ESTIMATOR_SUBTABLES = ("gsf",)
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
@@ -471,6 +471,10 @@ class GSFSettings:
     iterations : int
         Gauss-Newton relinearisations of each component's update of (14) (the iterated EKF's, Bell
         & Cathey 1993); 1 is the paper's EKF update.
+    second_order : bool
+        Each component's update is the Gaussian second-order update of (14) (the bias and
+        covariance of the range's quadratic term, :mod:`momp_opt.estimation.second_order`) instead
+        of the EKF's; needs ``iterations = 1``.
     """
 
     sop_split: int = 3
@@ -483,6 +487,7 @@ class GSFSettings:
     jacobians: str = "latest"
     collapse_nonlinearity: float = 0.0
     iterations: int = 1
+    second_order: bool = False
 
 
 @dataclass(frozen=True)
@@ -520,6 +525,8 @@ class EstimatorSettings:
     ----------
     kind : str
         ``"ekf"``: the paper's extended Kalman filter with Joseph-form update (default);
+        ``"ekf2"``: the Gaussian second-order EKF (the update of (14) with the range's second-order
+        bias and covariance terms, :mod:`momp_opt.estimation.second_order`);
         ``"iekf"``: iterated EKF (Gauss-Newton relinearisation of the update);
         ``"ukf"``: unscented Kalman filter; ``"ckf"``: cubature Kalman filter; ``"fej-ekf"``: the EKF
         with first-estimates Jacobians for the SOP positions (Huang, Mourikis & Roumeliotis 2010);
@@ -1110,6 +1117,10 @@ def _parse_gsf(table: Any, path: str) -> GSFSettings:
     floor = _real(_take(table, "weight_floor", path, d.weight_floor), f"{path}.weight_floor", nonnegative=True)
     if floor >= 1.0:
         raise ConfigError(f"{path}.weight_floor", "must be in [0, 1)", floor)
+    iterations = _integer(_take(table, "iterations", path, d.iterations), f"{path}.iterations", 1)
+    second_order = _boolean(_take(table, "second_order", path, d.second_order), f"{path}.second_order")
+    if second_order and iterations != 1:  # the second-order terms are of the expansion at the prior mean
+        raise ConfigError(f"{path}.second_order", "needs estimator.gsf.iterations = 1", second_order)
     return GSFSettings(
         sop_split=_odd_split(_take(table, "sop_split", path, d.sop_split), f"{path}.sop_split"),
         uav_split=_odd_split(_take(table, "uav_split", path, d.uav_split), f"{path}.uav_split"),
@@ -1123,7 +1134,8 @@ def _parse_gsf(table: Any, path: str) -> GSFSettings:
         jacobians=_choice(_take(table, "jacobians", path, d.jacobians), f"{path}.jacobians", GSF_JACOBIANS),
         collapse_nonlinearity=_real(_take(table, "collapse_nonlinearity", path, d.collapse_nonlinearity),
                                     f"{path}.collapse_nonlinearity", nonnegative=True),
-        iterations=_integer(_take(table, "iterations", path, d.iterations), f"{path}.iterations", 1),
+        iterations=iterations,
+        second_order=second_order,
     )
 
 

@@ -25,7 +25,8 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     Parameters
     ----------
     settings : EstimatorSettings
-        ``kind`` in ``ekf`` (paper), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf`` (first-estimates
+        ``kind`` in ``ekf`` (paper), ``ekf2`` (Gaussian second-order update,
+        :mod:`momp_opt.estimation.second_order`), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf`` (first-estimates
         Jacobians, :mod:`momp_opt.estimation.fej`), ``gsf`` (Gaussian-sum EKF,
         :mod:`momp_opt.estimation.gsf`), ``oracle-ekf`` (a diagnostic linearised about the true
         state, :mod:`momp_opt.estimation.oracle`); ``iterations`` for the iterated EKF, ``gsf``
@@ -36,6 +37,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
     kind = settings.kind
     if kind == "ekf":
         return ExtendedKalmanFilter(model, R)
+    if kind == "ekf2":
+        from momp_opt.estimation.second_order import SecondOrderEKF
+
+        return SecondOrderEKF(model, R)
     if kind == "iekf":
         from momp_opt.estimation.iekf import IteratedExtendedKalmanFilter
 

@@ -207,6 +207,31 @@ def joseph_update_rows(M, P, rows, nu, H, R_diag, M2, P2):
     failed : (R,) bool
         Slots whose S is not positive definite or whose result is not finite.
     """
+    return _joseph_rows(M, P, rows, nu, H, np.zeros((1, 1, 1)), False, R_diag, M2, P2)
+
+
+@njit(cache=True, error_model="numpy")
+def joseph_update_rows_second_order(M, P, rows, nu, H, W, R_diag, M2, P2):
+    """:func:`joseph_update_rows` with the Gaussian second-order terms of the pseudoranges (14).
+
+    W (R, p, n) holds, per listed slot, the cross-track rows w_j = D_j^T u_perp,j / sqrt(rho_j) of
+    :func:`momp_opt.estimation.second_order.cross_track_rows_stacked`, so that the Hessian of
+    pseudorange j is w_j w_j^T. With V = W P W^T (p, p) of the slot's predicted covariance P the
+    update uses the innovation nu - diag(V) / 2 and the innovation covariance
+    S = H P H^T + R + (V o V) / 2 (o the elementwise product), and the Joseph form with R + (V o V) / 2
+    in place of R (:func:`momp_opt.estimation.second_order.ekf2_update_stacked`, to rounding).
+    Arguments and returns as :func:`joseph_update_rows`'s; ``nu`` is read, not changed.
+    """
+    return _joseph_rows(M, P, rows, nu, H, W, True, R_diag, M2, P2)
+
+
+@njit(cache=True, error_model="numpy")
+def _joseph_rows(M, P, rows, nu, H, W, second, R_diag, M2, P2):
+    """The body of :func:`joseph_update_rows` (``second`` False: W is not read) and its second-order form.
+
+    The first-order path does exactly the operations it did before the second-order form existed
+    (a copy of nu into a local vector, then the same arithmetic), so its bits are unchanged.
+    """
     B, C, n = M.shape
     nrow = rows.shape[0]
     p = nu.shape[1]
@@ -224,6 +249,12 @@ def joseph_update_rows(M, P, rows, nu, H, R_diag, M2, P2):
     Gt = np.empty((p, n))
     nzc = np.empty((p, n), dtype=np.int64)
     nzn = np.empty(p, dtype=np.int64)
+    nv = np.empty(p)  # this slot's innovation (less the second-order bias)
+    WP = np.empty((p, n))
+    V = np.empty((p, p))
+    D = np.zeros((p, p))  # (V o V) / 2, the second-order term of S (stays 0 on the first-order path)
+    wzc = np.empty((p, n), dtype=np.int64)
+    wzn = np.empty(p, dtype=np.int64)
     for r in range(nrow):
         b = rows[r] // C
         c = rows[r] - b * C
@@ -256,6 +287,39 @@ def joseph_update_rows(M, P, rows, nu, H, R_diag, M2, P2):
                 S[i, j] = u
                 S[j, i] = u
             S[i, i] += R_diag[i]
+        for j in range(p):
+            nv[j] = nu[r, j]
+        if second:
+            # V = W P W^T, W sparse as H is; then the bias diag(V) / 2 and the term (V o V) / 2.
+            Wc = W[r]
+            for j in range(p):
+                cnt = 0
+                for k in range(n):
+                    if Wc[j, k] != 0.0:
+                        wzc[j, cnt] = k
+                        cnt += 1
+                wzn[j] = cnt
+            for j in range(p):
+                WPj = WP[j]
+                for l in range(n):
+                    WPj[l] = 0.0
+                for t in range(wzn[j]):
+                    k = wzc[j, t]
+                    w = Wc[j, k]
+                    Pk = Pc[k]
+                    for l in range(n):
+                        WPj[l] += w * Pk[l]
+            _times_sparse_transpose(V, WP, Wc, wzc, wzn)
+            for i in range(p):
+                for j in range(i + 1, p):
+                    u = 0.5 * (V[i, j] + V[j, i])
+                    D[i, j] = 0.5 * u * u
+                    D[j, i] = D[i, j]
+                D[i, i] = 0.5 * V[i, i] * V[i, i]
+                nv[i] -= 0.5 * V[i, i]
+            for i in range(p):
+                for j in range(p):
+                    S[i, j] += D[i, j]
         # Cholesky S = L L^T (a non-positive pivot fails the slot, as numpy's cholesky raises).
         ok = True
         for j in range(p):
@@ -310,19 +374,26 @@ def joseph_update_rows(M, P, rows, nu, H, R_diag, M2, P2):
         for i in range(p):
             s = 0.0
             for j in range(p):
-                s += Si[i, j] * nu[r, j]
-            q += nu[r, i] * s
+                s += Si[i, j] * nv[j]
+            q += nv[i] * s
         nis[r] = q
         for l in range(n):
             s = x[l]
             for j in range(p):
-                s += Kt[j, l] * nu[r, j]
+                s += Kt[j, l] * nv[j]
             y[l] = s
         _add_products(A, Pc, Kt, HP, -1.0)  # A = P - K (H P)
         _times_sparse_transpose(AH, A, Hc, nzc, nzn)
         for j in range(p):
             for i in range(n):
                 Gt[j, i] = Kt[j, i] * R_diag[j] - AH[i, j]
+        if second:  # K (R + D) K^T: the (D K^T) part of G^T
+            for j in range(p):
+                for i in range(n):
+                    s = 0.0
+                    for k in range(p):
+                        s += D[j, k] * Kt[k, i]
+                    Gt[j, i] += s
         _add_products(O, A, Gt, Kt, 1.0)  # A + (K R - A H^T) K^T
         # x - x is 0 for a finite x and NaN otherwise: a branch-free test finds any inf or NaN.
         finite = _symmetrise_finite(O) & (logdet[r] - logdet[r] == 0.0) & (q - q == 0.0)

@@ -33,7 +33,12 @@ import math
 import numpy as np
 
 from momp_opt.config import GSFSettings
-from momp_opt.estimation._gsf_kernels import joseph_update_rows, predict_slots, sequential_row_sums
+from momp_opt.estimation._gsf_kernels import (
+    joseph_update_rows,
+    joseph_update_rows_second_order,
+    predict_slots,
+    sequential_row_sums,
+)
 from momp_opt.estimation.ekf import (
     Gaussian,
     linearize_pseudoranges_stacked,
@@ -41,6 +46,7 @@ from momp_opt.estimation.ekf import (
     sop_positions_of,
 )
 from momp_opt.estimation.mixture import GaussianMixture, moment_match
+from momp_opt.estimation.second_order import cross_track_rows_stacked
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel, transition_pairs
 
 
@@ -295,7 +301,7 @@ def gsf_update_stacked(
     model: SystemModel, R: np.ndarray, weights: np.ndarray, means: np.ndarray, covs: np.ndarray,
     alive: np.ndarray, z: np.ndarray, anchor_state: np.ndarray, weight_floor: float, linearise=None,
     jacobian_sop_positions: np.ndarray | None = None, iterations: int = 1,
-    out: tuple[np.ndarray, np.ndarray] | None = None,
+    out: tuple[np.ndarray, np.ndarray] | None = None, second_order: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Measurement update (14) of B missions' mixtures: one Joseph EKF per component, likelihood weights.
 
@@ -332,6 +338,12 @@ def gsf_update_stacked(
     out : (means, covs), optional
         Buffers as :func:`gsf_predict_stacked`'s ``out``: the live posteriors are written into them
         and every other slot is left as it is (garbage the caller never reads, as its weight is 0).
+    second_order : bool
+        Each component's update is the Gaussian second-order update of the pseudoranges (14)
+        (:mod:`momp_opt.estimation.second_order`): innovation nu_i - diag(V_i) / 2 and innovation
+        covariance S_i + (V_i o V_i) / 2 with V_i = W_i P_i W_i^T (p, p) of the component's predicted
+        covariance, the likelihood weight with those. Only with the default ``linearise`` and
+        ``iterations = 1`` (the second-order terms are of the range (14) about the predicted mean).
 
     Returns
     -------
@@ -342,6 +354,8 @@ def gsf_update_stacked(
         failed mission).
     """
     B, C, n = means.shape
+    if second_order and (linearise is not None or iterations != 1):
+        raise ValueError("gsf: second_order needs the pseudorange linearisation (14) and iterations = 1")
     rows = np.flatnonzero(alive.reshape(-1))
     owner = rows // C
     if linearise is None:
@@ -363,9 +377,15 @@ def gsf_update_stacked(
         new_means, new_covs = np.zeros_like(means), np.zeros_like(covs)
     else:
         new_means, new_covs = _checked_out(out, means, covs)
-    nis_r, logdet, failed = joseph_update_rows(
-        means, covs, rows, np.ascontiguousarray(nu_r, dtype=float), np.ascontiguousarray(H_r, dtype=float), R_diag,
-        new_means, new_covs)
+    if second_order:  # the Hessians' rows at each component's predicted mean; V, bias and Delta in the kernel
+        W_r = cross_track_rows_stacked(model, m_rows, anchor_state[owner])
+        nis_r, logdet, failed = joseph_update_rows_second_order(
+            means, covs, rows, np.ascontiguousarray(nu_r, dtype=float), np.ascontiguousarray(H_r, dtype=float),
+            W_r, R_diag, new_means, new_covs)
+    else:
+        nis_r, logdet, failed = joseph_update_rows(
+            means, covs, rows, np.ascontiguousarray(nu_r, dtype=float), np.ascontiguousarray(H_r, dtype=float),
+            R_diag, new_means, new_covs)
     loglik = np.full(B * C, -np.inf)
     loglik[rows] = np.where(failed, -np.inf, -0.5 * (nis_r + logdet))
     nis_slot = np.zeros(B * C)
@@ -656,7 +676,7 @@ class GaussianSumFilter:
             self.model, self.R, b.weights[None], b.means[None], b.covs[None], np.ones((1, C), dtype=bool),
             np.asarray(z, dtype=float)[None], np.asarray(anchor_state, dtype=float)[None], s.weight_floor,
             jacobian_sop_positions=sop_positions_of(b.first_means, self.model.n_sops)[None] if fej else None,
-            iterations=s.iterations,
+            iterations=s.iterations, second_order=s.second_order,
         )
         if not A.any():
             raise np.linalg.LinAlgError("gsf: every component's update failed")

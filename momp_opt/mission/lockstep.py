@@ -49,6 +49,7 @@ from momp_opt.estimation.gsf import (
     reduce_stacked,
 )
 from momp_opt.estimation.mixture import moment_match
+from momp_opt.estimation.second_order import ekf2_update_stacked
 from momp_opt.mission.record import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
@@ -67,16 +68,16 @@ from momp_opt.strategies import Strategy
 SOLVER = "grid"
 
 
-#: Estimators the lockstep engine stacks: the paper's EKF, its first-estimates variant, and the
-#: Gaussian-sum EKF with its components as one more stacked axis.
-ESTIMATORS = ("ekf", "fej-ekf", "gsf")
+#: Estimators the lockstep engine stacks: the paper's EKF, its first-estimates variant, the
+#: Gaussian second-order EKF, and the Gaussian-sum EKF with its components as one more stacked axis.
+ESTIMATORS = ("ekf", "ekf2", "fej-ekf", "gsf")
 
 
 def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool:
     """Whether :func:`run_lockstep` handles these settings (else fly each mission with run_mission).
 
     Supported: the paper's grid search (``solver = "grid"``, greedy ``horizon = 1``, no move
-    blocking, braking when (8) is infeasible) with the paper's EKF, fej-ekf or the Gaussian-sum EKF
+    blocking, braking when (8) is infeasible) with the paper's EKF, fej-ekf, ekf2 or the Gaussian-sum EKF
     (``estimator.kind`` in :data:`ESTIMATORS`, ``gsf`` with ``jacobians = "latest"``), for all
     strategies and any weight mode or stopping inflation.
     """
@@ -85,7 +86,7 @@ def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool
     return (
         solver == SOLVER
         and horizon == 1
-        and (est.kind in ("ekf", "fej-ekf") or (est.kind == "gsf" and est.gsf.jacobians == "latest"))
+        and (est.kind in ("ekf", "ekf2", "fej-ekf") or (est.kind == "gsf" and est.gsf.jacobians == "latest"))
         and getattr(planner, "move_block", 1) == 1
         and planner.infeasible_policy == "brake"
     )
@@ -122,12 +123,15 @@ def _valid_rows(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return ok
 
 
-def _update_rows(model, R, mean, cov, z, anchor, first=None):
+def _update_rows(model, R, mean, cov, z, anchor, first=None, second_order=False):
     """Stacked EKF update; rows whose innovation covariance is singular come back with ``failed`` set.
 
     ``first`` (B, m, 2): the SOP positions of first-estimates Jacobians (fej-ekf), else None.
+    ``second_order``: the Gaussian second-order update (ekf2), the kernel its one-mission filter calls.
     """
     def update(rows: slice):
+        if second_order:
+            return ekf2_update_stacked(model, R, mean[rows], cov[rows], z[rows], anchor[rows])
         if first is None:  # the paper's EKF: its call, unchanged
             return ekf_update_stacked(model, R, mean[rows], cov[rows], z[rows], anchor[rows])
         return ekf_update_stacked(model, R, mean[rows], cov[rows], z[rows], anchor[rows], first[rows])
@@ -155,11 +159,14 @@ class _EKFBank:
 
     With ``fej`` the first-estimates EKF: the SOP positions of the posterior of the initial update
     are kept (:class:`momp_opt.estimation.fej.FirstEstimatesEKF`'s default) and every later update
-    evaluates H there.
+    evaluates H there. With ``second_order`` the Gaussian second-order EKF ``ekf2``
+    (:func:`momp_opt.estimation.second_order.ekf2_update_stacked`, the kernel of its B = 1 filter).
     """
 
-    def __init__(self, model: SystemModel, R: np.ndarray, priors: list, fej: bool = False):
+    def __init__(self, model: SystemModel, R: np.ndarray, priors: list, fej: bool = False,
+                 second_order: bool = False):
         self.model, self.R = model, R
+        self.second_order = second_order
         self.mean = np.stack([b.mean for b in priors])
         self.cov = np.stack([b.cov for b in priors])
         self.fej = fej
@@ -185,7 +192,8 @@ class _EKFBank:
 
     def update(self, z, anchor):
         """Update every row; returns (nis, failed), failed rows keep their predicted belief."""
-        mean, cov, nis, failed = _update_rows(self.model, self.R, self.mean, self.cov, z, anchor, self.first)
+        mean, cov, nis, failed = _update_rows(self.model, self.R, self.mean, self.cov, z, anchor, self.first,
+                                              self.second_order)
         self.pending = (mean, cov)
         return nis, failed
 
@@ -262,7 +270,7 @@ class _GSFBank:
     def update(self, z, anchor):
         W, M, P, A, nis = gsf_update_stacked(self.model, self.R, self.W, self.M, self.P, self.A, z, anchor,
                                              self.s.weight_floor, iterations=self.s.iterations,
-                                             out=self._spare_for(self.M, self.P))
+                                             out=self._spare_for(self.M, self.P), second_order=self.s.second_order)
         self.updates += 1
         if merge_due(self.updates, self.s.merge_interval):
             W, M, P, A, _ = reduce_stacked(W, M, P, A, self.s.merge_threshold, self.s.max_components)
@@ -352,7 +360,8 @@ def run_lockstep(
     anchor = np.tile(np.asarray(sc.anchor.state, dtype=float), (n_total, 1))
     beliefs = [initial_belief(sc, nz) for nz in noises]
     bank = (_GSFBank(model, R, beliefs, sc.estimator.gsf) if sc.estimator.kind == "gsf"
-            else _EKFBank(model, R, beliefs, fej=sc.estimator.kind == "fej-ekf"))
+            else _EKFBank(model, R, beliefs, fej=sc.estimator.kind == "fej-ekf",
+                          second_order=sc.estimator.kind == "ekf2"))
     z = truth.measure_stacked(X, anchor, measurement[:, 0])
     nis, failed = bank.update(z, anchor)
     if failed.any():  # run_mission lets this first update raise; so does the lockstep path
