@@ -4,8 +4,9 @@ Flies the grid planner's mission (``--strategy``, seeds ``--seed`` .. ``--seed +
 keeps the planning problem (40) of every ``planner.rollout.epoch_steps``-th step, then times
 :meth:`momp_opt.mission.rollout.RolloutPlanner.decide` on each — the K scenarios x C candidates
 stacked rollouts with their on-board EKF (13)-(14), the coarse greedy grid of (40) and the
-certificate (42) — and prints the median, 90th percentile and maximum decision time, with the
-rollout settings and the machine's load (``os.getloadavg``). BLAS is held to one thread
+certificate (42) — and prints the median, 90th percentile and maximum decision time, wall and
+the process's CPU time (what a free core would take, the number to read on a shared machine), with
+the rollout settings and the machine's load (``os.getloadavg``). BLAS is held to one thread
 (:func:`momp_opt.process.configure_process`).
 
 Usage::
@@ -50,23 +51,27 @@ def main(argv: list[str] | None = None) -> int:
     planner = RolloutPlanner(sc)
     planner.decide(*problems[0])  # first call: imports, compiled kernels' first run
     profile = cProfile.Profile() if args.profile else None
-    seconds = []
+    seconds, cpu = [], []
     for problem, k in problems:
         if profile is not None:
             profile.enable()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         planner.decide(problem, k)
         seconds.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)  # this process's CPU time: what one free core would take
         if profile is not None:
             profile.disable()
     ms = 1e3 * np.asarray(seconds)
+    cpu_ms = 1e3 * np.asarray(cpu)
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"{sc.name}, {args.strategy}, estimator {sc.estimator.kind}: {len(ms)} decisions of {args.runs} mission(s)")
     print(f"rollout: K = {s.scenarios}, candidates = {len(planner.candidates)} "
           f"({', '.join(c.name for c in planner.candidates)}), horizon {s.horizon:g} s, stride {s.stride} "
           f"(T_r = {planner.sc_r.T:g} s), coarse grid {s.coarse_grid[0]} x {s.coarse_grid[1]}")
-    print(f"decision time: median {np.median(ms):.1f} ms, p90 {np.percentile(ms, 90):.1f} ms, max {ms.max():.1f} ms "
-          f"(load average {load})")
+    print(f"decision wall time: median {np.median(ms):.1f} ms, p90 {np.percentile(ms, 90):.1f} ms, "
+          f"max {ms.max():.1f} ms (load average {load})")
+    print(f"decision CPU time (one core, independent of the other processes): median {np.median(cpu_ms):.1f} ms, "
+          f"p90 {np.percentile(cpu_ms, 90):.1f} ms, max {cpu_ms.max():.1f} ms")
     if profile is not None:
         stats = pstats.Stats(profile)
         stats.sort_stats("tottime").print_stats(15)
