@@ -146,6 +146,7 @@ def init_worker(parent_pid: int) -> None:
     - :func:`configure_process`.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # the parent blocked it across the fork
     for signum in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_DFL)
     die_with_parent(parent_pid)

@@ -107,9 +107,15 @@ def _running(pid: int) -> bool:
     return state != "Z"
 
 
+def _default_sigint() -> None:
+    # pytest started from a background job of a non-interactive shell inherits SIGINT ignored, and an
+    # ignored SIGINT stays ignored across exec: the command must see Ctrl-C as a terminal sends it
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(cmd: list[str], cwd: Path, env: dict | None = None) -> subprocess.Popen:
     return subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, env=env)
+                            start_new_session=True, env=env, preexec_fn=_default_sigint)
 
 
 def _wait_until(predicate, timeout: float = 120.0, step: float = 0.05) -> bool:

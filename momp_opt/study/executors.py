@@ -97,7 +97,9 @@ def _run_pool(units: list[WorkUnit], jobs: int, window: int,
             while (queue or inflight) and not broken:
                 while queue and len(inflight) < window:
                     unit = queue.popleft()
-                    inflight[pool.submit(execute_unit, unit)] = unit
+                    with _sigint_blocked():  # the first submit forks the workers
+                        fut = pool.submit(execute_unit, unit)
+                    inflight[fut] = unit
                     workers.update(pool._processes or {})  # to name a dead worker's signal afterwards
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -238,6 +240,19 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
             client.close()
             if cluster is not None:
                 cluster.close()
+
+
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT held back while inside: a Ctrl-C between a worker's fork and its initializer would find
+    the parent's Python handler there and print a KeyboardInterrupt traceback from the worker. A
+    forked worker inherits the blocked mask, ignores SIGINT in :func:`momp_opt.process.init_worker`,
+    then unblocks it; the parent gets its Ctrl-C as soon as it unblocks here."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 @contextlib.contextmanager
