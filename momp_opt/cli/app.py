@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _planning_options(p: argparse.ArgumentParser) -> None:
     """Options that choose what flies: solver, horizon, estimator and any scenario field."""
     p.add_argument("--solver", default="grid",
-                   help="planner: grid, ipopt, sqp, scp or one a --plugin registers (momp_opt.registry.PLANNERS)")
+                   help=f"planner: {', '.join(PLANNERS.names())} or one a --plugin registers "
+                        "(momp_opt.registry.PLANNERS)")
     p.add_argument("--horizon", type=_positive, default=1, help="look-ahead N (1 = greedy)")
     p.add_argument("--estimator", default=None, choices=list(ESTIMATOR_KINDS),
                    help="estimator (default: the config's estimator.kind); same as --set estimator.kind=NAME")
