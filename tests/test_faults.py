@@ -258,7 +258,8 @@ def test_a_mission_that_kills_its_worker_alone_is_an_error_row_and_costs_nobody_
         rows = st.missions()
     assert len(rows) == 6
     killed = [r for r in rows if r["strategy"] == "kills-its-worker"]
-    assert all(r["status"] == "error" and r["error"].startswith("worker process died (SIGKILL") for r in killed)
+    assert all(r["status"] == "error" and r["error"].startswith("worker process died (SIGKILL") for r in killed), \
+        [r["error"] for r in killed]
     assert all(r["status"] != "error" for r in rows if r["strategy"] == "naive")
     # a worker's death is not the mission's result: a rerun flies them again (and replaces the rows)
     second = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)

@@ -12,6 +12,7 @@ import os
 import re
 import signal
 import threading
+import time
 import traceback
 import warnings
 from collections import deque
@@ -145,8 +146,12 @@ def _death_reason(workers: dict[int, Any]) -> str:
 
     codes = []
     for proc in workers.values():
-        with contextlib.suppress(OSError, AttributeError, ValueError, AssertionError):
-            proc.join(timeout=1)
+        # The pool's own thread may reap the process first; this join then sees no status until that
+        # thread has stored it, so poll briefly (a dead process's code comes within milliseconds).
+        deadline = time.monotonic() + 2.0
+        while getattr(proc, "exitcode", None) is None and time.monotonic() < deadline:
+            with contextlib.suppress(OSError, AttributeError, ValueError, AssertionError):
+                proc.join(timeout=0.05)
         code = getattr(proc, "exitcode", None)
         if code not in (None, 0):
             codes.append(code)
