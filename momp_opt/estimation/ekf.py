@@ -243,9 +243,35 @@ def ekf_update_stacked(
     """
     B, n = mean.shape
     h, H = linearize_pseudoranges_stacked(model, mean, anchor_state, jacobian_sop_positions)
+    return joseph_update_stacked(mean, cov, H, z - h, np.repeat(R[None], B, axis=0))
+
+
+def joseph_update_stacked(mean: np.ndarray, cov: np.ndarray, H: np.ndarray, innovation: np.ndarray,
+                          Rb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Kalman update (14) in Joseph form, stacked: the body every stacked EKF update shares.
+
+    Parameters
+    ----------
+    mean : (B, n), cov : (B, n, n)
+        The predicted beliefs.
+    H : (B, p, n)
+        Measurement Jacobians.
+    innovation : (B, p)
+        z - h(x_hat) (and whatever correction the caller's measurement model adds).
+    Rb : (B, p, p)
+        Measurement noise covariance per row (R, or R plus a second-order term).
+
+    Returns
+    -------
+    new_mean : (B, n), new_cov : (B, n, n), nis : (B,)
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If an innovation covariance is singular.
+    """
+    n = mean.shape[1]
     Ht = np.swapaxes(H, -1, -2)
-    Rb = np.repeat(R[None], B, axis=0)
-    innovation = z - h
     PHt = cov @ Ht
     S = H @ PHt + Rb
     S = 0.5 * (S + np.swapaxes(S, -1, -2))

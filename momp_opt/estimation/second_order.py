@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian
+from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian, joseph_update_stacked
 from momp_opt.models import SOP_DIM, UAV_DIM, SystemModel, jacobian_stacked, pseudorange_stacked, sop_positions_stacked
 
 
@@ -143,21 +143,8 @@ def ekf2_update_stacked(
     h, ux, uy = pseudorange_stacked(mean, anchor_state, model.n_sops)
     H = jacobian_stacked(ux, uy, n)
     bias, delta = second_order_terms_stacked(model, mean, cov, anchor_state)
-    Ht = np.swapaxes(H, -1, -2)
-    Rb = R[None] + delta  # (B, p, p): the quadratic term's covariance acts as extra measurement noise
-    innovation = z - h - bias
-    PHt = cov @ Ht
-    S = H @ PHt + Rb
-    S = 0.5 * (S + np.swapaxes(S, -1, -2))
-    sol = np.linalg.solve(S, np.concatenate([np.swapaxes(PHt, -1, -2), innovation[:, :, None]], axis=-1))
-    K = np.swapaxes(sol[:, :, :-1], -1, -2)
-    s_inv_nu = sol[:, :, -1]
-    IKH = np.eye(n) - K @ H
-    new_cov = IKH @ cov @ np.swapaxes(IKH, -1, -2) + K @ Rb @ np.swapaxes(K, -1, -2)
-    new_cov = 0.5 * (new_cov + np.swapaxes(new_cov, -1, -2))
-    new_mean = mean + (K @ innovation[:, :, None])[:, :, 0]
-    nis = (innovation[:, None, :] @ s_inv_nu[:, :, None])[:, 0, 0]
-    return new_mean, new_cov, nis
+    # the quadratic term's covariance acts as extra measurement noise: R + delta, (B, p, p)
+    return joseph_update_stacked(mean, cov, H, z - h - bias, R[None] + delta)
 
 
 class SecondOrderEKF(ExtendedKalmanFilter):
