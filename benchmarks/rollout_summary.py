@@ -29,10 +29,15 @@ COLUMNS = ("solver, seed, status, declared, declared_success, end_time, final_di
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
+    if len(argv) != 1 or argv[0].startswith("-"):
         print("usage: rollout_summary.py DB", file=sys.stderr)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    try:
+        con = sqlite3.connect(f"file:{argv[0]}?mode=ro", uri=True)
+        con.execute("SELECT 1 FROM missions LIMIT 1")
+    except sqlite3.Error as exc:
+        print(f"rollout_summary.py: {argv[0]}: not a readable results database ({exc})", file=sys.stderr)
         return 2
-    con = sqlite3.connect(f"file:{argv[0]}?mode=ro", uri=True)
     by: dict[str, dict[int, tuple]] = {}
     for r in con.execute(f"SELECT {COLUMNS} FROM missions WHERE status != 'error'"):
         by.setdefault(r[0], {})[r[1]] = r
