@@ -154,6 +154,30 @@ def sequential_row_sums(W):
 
 
 @njit(cache=True)
+def _sparse_times(out, H, P, nzc, nzn):
+    """out = H P for a sparse (p, n) H: its non-zero columns per row go into nzc / nzn first (reused by
+    :func:`_times_sparse_transpose`); the products are summed in column order, as before the split."""
+    p, n = H.shape
+    for j in range(p):
+        cnt = 0
+        for k in range(n):
+            if H[j, k] != 0.0:
+                nzc[j, cnt] = k
+                cnt += 1
+        nzn[j] = cnt
+    for j in range(p):
+        outj = out[j]
+        for l in range(n):
+            outj[l] = 0.0
+        for t in range(nzn[j]):
+            k = nzc[j, t]
+            h = H[j, k]
+            Pk = P[k]
+            for l in range(n):
+                outj[l] += h * Pk[l]
+
+
+@njit(cache=True)
 def _times_sparse_transpose(out, X, H, nzc, nzn):
     """out = X H^T for X (r, n) and H (p, n) whose row j is non-zero only at columns nzc[j, :nzn[j]]."""
     for i in range(X.shape[0]):
@@ -263,23 +287,7 @@ def _joseph_rows(M, P, rows, nu, H, W, second, R_diag, M2, P2):
         x = M[b, c]
         y = M2[b, c]
         O = P2[b, c]
-        for j in range(p):
-            cnt = 0
-            for k in range(n):
-                if Hc[j, k] != 0.0:
-                    nzc[j, cnt] = k
-                    cnt += 1
-            nzn[j] = cnt
-        for j in range(p):
-            HPj = HP[j]
-            for l in range(n):
-                HPj[l] = 0.0
-            for t in range(nzn[j]):
-                k = nzc[j, t]
-                h = Hc[j, k]
-                Pk = Pc[k]
-                for l in range(n):
-                    HPj[l] += h * Pk[l]
+        _sparse_times(HP, Hc, Pc, nzc, nzn)
         _times_sparse_transpose(S, HP, Hc, nzc, nzn)  # H P H^T
         for i in range(p):
             for j in range(i + 1, p):
@@ -292,23 +300,7 @@ def _joseph_rows(M, P, rows, nu, H, W, second, R_diag, M2, P2):
         if second:
             # V = W P W^T, W sparse as H is; then the bias diag(V) / 2 and the term (V o V) / 2.
             Wc = W[r]
-            for j in range(p):
-                cnt = 0
-                for k in range(n):
-                    if Wc[j, k] != 0.0:
-                        wzc[j, cnt] = k
-                        cnt += 1
-                wzn[j] = cnt
-            for j in range(p):
-                WPj = WP[j]
-                for l in range(n):
-                    WPj[l] = 0.0
-                for t in range(wzn[j]):
-                    k = wzc[j, t]
-                    w = Wc[j, k]
-                    Pk = Pc[k]
-                    for l in range(n):
-                        WPj[l] += w * Pk[l]
+            _sparse_times(WP, Wc, Pc, wzc, wzn)
             _times_sparse_transpose(V, WP, Wc, wzc, wzn)
             for i in range(p):
                 for j in range(i + 1, p):
