@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -973,16 +973,25 @@ def _parse_scp(table: Any, path: str) -> SCPSettings:
     )
 
 
+def _real_readers(table: Any, path: str, defaults: Any) -> tuple[Callable[[str], float], Callable[[str], float]]:
+    """``(positive, nonnegative)``: read field ``name`` of ``table`` (default from ``defaults``) as a real
+    number > 0 or >= 0, errors naming ``path.name``."""
+
+    def positive(name: str) -> float:
+        return _real(_take(table, name, path, getattr(defaults, name)), f"{path}.{name}", positive=True)
+
+    def nonnegative(name: str) -> float:
+        return _real(_take(table, name, path, getattr(defaults, name)), f"{path}.{name}", nonnegative=True)
+
+    return positive, nonnegative
+
+
 def _parse_long_horizon(table: Any, path: str) -> LongHorizonSettings:
     """``[planner.long_horizon]``: :class:`LongHorizonSettings`, every field checked, errors naming the field."""
     d = LongHorizonSettings()
     _check_keys(table, {f.name for f in dataclasses.fields(LongHorizonSettings)}, path)
 
-    def pos(name: str) -> float:
-        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", positive=True)
-
-    def nonneg(name: str) -> float:
-        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", nonnegative=True)
+    pos, nonneg = _real_readers(table, path, d)
 
     def optional(name: str) -> float | None:
         value = table.get(name)
@@ -1020,11 +1029,7 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     d = RolloutSettings()
     _check_keys(table, {f.name for f in dataclasses.fields(RolloutSettings)}, path)
 
-    def pos(name: str) -> float:
-        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", positive=True)
-
-    def nonneg(name: str) -> float:
-        return _real(_take(table, name, path, getattr(d, name)), f"{path}.{name}", nonnegative=True)
+    pos, nonneg = _real_readers(table, path, d)
 
     candidates = _take(table, "candidates", path, list(d.candidates))
     if (isinstance(candidates, (str, bytes)) or not isinstance(candidates, Sequence)
