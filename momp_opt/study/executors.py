@@ -59,7 +59,7 @@ def run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: st
     lost = _run_pool(list(units), jobs, window=jobs, on_done=on_done)
     if not lost:
         return
-    note(f"{_lost_reason(lost)}; re-flying the {len(lost)} unit(s) in flight one at a time, each in a fresh worker")
+    note(f"{lost[0][1]}; re-flying the {len(lost)} unit(s) in flight one at a time, each in a fresh worker")
     for unit, reason in _run_pool([u for u, _ in lost], 1, window=1, on_done=on_done):
         outputs = lost_unit_outputs(unit, f"{reason}, twice: the second time flying this unit alone")
         note(f"{reason} flying {_unit_label(unit)} alone: its {len(unit.missions)} mission(s) are recorded "
@@ -168,10 +168,6 @@ def _death_reason(workers: dict[int, Any]) -> str:
     else:
         what = f"exit status {code}"
     return f"{WORKER_DIED} ({what})"
-
-
-def _lost_reason(lost: list[tuple[WorkUnit, str]]) -> str:
-    return lost[0][1]
 
 
 def _unit_label(unit: WorkUnit) -> str:
