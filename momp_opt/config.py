@@ -342,9 +342,11 @@ class RolloutSettings:
         Cost added to a rollout that declares with its truth farther than d from the waypoint, s.
     timeout_penalty : float
         Cost added to a rollout that reaches the mission's timeout undeclared, s.
-    terminal_info : float
-        Terminal cost of a truncated rollout: remaining distance / v_max plus this many seconds
-        per unit of max(0, s) / d^2, s the condition (48).
+    terminal_cost : (float, float, float, float)
+        Coefficients of the terminal cost-to-go of a truncated rollout, s, on the features
+        :data:`momp_opt.mission.rollout.TERMINAL_FEATURES` of its last belief (1, distance / v_max,
+        info = max(0, s) / d^2 with s the condition (48), info / (1 + info)); fitted by ``momp study
+        rollout-terminal`` on the greedy's missions of calibration seeds.
     arrival : bool
         When no scenario of any candidate declares before the timeout, fly to the waypoint (J1
         under (41)) instead.
@@ -362,7 +364,7 @@ class RolloutSettings:
     safeguard_z: float = 1.0
     wrong_penalty: float = 200.0
     timeout_penalty: float = 100.0
-    terminal_info: float = 20.0
+    terminal_cost: tuple[float, float, float, float] = (0.0, 1.0, 20.0, 0.0)
     arrival: bool = True
     seed: int = 0
 
@@ -937,6 +939,17 @@ def _coarse_grid(value: Any, path: str) -> tuple[int, int]:
     return n_accel, n_heading
 
 
+def _terminal_cost(value: Any, path: str) -> tuple[float, float, float, float]:
+    """``planner.rollout.terminal_cost``: four finite coefficients (a fitted intercept may be negative)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 4:
+        raise ConfigError(path, "must be a list of four numbers [c_1, c_distance, c_info, c_saturated]", value)
+    out = tuple(_real(c, f"{path}[{i}]") for i, c in enumerate(value))
+    for i, c in enumerate(out):
+        if abs(c) > 1e6:
+            raise ConfigError(f"{path}[{i}]", "must lie within [-1e6, 1e6] s", c)
+    return out  # type: ignore[return-value]
+
+
 def _parse_nlp(table: Any, path: str) -> NLPSettings:
     """``[planner.nlp]``: :class:`NLPSettings`, every field checked, errors naming ``planner.nlp.<field>``."""
     d = NLPSettings()
@@ -1065,7 +1078,9 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         epoch_steps=epoch, scenarios=scenarios, horizon=horizon, stride=stride,
         coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
         candidates=tuple(candidates), mix_weights=mix, safeguard_z=z, wrong_penalty=nonneg("wrong_penalty"),
-        timeout_penalty=nonneg("timeout_penalty"), terminal_info=nonneg("terminal_info"),
+        timeout_penalty=nonneg("timeout_penalty"),
+        terminal_cost=_terminal_cost(_take(table, "terminal_cost", path, list(d.terminal_cost)),
+                                     f"{path}.terminal_cost"),
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
     )
 

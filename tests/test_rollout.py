@@ -195,6 +195,10 @@ def test_jobs_1_and_2_give_identical_runs(tmp_path):
     ("planner.rollout.wrong_penalty=-5", "planner.rollout.wrong_penalty"),
     ("planner.rollout.arrival=1", "planner.rollout.arrival"),
     ("planner.rollout.nope=1", "planner.rollout.nope"),
+    ("planner.rollout.terminal_cost=[0, 1, 20]", "planner.rollout.terminal_cost"),
+    ("planner.rollout.terminal_cost=[0, 1, 20, 1e7]", "planner.rollout.terminal_cost[3]"),
+    ("planner.rollout.terminal_cost=[0, \"a\", 20, 0]", "planner.rollout.terminal_cost[1]"),
+    ("planner.rollout.terminal_info=20", "planner.rollout.terminal_info"),
 ])
 def test_bad_rollout_settings_are_refused_naming_the_field(assignment, field):
     with pytest.raises(ConfigError) as info:
@@ -209,3 +213,74 @@ def test_the_cli_refuses_a_bad_rollout_value_in_one_line(tmp_path, capsys):
     assert main(argv) != 0
     err = capsys.readouterr().err.strip()
     assert "planner.rollout.scenarios" in err and len(err.splitlines()) == 1
+
+
+def test_terminal_features_against_an_independent_computation():
+    """distance / v_max, and info = max(0, eta kappa lambda_max - d^2) / d^2 with eta the chi-square(2) quantile."""
+    from scipy import stats
+
+    from momp_opt.mission.rollout import terminal_cost, terminal_features
+
+    sc = scenario("planner.rollout.terminal_cost=[3, 2, 5, 7]")
+    rng = np.random.default_rng(4)
+    n = sc.state_dim
+    M = rng.normal(size=(5, n)) * 100.0
+    A = rng.normal(size=(5, n, n))
+    P = A @ A.transpose(0, 2, 1) * np.array([1.0, 10.0, 100.0, 1000.0, 1e-3])[:, None, None]
+    F = terminal_features(M, P, sc)
+    eta = stats.chi2.ppf(1.0 - sc.alpha, 2)
+    for b in range(5):
+        lam = np.linalg.eigvalsh(P[b][POS, POS]).max()
+        info = max(0.0, eta * sc.planner.stop_inflation * lam - sc.d**2) / sc.d**2
+        dist = math.hypot(*(M[b, POS] - sc.waypoint)) / sc.v_max
+        assert F[b] == pytest.approx([1.0, dist, info, info / (1.0 + info)], rel=1e-9)
+        assert terminal_cost(M, P, sc)[b] == pytest.approx(3 + 2 * dist + 5 * info + 7 * info / (1 + info), rel=1e-9)
+    assert F[-1, 2] == 0.0  # (48) met: no information missing
+    assert (terminal_features(M, P, sc, "naive")[:, 2:] == 0.0).all()
+
+
+def test_a_constant_terminal_cost_shifts_only_the_truncated_rollouts():
+    """c_1 + 50 adds 50 s to exactly the rollouts cut at the horizon; the paired differences, and so the
+    decision, are unchanged."""
+    sc = scenario('planner.rollout.candidates=["direct", "inform"]', "planner.rollout.horizon=8", timeout=200.0)
+    events = []
+    run_mission(sc.replace(timeout=30.0), "adaptive", 10003, on_step=events.append)
+    e = events[200]
+    base = RolloutPlanner(sc).decide(e.problem, e.k)
+    c = list(sc.planner.rollout.terminal_cost)
+    c[0] += 50.0
+    shifted = RolloutPlanner(sc.with_planner(rollout={"terminal_cost": c})).decide(e.problem, e.k)
+    truncated = ~base.declared & (base.costs == base.times)  # not declared, no timeout penalty
+    assert truncated.any() and base.index == 1 and np.unique(base.costs).size > 3
+    assert np.allclose(shifted.times - base.times, np.where(truncated, 50.0, 0.0))
+    assert shifted.index == base.index
+
+
+def test_the_terminal_cost_fit_recovers_known_coefficients_and_logs_the_cost_to_go():
+    from momp_opt.studies.rollout_terminal import fidelity, fit, log_mission
+
+    rng = np.random.default_rng(0)
+    F = np.column_stack([np.ones(50), rng.uniform(0, 10, 50), rng.uniform(0, 3, 50), rng.uniform(0, 1, 50)])
+    c = np.array([12.0, 0.8, 3.0, 40.0])
+    assert fit(F, F @ c) == pytest.approx(c)
+    q = fidelity(F, F @ c, c)
+    assert q["rmse_s"] == pytest.approx(0.0, abs=1e-9) and q["r2"] == pytest.approx(1.0) and q["bias_s"] == 0.0
+    sc = load_scenario_with(PAPER_SIM, ["planner.n_accel=5", "planner.n_heading=16", 'estimator.kind="oracle-ekf"'])
+    feats, cost, outcome = log_mission(sc, "adaptive", 10001, every=25)
+    res = run_mission(sc, "adaptive", 10001, record=False)
+    assert outcome["end_time"] == res.end_time and outcome["status"] == res.status
+    extra = (sc.planner.rollout.wrong_penalty * (res.final_distance > sc.d) if res.declared
+             else sc.planner.rollout.timeout_penalty + res.final_distance / sc.v_max)
+    assert cost == pytest.approx(res.end_time - 25 * sc.T * np.arange(cost.size) + extra)
+    assert feats.shape == (cost.size, 4) and (feats[:, 0] == 1.0).all()
+
+
+def test_the_terminal_cost_study_refuses_bad_input_in_one_line(tmp_path, capsys):
+    from momp_opt.studies import rollout_terminal
+
+    (tmp_path / "taken.json").write_text("{}")
+    for argv in (["--runs", "2"], ["--every", "0"], ["--strategy", "nope"], ["--estimator", "nope"],
+                 ["--json", str(tmp_path / "taken.json")]):
+        assert rollout_terminal.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "error" in err, err

@@ -407,13 +407,57 @@ class RolloutPlanner:
                 err = X[:, POS] - wp
                 times[ids] = remaining + np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
                 timed_out[ids] = True
-            else:  # truncated: the terminal cost, distance at v_max plus the information still missing
-                err = M[:, POS] - wp
-                ind = criteria.indicator_condition(P[:, POS, POS], sc.d, sc.alpha, sc.planner.stop_inflation)
-                info = np.maximum(ind, 0.0) / sc.d**2 if getattr(strat, "name", "") != "naive" else 0.0
-                times[ids] = (n_roll * T_r + np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
-                              + s.terminal_info * info)
+            else:  # truncated: the terminal cost-to-go of the greedy from the rollout's last belief
+                times[ids] = n_roll * T_r + terminal_cost(M, P, sc, getattr(strat, "name", ""))
         return times, declared, wrong, timed_out
+
+
+TERMINAL_FEATURES = ("1", "distance / v_max", "info", "info / (1 + info)")
+"""Names of the columns of :func:`terminal_features`, in order (``planner.rollout.terminal_cost``)."""
+
+
+def terminal_features(mean: np.ndarray, cov: np.ndarray, scenario: Scenario, strategy: str = "adaptive") -> np.ndarray:
+    """Features of a belief from which the terminal cost-to-go of a truncated rollout is predicted.
+
+    Parameters
+    ----------
+    mean : (B, n) ndarray
+        Beliefs' means x_hat (13).
+    cov : (B, n, n) ndarray
+        Their covariances Sigma.
+    scenario : Scenario
+    strategy : str
+        ``naive`` has no information term (its stopping rule ignores Sigma).
+
+    Returns
+    -------
+    (B, 4) ndarray
+        Columns :data:`TERMINAL_FEATURES`: 1; ||r_hat - r_t|| / v_max (s); info = max(0, s) / d^2
+        with s = eta_alpha kappa lambda_max(Sigma_r) - d^2 the condition (48); and
+        info / (1 + info) = 1 - lambda* / lambda_max (lambda* = d^2 / (eta_alpha kappa)), the share of
+        the position information still missing, which saturates where the posterior is far from
+        (48) (the time to gather it grows like 1/lambda* - 1/lambda_max, not like lambda_max).
+    """
+    sc = scenario
+    err = mean[:, POS] - sc.waypoint
+    dist = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
+    if strategy == "naive":
+        info = np.zeros(mean.shape[0])
+    else:
+        ind = criteria.indicator_condition(cov[:, POS, POS], sc.d, sc.alpha, sc.planner.stop_inflation)
+        info = np.maximum(ind, 0.0) / sc.d**2
+    return np.column_stack([np.ones(mean.shape[0]), dist, info, info / (1.0 + info)])
+
+
+def terminal_cost(mean: np.ndarray, cov: np.ndarray, scenario: Scenario, strategy: str = "adaptive") -> np.ndarray:
+    """Terminal cost-to-go of truncated rollouts: :func:`terminal_features` @ ``planner.rollout.terminal_cost``, s.
+
+    The coefficients are fitted by least squares on the greedy's logged missions (``momp study
+    rollout-terminal``, calibration seeds); ``[0, 1, 20, 0]`` is the hand-set cost of the first
+    version (distance at v_max plus 20 s per unit of missing information). Returns shape (B,).
+    """
+    c = np.asarray(scenario.planner.rollout.terminal_cost, dtype=float)
+    return terminal_features(mean, cov, scenario, strategy) @ c
 
 
 def _factor(P: np.ndarray) -> np.ndarray:

@@ -58,5 +58,6 @@ STUDIES: dict[str, str] = {
     "benchmark-gsf": "momp_opt.studies.benchmark_gsf",
     "benchmark-long-horizon": "momp_opt.studies.benchmark_long_horizon",
     "reachability": "momp_opt.studies.reachability",
+    "rollout-terminal": "momp_opt.studies.rollout_terminal",
 }
 """``momp study`` names -> modules."""

@@ -66,12 +66,19 @@ DEFAULT_VARIANTS = (
 
 
 def parse_variant(text: str) -> tuple[str, list[str]]:
-    """``"LABEL: a.b=1, c.d=x"`` -> ``("LABEL", ["a.b=1", "c.d=x"])`` (assignments as ``--set``)."""
+    """``"LABEL: a.b=1, c.d=[1, 2]"`` -> ``("LABEL", ["a.b=1", "c.d=[1, 2]"])`` (assignments as ``--set``)."""
     label, sep, rest = text.partition(":")
     label = label.strip()
     if not sep or not label or "/" in label or label.startswith("."):
         raise ConfigError("--variant", "must be 'LABEL: table.field=value, ...' with a plain label", text)
-    return label, [a.strip() for a in rest.split(",") if a.strip()]
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(rest):  # commas inside a list value (``[1, 2]``) do not separate assignments
+        depth += (ch in "[{") - (ch in "]}")
+        if ch == "," and depth == 0:
+            parts.append(rest[start:i])
+            start = i + 1
+    parts.append(rest[start:])
+    return label, [a.strip() for a in parts if a.strip()]
 
 
 def _as_bool(v) -> bool:
