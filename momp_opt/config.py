@@ -350,22 +350,27 @@ class RolloutSettings:
     arrival : bool
         When no scenario of any candidate declares before the timeout, fly to the waypoint (J1
         under (41)) instead.
+    arrival_horizon : float
+        Within this many seconds of the timeout the rollouts are not truncated but run to it, so
+        that arrival is decided on simulated outcomes (at least ``horizon``; 60 s at v_max = 20 m/s
+        is 1.2 km of flight to the waypoint).
     seed : int
         Mixed into the planner's generator (itself derived from the belief and the step).
     """
 
-    epoch_steps: int = 10
+    epoch_steps: int = 20
     scenarios: int = 8
     horizon: float = 60.0
-    stride: int = 5
+    stride: int = 10
     coarse_grid: tuple[int, int] = (6, 24)
     candidates: tuple[str, ...] = ("direct", "inform", "mix")
     mix_weights: tuple[float, ...] = (30.0,)
     safeguard_z: float = 1.0
     wrong_penalty: float = 200.0
     timeout_penalty: float = 100.0
-    terminal_cost: tuple[float, float, float, float] = (0.0, 1.0, 20.0, 0.0)
+    terminal_cost: tuple[float, float, float, float] = (27.621, 0.806, 1.750, 72.015)
     arrival: bool = True
+    arrival_horizon: float = 60.0
     seed: int = 0
 
 
@@ -1065,6 +1070,9 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     horizon = pos("horizon")
     if horizon > 10_000.0:
         raise ConfigError(f"{path}.horizon", "at most 10,000 s", horizon)
+    arrival_horizon = nonneg("arrival_horizon")
+    if arrival_horizon > 10_000.0:
+        raise ConfigError(f"{path}.arrival_horizon", "at most 10,000 s", arrival_horizon)
     stride = _integer(_take(table, "stride", path, d.stride), f"{path}.stride", 1)
     if stride > 100:
         raise ConfigError(f"{path}.stride", "at most 100 steps", stride)
@@ -1082,6 +1090,7 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         terminal_cost=_terminal_cost(_take(table, "terminal_cost", path, list(d.terminal_cost)),
                                      f"{path}.terminal_cost"),
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
+        arrival_horizon=arrival_horizon,
     )
 
 

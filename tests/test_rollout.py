@@ -116,8 +116,11 @@ class Tourist(Strategy):
 def test_a_candidate_that_certifies_sooner_in_every_scenario_is_chosen():
     """Near the waypoint with (48) met but (42) not yet: the tourist base policy flies off at speed and
     never certifies; "direct" (held for the whole rollout) stays and certifies, in every scenario."""
+    # stride 5: at the default 10 one of the four "direct" rollouts declares with its truth farther than d
+    # (a wrong declaration, which the penalty rightly counts), which this test of the choice does not want
     sc = scenario('planner.rollout.candidates=["direct"]', "planner.rollout.scenarios=4",
-                  "planner.rollout.epoch_steps=100", "planner.rollout.horizon=10", timeout=200.0)
+                  "planner.rollout.epoch_steps=100", "planner.rollout.horizon=10", "planner.rollout.stride=5",
+                  timeout=200.0)
     events = []
     run_mission(sc, "adaptive", 10007, on_step=events.append)
     # heading in: (48) holds, (42) not yet, some 80 m out
@@ -245,7 +248,7 @@ def test_a_constant_terminal_cost_shifts_only_the_truncated_rollouts():
     sc = scenario('planner.rollout.candidates=["direct", "inform"]', "planner.rollout.horizon=8", timeout=200.0)
     events = []
     run_mission(sc.replace(timeout=30.0), "adaptive", 10003, on_step=events.append)
-    e = events[200]
+    e = events[150]
     base = RolloutPlanner(sc).decide(e.problem, e.k)
     c = list(sc.planner.rollout.terminal_cost)
     c[0] += 50.0
@@ -284,3 +287,15 @@ def test_the_terminal_cost_study_refuses_bad_input_in_one_line(tmp_path, capsys)
         assert rollout_terminal.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "error" in err, err
+
+
+def test_within_the_arrival_horizon_the_rollouts_run_to_the_timeout():
+    """No truncation (and so no terminal cost) once the timeout is within arrival_horizon."""
+    events = []
+    sc = scenario("planner.rollout.horizon=3", timeout=12.0)
+    run_mission(sc, "adaptive", 10003, on_step=events.append)
+    e = events[20]  # t = 2 s: 10 s remain
+    for arrival_horizon, truncated_expected in ((0.0, True), (10.0, False)):
+        d = RolloutPlanner(sc.with_planner(rollout={"arrival_horizon": arrival_horizon})).decide(e.problem, e.k)
+        truncated = ~d.declared & (d.costs == d.times)  # neither declared nor charged the timeout penalty
+        assert truncated.any() == truncated_expected

@@ -301,7 +301,10 @@ class RolloutPlanner:
         t0 = k * sc.T
         T_r = self.sc_r.T
         remaining = sc.timeout - t0
-        n_roll = max(1, int(math.ceil(min(s.horizon, remaining) / T_r - 1e-9)))
+        # Within arrival_horizon of the timeout the rollouts run to it, so that "no rollout declares
+        # before the timeout" (arrival) is simulated, not predicted by a terminal cost.
+        depth = remaining if remaining <= max(s.horizon, s.arrival_horizon) else s.horizon
+        n_roll = max(1, int(math.ceil(depth / T_r - 1e-9)))
         to_timeout = t0 + n_roll * T_r >= sc.timeout - 1e-9
         rng = self.generator(problem, k)
         truths = self.draw_truths(problem, rng, K)
