@@ -1,12 +1,14 @@
 """The rollout planner's own columns in a results database, paired with the grid on the same seeds.
 
 Reads a database written by ``momp mc --db`` with ``--solver grid`` and ``--solver rollout`` cells
-(one strategy, one estimator) and prints per solver: declarations, declarations within d, success
-(II), timeouts, declared precision with its one-sided 95 % Clopper-Pearson lower bound, mean
-declared and end time; the grid once more on the rollout's seeds; for the rollout the share of
-deviating and arrival decisions, the first decision's predicted declaration time against the
-realised end time, the mean of (predicted - realised) over each mission's decisions, the decision
-count and time, and the paired declared-time and end-time differences against the grid.
+(one strategy, one estimator; in a ``momp sweep`` database missions pair by environment and seed)
+and prints per solver: declarations, declarations within d, success (II), timeouts, declared
+precision with its one-sided 95 % Clopper-Pearson lower bound, mean declared and end time, the
+median final distance and the undeclared missions' median d*; the grid once more on the rollout's
+seeds; for the rollout the share of deviating and arrival decisions, the first decision's predicted
+declaration time against the realised end time, the mean of (predicted - realised) over each
+mission's decisions, the decision count and time, and the paired declared-time and end-time
+differences against the grid.
 
 Usage::
 
@@ -24,7 +26,7 @@ from scipy import stats
 
 COLUMNS = ("solver, seed, status, declared, declared_success, end_time, final_distance, rollout_deviation_share, "
            "rollout_arrival_share, rollout_predicted_time, rollout_prediction_error, replans, replan_median_ms, "
-           "wall_time")
+           "wall_time, success, certified_radius, environment")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     by: dict[str, dict[int, tuple]] = {}
     for r in con.execute(f"SELECT {COLUMNS} FROM missions WHERE status != 'error'"):
-        by.setdefault(r[0], {})[r[1]] = r
+        by.setdefault(r[0], {})[(r[16] if r[16] is not None else -1, r[1])] = r  # (environment, seed)
     ref = by.get("grid", {})
     if "rollout" in by and ref:
         by["grid (same seeds)"] = {s: r for s, r in ref.items() if s in by["rollout"]}
@@ -49,12 +51,20 @@ def main(argv: list[str] | None = None) -> int:
         dec = [m[s] for s in seeds if m[s][3]]
         n_ok = sum(r[4] for r in dec)
         lower = stats.beta.ppf(0.05, n_ok, len(dec) - n_ok + 1) if n_ok else 0.0  # one-sided Clopper-Pearson
-        print(f"{solver}: {len(seeds)} missions (seeds {seeds[0]}-{seeds[-1]}), declared {len(dec)}, declared within d "
-              f"{n_ok}, success (II) {sum(m[s][6] <= 25.0 for s in seeds)}, timeouts "
+        envs = sorted({s[0] for s in seeds})
+        where = (f"seeds {seeds[0][1]}-{seeds[-1][1]}" if len(envs) == 1
+                 else f"{len(envs)} environments x seeds {min(s[1] for s in seeds)}-{max(s[1] for s in seeds)}")
+        undeclared = [m[s][15] for s in seeds if not m[s][3]]
+        print(f"{solver}: {len(seeds)} missions ({where}), declared {len(dec)}, declared within d "
+              f"{n_ok}, success (II) {sum(bool(m[s][14]) for s in seeds)}, timeouts "
               f"{sum(m[s][2] == 'timeout' for s in seeds)}, precision {n_ok / max(len(dec), 1):.3f} (lower 95 % "
-              f"{lower:.3f}), mean declared time {np.mean([r[5] for r in dec]):.1f} s, mean end time "
-              f"{np.mean([m[s][5] for s in seeds]):.1f} s")
-        print(f"   wrong declarations at final distance [m]: {[round(r[6], 1) for r in dec if not r[4]]}")
+              f"{lower:.3f}), mean declared time {np.mean([r[5] for r in dec]) if dec else math.nan:.1f} s, mean end "
+              f"time {np.mean([m[s][5] for s in seeds]):.1f} s")
+        print(f"   median final distance {np.median([m[s][6] for s in seeds]):.1f} m (of the undeclared: "
+              f"{np.median([m[s][6] for s in seeds if not m[s][3]]) if undeclared else math.nan:.1f} m); median d* "
+              f"of the undeclared {np.nanmedian(undeclared) if undeclared else math.nan:.1f} m")
+        wrong = [round(r[6], 1) for r in dec if not r[4]]
+        print(f"   wrong declarations at final distance [m]: {wrong if len(wrong) <= 30 else sorted(wrong)[:30]}")
         if solver != "rollout":
             continue
         col = {name: np.array([m[s][i] for s in seeds], dtype=float)
