@@ -74,8 +74,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"   deviating decisions: mean share {np.nanmean(col['rollout_deviation_share']):.3f}; arrival share "
               f"{np.nanmean(col['rollout_arrival_share']):.3f} (missions with any: "
               f"{int(np.sum(col['rollout_arrival_share'] > 0))})")
+        varies = ok.sum() > 1 and np.std(pred[ok]) > 0 and np.std(end[ok]) > 0
+        r = np.corrcoef(pred[ok], end[ok])[0, 1] if varies else math.nan
         print(f"   first decision's predicted declaration time: mean {np.mean(pred[ok]):.1f} s vs realised end "
-              f"{np.mean(end[ok]):.1f} s (correlation {np.corrcoef(pred[ok], end[ok])[0, 1]:.2f}); mean over missions "
+              f"{np.mean(end[ok]):.1f} s (correlation {r:.2f}); mean over missions "
               f"of mean (predicted - realised) over the decisions {np.nanmean(col['rollout_prediction_error']):.1f} s")
         print(f"   decisions with rollouts per mission {np.mean(col['replans']):.1f}; median of the missions' median "
               f"decision time {np.nanmedian(col['replan_median_ms']):.0f} ms; mean wall per mission "

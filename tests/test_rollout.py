@@ -299,3 +299,33 @@ def test_within_the_arrival_horizon_the_rollouts_run_to_the_timeout():
         d = RolloutPlanner(sc.with_planner(rollout={"arrival_horizon": arrival_horizon})).decide(e.problem, e.k)
         truncated = ~d.declared & (d.costs == d.times)  # neither declared nor charged the timeout penalty
         assert truncated.any() == truncated_expected
+
+
+def test_rollout_summary_pairs_a_stored_study_against_independent_counts(tmp_path, capsys):
+    """benchmarks/rollout_summary.py on a real ``momp mc --db`` store: its counts are the store's."""
+    import importlib.util
+    import sqlite3
+    from pathlib import Path
+
+    db = tmp_path / "r.sqlite"
+    common = ["mc", str(PAPER_SIM), "--runs", "3", "--seed", "10000", "--strategies", "adaptive", "--no-progress",
+              "--jobs", "1", "--db", str(db), *[a for s in [*FAST, "scenario.timeout=8.0"] for a in ("--set", s)]]
+    for solver in ("grid", "rollout"):
+        assert main([*common, "--solver", solver, "--out", str(tmp_path / solver)]) == 0
+    capsys.readouterr()
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rollout_summary.py"
+    spec = importlib.util.spec_from_file_location("rollout_summary", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main([str(db)]) == 0
+    out = capsys.readouterr().out
+    con = sqlite3.connect(db)
+    for solver in ("grid", "rollout"):
+        n, declared, success, timeouts = con.execute(
+            "SELECT COUNT(*), SUM(declared), SUM(success), SUM(status = 'timeout') FROM missions WHERE solver = ?",
+            (solver,)).fetchone()
+        line = next(l for l in out.splitlines() if l.startswith(f"{solver}:"))
+        assert f"{n} missions (seeds 10000-10002), declared {declared}," in line
+        assert f"success (II) {success}, timeouts {timeouts}," in line
+    assert "deviating decisions" in out and "first decision's predicted declaration time" in out
+    assert module.main([str(tmp_path / "missing.sqlite")]) == 2
