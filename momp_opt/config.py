@@ -482,6 +482,23 @@ class GSFSettings:
         Each component's update is the Gaussian second-order update of (14) (the bias and
         covariance of the range's quadratic term, :mod:`momp_opt.estimation.second_order`) instead
         of the EKF's; needs ``iterations = 1``.
+    adaptive_split : bool
+        Adaptive splitting (issue 26; default off): components are split during the mission where
+        the pseudorange (14) bends across them (``split_threshold``), and while the mixture has one
+        component its update is the paper's EKF kernel itself (so with ``sop_split = uav_split = 1``
+        and ``split_threshold = inf`` the filter is ``ekf``, bit for bit). Missions with it fly one
+        at a time (not in lockstep).
+    split_threshold : float
+        With ``adaptive_split``: before each update (14), a component across which some
+        pseudorange bends by more than this many noise standard deviations (eta_j of
+        :func:`momp_opt.estimation.gsf.range_nonlinearity_stacked`, of the component's own mean and
+        covariance) is split across that pseudorange's line of sight (the binomial split, moments
+        preserved), and its children are tested again; ``inf`` never splits.
+    split_components : int
+        Children of one adaptive split (odd, 3 to 9).
+    max_split_depth : int
+        Adaptive splits along one component's lineage, at most (>= 1): a child of a child of a
+        split component has depth 2. ``max_components`` also caps the count a split may reach.
     """
 
     sop_split: int = 3
@@ -495,6 +512,10 @@ class GSFSettings:
     collapse_nonlinearity: float = 0.0
     iterations: int = 1
     second_order: bool = False
+    adaptive_split: bool = False
+    split_threshold: float = 0.3
+    split_components: int = 3
+    max_split_depth: int = 4
 
 
 @dataclass(frozen=True)
@@ -1165,7 +1186,35 @@ def _parse_gsf(table: Any, path: str) -> GSFSettings:
                                     f"{path}.collapse_nonlinearity", nonnegative=True),
         iterations=iterations,
         second_order=second_order,
+        adaptive_split=_boolean(_take(table, "adaptive_split", path, d.adaptive_split), f"{path}.adaptive_split"),
+        split_threshold=_split_threshold(_take(table, "split_threshold", path, d.split_threshold),
+                                         f"{path}.split_threshold"),
+        split_components=_adaptive_split_count(_take(table, "split_components", path, d.split_components),
+                                               f"{path}.split_components"),
+        max_split_depth=_integer(_take(table, "max_split_depth", path, d.max_split_depth), f"{path}.max_split_depth",
+                                 1),
     )
+
+
+def _split_threshold(value: Any, path: str) -> float:
+    """``estimator.gsf.split_threshold``: a positive number of noise standard deviations, or ``inf`` (never split)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(path, "must be a number (inf: never split)", value)
+    try:
+        x = float(value)
+    except OverflowError:  # a TOML integer beyond any float
+        raise ConfigError(path, "must be a positive number or inf (this integer is beyond any float)") from None
+    if math.isnan(x) or x <= 0.0:  # 0 would split every component at every update, to max_components
+        raise ConfigError(path, "must be positive (a nonlinearity in noise standard deviations), or inf to "
+                          "never split", value)
+    return x
+
+
+def _adaptive_split_count(value: Any, path: str) -> int:
+    n = _integer(value, path, 3)
+    if n % 2 == 0 or n > 9:
+        raise ConfigError(path, "must be an odd number of children from 3 to 9", value)
+    return n
 
 
 def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:

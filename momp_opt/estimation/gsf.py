@@ -19,6 +19,10 @@ Joseph-form update, Section III-F) and reweights the components by their pseudor
   lockstep engine and :func:`momp_opt.mission.loop.run_mission` give the same bits);
 - :func:`runnalls_reduce` — greedy merging of close components by the Runnalls (2007) upper bound
   on the Kullback-Leibler cost, moments preserved;
+- :func:`adaptive_split` — adaptive splitting (``estimator.gsf.adaptive_split``): before an update,
+  a component across which a pseudorange bends by more than a threshold (the second-order term of
+  (14) in noise units, :func:`range_nonlinearity_stacked`) is split across that range's line of
+  sight (Huber 2011; Raitoharju, Ali-Loytty & Piche 2015), moments preserved;
 - :class:`GaussianSumFilter` — the estimator object with the interface of the others.
 
 The certificate on a mixture is the weighted sum of the components' (42) bounds
@@ -28,6 +32,7 @@ The certificate on a mixture is the weighted sum of the components' (42) bounds
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -41,6 +46,7 @@ from momp_opt.estimation._gsf_kernels import (
 )
 from momp_opt.estimation.ekf import (
     Gaussian,
+    ekf_update_stacked,
     linearize_pseudoranges_stacked,
     measurement_covariance,
     sop_positions_of,
@@ -461,6 +467,144 @@ def range_nonlinearity_stacked(
         return v_perp / (2.0 * rho * np.sqrt(np.asarray(R_diag, dtype=float)))
 
 
+def cross_track_directions(model: SystemModel, means: np.ndarray, anchor_state: np.ndarray,
+                           which: np.ndarray) -> np.ndarray:
+    """The state-space direction across the line of sight of one pseudorange (14) per component.
+
+    For pseudorange j (0 the anchor, j >= 1 unknown SOP j) at component mean m, v = D_j^T u_perp
+    with u_perp the unit vector across the line of sight from the SOP to the UAV and D_j x = r - r_sj
+    (the UAV's position alone for the anchor, whose position is known). Then v^T P v is exactly the
+    v_perp,j of :func:`range_nonlinearity_stacked`, the variance along which the range (14) bends.
+
+    Parameters
+    ----------
+    model : SystemModel
+    means : (C, n)
+    anchor_state : (4,)
+    which : (C,) int, the pseudorange of each component, anchor first
+
+    Returns
+    -------
+    v : (C, n)
+    """
+    from momp_opt.models import sop_positions_stacked
+
+    C, n = means.shape
+    sx, sy, _ = sop_positions_stacked(means, np.broadcast_to(anchor_state, (C, 4)), model.n_sops)
+    rows = np.arange(C)
+    dx, dy = means[:, 0] - sx[rows, which], means[:, 1] - sy[rows, which]
+    rho = np.sqrt(dx * dx + dy * dy)
+    v = np.zeros((C, n))
+    v[:, 0], v[:, 1] = -dy / rho, dx / rho
+    sop = which >= 1
+    col = UAV_DIM + SOP_DIM * (which[sop] - 1)
+    v[rows[sop], col], v[rows[sop], col + 1] = dy[sop] / rho[sop], -dx[sop] / rho[sop]
+    return v
+
+
+def split_along_each(
+    weights: np.ndarray, means: np.ndarray, covs: np.ndarray, directions: np.ndarray, n_components: int,
+    spread: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`split_along` with one direction per component (the adaptive split's).
+
+    Component c is split along ``directions[c]`` into the binomial mixture of
+    :func:`binomial_split`: children N(m + g sqrt(s2) mu_k, P - (1 - spread^2) P v v^T P / s2), weights
+    w w_k, with s2 = v^T P v and g = P v / s2, whose mixture has exactly the parent's mean and
+    covariance; along v each child's variance is spread^2 s2.
+
+    Returns
+    -------
+    weights, means, covs : (C M,), (C M, n), (C M, n, n), component c's children contiguous.
+    """
+    w_k, mu_k = binomial_split(n_components, spread)
+    Pv = np.einsum("cij,cj->ci", covs, directions)
+    s2 = np.einsum("ci,ci->c", Pv, directions)
+    shift = Pv / np.sqrt(s2)[:, None]
+    new_means = means[:, None, :] + mu_k[None, :, None] * shift[:, None, :]
+    shrink = (1.0 - spread * spread) * Pv[:, :, None] * Pv[:, None, :] / s2[:, None, None]
+    new_covs = np.repeat((covs - shrink)[:, None], len(w_k), axis=1)
+    new_covs = 0.5 * (new_covs + np.swapaxes(new_covs, -1, -2))
+    n = means.shape[1]
+    return (weights[:, None] * w_k[None, :]).reshape(-1), new_means.reshape(-1, n), new_covs.reshape(-1, n, n)
+
+
+def adaptive_split(
+    model: SystemModel, R_diag: np.ndarray, mixture: GaussianMixture, anchor_state: np.ndarray, threshold: float,
+    n_components: int, spread: float, max_depth: int, max_components: int,
+) -> tuple[GaussianMixture, int]:
+    """Split the components across which a pseudorange (14) bends too much (adaptive Gaussian sum).
+
+    Before the update (14), the EKF of component i linearises the ranges at its predicted mean; its
+    error is, on average, the second-order term eta_ij = v_perp,ij / (2 rho_ij sigma_j) of
+    :func:`range_nonlinearity_stacked`, in noise standard deviations, of the component's own mean
+    and covariance. A component whose worst eta_ij exceeds ``threshold`` is split across that
+    pseudorange's line of sight (:func:`cross_track_directions`, :func:`split_along_each`): each
+    child's variance along it is ``spread**2`` times the parent's, so its eta_ij is too. The
+    children are tested again, up to ``max_depth`` splits along a lineage (Huber 2011's adaptive
+    splitting on a nonlinearity measure; Raitoharju, Ali-Loytty & Piche 2015's binomial split). A
+    split keeps the mixture's mean and covariance. The children of a component take its place, in
+    order, and inherit its first estimate.
+
+    When a round would take the mixture past ``max_components``, the components with the largest
+    w_i eta_i (the weighted linearisation error) split first, as many as fit.
+
+    Parameters
+    ----------
+    model : SystemModel
+    R_diag : (m+1,) pseudorange noise variances, anchor first
+    mixture : GaussianMixture
+        The predicted mixture x_i(k|k-1), Sigma_i(k|k-1); ``depths`` None is all 0.
+    anchor_state : (4,)
+    threshold : float
+    n_components : int, odd >= 3
+    spread : float in (0, 1)
+    max_depth, max_components : int
+
+    Returns
+    -------
+    mixture : GaussianMixture
+        With ``depths`` set (the input itself when nothing split and ``depths`` was set).
+    splits : int
+        The number of components split.
+    """
+    w, m, P = mixture.weights, mixture.means, mixture.covs
+    first = mixture.first_means
+    C = w.shape[0]
+    depth = np.zeros(C, dtype=np.int64) if mixture.depths is None else mixture.depths
+    anchor = np.asarray(anchor_state, dtype=float)
+    splits = 0
+    for _ in range(max_depth):
+        eta = range_nonlinearity_stacked(model, R_diag, m, P, np.broadcast_to(anchor, (C, 4)))
+        eta = np.where(np.isfinite(eta), eta, -np.inf)  # a component on an emitter is not split
+        which = np.argmax(eta, axis=1)
+        worst = eta[np.arange(C), which]
+        cand = np.flatnonzero((worst > threshold) & (depth < max_depth))
+        room = (max_components - C) // (n_components - 1)
+        if cand.size == 0 or room <= 0:
+            break
+        if cand.size > room:  # the largest weighted linearisation errors first, then in order
+            order = np.argsort(-(w[cand] * worst[cand]), kind="stable")
+            cand = np.sort(cand[order[:room]])
+        cw, cm, cP = split_along_each(w[cand], m[cand], P[cand], cross_track_directions(model, m[cand], anchor,
+                                                                                        which[cand]),
+                                      n_components, spread)
+        counts = np.ones(C, dtype=np.int64)
+        counts[cand] = n_components
+        src = np.repeat(np.arange(C), counts)  # each new slot's parent, in order
+        child = np.repeat(np.isin(np.arange(C), cand), counts)
+        w, m, P = w[src], m[src], P[src]
+        w[child], m[child], P[child] = cw, cm, cP
+        depth = depth[src] + child
+        if first is not None:
+            first = first[src]
+        C = w.shape[0]
+        splits += cand.size
+    if splits == 0 and mixture.depths is not None:
+        return mixture, 0
+    return GaussianMixture(w, m, P, first_means=first, updates=mixture.updates, depths=depth), splits
+
+
 def collapse_stacked(
     weights: np.ndarray, means: np.ndarray, covs: np.ndarray, alive: np.ndarray, mean: np.ndarray,
     cov: np.ndarray, nonlinearity: np.ndarray, threshold: float,
@@ -537,11 +681,28 @@ def runnalls_reduce(
     -------
     w, m, P, first of the reduced mixture (new arrays; ``first`` None if not given).
     """
+    w, m, P, first, _ = runnalls_reduce_grouped(w, m, P, threshold, max_components, first)
+    return w, m, P, first
+
+
+def runnalls_reduce_grouped(
+    w: np.ndarray, m: np.ndarray, P: np.ndarray, threshold: float, max_components: int,
+    first: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """:func:`runnalls_reduce`, and which reduced component each input component ended in.
+
+    Returns
+    -------
+    w, m, P, first : as :func:`runnalls_reduce`'s
+    group : (C,) int, the index in the reduced mixture of the component input component i was merged
+        into (i's own index there if it was kept as it was)
+    """
     C = w.shape[0]
     w, m, P = w.copy(), m.copy(), P.copy()
     first = None if first is None else first.copy()
+    into = np.arange(C)
     if C < 2 or (threshold <= 0.0 and C <= max_components):
-        return w, m, P, first
+        return w, m, P, first, into
     logdet = np.linalg.slogdet(P)[1]
     cost = np.full((C, C), np.inf)
     iu, ju = np.triu_indices(C, 1)
@@ -559,6 +720,7 @@ def runnalls_reduce(
             first[i] = (w[i] * first[i] + w[j] * first[j]) / (w[i] + w[j])
         w[i] = w[i] + w[j]
         alive[j] = False
+        into[into == j] = i
         count -= 1
         cost[j, :] = cost[:, j] = np.inf
         logdet[i] = np.linalg.slogdet(P[i])[1]
@@ -567,7 +729,8 @@ def runnalls_reduce(
         if others.size:
             lo, hi = np.minimum(others, i), np.maximum(others, i)
             cost[lo, hi] = merge_pair_cost(w, m, P, lo, hi, logdet)
-    return w[alive], m[alive], P[alive], (None if first is None else first[alive])
+    rank = np.cumsum(alive) - 1  # a kept component's index in the reduced mixture
+    return w[alive], m[alive], P[alive], (None if first is None else first[alive]), rank[into]
 
 
 def reduce_stacked(
@@ -625,7 +788,10 @@ class GaussianSumFilter:
     :meth:`initialize` splits the Gaussian prior (:func:`split_prior`); :meth:`predict` and
     :meth:`update` are the B = 1 case of :func:`gsf_predict_stacked` / :func:`gsf_update_stacked`
     followed, every ``merge_interval`` updates, by :func:`runnalls_reduce`. With one component (no
-    split) it is the EKF, bit for bit.
+    split) it is the EKF to rounding (the compiled component kernel groups its products
+    differently); with ``adaptive_split`` a one-component mixture's update is the EKF's own kernel,
+    so it is the EKF bit for bit until a component splits (:func:`adaptive_split`, before the
+    update of (14)).
 
     Parameters
     ----------
@@ -658,7 +824,8 @@ class GaussianSumFilter:
             self.model, b.means[None], b.covs[None], np.ones((1, C), dtype=bool), np.array([float(a)]),
             np.array([math.cos(float(theta))]), np.array([math.sin(float(theta))]),
         )
-        return GaussianMixture(b.weights, means[0], covs[0], first_means=b.first_means, updates=b.updates)
+        return GaussianMixture(b.weights, means[0], covs[0], first_means=b.first_means, updates=b.updates,
+                               depths=b.depths)
 
     def update(self, belief: GaussianMixture, z: np.ndarray, anchor_state: np.ndarray) -> tuple[GaussianMixture, float]:
         """Fuse pseudoranges z (anchor first), eq. (14): per-component EKF, likelihood weights, pruning.
@@ -670,6 +837,15 @@ class GaussianSumFilter:
         """
         b = self._as_mixture(belief)
         s = self.settings
+        adaptive = s.adaptive_split
+        if adaptive:
+            if math.isfinite(s.split_threshold):  # split where this update's linearisation of (14) would err
+                b, _ = adaptive_split(self.model, np.diagonal(self.R), b, anchor_state, s.split_threshold,
+                                      s.split_components, s.split_spread, s.max_split_depth, s.max_components)
+            elif b.depths is None:
+                b = dataclasses.replace(b, depths=np.zeros(b.n_components, dtype=np.int64))
+            if b.n_components == 1 and s.iterations == 1 and not s.second_order and s.jacobians == "latest":
+                return self._ekf_update(b, z, anchor_state)
         C = b.n_components
         fej = s.jacobians == "first" and b.updates >= 1 and b.first_means is not None
         W, M, P, A, nis = gsf_update_stacked(
@@ -685,8 +861,17 @@ class GaussianSumFilter:
         w, m, c = W[0, keep], M[0, keep], P[0, keep]
         # First estimates (as fej-ekf): each component's posterior after the initial update, k = 0.
         first = m.copy() if b.updates == 0 else (b.first_means[keep] if b.first_means is not None else None)
+        depth = b.depths[keep] if adaptive else None
         if merge_due(updates, s.merge_interval):
-            w, m, c, first = runnalls_reduce(w, m, c, s.merge_threshold, s.max_components, first)
+            if adaptive:  # a merged component is as deep as its deepest part: no split-merge cycle beyond the cap
+                C0 = w.shape[0]
+                w, m, c, first, group = runnalls_reduce_grouped(w, m, c, s.merge_threshold, s.max_components, first)
+                if w.shape[0] < C0:
+                    merged = np.zeros(w.shape[0], dtype=np.int64)
+                    np.maximum.at(merged, group, depth)
+                    depth = merged
+            else:
+                w, m, c, first = runnalls_reduce(w, m, c, s.merge_threshold, s.max_components, first)
         if s.collapse_nonlinearity > 0.0 and w.shape[0] > 1:
             mean, cov = moment_match(w[None], m[None], c[None])
             eta = range_nonlinearity_stacked(self.model, np.diagonal(self.R), mean, cov,
@@ -694,15 +879,34 @@ class GaussianSumFilter:
             if eta.max() <= s.collapse_nonlinearity:
                 if first is not None:
                     first = (w[:, None] * first).sum(axis=0)[None]
+                if depth is not None:
+                    depth = depth.max(keepdims=True)
                 w, m, c = np.ones(1), mean, cov
-        return GaussianMixture(w, m, c, first_means=first, updates=updates), float(nis[0])
+        return GaussianMixture(w, m, c, first_means=first, updates=updates, depths=depth), float(nis[0])
+
+    def _ekf_update(self, b: GaussianMixture, z: np.ndarray, anchor_state: np.ndarray) -> tuple[GaussianMixture, float]:
+        """A one-component adaptive mixture's update (14): the paper's EKF kernel itself.
+
+        While nothing is nonlinear enough to split, the adaptive filter *is* the EKF (Section
+        III-F), bit for bit: :func:`momp_opt.estimation.ekf.ekf_update_stacked`, the kernel of
+        :class:`~momp_opt.estimation.ekf.ExtendedKalmanFilter` (the compiled component kernel groups
+        its products differently and agrees only to rounding). A singular innovation covariance
+        raises, as the EKF's does.
+        """
+        mean, cov, nis = ekf_update_stacked(self.model, self.R, b.means, b.covs, np.asarray(z, dtype=float)[None],
+                                            np.asarray(anchor_state, dtype=float)[None])
+        first = mean.copy() if b.updates == 0 else b.first_means
+        return (GaussianMixture(np.ones(1), mean, cov, first_means=first, updates=b.updates + 1, depths=b.depths),
+                float(nis[0]))
 
 
 __all__ = [
     "GaussianSumFilter",
+    "adaptive_split",
     "binomial_split",
     "collapse_stacked",
     "compact_slots",
+    "cross_track_directions",
     "gsf_predict_stacked",
     "gsf_update_stacked",
     "iterated_linearisation",
@@ -715,6 +919,8 @@ __all__ = [
     "range_nonlinearity_stacked",
     "reduce_stacked",
     "runnalls_reduce",
+    "runnalls_reduce_grouped",
     "split_along",
+    "split_along_each",
     "split_prior",
 ]

@@ -63,6 +63,9 @@ class GaussianMixture:
         Each component's first estimate, kept for first-estimates Jacobians (``jacobians = "first"``).
     updates : int
         Measurement updates the mixture has been through (the filter merges every few).
+    depths : ndarray (C,) of int or None
+        Each component's adaptive split depth (how many adaptive splits made it,
+        ``estimator.gsf.max_split_depth``); None when the filter does not split adaptively.
     mean, cov : ndarray (n,), (n, n)
         The moment-matched Gaussian (:func:`moment_match`), computed once, when first read.
     """
@@ -72,6 +75,7 @@ class GaussianMixture:
     covs: np.ndarray
     first_means: np.ndarray | None = None
     updates: int = 0
+    depths: np.ndarray | None = None
 
     @functools.cached_property
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:

@@ -78,15 +78,19 @@ def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool
 
     Supported: the paper's grid search (``solver = "grid"``, greedy ``horizon = 1``, no move
     blocking, braking when (8) is infeasible) with the paper's EKF, fej-ekf, ekf2 or the Gaussian-sum EKF
-    (``estimator.kind`` in :data:`ESTIMATORS`, ``gsf`` with ``jacobians = "latest"``), for all
-    strategies and any weight mode or stopping inflation.
+    (``estimator.kind`` in :data:`ESTIMATORS`, ``gsf`` with ``jacobians = "latest"`` and no adaptive
+    splitting, ``adaptive_split = false``), for all strategies and any weight mode or stopping
+    inflation. An adaptive mixture's component count changes per mission and per update, which the
+    padded slots here do not follow; those missions fly with run_mission, so any ``--jobs`` gives
+    the same results.
     """
     planner = scenario.planner
     est = scenario.estimator
     return (
         solver == SOLVER
         and horizon == 1
-        and (est.kind in ("ekf", "ekf2", "fej-ekf") or (est.kind == "gsf" and est.gsf.jacobians == "latest"))
+        and (est.kind in ("ekf", "ekf2", "fej-ekf")
+             or (est.kind == "gsf" and est.gsf.jacobians == "latest" and not est.gsf.adaptive_split))
         and getattr(planner, "move_block", 1) == 1
         and planner.infeasible_policy == "brake"
     )
@@ -178,6 +182,10 @@ class _EKFBank:
     def final_components(self, r: int):
         return None
 
+    def live_counts(self) -> np.ndarray:
+        """Live components of every row: one Gaussian each."""
+        return np.ones(self.mean.shape[0])
+
     def indicators(self, d: float, alpha: float, kappa: float) -> np.ndarray:
         """(48) of every row, as :meth:`Strategy.indicator_value` gives it one mission at a time (elementwise)."""
         return np.asarray(criteria.indicator_condition(self.cov[:, POS, POS], d, alpha, kappa), dtype=float)
@@ -247,6 +255,10 @@ class _GSFBank:
         return self.W[r, live], self.M[r, :, POS][live], self.P[r, :, POS, POS][live]
 
     final_components = components
+
+    def live_counts(self) -> np.ndarray:
+        """Live components of every row (as ``GaussianMixture.n_components`` of the one-mission filter)."""
+        return self.A.sum(axis=1).astype(float)
 
     def indicators(self, d: float, alpha: float, kappa: float) -> np.ndarray:
         """The mixture condition of every row from its padded slots, with the bits of its live components alone.
@@ -371,6 +383,7 @@ def run_lockstep(
     nees_pos = np.full((n_total, K + 1), np.nan)
     nees_full = np.full((n_total, K + 1), np.nan)
     nis_series = np.full((n_total, K + 1), np.nan)
+    comp_series = np.full((n_total, K + 1), np.nan)
     infeasible = np.zeros(n_total, dtype=np.int64)
     results: list[MissionResult | None] = [None] * n_total
     finish_args: dict[int, tuple] = {}
@@ -395,6 +408,7 @@ def run_lockstep(
             nees_full[ids[rows], k] = nees_stacked(err, cov[rows])
             nees_pos[ids[rows], k] = nees_stacked(err[:, POS], cov[rows][:, POS, POS])
             nis_series[ids[rows], k] = nis[rows]
+            comp_series[ids[rows], k] = bank.live_counts()[rows]
         w1 = np.zeros(ids.size)
         w2 = np.zeros(ids.size)
         v_limit = np.zeros(ids.size)
@@ -449,6 +463,6 @@ def run_lockstep(
         results[i] = mission_result(
             sc, strategy, seed, planner.name, status, k_i, x_i, m_i, c_i, int(infeasible[i]), 0,
             wall * (k_i + 1) / total_updates, nees_pos[i], nees_full[i], nis_series[i],
-            final_components=comps,
+            final_components=comps, components_series=comp_series[i],
         )
     return results  # type: ignore[return-value]

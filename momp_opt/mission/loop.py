@@ -149,6 +149,7 @@ def run_mission(
     nees_pos = np.full(K + 1, np.nan)
     nees_full = np.full(K + 1, np.nan)
     nis_series = np.full(K + 1, np.nan)
+    comp_series = np.full(K + 1, np.nan)  # live components after each update (1: a Gaussian belief)
 
     attach_truth = getattr(ekf, "attach_truth", None)  # a diagnostic oracle reads the simulated truth
     if attach_truth is not None:
@@ -172,6 +173,7 @@ def run_mission(
         nees_full[k] = nees_stacked(err, bel.cov[None])[0]
         nees_pos[k] = nees_stacked(err[:, POS], Sigma_r[None])[0]
         nis_series[k] = nis
+        comp_series[k] = bel.n_components if isinstance(bel, GaussianMixture) else 1
         components = position_components(bel) if isinstance(bel, GaussianMixture) else None
         ind, decision = stop_test(strat, r_hat, Sigma_r, components)
         declare = rule.declare(k, decision)
@@ -213,5 +215,5 @@ def run_mission(
     return mission_result(
         sc, strategy, seed, getattr(planner, "name", type(planner).__name__), status, k, truth.x, bel.mean,
         bel.cov, infeasible, fallback, time.perf_counter() - started, nees_pos, nees_full, nis_series, rec,
-        final_components=position_components(bel), planner=planner,
+        final_components=position_components(bel), planner=planner, components_series=comp_series,
     )

@@ -153,6 +153,9 @@ class MissionResult:
     nees_position : (steps + 1,) position NEES after each update (chi-square, 2 dof, if consistent)
     nees_state : (steps + 1,) full joint-state NEES (chi-square, n dof)
     nis : (steps + 1,) pseudorange NIS (chi-square, m + 1 dof)
+    components : (steps + 1,) live components of the belief after each update (1 for a Gaussian
+        belief; the Gaussian-sum filter's count after pruning, merging and its adaptive splits),
+        NaN where the step was not reached; empty for results built without it
     planner_report : dict
         What the planner reports of the mission (:data:`PLANNER_REPORT_KEYS`; NaN where it says
         nothing): the long-horizon planner's reachability (whether the certificate was predicted
@@ -181,6 +184,7 @@ class MissionResult:
     nees_position: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     nees_state: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     nis: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
+    components: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     record: StepRecord | None = field(default=None, repr=False)
 
     @property
@@ -192,6 +196,18 @@ class MissionResult:
     def declared_success(self) -> bool:
         """Section V's success: declared complete and truly within d (a timeout or divergence fails)."""
         return self.declared and bool(self.success)
+
+    @property
+    def components_mean(self) -> float:
+        """Mean over the updates of the belief's live components (NaN without the series)."""
+        c = self.components[np.isfinite(self.components)]
+        return float(np.mean(c)) if c.size else math.nan
+
+    @property
+    def components_max(self) -> float:
+        """Most live components the belief had after any update (NaN without the series)."""
+        c = self.components[np.isfinite(self.components)]
+        return float(np.max(c)) if c.size else math.nan
 
     def summary_row(self) -> dict:
         """Scalar fields, for tables."""
@@ -213,6 +229,8 @@ class MissionResult:
             "final_nees": self.final_nees,
             "certified_radius": self.certified_radius,
             **{k: self.planner_report.get(k, math.nan) for k in PLANNER_REPORT_KEYS},
+            "components_mean": self.components_mean,
+            "components_max": self.components_max,
             "infeasible_steps": self.infeasible_steps,
             "fallback_steps": self.fallback_steps,
             "steps": self.steps,
@@ -240,6 +258,7 @@ def mission_result(
     *,
     final_components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     planner: object | None = None,
+    components_series: np.ndarray | None = None,
 ) -> MissionResult:
     """Assemble the :class:`MissionResult` of a finished mission (shared by run_mission and the lockstep engine).
 
@@ -250,6 +269,9 @@ def mission_result(
     (w (C,), r_hat (C, 2), Sigma_r (C, 2, 2)), :func:`momp_opt.estimation.mixture.position_components`;
     by default the one Gaussian (``mean``, ``cov``). The result's ``certified_radius`` is d* of those
     components (:func:`certified_radius_of`), NaN for a diverged mission.
+
+    ``components_series`` (at least k + 1,) is the live component count after each update, cut
+    like the other series (empty if not given).
     """
     r_true = x_true[POS].copy()
     r_hat = mean[POS].copy()
@@ -286,6 +308,7 @@ def mission_result(
         nees_position=nees_pos[: k + 1].copy(),
         nees_state=nees_full[: k + 1].copy(),
         nis=nis_series[: k + 1].copy(),
+        components=np.empty(0) if components_series is None else components_series[: k + 1].copy(),
         record=record,
     )
 
