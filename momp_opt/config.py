@@ -513,9 +513,9 @@ class GSFSettings:
     iterations: int = 1
     second_order: bool = False
     adaptive_split: bool = False
-    split_threshold: float = 0.3
+    split_threshold: float = 0.1
     split_components: int = 3
-    max_split_depth: int = 4
+    max_split_depth: int = 6
 
 
 @dataclass(frozen=True)

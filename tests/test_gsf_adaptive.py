@@ -26,6 +26,7 @@ from momp_opt.estimation import make_estimator
 from momp_opt.estimation.gsf import (
     GaussianSumFilter,
     adaptive_split,
+    component_nonlinearity,
     cross_track_directions,
     range_nonlinearity_stacked,
     runnalls_reduce,
@@ -165,6 +166,21 @@ def test_cross_track_direction_measures_the_variance_eta_is_made_of(paper):
         v = cross_track_directions(model, prior.means, truth.anchor, np.array([j]))[0]
         assert np.linalg.norm(v[:2]) == pytest.approx(1.0, rel=1e-14)
         assert v @ prior.covs[0] @ v == pytest.approx(eta[j] * 2.0 * rho[j] * math.sqrt(R_diag[j]), rel=1e-12)
+
+
+def test_component_nonlinearity_is_the_range_nonlinearity(paper):
+    """The block form the adaptive split uses equals range_nonlinearity_stacked's dense form to rounding,
+    on split components of the paper's prior (UAV-SOP cross-covariances included)."""
+    model, truth, prior = _prior_mixture(paper, seed=12)
+    R_diag = np.asarray(paper.measurement_variances, dtype=float)
+    mix, _ = adaptive_split(model, R_diag, prior, truth.anchor, 0.15, 3, 0.6716, 3, 100)
+    assert mix.n_components > 3
+    A = np.random.default_rng(0).standard_normal(mix.covs.shape)  # and fully correlated covariances
+    covs = mix.covs + 50.0 * A @ np.swapaxes(A, 1, 2)
+    for P in (mix.covs, covs):
+        dense = range_nonlinearity_stacked(model, R_diag, mix.means, P, np.tile(truth.anchor, (mix.n_components, 1)))
+        np.testing.assert_allclose(component_nonlinearity(model, R_diag, mix.means, P, truth.anchor), dense,
+                                   rtol=1e-12)
 
 
 def test_grouped_runnalls_is_runnalls_and_names_each_merge():

@@ -467,6 +467,48 @@ def range_nonlinearity_stacked(
         return v_perp / (2.0 * rho * np.sqrt(np.asarray(R_diag, dtype=float)))
 
 
+def component_nonlinearity(
+    model: SystemModel, R_diag: np.ndarray, means: np.ndarray, covs: np.ndarray, anchor_state: np.ndarray,
+) -> np.ndarray:
+    """:func:`range_nonlinearity_stacked` of C components at one anchor state, from the covariances' 2 x 2 blocks.
+
+    eta_ij = v_perp,ij / (2 rho_ij sigma_j) with Cov(r - r_sj) = Sigma_rr + Sigma_ss - Sigma_rs - Sigma_sr
+    read off the blocks directly (no product with the selection matrices: the adaptive split tests
+    every component at every update, and the dense form costs as much as the update itself). Equal
+    to :func:`range_nonlinearity_stacked` to rounding (``tests/test_gsf_adaptive.py``).
+
+    Parameters
+    ----------
+    model : SystemModel
+    R_diag : (m+1,)
+    means : (C, n), covs : (C, n, n) the components' predicted beliefs
+    anchor_state : (4,)
+
+    Returns
+    -------
+    eta : (C, m+1), anchor first (NaN for a component on an emitter)
+    """
+    from momp_opt.models import sop_positions_stacked
+
+    C = means.shape[0]
+    sx, sy, _ = sop_positions_stacked(means, np.broadcast_to(anchor_state, (C, 4)), model.n_sops)
+    dx, dy = means[:, 0:1] - sx, means[:, 1:2] - sy
+    rho = np.sqrt(dx * dx + dy * dy)
+    cxx = np.empty_like(rho)
+    cxy = np.empty_like(rho)
+    cyy = np.empty_like(rho)
+    cxx[:, 0], cxy[:, 0], cyy[:, 0] = covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]  # the anchor's position is known
+    for j in range(model.n_sops):
+        i = UAV_DIM + SOP_DIM * j
+        cxx[:, j + 1] = covs[:, 0, 0] + covs[:, i, i] - covs[:, 0, i] - covs[:, i, 0]
+        cxy[:, j + 1] = covs[:, 0, 1] + covs[:, i, i + 1] - covs[:, 0, i + 1] - covs[:, i, 1]
+        cyy[:, j + 1] = covs[:, 1, 1] + covs[:, i + 1, i + 1] - covs[:, 1, i + 1] - covs[:, i + 1, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):  # a component on an emitter: NaN (never split)
+        px, py = -dy / rho, dx / rho
+        v_perp = px * px * cxx + 2.0 * px * py * cxy + py * py * cyy
+        return v_perp / (2.0 * rho * np.sqrt(np.asarray(R_diag, dtype=float)))
+
+
 def cross_track_directions(model: SystemModel, means: np.ndarray, anchor_state: np.ndarray,
                            which: np.ndarray) -> np.ndarray:
     """The state-space direction across the line of sight of one pseudorange (14) per component.
@@ -537,12 +579,13 @@ def adaptive_split(
 
     Before the update (14), the EKF of component i linearises the ranges at its predicted mean; its
     error is, on average, the second-order term eta_ij = v_perp,ij / (2 rho_ij sigma_j) of
-    :func:`range_nonlinearity_stacked`, in noise standard deviations, of the component's own mean
-    and covariance. A component whose worst eta_ij exceeds ``threshold`` is split across that
-    pseudorange's line of sight (:func:`cross_track_directions`, :func:`split_along_each`): each
-    child's variance along it is ``spread**2`` times the parent's, so its eta_ij is too. The
-    children are tested again, up to ``max_depth`` splits along a lineage (Huber 2011's adaptive
-    splitting on a nonlinearity measure; Raitoharju, Ali-Loytty & Piche 2015's binomial split). A
+    :func:`range_nonlinearity_stacked` (:func:`component_nonlinearity`), in noise standard
+    deviations, of the component's own mean and covariance. A component whose worst eta_ij
+    exceeds ``threshold`` is split across that pseudorange's line of sight
+    (:func:`cross_track_directions`, :func:`split_along_each`): each child's variance along it is
+    ``spread**2`` times the parent's, and so is (about) its eta_ij. The children are tested
+    again, up to ``max_depth`` splits along a lineage (Huber 2011's adaptive splitting on a
+    nonlinearity measure; Raitoharju, Ali-Loytty & Piche 2015's binomial split). A
     split keeps the mixture's mean and covariance. The children of a component take its place, in
     order, and inherit its first estimate.
 
@@ -575,7 +618,7 @@ def adaptive_split(
     anchor = np.asarray(anchor_state, dtype=float)
     splits = 0
     for _ in range(max_depth):
-        eta = range_nonlinearity_stacked(model, R_diag, m, P, np.broadcast_to(anchor, (C, 4)))
+        eta = component_nonlinearity(model, R_diag, m, P, anchor)
         eta = np.where(np.isfinite(eta), eta, -np.inf)  # a component on an emitter is not split
         which = np.argmax(eta, axis=1)
         worst = eta[np.arange(C), which]
@@ -906,6 +949,7 @@ __all__ = [
     "binomial_split",
     "collapse_stacked",
     "compact_slots",
+    "component_nonlinearity",
     "cross_track_directions",
     "gsf_predict_stacked",
     "gsf_update_stacked",
