@@ -294,3 +294,25 @@ def test_good_adaptive_settings_are_read():
     s = sc.estimator.gsf
     assert s.adaptive_split and s.split_threshold == math.inf and s.split_components == 5 and s.max_split_depth == 2
     assert load_scenario_with(PAPER, ["estimator.gsf.split_threshold=2"]).estimator.gsf.split_threshold == 2.0
+
+
+def test_a_merge_keeps_the_deepest_depth_and_the_cap_stops_splitting(paper):
+    """Through the filter: the first update splits the prior (depths 1..max_split_depth); merging
+    everything into one component gives it the deepest part's depth, so a lineage at the cap is not
+    split again however large its eta."""
+    model, truth, prior = _prior_mixture(paper, seed=21)
+    sc = paper.with_estimator(kind="gsf", gsf={"adaptive_split": True, "sop_split": 1, "uav_split": 1,
+                                               "split_threshold": 0.05, "max_split_depth": 2, "max_components": 500,
+                                               "merge_threshold": 1e9, "merge_interval": 1})
+    gsf = make_estimator(sc.estimator, model, paper.measurement_variances)
+    z = truth.measure()
+    split, _ = adaptive_split(model, np.asarray(paper.measurement_variances, dtype=float), prior, truth.anchor, 0.05, 3,
+                              sc.estimator.gsf.split_spread, 2, 500)
+    assert split.n_components == 9 and set(split.depths.tolist()) == {2}  # two splits, both levels used
+    post, _ = gsf.update(prior, z, truth.anchor)  # splits as above, updates, merges all into one
+    assert post.n_components == 1 and post.depths.tolist() == [2]
+    assert range_nonlinearity_stacked(model, np.asarray(paper.measurement_variances, dtype=float), post.means,
+                                      post.covs, truth.anchor[None]).max() > 0.05
+    again, splits = adaptive_split(model, np.asarray(paper.measurement_variances, dtype=float), post, truth.anchor,
+                                   0.05, 3, sc.estimator.gsf.split_spread, 2, 500)
+    assert splits == 0 and again is post
