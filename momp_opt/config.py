@@ -350,6 +350,10 @@ class RolloutSettings:
     arrival : bool
         When no scenario of any candidate declares before the timeout, fly to the waypoint (J1
         under (41)) instead.
+    arrival_w2 : float
+        The weight of J2 in arrival's w1 J1 + w2 J2 of (40), w1 = 1: 0 flies to the estimated
+        waypoint; 1 minimises J_Markov (17), tr Sigma_r + ||r_hat - r_t||^2, the expected squared
+        true distance one step ahead (it keeps the position information up while arriving).
     arrival_horizon : float
         Within this many seconds of the timeout the rollouts are not truncated but run to it, so
         that arrival is decided on simulated outcomes (at least ``horizon``; 60 s at v_max = 20 m/s
@@ -370,6 +374,7 @@ class RolloutSettings:
     timeout_penalty: float = 100.0
     terminal_cost: tuple[float, float, float, float] = (27.621, 0.806, 1.750, 72.015)
     arrival: bool = True
+    arrival_w2: float = 0.0
     arrival_horizon: float = 60.0
     seed: int = 0
 
@@ -1111,7 +1116,7 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         terminal_cost=_terminal_cost(_take(table, "terminal_cost", path, list(d.terminal_cost)),
                                      f"{path}.terminal_cost"),
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
-        arrival_horizon=arrival_horizon,
+        arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"),
     )
 
 

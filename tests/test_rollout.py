@@ -329,3 +329,19 @@ def test_rollout_summary_pairs_a_stored_study_against_independent_counts(tmp_pat
         assert f"success (II) {success}, timeouts {timeouts}," in line
     assert "deviating decisions" in out and "first decision's predicted declaration time" in out
     assert module.main([str(tmp_path / "missing.sqlite")]) == 2
+
+
+@pytest.mark.parametrize("w2", [0.0, 1.0])
+def test_arrival_flies_the_grid_plan_of_its_weights_under_the_cap(w2):
+    """In arrival every input is the full grid's minimiser of J1 + w2 J2 (40) under v'_max of (41)."""
+    sc = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', f"planner.rollout.arrival_w2={w2}",
+                  timeout=3.0)
+    planner = make_planner("rollout", sc)
+    events = []
+    run_mission(sc, "adaptive", 2, planner=planner, on_step=events.append)
+    assert set(planner.stats.chosen) == {"arrival"}
+    grid = make_planner("grid", sc)
+    for e in events:
+        cap = criteria.speed_cap(e.problem.mean[POS], sc.waypoint, sc.a_max, sc.v_max)
+        want = grid.plan(dataclasses.replace(e.problem, w1=1.0, w2=w2, v_limit=min(e.problem.v_limit, cap)))
+        assert (e.plan.a, e.plan.theta) == (want.a, want.theta)

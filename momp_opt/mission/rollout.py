@@ -246,13 +246,15 @@ class RolloutPlanner:
         if not self.settings.arrival:
             return True
         cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max, self.scenario.v_max)
-        return (problem.w1, problem.w2) == (1.0, 0.0) and problem.v_limit <= cap
+        return (problem.w1, problem.w2) == (1.0, self.settings.arrival_w2) and problem.v_limit <= cap
 
     def _act(self, problem: PlanningProblem) -> PlanResult:
-        if self._active < 0:  # arrival: J1 to the estimated waypoint under the cap (41), holding near it
+        if self._active < 0:  # arrival: to the waypoint under the cap (41), holding near it
             cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max,
                                      self.scenario.v_max)
-            return self.grid.plan(dataclasses.replace(problem, w1=1.0, w2=0.0, v_limit=min(problem.v_limit, cap)))
+            # w2 = 1 is J_Markov (17), E||r - r_t||^2: the estimate's distance plus tr Sigma_r
+            return self.grid.plan(dataclasses.replace(problem, w1=1.0, w2=self.settings.arrival_w2,
+                                                      v_limit=min(problem.v_limit, cap)))
         cand = self.candidates[self._active]
         if cand.w1 is None:
             return self.grid.plan(problem)
