@@ -139,3 +139,14 @@ def test_benchmark_gsf_times_table2_variants_and_refuses_a_bad_one(tmp_path, cap
     rows = json.loads(out.read_text())["table2"]
     assert [r["estimator"] for r in rows] == ["ekf", "gsf27"]
     assert all(r["missions"] == 3 and r["wall_s"] > 0 for r in rows)
+
+
+def test_a_variant_may_set_list_values():
+    """Commas inside brackets belong to the value; the others separate assignments."""
+    from momp_opt.studies.certificate import parse_variant
+
+    label, sets = parse_variant('fit: solver=rollout, planner.rollout.terminal_cost=[1, 2.5, 3, 4], '
+                                'planner.rollout.candidates=["direct", "mix"], estimator.kind="ekf"')
+    assert label == "fit"
+    assert sets == ["solver=rollout", "planner.rollout.terminal_cost=[1, 2.5, 3, 4]",
+                    'planner.rollout.candidates=["direct", "mix"]', 'estimator.kind="ekf"']
