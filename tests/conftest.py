@@ -22,6 +22,7 @@ broader property runs (the same properties with many more examples) are the test
 from __future__ import annotations
 
 import copy
+import math
 import os
 import tomllib
 from pathlib import Path
@@ -79,6 +80,18 @@ def planning_problem(sc, pos, vel, shrink, weights, capped, anchor_shift=(0.0, 0
     anchor = sc.anchor.state.copy()
     anchor[:2] += anchor_shift
     return PlanningProblem(mean, cov, anchor, weights[0], weights[1], v_limit)
+
+
+def same_bits(a, b) -> bool:
+    """Exact equality: arrays by shape, dtype and bits (NaN equal to NaN), dicts key by key."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_bits(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return type(a) is type(b) and a == b
 
 
 def random_spd(rng: np.random.Generator, n: int, scale: float = 1.0, floor: float = 1e-2) -> np.ndarray:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import PAPER_SIM
+from conftest import PAPER_SIM, same_bits
 
 from momp_opt.cli import main
 from momp_opt.config import STRATEGY_NAMES, load_scenario_with
@@ -152,18 +152,6 @@ def test_momp_run_writes_the_monte_carlo_row(flown, tmp_path):
         assert not differ, f"{estimator} momp run vs runs.csv, {row['key']}: {differ}"
 
 
-def _same(a, b) -> bool:
-    """Exact equality: arrays by shape, dtype and bits (NaN equal to NaN), dicts key by key."""
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        a, b = np.asarray(a), np.asarray(b)
-        return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
-    if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
-    return type(a) is type(b) and a == b
-
-
 @pytest.mark.parametrize("estimator", LOCKSTEP_ESTIMATORS)
 def test_every_result_field_is_a_function_of_the_mission_alone(estimator):
     """Every MissionResult field but the wall time, for batches of mixed strategies in other orders
@@ -175,5 +163,5 @@ def test_every_result_field_is_a_function_of_the_mission_alone(estimator):
     fields = [f for f in next(iter(ref.values())).__dataclass_fields__ if f not in TIMING_FIELDS]
     for batch in (missions, missions[::-1], missions[1::2], missions[::2]):
         for m, res in zip(batch, run_lockstep(sc, batch), strict=True):
-            differ = [f for f in fields if not _same(getattr(res, f), getattr(ref[m], f))]
+            differ = [f for f in fields if not same_bits(getattr(res, f), getattr(ref[m], f))]
             assert not differ, f"{estimator} {m} in a batch of {len(batch)}: {differ}"

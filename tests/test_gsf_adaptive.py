@@ -17,6 +17,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import same_bits
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -53,18 +54,6 @@ def paper():
     return load_scenario(PAPER)
 
 
-def _same(a, b) -> bool:
-    """Exact equality: arrays by shape, dtype and bits (NaN equal to NaN), dicts key by key."""
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        a, b = np.asarray(a), np.asarray(b)
-        return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
-    if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
-    return type(a) is type(b) and a == b
-
-
 def _mixture_moments(w, m, P):
     """The mixture's mean and covariance in closed form: sum w m, sum w (P + (m - mean)(m - mean)^T)."""
     mean = (w[:, None] * m).sum(axis=0)
@@ -89,8 +78,8 @@ def test_adaptive_gsf_that_never_splits_is_the_ekf_bit_for_bit(strategy, seed):
     a, b = run_mission(ekf, strategy, seed), run_mission(ada, strategy, seed)
     assert a.status == "declared" and a.steps > 100  # a real mission, not a first-step stop
     fields = [f for f in a.__dataclass_fields__ if f not in TIMING and f != "record"]
-    assert not [f for f in fields if not _same(getattr(a, f), getattr(b, f))]
-    assert not [f for f in a.record.__dataclass_fields__ if not _same(getattr(a.record, f), getattr(b.record, f))]
+    assert not [f for f in fields if not same_bits(getattr(a, f), getattr(b, f))]
+    assert not [f for f in a.record.__dataclass_fields__ if not same_bits(getattr(a.record, f), getattr(b.record, f))]
     assert np.all(b.components == 1.0) and b.components.size == b.steps + 1
 
 

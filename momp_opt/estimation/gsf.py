@@ -99,9 +99,16 @@ def split_along(
     -------
     weights, means, covs : (C M,), (C M, n), (C M, n, n), component c's children contiguous.
     """
-    w_k, mu_k = binomial_split(n_components, spread)
     Pv = covs @ direction  # (C, n)
-    s2 = Pv @ direction  # (C,)
+    return _split_by(weights, means, covs, Pv, Pv @ direction, n_components, spread)
+
+
+def _split_by(
+    weights: np.ndarray, means: np.ndarray, covs: np.ndarray, Pv: np.ndarray, s2: np.ndarray, n_components: int,
+    spread: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The binomial split of every component c given P_c v_c (C, n) and v_c^T P_c v_c (C,), moments preserved."""
+    w_k, mu_k = binomial_split(n_components, spread)
     shift = Pv / np.sqrt(s2)[:, None]  # g sqrt(s2)
     new_means = means[:, None, :] + mu_k[None, :, None] * shift[:, None, :]
     shrink = (1.0 - spread * spread) * Pv[:, :, None] * Pv[:, None, :] / s2[:, None, None]
@@ -559,16 +566,8 @@ def split_along_each(
     -------
     weights, means, covs : (C M,), (C M, n), (C M, n, n), component c's children contiguous.
     """
-    w_k, mu_k = binomial_split(n_components, spread)
     Pv = np.einsum("cij,cj->ci", covs, directions)
-    s2 = np.einsum("ci,ci->c", Pv, directions)
-    shift = Pv / np.sqrt(s2)[:, None]
-    new_means = means[:, None, :] + mu_k[None, :, None] * shift[:, None, :]
-    shrink = (1.0 - spread * spread) * Pv[:, :, None] * Pv[:, None, :] / s2[:, None, None]
-    new_covs = np.repeat((covs - shrink)[:, None], len(w_k), axis=1)
-    new_covs = 0.5 * (new_covs + np.swapaxes(new_covs, -1, -2))
-    n = means.shape[1]
-    return (weights[:, None] * w_k[None, :]).reshape(-1), new_means.reshape(-1, n), new_covs.reshape(-1, n, n)
+    return _split_by(weights, means, covs, Pv, np.einsum("ci,ci->c", Pv, directions), n_components, spread)
 
 
 def adaptive_split(
