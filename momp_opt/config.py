@@ -28,9 +28,9 @@ from momp_opt.registry import STRATEGIES
 
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
-ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "oracle-ekf")
+ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "rbpf", "oracle-ekf")
 #: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
-ESTIMATOR_SUBTABLES = ("gsf",)
+ESTIMATOR_SUBTABLES = ("gsf", "rbpf")
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
 STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
@@ -524,6 +524,35 @@ class GSFSettings:
 
 
 @dataclass(frozen=True)
+class RBPFSettings:
+    """Settings of the Rao-Blackwellised particle filter ``rbpf`` (``[estimator.rbpf]``; issue 26).
+
+    Particles over the UAV's and the unknown SOPs' positions, a Kalman filter over the velocities
+    and clocks (:mod:`momp_opt.estimation.rbpf`); the certificate (42) over the particles is an
+    upper confidence bound on the miss probability (:func:`momp_opt.criteria.particle_miss_bound`).
+
+    Attributes
+    ----------
+    particles : int
+        N, the number of particles (>= 10).
+    resample_threshold : float
+        Resample when the effective sample size 1 / sum w_i^2 falls below this fraction of N, in (0, 1].
+    discount : float
+        The Liu & West (2001) discount delta of the kernel that moves the static positions after a
+        resampling, in [0.5, 1]: the kernel's shrinkage is a = (3 delta - 1) / (2 delta) and its
+        spread h^2 = 1 - a^2 of the cloud's covariance; 1 is plain resampling (no move).
+    confidence : float
+        Confidence of the Clopper-Pearson bound that turns the particles' miss share into the
+        certificate's miss probability, with the effective sample size as the count, in [0.5, 1).
+    """
+
+    particles: int = 1000
+    resample_threshold: float = 0.5
+    discount: float = 0.98
+    confidence: float = 0.95
+
+
+@dataclass(frozen=True)
 class StoppingSettings:
     """When the mission is declared complete (``[stopping]``; :mod:`momp_opt.mission.step`).
 
@@ -564,17 +593,22 @@ class EstimatorSettings:
         ``"ukf"``: unscented Kalman filter; ``"ckf"``: cubature Kalman filter; ``"fej-ekf"``: the EKF
         with first-estimates Jacobians for the SOP positions (Huang, Mourikis & Roumeliotis 2010);
         ``"gsf"``: Gaussian-sum EKF (one Joseph-form EKF per component) certified with the mixture;
+        ``"rbpf"``: Rao-Blackwellised particle filter (particles over the positions, a Kalman filter
+        over velocities and clocks), certified over its particles;
         ``"oracle-ekf"``: a diagnostic, the EKF linearised about the simulated *true* state
         (:mod:`momp_opt.estimation.oracle`; no real UAV can run it).
     iterations : int
         Maximum Gauss-Newton iterations of the iterated EKF update.
     gsf : GSFSettings
         ``[estimator.gsf]``: the Gaussian-sum filter.
+    rbpf : RBPFSettings
+        ``[estimator.rbpf]``: the Rao-Blackwellised particle filter.
     """
 
     kind: str = "ekf"
     iterations: int = 20
     gsf: GSFSettings = field(default_factory=GSFSettings)
+    rbpf: RBPFSettings = field(default_factory=RBPFSettings)
 
 
 @dataclass(frozen=True)
@@ -694,8 +728,8 @@ class Scenario:
     def with_estimator(self, **changes: Any) -> Scenario:
         """Return a copy with some estimator settings replaced (validated).
 
-        ``gsf=`` takes a :class:`GSFSettings` or a mapping of some of its fields (merged into it),
-        e.g. ``with_estimator(kind="gsf", gsf={"sop_split": 5})``.
+        ``gsf=`` / ``rbpf=`` take a :class:`GSFSettings` / :class:`RBPFSettings` or a mapping of some of
+        its fields (merged into it), e.g. ``with_estimator(kind="gsf", gsf={"sop_split": 5})``.
         """
         raw = dataclasses.asdict(self.estimator)
         for key in ESTIMATOR_SUBTABLES:
@@ -1152,7 +1186,28 @@ def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
     if kind not in ESTIMATOR_KINDS:
         raise ConfigError(f"{path}.kind", f"must be one of {list(ESTIMATOR_KINDS)}", kind)
     iterations = _integer(_take(table, "iterations", path, 20), f"{path}.iterations", 1)
-    return EstimatorSettings(kind=kind, iterations=iterations, gsf=_parse_gsf(table.get("gsf", {}), f"{path}.gsf"))
+    return EstimatorSettings(kind=kind, iterations=iterations, gsf=_parse_gsf(table.get("gsf", {}), f"{path}.gsf"),
+                             rbpf=_parse_rbpf(table.get("rbpf", {}), f"{path}.rbpf"))
+
+
+def _parse_rbpf(table: Any, path: str) -> RBPFSettings:
+    """``[estimator.rbpf]``: :class:`RBPFSettings`, every field checked, errors naming ``estimator.rbpf.<field>``."""
+    d = _settings_table(table, RBPFSettings, path)
+    threshold = _real(_take(table, "resample_threshold", path, d.resample_threshold), f"{path}.resample_threshold",
+                      positive=True)
+    if threshold > 1.0:
+        raise ConfigError(f"{path}.resample_threshold", "must be in (0, 1]: a fraction of the particle count",
+                          threshold)
+    discount = _real(_take(table, "discount", path, d.discount), f"{path}.discount", positive=True)
+    if not 0.5 <= discount <= 1.0:
+        raise ConfigError(f"{path}.discount", "must be in [0.5, 1] (1: plain resampling, no move)", discount)
+    confidence = _real(_take(table, "confidence", path, d.confidence), f"{path}.confidence", positive=True)
+    if not 0.5 <= confidence < 1.0:
+        raise ConfigError(f"{path}.confidence", "must be in [0.5, 1)", confidence)
+    return RBPFSettings(
+        particles=_integer(_take(table, "particles", path, d.particles), f"{path}.particles", 10),
+        resample_threshold=threshold, discount=discount, confidence=confidence,
+    )
 
 
 def _odd_split(value: Any, path: str) -> int:

@@ -6,6 +6,8 @@
 - :func:`mixture_stopping_bound`, :func:`mixture_indicator_condition`, :func:`certified_radius` — the
   certificate (42)/(47) and the condition (48) for a Gaussian-mixture belief (a plain Gaussian is the
   one-component case), and the smallest distance d*(k) the certificate holds for;
+- :func:`particle_miss_bound`, :func:`particle_certified_radius` — the certificate (42) and d*(k) for a
+  particle belief (point masses), an exact upper confidence bound on the miss probability;
 - :func:`speed_cap` — the adaptive velocity limit v'_max of eq. (41);
 - :func:`next_speed`, :func:`open_loop_velocities`, :func:`satisfies_constraints`,
   :func:`violation_per_step`, :func:`constraint_violation` — the acceleration/speed constraints
@@ -505,6 +507,128 @@ def _radius_of_one(tests: list[tuple[float, float]], alpha: float, eta: float, r
             return nxt
         d = nxt
     return d
+
+
+def is_particle_set(Sigma_r: np.ndarray) -> bool:
+    """True when a mixture's position components are point masses (every Sigma_r,i exactly zero): particles.
+
+    The certificate (42) needs Sigma_r,i > 0; the Dirac mixture of a particle filter
+    (:class:`momp_opt.estimation.rbpf.ParticleBelief`) is certified by :func:`particle_miss_bound`.
+    """
+    S = np.asarray(Sigma_r)
+    return S.ndim == 3 and S.shape[0] >= 1 and not np.any(S)
+
+
+def _cloud(weights: np.ndarray, r: np.ndarray, kappa: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised weights and the positions, their spread about the weighted mean scaled by sqrt(kappa)."""
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    r = np.asarray(r, dtype=float)
+    if kappa != 1.0:
+        mu = w @ r
+        r = mu + math.sqrt(kappa) * (r - mu)
+    return w, r
+
+
+def clopper_pearson_upper(misses: float, n: float, confidence: float) -> float:
+    """The exact (Clopper-Pearson) upper confidence bound on a binomial share: misses out of n trials.
+
+    The p with P(Bin(n, p) <= misses) = 1 - confidence, i.e. the ``confidence`` quantile of
+    Beta(misses + 1, n - misses); 1 when misses >= n. Real ``misses`` and ``n`` (a weighted share and
+    an effective sample size) are read through the same Beta quantile.
+    """
+    if misses >= n:
+        return 1.0
+    return float(special.betaincinv(misses + 1.0, n - misses, confidence))
+
+
+def particle_miss_bound(
+    weights: np.ndarray, r: np.ndarray, r_t: np.ndarray, d: float, confidence: float, kappa: float = 1.0
+) -> float:
+    """Upper bound on Pr(||r - r_t|| > d) for a particle belief: the certificate (42) over particles.
+
+    The particles' weighted miss share p = sum_i w_i 1(||r_i - r_t|| > d) estimates the miss
+    probability with a Monte Carlo error; with the effective sample size n = 1 / sum_i w_i^2 as the
+    count, the bound is :func:`clopper_pearson_upper` (n p, n, confidence). For independent draws
+    from the posterior (equal weights) it exceeds the true miss probability with probability at
+    least ``confidence``, so the Monte Carlo error cannot be what declares a mission; the mission may
+    be declared when it is <= alpha. With ``kappa`` != 1 the particles' spread about their weighted
+    mean is also scaled by sqrt(kappa) (the point-mass form of the test on kappa Sigma_r) and the
+    larger bound is returned.
+
+    Parameters
+    ----------
+    weights : (N,) non-negative
+    r : (N, 2) particle positions
+    r_t : (2,) waypoint
+    d : float
+    confidence : float in [0.5, 1)
+    kappa : float >= 1
+
+    Returns
+    -------
+    float in [0, 1]
+    """
+    bounds = []
+    for k in (1.0, kappa) if kappa != 1.0 else (1.0,):
+        w, rk = _cloud(weights, r, k)
+        n = 1.0 / float(np.sum(w * w))
+        miss = float(np.sum(w[np.linalg.norm(rk - np.asarray(r_t, dtype=float), axis=-1) > d]))
+        bounds.append(clopper_pearson_upper(n * miss, n, confidence))
+    return max(bounds)
+
+
+def _largest_passing_share(n: float, alpha: float, confidence: float) -> float:
+    """The largest miss share q with clopper_pearson_upper(n q, n) <= alpha; -1 when even q = 0 fails."""
+    if clopper_pearson_upper(0.0, n, confidence) > alpha:
+        return -1.0
+    from scipy.optimize import brentq
+
+    x = brentq(lambda m: clopper_pearson_upper(m, n, confidence) - alpha, 0.0, n * alpha, xtol=1e-12 * n,
+               rtol=1e-14)
+    while clopper_pearson_upper(x, n, confidence) > alpha:  # the root's side where the test passes
+        x = np.nextafter(x, -np.inf)
+    return x / n
+
+
+def particle_certified_radius(
+    weights: np.ndarray, r: np.ndarray, r_t: np.ndarray, alpha: float, confidence: float, kappa: float = 1.0
+) -> float:
+    """d*(k) of a particle belief: the smallest d with :func:`particle_miss_bound` (d) <= alpha.
+
+    The bound grows with the miss share, which falls in steps as d passes each particle's distance
+    rho_i = ||r_i - r_t||; so d* is the smallest rho_i at which the weight of the particles beyond it
+    is at most the largest passing share q (:func:`clopper_pearson_upper` (n q, n) = alpha). inf
+    when no d passes (the effective sample size is too small for the confidence: q < 0).
+
+    Returns
+    -------
+    float (m), inf if the certificate cannot hold at any d, NaN for non-finite particles.
+    """
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"particle_certified_radius: alpha must lie in (0, 1), got {alpha}")
+    radii = []
+    for k in (1.0, kappa) if kappa != 1.0 else (1.0,):
+        w, rk = _cloud(weights, r, k)
+        if not (np.all(np.isfinite(rk)) and np.all(np.isfinite(w))):
+            return float("nan")
+        q = _largest_passing_share(1.0 / float(np.sum(w * w)), alpha, confidence)
+        if q < 0.0:
+            return float("inf")
+        rho = np.linalg.norm(rk - np.asarray(r_t, dtype=float), axis=-1)
+        order = np.argsort(rho, kind="stable")
+        rho_s, beyond = rho[order], 1.0 - np.cumsum(w[order])
+        # ties: the miss share at rho_j counts only the particles strictly beyond it
+        last_of_tie = np.r_[rho_s[1:] != rho_s[:-1], True]
+        ok = np.flatnonzero(last_of_tie & (beyond <= q + 1e-12))
+        j = ok[0] if ok.size else rho_s.size - 1
+        d = float(rho_s[j])
+        # the step's own rounding: move to the first d at which particle_miss_bound passes
+        while particle_miss_bound(w, rk, r_t, d, confidence) > alpha and j + 1 < rho_s.size:
+            j += 1
+            d = float(rho_s[j])
+        radii.append(d)
+    return max(radii)
 
 
 def speed_cap(r_hat: np.ndarray, r_t: np.ndarray, a_max: float, v_max: float) -> float:

@@ -109,14 +109,21 @@ class Strategy:
         ``r_hat``/``Sigma_r`` are its moment-matched position and ``indicator_value`` the mixture's):
         the certificate is the mixture's, 1 - sum_i w_i F_i <= alpha
         (:func:`momp_opt.criteria.mixture_stopping_bound`), a bound of Theorem IV.2 on the mixture.
+        Point-mass components (a particle filter's, :func:`momp_opt.criteria.is_particle_set`) are
+        certified by :func:`momp_opt.criteria.particle_miss_bound` at ``estimator.rbpf.confidence``.
         """
         sc = self.scenario
         if self.name == "naive":
             dist = float(np.linalg.norm(r_hat - sc.waypoint))
             return StopDecision(dist <= sc.planner.naive_declare_radius, float("nan"))
+        kappa = sc.planner.stop_inflation
+        if components is not None and criteria.is_particle_set(components[2]):
+            # point masses: (48) on the particles' spread is no necessary condition, so no shortcut
+            w, r_i, _ = components
+            bound = criteria.particle_miss_bound(w, r_i, sc.waypoint, sc.d, sc.estimator.rbpf.confidence, kappa)
+            return StopDecision(bound <= sc.alpha, bound)
         if indicator_value > 0.0:  # (48) fails, so (42) cannot hold (Lemma IV.2)
             return StopDecision(False, float("nan"))
-        kappa = sc.planner.stop_inflation
         if components is not None:
             w, r_i, S_i = components
             bound = float(criteria.mixture_stopping_bound(w, r_i, S_i, sc.waypoint, sc.d))

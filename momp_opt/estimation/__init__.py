@@ -28,9 +28,11 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         ``kind`` in ``ekf`` (paper), ``ekf2`` (Gaussian second-order update,
         :mod:`momp_opt.estimation.second_order`), ``iekf``, ``ukf``, ``ckf``, ``fej-ekf`` (first-estimates
         Jacobians, :mod:`momp_opt.estimation.fej`), ``gsf`` (Gaussian-sum EKF,
-        :mod:`momp_opt.estimation.gsf`), ``oracle-ekf`` (a diagnostic linearised about the true
+        :mod:`momp_opt.estimation.gsf`), ``rbpf`` (Rao-Blackwellised particle filter,
+        :mod:`momp_opt.estimation.rbpf`), ``oracle-ekf`` (a diagnostic linearised about the true
         state, :mod:`momp_opt.estimation.oracle`); ``iterations`` for the iterated EKF, ``gsf``
-        (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter.
+        (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter, ``rbpf``
+        (:class:`~momp_opt.config.RBPFSettings`) for the particle filter.
     model : SystemModel
     R : (m+1,) measurement noise variances
     """
@@ -53,6 +55,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         from momp_opt.estimation.gsf import GaussianSumFilter
 
         return GaussianSumFilter(model, R, settings.gsf)
+    if kind == "rbpf":
+        from momp_opt.estimation.rbpf import RaoBlackwellisedParticleFilter
+
+        return RaoBlackwellisedParticleFilter(model, R, settings.rbpf)
     if kind == "ckf":
         from momp_opt.estimation.ukf import CubatureKalmanFilter
 

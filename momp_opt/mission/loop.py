@@ -154,6 +154,9 @@ def run_mission(
     attach_truth = getattr(ekf, "attach_truth", None)  # a diagnostic oracle reads the simulated truth
     if attach_truth is not None:
         attach_truth(truth)
+    seed_filter = getattr(ekf, "seed", None)  # a particle filter draws its own stream, from the mission seed
+    if seed_filter is not None:
+        seed_filter(seed)
     bel = initial_belief(sc, noise)
     initialize = getattr(ekf, "initialize", None)  # a Gaussian-sum filter splits the prior
     if initialize is not None:

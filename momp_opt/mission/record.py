@@ -320,6 +320,9 @@ def certified_radius_of(sc: Scenario, weights: np.ndarray, r_hat: np.ndarray, Si
     applies (on Sigma_r and, for kappa != 1, on kappa Sigma_r); NaN for a belief whose position marginal
     is not finite. The one place the record and the result compute it, so both agree bit for bit.
     """
+    if criteria.is_particle_set(Sigma_r):
+        return criteria.particle_certified_radius(weights, r_hat, sc.waypoint, sc.alpha, sc.estimator.rbpf.confidence,
+                                                  sc.planner.stop_inflation)
     return float(criteria.certified_radius(weights, r_hat, Sigma_r, sc.waypoint, sc.alpha, sc.planner.stop_inflation))
 
 

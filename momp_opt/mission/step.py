@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from momp_opt import criteria
 from momp_opt.config import StoppingSettings
 from momp_opt.strategies import StopDecision, Strategy
 
@@ -73,7 +74,10 @@ def stop_test(
             indicator = strategy.indicator_value(Sigma_r)
         return indicator, strategy.stop(r_hat, Sigma_r, indicator)
     if indicator is None:
-        indicator = strategy.indicator_value(components[2], weights=components[0])
+        if criteria.is_particle_set(components[2]):  # point masses: (48) of the particles' moment-matched spread
+            indicator = strategy.indicator_value(Sigma_r)
+        else:
+            indicator = strategy.indicator_value(components[2], weights=components[0])
     return indicator, strategy.stop(r_hat, Sigma_r, indicator, components=components)
 
 
