@@ -535,6 +535,10 @@ class RBPFSettings:
     ----------
     particles : int
         N, the number of particles (>= 10).
+    initial_particles : int
+        Particles drawn from the prior (0: ``particles``); a larger start halves at each
+        resampling until it is down to ``particles``, so the first, most informative updates of
+        the broad prior have more particles.
     resample_threshold : float
         Resample when the effective sample size 1 / sum w_i^2 falls below this fraction of N, in (0, 1].
     discount : float
@@ -547,8 +551,9 @@ class RBPFSettings:
     """
 
     particles: int = 1000
+    initial_particles: int = 0
     resample_threshold: float = 0.5
-    discount: float = 0.98
+    discount: float = 0.7
     confidence: float = 0.95
 
 
@@ -1206,6 +1211,8 @@ def _parse_rbpf(table: Any, path: str) -> RBPFSettings:
         raise ConfigError(f"{path}.confidence", "must be in [0.5, 1)", confidence)
     return RBPFSettings(
         particles=_integer(_take(table, "particles", path, d.particles), f"{path}.particles", 10),
+        initial_particles=_integer(_take(table, "initial_particles", path, d.initial_particles),
+                                   f"{path}.initial_particles", 0),
         resample_threshold=threshold, discount=discount, confidence=confidence,
     )
 

@@ -38,6 +38,38 @@ def test_a_distance_equal_to_d_star_is_covered():
     assert certified_radius_coverage(_rows([25.0, 25.0 + 1e-9], [25.0, 25.0]))["covered"] == 1
 
 
+def test_an_infinite_d_star_covers():
+    """A particle belief too degenerate to certify any distance has d* = inf: the truth is within it."""
+    cov = certified_radius_coverage(_rows([10.0, 300.0, 40.0], [math.inf, math.inf, 20.0]))
+    assert (cov["covered"], cov["n"], cov["without_radius"]) == (2, 3, 0)
+
+
+def test_certificate_study_table_recounts_coverage_and_components(tmp_path):
+    """The estimator study's coverage and live-component columns are an independent recount of runs.csv."""
+    import csv
+    import json
+
+    from momp_opt.studies.certificate import main
+
+    out = tmp_path / "study"
+    assert main(["--config", str(PAPER_SIM), "--runs", "3", "--seed", "10000", "--jobs", "1", "--out", str(out),
+                 "--variant", "ekf: scenario.timeout=15.0",
+                 "--variant", "gsf: estimator.kind=gsf, estimator.gsf.sop_split=1, scenario.timeout=15.0"]) == 0
+    table = json.loads((out / "table.json").read_text())
+    rows_of = {r["variant"]: r for r in (table["rows"] if isinstance(table, dict) else table)}
+    for label in ("ekf", "gsf"):
+        with open(out / label / "runs.csv", newline="") as f:
+            runs = list(csv.DictReader(f))
+        covered = sum(float(r["final_distance"]) <= float(r["certified_radius"]) for r in runs)
+        assert rows_of[label]["d_star_coverage"] == covered / len(runs)
+        lo, hi = stats.binomtest(covered, len(runs)).proportion_ci(confidence_level=0.95, method="wilson")
+        assert rows_of[label]["d_star_coverage_lo"] == pytest.approx(lo, abs=1e-12)
+        assert rows_of[label]["d_star_coverage_hi"] == pytest.approx(hi, abs=1e-12)
+        assert rows_of[label]["components_mean"] == pytest.approx(np.mean([float(r["components_mean"]) for r in runs]))
+    assert rows_of["ekf"]["components_mean"] == 1.0 and rows_of["gsf"]["components_mean"] > 1.0
+    assert "coverage [95 % CI] | components" in (out / "table.md").read_text()
+
+
 @pytest.fixture(scope="module")
 def tiny_mc(tmp_path_factory):
     from momp_opt.cli import main

@@ -307,3 +307,20 @@ def test_belief_is_a_mixture_of_point_masses(paper, model):
 def test_bad_settings_name_the_field(field, value, message):
     with pytest.raises(ConfigError, match=f"estimator.rbpf.{message}"):
         load_scenario_with(PAPER, ['estimator.kind="rbpf"', f"estimator.rbpf.{field}={value}"])
+
+
+def test_a_larger_start_halves_at_each_resampling_down_to_particles(paper, model):
+    sc = paper.with_estimator(kind="rbpf", rbpf={"particles": 100, "initial_particles": 800, "resample_threshold": 1.0})
+    f = make_estimator(sc.estimator, model, sc.measurement_variances)
+    f.seed(0)
+    noise = MissionNoise.from_seed(0, sc)
+    truth = TruthSimulator(sc, model, noise)
+    bel = f.initialize(initial_belief(sc, noise))
+    counts = [bel.n_components]
+    for _ in range(5):
+        bel, _ = f.update(bel, truth.measure(), truth.anchor)
+        counts.append(bel.n_components)
+        truth.step(1.0, 0.2)
+        bel = f.predict(bel, 1.0, 0.2)
+    assert counts == [800, 400, 200, 100, 100, 100]
+    np.testing.assert_allclose(bel.weights.sum(), 1.0)

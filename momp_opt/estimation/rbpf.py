@@ -115,22 +115,25 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(1.0 / np.sum(weights * weights))
 
 
-def systematic_resample(weights: np.ndarray, u: float) -> np.ndarray:
-    """Indices of systematic resampling (Kitagawa 1996): particle i kept floor-ish N w_i times.
+def systematic_resample(weights: np.ndarray, u: float, n_out: int | None = None) -> np.ndarray:
+    """Indices of systematic resampling (Kitagawa 1996): particle i kept floor or ceil of M w_i times.
 
     Parameters
     ----------
     weights : (N,) normalised
     u : float in [0, 1), the one uniform draw
+    n_out : int, optional
+        M, the number of children (default N).
 
     Returns
     -------
-    (N,) int indices, non-decreasing
+    (M,) int indices, non-decreasing
     """
     N = weights.size
+    M = N if n_out is None else int(n_out)
     edges = np.cumsum(weights)
     edges[-1] = 1.0  # round-off must not leave the last point beyond the last edge
-    return np.searchsorted(edges, (u + np.arange(N)) / N, side="right").clip(max=N - 1)
+    return np.searchsorted(edges, (u + np.arange(M)) / M, side="right").clip(max=N - 1)
 
 
 def liu_west_move(
@@ -307,9 +310,11 @@ def rbpf_update(
     P[:, idx] = 0.0
     resamples = belief.resamples
     if effective_sample_size(w_new) < settings.resample_threshold * N:
-        parents = systematic_resample(w_new, float(rng.random()))
-        X = liu_west_move(X, w_new, idx, parents, settings.discount, rng.standard_normal((N, idx.size)))
-        w_new = np.full(N, 1.0 / N)
+        # a start with more particles than ``particles`` halves at each resampling down to it
+        n_out = max(settings.particles, N // 2) if N > settings.particles else N
+        parents = systematic_resample(w_new, float(rng.random()), n_out)
+        X = liu_west_move(X, w_new, idx, parents, settings.discount, rng.standard_normal((n_out, idx.size)))
+        w_new = np.full(n_out, 1.0 / n_out)
         resamples += 1
     return particle_belief(w_new, X, P, belief.updates + 1, resamples), nis
 
@@ -355,7 +360,8 @@ class RaoBlackwellisedParticleFilter:
 
     def initialize(self, prior: Gaussian) -> ParticleBelief:
         """The particles drawn from the prior x_hat(0|-1), Sigma(0|-1) (:func:`rbpf_initialize`)."""
-        return rbpf_initialize(prior, self.model.n_sops, self.settings.particles, self.rng)
+        s = self.settings
+        return rbpf_initialize(prior, self.model.n_sops, max(s.particles, s.initial_particles), self.rng)
 
     def _as_particles(self, belief) -> ParticleBelief:
         return belief if isinstance(belief, ParticleBelief) else self.initialize(belief)

@@ -44,6 +44,7 @@ from momp_opt.solvers.base import make_planner
 from momp_opt.studies import HelpFormatter
 from momp_opt.study import (
     LABELS,
+    certified_radius_coverage,
     clopper_pearson_lower,
     holm_adjust,
     mcnemar_exact,
@@ -150,6 +151,8 @@ def row_metrics(summary: dict, rows: list[dict], ref_rows: list[dict], strategy:
         return np.array([float(r.get(key) if r.get(key) not in (None, "") else "nan") for r in mine])
 
     replan_ms, reachable = column("replan_median_ms"), column("reach_certifiable")
+    coverage = certified_radius_coverage(mine)
+    components = column("components_mean")
     return {
         "variant": summary.get("label", ""),
         "strategy": strategy,
@@ -168,6 +171,9 @@ def row_metrics(summary: dict, rows: list[dict], ref_rows: list[dict], strategy:
         "timeouts": int(sum(r["status"] == "timeout" for r in mine)),
         "diverged": int(sum(r["status"] == "diverged" for r in mine)),
         "median_certified_radius_m": float(np.nanmedian(radius)) if np.isfinite(radius).any() else math.nan,
+        "d_star_coverage": coverage["rate"],
+        "d_star_coverage_lo": coverage["ci95"][0], "d_star_coverage_hi": coverage["ci95"][1],
+        "components_mean": float(np.nanmean(components)) if np.isfinite(components).any() else math.nan,
         "wall_time_s": summary.get("wall_time_s", math.nan),
         "solver": summary.get("solver", "grid"),
         "replan_median_ms": float(np.nanmedian(replan_ms)) if np.isfinite(replan_ms).any() else math.nan,
@@ -196,12 +202,15 @@ def to_markdown(table: list[dict], config: str, runs: int, seed: int, reference:
         f"{title}: `{config}`, {runs} seeds from {seed} (common random numbers); paired exact McNemar "
         f"against `{reference}` on the same seeds. Success (II): within d at the end, as Table II counts it; "
         "success (V): declared and within d, Section V's definition. Precision: declared missions truly within d, "
-        "with its one-sided Clopper-Pearson 95 % lower bound.",
+        "with its one-sided Clopper-Pearson 95 % lower bound. Coverage: missions (declared or not) truly within "
+        "their final certified radius d*, Wilson 95 %. Components: live mixture components (particles) per "
+        "update, mean over missions.",
         "",
         "| variant | strategy | success (II) [95 % CI] | success (V) [95 % CI] | declared | precision (lower 95 %) | "
         "mean time [s] | mean declared time [s] | FRMSE [m] | NEES in band | timeouts | median d* [m] | "
-        "re-plan median [ms] | reachable | wall [s] | vs ref: success, p (Holm) | vs ref: wrong declarations, p |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "coverage [95 % CI] | components | re-plan median [ms] | reachable | wall [s] | vs ref: success, p (Holm) | "
+        "vs ref: wrong declarations, p |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table:
         lines.append(
@@ -211,6 +220,8 @@ def to_markdown(table: list[dict], config: str, runs: int, seed: int, reference:
             f"{100 * r['declared_precision']:.1f} % ({100 * r['declared_precision_lower95']:.1f}) | "
             f"{r['mean_time_s']:.1f} | {r['mean_declared_time_s']:.1f} | {r['frmse_m']:.1f} | "
             f"{100 * r['nees_in_band_fraction']:.0f} % | {r['timeouts']} | {r['median_certified_radius_m']:.1f} | "
+            f"{_maybe(100 * r['d_star_coverage'], '.1f', ' %')} [{_maybe(100 * r['d_star_coverage_lo'], '.1f')}, "
+            f"{_maybe(100 * r['d_star_coverage_hi'], '.1f')}] | {_maybe(r['components_mean'], '.0f')} | "
             f"{_maybe(r['replan_median_ms'], '.0f')} | {_maybe(100 * r['reach_certifiable_share'], '.0f', ' %')} | "
             f"{r['wall_time_s']:.0f} | {r['vs_ref_success']}, {r['vs_ref_success_p']:.2g} "
             f"({_maybe(r['vs_ref_success_p_holm'], '.2g')}) | {r['vs_ref_wrong_declarations']}, "

@@ -100,8 +100,9 @@ def certified_radius_coverage(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
     d* is the smallest d the final belief certifies at 1 - alpha by (42) (Theorem IV.2): an honest
     belief keeps the truth within d* in at least 1 - alpha of all missions, declared or not. Rows
-    without a finite d* or final distance (diverged, raised, stored before the column existed) are
-    left out of ``n`` and counted in ``without_radius``.
+    without a d* or a finite final distance (diverged, raised, stored before the column existed) are
+    left out of ``n`` and counted in ``without_radius``; an infinite d* (a particle belief too
+    degenerate to certify any distance, :func:`momp_opt.criteria.particle_certified_radius`) covers.
 
     Returns
     -------
@@ -110,7 +111,7 @@ def certified_radius_coverage(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """
     radius = np.array([_number(r.get("certified_radius")) for r in rows], dtype=float)
     distance = np.array([_number(r.get("final_distance")) for r in rows], dtype=float)
-    ok = np.isfinite(radius) & np.isfinite(distance)
+    ok = ~np.isnan(radius) & np.isfinite(distance)
     n = int(ok.sum())
     covered = int((distance[ok] <= radius[ok]).sum())
     return {"covered": covered, "n": n, "rate": covered / n if n else float("nan"),
