@@ -20,7 +20,9 @@ def _belief(sc, scale):
     return Gaussian(x, P)
 
 
-@pytest.mark.parametrize("kind", ESTIMATOR_KINDS)
+# rbpf draws its particles, so its prediction has the Kalman prediction's moments only in expectation
+# (tests/test_rbpf.py::test_initialization_and_prediction_have_the_kalman_moments)
+@pytest.mark.parametrize("kind", [k for k in ESTIMATOR_KINDS if k != "rbpf"])
 def test_factory_and_linear_prediction(paper_sc, model, kind):
     est = make_estimator(paper_sc.with_estimator(kind=kind).estimator, model, paper_sc.measurement_variances)
     assert est.name == kind
