@@ -324,3 +324,23 @@ def test_a_larger_start_halves_at_each_resampling_down_to_particles(paper, model
         bel = f.predict(bel, 1.0, 0.2)
     assert counts == [800, 400, 200, 100, 100, 100]
     np.testing.assert_allclose(bel.weights.sum(), 1.0)
+
+
+def test_velocities_and_clocks_stay_uncorrelated_given_the_positions(paper, model):
+    """F, Q(u) and H_l couple no velocity with a clock, so their block of the shared covariance stays exactly 0.
+
+    This is what would let an exact move of the SOP positions replay a Kalman filter over the clocks alone
+    (docs/results/rbpf.md, section 4).
+    """
+    noise = MissionNoise.from_seed(1, paper)
+    truth = TruthSimulator(paper, model, noise)
+    rng = np.random.default_rng(0)
+    bel = rbpf_initialize(initial_belief(paper, noise), model.n_sops, 200, rng)
+    R = np.diag(paper.measurement_variances)
+    for k in range(100):
+        bel, _ = rbpf_update(model, bel, truth.measure(), truth.anchor, R, RBPFSettings(particles=200), rng)
+        truth.step(2.0, 0.3 * k)
+        bel = rbpf_predict(model, bel, 2.0, 0.3 * k, rng)
+    clocks = [4, 5] + [6 + 4 * j + c for j in range(model.n_sops) for c in (2, 3)]
+    assert not np.any(bel.shared_cov[np.ix_([2, 3], clocks)])
+    assert np.all(np.diag(bel.shared_cov)[[2, 3]] > 0)
