@@ -11,6 +11,7 @@ with ``rbpf`` at the particle counts given and with ``gsf`` for reference, and r
 Usage::
 
     .venv/bin/python benchmarks/rbpf_degeneracy.py [--seeds 10000:10010] [--particles 1000,10000]
+        [--move liu-west|mh] [--no-gsf]
 """
 
 from __future__ import annotations
@@ -94,13 +95,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="configs/paper_sim.toml")
     ap.add_argument("--seeds", default="10000:10010", help="first:stop (calibration seeds)")
     ap.add_argument("--particles", default="1000,10000")
+    ap.add_argument("--move", default="liu-west", choices=("liu-west", "mh"), help="estimator.rbpf.move")
+    ap.add_argument("--no-gsf", action="store_true", help="leave out the gsf reference row")
     args = ap.parse_args(argv)
     lo, hi = (int(x) for x in args.seeds.split(":"))
     seeds = list(range(lo, hi))
     base = load_scenario(args.config)
-    filters = [("gsf", base.with_estimator(kind="gsf"))]
+    filters = [] if args.no_gsf else [("gsf", base.with_estimator(kind="gsf"))]
     for n in (int(x) for x in args.particles.split(",")):
-        filters.append((f"rbpf-{n}", base.with_estimator(kind="rbpf", rbpf={"particles": n})))
+        label = f"rbpf-{n}" + ("" if args.move == "liu-west" else f"-{args.move}")
+        filters.append((label, base.with_estimator(kind="rbpf", rbpf={"particles": n, "move": args.move})))
     print(f"{args.config}, adaptive MOMP, greedy grid, seeds {lo}-{hi - 1}; "
           f"NEES means over the missions still flying (expected 2 for the UAV, {2 * base.n_sops} for the SOPs)")
     head = " | ".join(f"UAV / SOPs at {t:.0f} s" for t in TIMES)

@@ -35,6 +35,8 @@ ESTIMATOR_SUBTABLES = ("gsf", "rbpf")
 STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
 GSF_JACOBIANS = ("latest", "first")
+#: What follows a resampling in the particle filter (``estimator.rbpf.move``).
+RBPF_MOVES = ("liu-west", "mh")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
 WEIGHT_MODES = ("indicator", "sigmoid")
@@ -548,6 +550,14 @@ class RBPFSettings:
     confidence : float
         Confidence of the Clopper-Pearson bound that turns the particles' miss share into the
         certificate's miss probability, with the effective sample size as the count, in [0.5, 1).
+    move : str
+        What follows a resampling: ``"liu-west"``, the Liu-West kernel (``discount``); ``"mh"``, one
+        exact Metropolis-Hastings step per particle on a rigid shift of its UAV path and its SOP
+        positions, the likelihood of every pseudorange so far replayed through the clocks' Kalman
+        filter (:func:`momp_opt.estimation.rbpf.mh_move`).
+    mh_scale : float
+        With ``move = "mh"``: the random-walk proposal's covariance is ``mh_scale``^2 times the
+        cloud's, > 0.
     """
 
     particles: int = 1000
@@ -555,6 +565,8 @@ class RBPFSettings:
     resample_threshold: float = 0.5
     discount: float = 0.7
     confidence: float = 0.95
+    move: str = "liu-west"
+    mh_scale: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -1214,6 +1226,8 @@ def _parse_rbpf(table: Any, path: str) -> RBPFSettings:
         initial_particles=_integer(_take(table, "initial_particles", path, d.initial_particles),
                                    f"{path}.initial_particles", 0),
         resample_threshold=threshold, discount=discount, confidence=confidence,
+        move=_choice(_take(table, "move", path, d.move), f"{path}.move", RBPF_MOVES),
+        mh_scale=_real(_take(table, "mh_scale", path, d.mh_scale), f"{path}.mh_scale", positive=True),
     )
 
 

@@ -303,6 +303,8 @@ def test_belief_is_a_mixture_of_point_masses(paper, model):
     ("confidence", 1.0, "confidence"),
     ("confidence", 0.2, "confidence"),
     ("particle", 100, "particle"),
+    ("move", '"gibbs"', "move"),
+    ("mh_scale", 0, "mh_scale"),
 ])
 def test_bad_settings_name_the_field(field, value, message):
     with pytest.raises(ConfigError, match=f"estimator.rbpf.{message}"):
@@ -344,3 +346,40 @@ def test_velocities_and_clocks_stay_uncorrelated_given_the_positions(paper, mode
     clocks = [4, 5] + [6 + 4 * j + c for j in range(model.n_sops) for c in (2, 3)]
     assert not np.any(bel.shared_cov[np.ix_([2, 3], clocks)])
     assert np.all(np.diag(bel.shared_cov)[[2, 3]] > 0)
+
+
+def _traced_run(paper, model, settings, steps=60, N=64, seed=2):
+    from momp_opt.estimation.rbpf import clock_index  # noqa: F401 (imported where used)
+
+    noise = MissionNoise.from_seed(seed, paper)
+    truth = TruthSimulator(paper, model, noise)
+    rng = np.random.default_rng(seed)
+    bel = rbpf_initialize(initial_belief(paper, noise), model.n_sops, N, rng, trace=True)
+    R = np.diag(paper.measurement_variances)
+    for k in range(steps):
+        bel, _ = rbpf_update(model, bel, truth.measure(), truth.anchor, R, settings, rng)
+        truth.step(2.5, 0.02 * k)
+        bel = rbpf_predict(model, bel, 2.5, 0.02 * k, rng)
+    bel, _ = rbpf_update(model, bel, truth.measure(), truth.anchor, R, settings, rng)
+    return bel
+
+
+@pytest.mark.parametrize("threshold", [1e-9, 1.0])
+def test_the_clock_replay_is_the_filter_itself(paper, model, threshold):
+    """Replaying the clocks' Kalman filter on a particle's own path and SOPs gives its clock means, its path
+    ends at its position, and (without resampling) the replayed log-likelihoods differ as the log weights do."""
+    from momp_opt.estimation.rbpf import clock_index, clock_replay, uav_paths
+
+    settings = RBPFSettings(particles=64, resample_threshold=threshold, move="mh")
+    bel = _traced_run(paper, model, settings)
+    paths = uav_paths(bel.trace)
+    np.testing.assert_allclose(paths[:, -1], bel.means[:, :2], atol=1e-6)
+    sops = bel.means[:, position_index(model.n_sops)[2:]].reshape(-1, model.n_sops, 2)
+    loglik, clocks = clock_replay(model, bel.trace, paths, sops)
+    np.testing.assert_allclose(clocks, bel.means[:, clock_index(model.n_sops)], rtol=1e-9, atol=1e-6)
+    if threshold < 1e-6:
+        assert bel.resamples == 0
+        logw = np.log(bel.weights)
+        np.testing.assert_allclose(loglik - loglik[0], logw - logw[0], atol=1e-6)
+    else:
+        assert bel.resamples == 61 and len(bel.trace.parents) == 61

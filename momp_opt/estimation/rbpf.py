@@ -199,6 +199,7 @@ class ParticleBelief(GaussianMixture):
 
     shared_cov: np.ndarray | None = None
     resamples: int = 0
+    trace: PathTrace | None = None
 
     @functools.cached_property
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:
@@ -213,24 +214,169 @@ class ParticleBelief(GaussianMixture):
         return effective_sample_size(self.weights)
 
 
-def particle_belief(weights: np.ndarray, means: np.ndarray, P: np.ndarray, updates: int, resamples: int):
+def particle_belief(weights: np.ndarray, means: np.ndarray, P: np.ndarray, updates: int, resamples: int,
+                    trace: PathTrace | None = None):
     """A :class:`ParticleBelief` with ``covs`` the read-only broadcast of the shared P."""
     P = np.array(P)
     P.setflags(write=False)
     covs = np.broadcast_to(P, (weights.size, *P.shape))
-    return ParticleBelief(weights, means, covs, updates=updates, shared_cov=P, resamples=resamples)
+    return ParticleBelief(weights, means, covs, updates=updates, shared_cov=P, resamples=resamples, trace=trace)
 
 
-def rbpf_initialize(prior: Gaussian, n_sops: int, n_particles: int, rng: np.random.Generator) -> ParticleBelief:
+@dataclasses.dataclass(frozen=True)
+class PathTrace:
+    """What an exact move of the positions needs (``estimator.rbpf.move = "mh"``): the particles' UAV paths and
+    the shared Kalman quantities of every update so far.
+
+    The path of particle i is r0[i] + the sum of its ancestors' increments (the ancestry is the resampling
+    events' parent indices). Appending is O(1) per step; a path is rebuilt only when a move needs it.
+
+    Attributes
+    ----------
+    r0 : (N, 2) each particle's UAV position at the first update (in the current particle order)
+    increments : tuple of (N, 2) arrays, the UAV position change of each prediction, in the particle order
+        of its time
+    parents : tuple of (update index, (N,) parents) of the resampling events
+    updates : tuple of (z (p,), anchor (4,), K_c (q, p), S^-1 (p, p)) per update: the pseudoranges, the
+        anchor, the clock rows of the shared gain and the inverse innovation covariance
+    clock_prior : (q,) the clocks' prior mean (the same for every particle)
+    prior_mean, prior_cov : (2 + 2m,), (2 + 2m, 2 + 2m) the positions' prior
+    """
+
+    r0: np.ndarray
+    increments: tuple
+    parents: tuple
+    updates: tuple
+    clock_prior: np.ndarray
+    prior_mean: np.ndarray
+    prior_cov: np.ndarray
+
+
+def clock_index(n_sops: int) -> np.ndarray:
+    """Indices of the clock states (c dt_r, c dt_r', then per SOP c dt_s, c dt_s') in the joint state (13)."""
+    idx = [4, 5]
+    for j in range(n_sops):
+        s = UAV_DIM + SOP_DIM * j
+        idx += [s + 2, s + 3]
+    return np.array(idx)
+
+
+def uav_paths(trace: PathTrace) -> np.ndarray:
+    """Every particle's UAV path at the updates so far, rebuilt from its ancestry. Shape (N, k + 1, 2)."""
+    k = len(trace.increments)
+    N = trace.r0.shape[0]
+    events = dict(trace.parents)
+    ids = np.arange(N)
+    steps = np.empty((N, k + 1, 2))
+    steps[:, 0] = 0.0
+    for t in range(k, 0, -1):
+        if t in events:  # the increment of update t is indexed in the order before its resampling
+            ids = events[t][ids]
+        steps[:, t] = trace.increments[t - 1][ids]
+    return trace.r0[:, None, :] + np.cumsum(steps, axis=1)
+
+
+def clock_replay(
+    model: SystemModel, trace: PathTrace, paths: np.ndarray, sops: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman filter of the clocks alone, given UAV paths and SOP positions: log-likelihood and last mean.
+
+    Given the positions, the pseudorange (14) is z = rho(r, r_s) + H_c c - c dt_anchor e_0 + v, linear in the
+    clocks c, whose dynamics are F_c, and no velocity enters it; the Riccati recursion is the shared one, so
+    its gains K_c and S^-1 are those stored in ``trace``. The mean recursion c+ = c- + K_c nu, c- = F_c c+ is
+    replayed for every row, and sum_t -nu_t^T S_t^-1 nu_t / 2 is the log-likelihood of all the pseudoranges
+    (up to a constant the same for every row).
+
+    Parameters
+    ----------
+    model : SystemModel
+    trace : PathTrace
+    paths : (B, k + 1, 2) UAV paths
+    sops : (B, m, 2) SOP positions
+
+    Returns
+    -------
+    loglik : (B,)
+    clocks : (B, q) the filtered clock means after the last update
+    """
+    cidx = clock_index(model.n_sops)
+    Fc = model.F[np.ix_(cidx, cidx)]
+    Hc = _clock_matrix(model.n_sops)[:, cidx]
+    B = paths.shape[0]
+    c = np.broadcast_to(trace.clock_prior, (B, cidx.size)).copy()
+    loglik = np.zeros(B)
+    for t, (z, anchor, Kc, S_inv) in enumerate(trace.updates):
+        if t:
+            c = c @ Fc.T
+        r = paths[:, t]
+        rho = np.empty((B, model.n_sops + 1))
+        rho[:, 0] = np.hypot(r[:, 0] - anchor[0], r[:, 1] - anchor[1])
+        rho[:, 1:] = np.hypot(r[:, None, 0] - sops[:, :, 0], r[:, None, 1] - sops[:, :, 1])
+        nu = z - rho - c @ Hc.T
+        nu[:, 0] += anchor[2]
+        loglik -= 0.5 * np.einsum("ij,jk,ik->i", nu, S_inv, nu)
+        c = c + nu @ Kc.T
+    return loglik, c
+
+
+def mh_move(
+    model: SystemModel, means: np.ndarray, trace: PathTrace, scale: float, rng: np.random.Generator
+) -> tuple[np.ndarray, PathTrace, float]:
+    """One Metropolis-Hastings step per particle on (a rigid shift of its UAV path, its SOP positions).
+
+    The target is the posterior of the positions given all pseudoranges, p(r_0) p(r_s) L(z_0:k | path, r_s)
+    (the velocities integrate out unchanged: a rigid shift of the path keeps every increment). The
+    proposal is a Gaussian random walk with ``scale``^2 times the cloud's covariance of (r_k, r_s); L is
+    :func:`clock_replay`. An accepted particle takes the shifted path, the new SOP positions and the clock
+    means of the replay.
+
+    Returns
+    -------
+    means : (N, n) the moved particles
+    trace : PathTrace with the moved r0
+    acceptance : float, the share of particles that moved
+    """
+    N = means.shape[0]
+    idx = position_index(model.n_sops)
+    cidx = clock_index(model.n_sops)
+    x = means[:, idx]  # (N, 2 + 2m): current UAV position and SOP positions
+    V = np.cov(x.T) + 1e-9 * np.eye(idx.size)
+    step = scale * rng.standard_normal((N, idx.size)) @ psd_factor(V).T
+    paths = uav_paths(trace)
+    both = np.concatenate([paths, paths + step[:, None, :2]])
+    sops = np.concatenate([x[:, 2:], x[:, 2:] + step[:, 2:]]).reshape(2 * N, model.n_sops, 2)
+    loglik, clocks = clock_replay(model, trace, both, sops)
+    start = np.concatenate([np.c_[trace.r0, x[:, 2:]], np.c_[trace.r0 + step[:, :2], x[:, 2:] + step[:, 2:]]])
+    d = start - trace.prior_mean
+    logprior = -0.5 * np.einsum("ij,jk,ik->i", d, np.linalg.inv(trace.prior_cov), d)
+    log_ratio = (loglik[N:] + logprior[N:]) - (loglik[:N] + logprior[:N])
+    accept = np.log(rng.random(N)) < log_ratio
+    out = means.copy()
+    moved = x + step
+    out[np.ix_(accept, idx)] = moved[accept]
+    out[np.ix_(accept, cidx)] = clocks[N:][accept]
+    r0 = np.where(accept[:, None], trace.r0 + step[:, :2], trace.r0)
+    return out, dataclasses.replace(trace, r0=r0), float(accept.mean())
+
+
+def rbpf_initialize(
+    prior: Gaussian, n_sops: int, n_particles: int, rng: np.random.Generator, trace: bool = False
+) -> ParticleBelief:
     """Draw the particles' positions from the prior x_hat(0|-1), Sigma(0|-1) of (13); equal weights.
 
-    Each particle's Gaussian is the prior conditioned on its positions (:func:`condition_on`).
+    Each particle's Gaussian is the prior conditioned on its positions (:func:`condition_on`). With
+    ``trace`` the belief keeps the :class:`PathTrace` an exact move needs.
     """
     idx = position_index(n_sops)
     L = psd_factor(prior.cov[np.ix_(idx, idx)])
     values = prior.mean[idx] + rng.standard_normal((n_particles, idx.size)) @ L.T
     means, P = condition_on(np.repeat(prior.mean[None], n_particles, axis=0), prior.cov, idx, values)
-    return particle_belief(np.full(n_particles, 1.0 / n_particles), means, P, 0, 0)
+    path = None
+    if trace:
+        path = PathTrace(r0=values[:, :2].copy(), increments=(), parents=(), updates=(),
+                         clock_prior=prior.mean[clock_index(n_sops)].copy(), prior_mean=prior.mean[idx].copy(),
+                         prior_cov=prior.cov[np.ix_(idx, idx)].copy())
+    return particle_belief(np.full(n_particles, 1.0 / n_particles), means, P, 0, 0, path)
 
 
 def rbpf_predict(
@@ -252,8 +398,11 @@ def rbpf_predict(
     X[:, 3] += T * ay
     P = symmetrize(model.F @ belief.shared_cov @ model.F.T + model.process_covariance(a, theta))
     r = X[:, POS] + rng.standard_normal((X.shape[0], 2)) @ psd_factor(P[POS, POS]).T
+    trace = belief.trace
+    if trace is not None:
+        trace = dataclasses.replace(trace, increments=(*trace.increments, r - belief.means[:, POS]))
     X, P = condition_on(X, P, np.arange(2), r)
-    return particle_belief(belief.weights, X, P, belief.updates, belief.resamples)
+    return particle_belief(belief.weights, X, P, belief.updates, belief.resamples, trace)
 
 
 def rbpf_update(
@@ -309,14 +458,24 @@ def rbpf_update(
     P[idx, :] = 0.0
     P[:, idx] = 0.0
     resamples = belief.resamples
+    trace = belief.trace
+    if trace is not None:
+        record = (np.asarray(z, dtype=float).copy(), np.asarray(anchor_state, dtype=float).copy(),
+                  K[clock_index(n_sops)], S_inv)
+        trace = dataclasses.replace(trace, updates=(*trace.updates, record))
     if effective_sample_size(w_new) < settings.resample_threshold * N:
         # a start with more particles than ``particles`` halves at each resampling down to it
         n_out = max(settings.particles, N // 2) if N > settings.particles else N
         parents = systematic_resample(w_new, float(rng.random()), n_out)
-        X = liu_west_move(X, w_new, idx, parents, settings.discount, rng.standard_normal((n_out, idx.size)))
+        if trace is not None:  # move = "mh": the exact move of the positions instead of the Liu-West kernel
+            trace = dataclasses.replace(trace, r0=trace.r0[parents],
+                                        parents=(*trace.parents, (len(trace.increments), parents)))
+            X, trace, _ = mh_move(model, X[parents], trace, settings.mh_scale, rng)
+        else:
+            X = liu_west_move(X, w_new, idx, parents, settings.discount, rng.standard_normal((n_out, idx.size)))
         w_new = np.full(n_out, 1.0 / n_out)
         resamples += 1
-    return particle_belief(w_new, X, P, belief.updates + 1, resamples), nis
+    return particle_belief(w_new, X, P, belief.updates + 1, resamples, trace), nis
 
 
 @functools.cache
@@ -361,7 +520,8 @@ class RaoBlackwellisedParticleFilter:
     def initialize(self, prior: Gaussian) -> ParticleBelief:
         """The particles drawn from the prior x_hat(0|-1), Sigma(0|-1) (:func:`rbpf_initialize`)."""
         s = self.settings
-        return rbpf_initialize(prior, self.model.n_sops, max(s.particles, s.initial_particles), self.rng)
+        return rbpf_initialize(prior, self.model.n_sops, max(s.particles, s.initial_particles), self.rng,
+                               trace=s.move == "mh")
 
     def _as_particles(self, belief) -> ParticleBelief:
         return belief if isinstance(belief, ParticleBelief) else self.initialize(belief)
@@ -378,14 +538,19 @@ class RaoBlackwellisedParticleFilter:
 __all__ = [
     "RBPF_STREAM",
     "ParticleBelief",
+    "PathTrace",
     "RaoBlackwellisedParticleFilter",
+    "clock_index",
     "clock_measurement_matrix",
+    "clock_replay",
     "condition_on",
     "effective_sample_size",
     "liu_west_move",
+    "mh_move",
     "position_index",
     "rbpf_initialize",
     "rbpf_predict",
     "rbpf_update",
     "systematic_resample",
+    "uav_paths",
 ]
