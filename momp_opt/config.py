@@ -36,7 +36,7 @@ STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
 GSF_JACOBIANS = ("latest", "first")
 #: What follows a resampling in the particle filter (``estimator.rbpf.move``).
-RBPF_MOVES = ("liu-west", "mh")
+RBPF_MOVES = ("liu-west", "mh", "liu-west+mh")
 PV_NOISE_MODELS = ("continuous", "paper_eq4")
 INFEASIBLE_POLICIES = ("brake",)
 WEIGHT_MODES = ("indicator", "sigmoid")
@@ -554,7 +554,9 @@ class RBPFSettings:
         What follows a resampling: ``"liu-west"``, the Liu-West kernel (``discount``); ``"mh"``, one
         exact Metropolis-Hastings step per particle on a rigid shift of its UAV path and its SOP
         positions, the likelihood of every pseudorange so far replayed through the clocks' Kalman
-        filter (:func:`momp_opt.estimation.rbpf.mh_move`).
+        filter (:func:`momp_opt.estimation.rbpf.mh_move`); ``"liu-west+mh"``, the Liu-West kernel on
+        the UAV's position alone (a rigid shift of its path, the velocity following the cloud's
+        regression), then that exact step.
     mh_scale : float
         With ``move = "mh"``: the random-walk proposal's covariance is ``mh_scale``^2 times the
         cloud's, > 0.

@@ -364,13 +364,13 @@ def _traced_run(paper, model, settings, steps=60, N=64, seed=2):
     return bel
 
 
-@pytest.mark.parametrize("threshold", [1e-9, 1.0])
-def test_the_clock_replay_is_the_filter_itself(paper, model, threshold):
+@pytest.mark.parametrize("threshold,move", [(1e-9, "mh"), (1.0, "mh"), (1.0, "liu-west+mh")])
+def test_the_clock_replay_is_the_filter_itself(paper, model, threshold, move):
     """Replaying the clocks' Kalman filter on a particle's own path and SOPs gives its clock means, its path
     ends at its position, and (without resampling) the replayed log-likelihoods differ as the log weights do."""
     from momp_opt.estimation.rbpf import clock_index, clock_replay, uav_paths
 
-    settings = RBPFSettings(particles=64, resample_threshold=threshold, move="mh")
+    settings = RBPFSettings(particles=64, resample_threshold=threshold, move=move)
     bel = _traced_run(paper, model, settings)
     paths = uav_paths(bel.trace)
     np.testing.assert_allclose(paths[:, -1], bel.means[:, :2], atol=1e-6)

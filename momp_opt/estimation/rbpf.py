@@ -328,7 +328,7 @@ def mh_move(
     (the velocities integrate out unchanged: a rigid shift of the path keeps every increment). The
     proposal is a Gaussian random walk with ``scale``^2 times the cloud's covariance of (r_k, r_s); L is
     :func:`clock_replay`. An accepted particle takes the shifted path, the new SOP positions and the clock
-    means of the replay.
+    means of the replay; a rejected one the replay's clock means of its own path and SOPs.
 
     Returns
     -------
@@ -354,7 +354,9 @@ def mh_move(
     out = means.copy()
     moved = x + step
     out[np.ix_(accept, idx)] = moved[accept]
-    out[np.ix_(accept, cidx)] = clocks[N:][accept]
+    # every particle's clocks are the replay's for the path and SOPs it keeps (the filter's own, unless a
+    # shift of its path came before this move)
+    out[:, cidx] = np.where(accept[:, None], clocks[N:], clocks[:N])
     r0 = np.where(accept[:, None], trace.r0 + step[:, :2], trace.r0)
     return out, dataclasses.replace(trace, r0=r0), float(accept.mean())
 
@@ -467,10 +469,18 @@ def rbpf_update(
         # a start with more particles than ``particles`` halves at each resampling down to it
         n_out = max(settings.particles, N // 2) if N > settings.particles else N
         parents = systematic_resample(w_new, float(rng.random()), n_out)
-        if trace is not None:  # move = "mh": the exact move of the positions instead of the Liu-West kernel
+        if trace is not None:  # move = "mh" / "liu-west+mh": the exact move of the positions
             trace = dataclasses.replace(trace, r0=trace.r0[parents],
                                         parents=(*trace.parents, (len(trace.increments), parents)))
-            X, trace, _ = mh_move(model, X[parents], trace, settings.mh_scale, rng)
+            children = X[parents]
+            if settings.move == "liu-west+mh":
+                # the Liu-West kernel on the UAV's position alone (the velocity following the cloud's
+                # regression), as a rigid shift of each path, then the exact move
+                moved = liu_west_move(X, w_new, np.arange(2), parents, settings.discount,
+                                      rng.standard_normal((n_out, 2)))
+                trace = dataclasses.replace(trace, r0=trace.r0 + moved[:, :2] - children[:, :2])
+                children[:, :4] = moved[:, :4]
+            X, trace, _ = mh_move(model, children, trace, settings.mh_scale, rng)
         else:
             X = liu_west_move(X, w_new, idx, parents, settings.discount, rng.standard_normal((n_out, idx.size)))
         w_new = np.full(n_out, 1.0 / n_out)
@@ -521,7 +531,7 @@ class RaoBlackwellisedParticleFilter:
         """The particles drawn from the prior x_hat(0|-1), Sigma(0|-1) (:func:`rbpf_initialize`)."""
         s = self.settings
         return rbpf_initialize(prior, self.model.n_sops, max(s.particles, s.initial_particles), self.rng,
-                               trace=s.move == "mh")
+                               trace=s.move != "liu-west")
 
     def _as_particles(self, belief) -> ParticleBelief:
         return belief if isinstance(belief, ParticleBelief) else self.initialize(belief)
