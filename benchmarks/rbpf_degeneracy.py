@@ -49,7 +49,7 @@ def fly(sc, seeds: list[int]) -> dict:
         if out.resamples == belief.resamples:  # the ratio is of the reweighting, before any resampling
             ratio = out.ess / belief.ess
         else:
-            w = _weights_before_resampling(model, belief, z, anchor, R)
+            w = rbpf_module.reweight(model, belief, z, anchor, R)[4]
             ratio = (1.0 / np.sum(w * w)) / belief.ess
         (first if belief.updates == 0 else early).append((belief.updates, ratio))
         return out, nis
@@ -73,21 +73,6 @@ def fly(sc, seeds: list[int]) -> dict:
         "nees_uav": {t: (float(np.mean(v)), len(v)) for t, v in nees_uav.items()},
         "nees_sop": {t: (float(np.mean(v)), len(v)) for t, v in nees_sop.items()},
     }
-
-
-def _weights_before_resampling(model, belief, z, anchor, R) -> np.ndarray:
-    """The reweighted particles' weights of :func:`rbpf_update`, before its resampling (same formulas)."""
-    from momp_opt.estimation.rbpf import _clock_matrix
-    from momp_opt.models import pseudorange_stacked
-
-    X, P, w = belief.means, belief.shared_cov, belief.weights
-    h = pseudorange_stacked(X, np.broadcast_to(np.asarray(anchor, dtype=float), (w.size, 4)), model.n_sops)[0]
-    nu = np.asarray(z, dtype=float) - h
-    H = _clock_matrix(model.n_sops)
-    S_inv = np.linalg.inv(H @ P @ H.T + R)
-    logw = np.log(np.maximum(w, 1e-300)) - 0.5 * np.einsum("ij,jk,ik->i", nu, S_inv, nu)
-    out = np.exp(logw - logw.max())
-    return out / out.sum()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,7 @@ import pytest
 from scipy import stats
 
 from momp_opt import criteria
-from momp_opt.config import ConfigError, RBPFSettings, load_scenario, load_scenario_with
+from momp_opt.config import ConfigError, RBPFSettings, load_scenario_with
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.ekf import Gaussian
 from momp_opt.estimation.rbpf import (
@@ -41,21 +41,11 @@ from momp_opt.strategies import Strategy
 PAPER = "configs/paper_sim.toml"
 
 
-@pytest.fixture(scope="module")
-def paper():
-    return load_scenario(PAPER)
-
-
-@pytest.fixture(scope="module")
-def model(paper):
-    return SystemModel.from_scenario(paper)
-
-
-def _known_positions(paper, model):
-    """The paper's prior with the positions and velocities known (zero variance) and no actuation noise."""
+def _known_positions(paper_sc, model):
+    """The paper_sc's prior with the positions and velocities known (zero variance) and no actuation noise."""
     quiet = dataclasses.replace(model, q_a=0.0, q_theta=0.0)
-    noise = MissionNoise.from_seed(3, paper)
-    prior = initial_belief(paper, noise)
+    noise = MissionNoise.from_seed(3, paper_sc)
+    prior = initial_belief(paper_sc, noise)
     P = prior.cov.copy()
     pos_vel = np.r_[0, 1, 2, 3, position_index(model.n_sops)[2:]]
     P[pos_vel, :] = 0.0
@@ -63,16 +53,16 @@ def _known_positions(paper, model):
     return quiet, Gaussian(prior.mean, P)
 
 
-def test_known_positions_is_the_kalman_filter_of_the_clocks(paper, model):
+def test_known_positions_is_the_kalman_filter_of_the_clocks(paper_sc, model):
     """Positions known: every particle is the Kalman filter of the linear model z - ||r - r_s|| = H_l x + v."""
-    quiet, prior = _known_positions(paper, model)
-    R = np.diag(paper.measurement_variances)
+    quiet, prior = _known_positions(paper_sc, model)
+    R = np.diag(paper_sc.measurement_variances)
     rng = np.random.default_rng(0)
     settings = RBPFSettings(particles=16)
     bel = rbpf_initialize(prior, model.n_sops, 16, rng)
     m, P = prior.mean.copy(), prior.cov.copy()
     H = clock_measurement_matrix(model.n_sops)
-    anchor = np.asarray(paper.anchor.state, dtype=float)
+    anchor = np.asarray(paper_sc.anchor.state, dtype=float)
     for k in range(40):
         a, theta = (1.5, 0.3 + 0.05 * k) if k else (0.0, 0.0)
         if k:
@@ -94,9 +84,9 @@ def test_known_positions_is_the_kalman_filter_of_the_clocks(paper, model):
         np.testing.assert_allclose(bel.mean, m, rtol=1e-9, atol=1e-6)
 
 
-def test_initialization_and_prediction_have_the_kalman_moments(paper, model):
+def test_initialization_and_prediction_have_the_kalman_moments(paper_sc, model):
     """The particles drawn from the prior, then predicted, have the prior's and the Kalman prediction's moments."""
-    prior = initial_belief(paper, MissionNoise.from_seed(1, paper))
+    prior = initial_belief(paper_sc, MissionNoise.from_seed(1, paper_sc))
     N = 100_000
     rng = np.random.default_rng(7)
     bel = rbpf_initialize(prior, model.n_sops, N, rng)
@@ -116,13 +106,13 @@ def test_initialization_and_prediction_have_the_kalman_moments(paper, model):
     assert not np.any(bel.shared_cov[idx]) and not np.any(bel.shared_cov[:, idx])
 
 
-def test_one_update_matches_brute_force_importance_sampling(paper, model):
+def test_one_update_matches_brute_force_importance_sampling(paper_sc, model):
     """After one update (14) the particles' moments are those of the prior reweighted by the likelihood."""
-    noise = MissionNoise.from_seed(5, paper)
-    truth = TruthSimulator(paper, model, noise)
-    prior = initial_belief(paper, noise)
+    noise = MissionNoise.from_seed(5, paper_sc)
+    truth = TruthSimulator(paper_sc, model, noise)
+    prior = initial_belief(paper_sc, noise)
     z = truth.measure()
-    R = np.diag(paper.measurement_variances)
+    R = np.diag(paper_sc.measurement_variances)
     rng = np.random.default_rng(11)
     bel = rbpf_initialize(prior, model.n_sops, 50_000, rng)
     bel, _ = rbpf_update(model, bel, z, truth.anchor, R, RBPFSettings(particles=50_000, resample_threshold=1e-9), rng)
@@ -238,19 +228,19 @@ def test_particle_certified_radius_is_where_the_bound_passes():
     assert criteria.particle_certified_radius(np.ones(20), x[:20], r_t, 0.05, 0.95) == math.inf
 
 
-def test_particle_sets_are_recognised_and_certified_by_the_strategy(paper):
+def test_particle_sets_are_recognised_and_certified_by_the_strategy(paper_sc):
     """A ParticleBelief's components are point masses: Strategy.stop and d* use the particle bound."""
     rng = np.random.default_rng(1)
-    r = paper.waypoint + rng.normal(0, 6, (500, 2))
+    r = paper_sc.waypoint + rng.normal(0, 6, (500, 2))
     w = np.ones(500) / 500
     S = np.zeros((500, 2, 2))
     assert criteria.is_particle_set(S) and not criteria.is_particle_set(np.eye(2)[None])
-    strat = Strategy.from_name("adaptive", paper)
+    strat = Strategy.from_name("adaptive", paper_sc)
     decision = strat.stop(r.mean(axis=0), np.cov(r.T), 1e9, components=(w, r, S))
-    assert decision.bound == criteria.particle_miss_bound(w, r, paper.waypoint, paper.d, 0.95)
-    assert decision.done == (decision.bound <= paper.alpha)
-    assert certified_radius_of(paper, w, r, S) == criteria.particle_certified_radius(
-        w, r, paper.waypoint, paper.alpha, 0.95)
+    assert decision.bound == criteria.particle_miss_bound(w, r, paper_sc.waypoint, paper_sc.d, 0.95)
+    assert decision.done == (decision.bound <= paper_sc.alpha)
+    assert certified_radius_of(paper_sc, w, r, S) == criteria.particle_certified_radius(
+        w, r, paper_sc.waypoint, paper_sc.alpha, 0.95)
 
 
 # --------------------------------------------------------------------------------------
@@ -258,8 +248,8 @@ def test_particle_sets_are_recognised_and_certified_by_the_strategy(paper):
 # --------------------------------------------------------------------------------------
 
 
-def test_a_mission_is_fixed_by_its_seed_and_flies_alone(paper):
-    sc = paper.with_estimator(kind="rbpf", rbpf={"particles": 200}).replace(timeout=20.0)
+def test_a_mission_is_fixed_by_its_seed_and_flies_alone(paper_sc):
+    sc = paper_sc.with_estimator(kind="rbpf", rbpf={"particles": 200}).replace(timeout=20.0)
     a = run_mission(sc, "adaptive", 4, record=False)
     b = run_mission(sc, "adaptive", 4, record=False)
     assert a.final_estimated_position.tobytes() == b.final_estimated_position.tobytes()
@@ -271,9 +261,9 @@ def test_a_mission_is_fixed_by_its_seed_and_flies_alone(paper):
         f.initialize(initial_belief(sc, MissionNoise.from_seed(0, sc)))
 
 
-def test_the_filter_draws_leave_the_truth_alone(paper):
+def test_the_filter_draws_leave_the_truth_alone(paper_sc):
     """Common random numbers: the truth's noise stream does not depend on the estimator's draws."""
-    sc = paper.replace(timeout=5.0)
+    sc = paper_sc.replace(timeout=5.0)
     pf = sc.with_estimator(kind="rbpf", rbpf={"particles": 100})
     seen = {}
     for name, s in (("ekf", sc), ("rbpf", pf)):
@@ -282,9 +272,9 @@ def test_the_filter_draws_leave_the_truth_alone(paper):
     assert seen["ekf"] == seen["rbpf"]
 
 
-def test_belief_is_a_mixture_of_point_masses(paper, model):
+def test_belief_is_a_mixture_of_point_masses(paper_sc, model):
     rng = np.random.default_rng(0)
-    bel = rbpf_initialize(initial_belief(paper, MissionNoise.from_seed(0, paper)), model.n_sops, 300, rng)
+    bel = rbpf_initialize(initial_belief(paper_sc, MissionNoise.from_seed(0, paper_sc)), model.n_sops, 300, rng)
     assert isinstance(bel, ParticleBelief) and bel.n_components == 300
     assert criteria.is_particle_set(bel.covs[:, POS, POS])
     w, X = bel.weights, bel.means
@@ -311,8 +301,9 @@ def test_bad_settings_name_the_field(field, value, message):
         load_scenario_with(PAPER, ['estimator.kind="rbpf"', f"estimator.rbpf.{field}={value}"])
 
 
-def test_a_larger_start_halves_at_each_resampling_down_to_particles(paper, model):
-    sc = paper.with_estimator(kind="rbpf", rbpf={"particles": 100, "initial_particles": 800, "resample_threshold": 1.0})
+def test_a_larger_start_halves_at_each_resampling_down_to_particles(paper_sc, model):
+    sc = paper_sc.with_estimator(kind="rbpf",
+                                 rbpf={"particles": 100, "initial_particles": 800, "resample_threshold": 1.0})
     f = make_estimator(sc.estimator, model, sc.measurement_variances)
     f.seed(0)
     noise = MissionNoise.from_seed(0, sc)
@@ -328,17 +319,17 @@ def test_a_larger_start_halves_at_each_resampling_down_to_particles(paper, model
     np.testing.assert_allclose(bel.weights.sum(), 1.0)
 
 
-def test_velocities_and_clocks_stay_uncorrelated_given_the_positions(paper, model):
+def test_velocities_and_clocks_stay_uncorrelated_given_the_positions(paper_sc, model):
     """F, Q(u) and H_l couple no velocity with a clock, so their block of the shared covariance stays exactly 0.
 
     This is what would let an exact move of the SOP positions replay a Kalman filter over the clocks alone
     (docs/results/rbpf.md, section 4).
     """
-    noise = MissionNoise.from_seed(1, paper)
-    truth = TruthSimulator(paper, model, noise)
+    noise = MissionNoise.from_seed(1, paper_sc)
+    truth = TruthSimulator(paper_sc, model, noise)
     rng = np.random.default_rng(0)
-    bel = rbpf_initialize(initial_belief(paper, noise), model.n_sops, 200, rng)
-    R = np.diag(paper.measurement_variances)
+    bel = rbpf_initialize(initial_belief(paper_sc, noise), model.n_sops, 200, rng)
+    R = np.diag(paper_sc.measurement_variances)
     for k in range(100):
         bel, _ = rbpf_update(model, bel, truth.measure(), truth.anchor, R, RBPFSettings(particles=200), rng)
         truth.step(2.0, 0.3 * k)
@@ -348,14 +339,14 @@ def test_velocities_and_clocks_stay_uncorrelated_given_the_positions(paper, mode
     assert np.all(np.diag(bel.shared_cov)[[2, 3]] > 0)
 
 
-def _traced_run(paper, model, settings, steps=60, N=64, seed=2):
+def _traced_run(paper_sc, model, settings, steps=60, N=64, seed=2):
     from momp_opt.estimation.rbpf import clock_index  # noqa: F401 (imported where used)
 
-    noise = MissionNoise.from_seed(seed, paper)
-    truth = TruthSimulator(paper, model, noise)
+    noise = MissionNoise.from_seed(seed, paper_sc)
+    truth = TruthSimulator(paper_sc, model, noise)
     rng = np.random.default_rng(seed)
-    bel = rbpf_initialize(initial_belief(paper, noise), model.n_sops, N, rng, trace=True)
-    R = np.diag(paper.measurement_variances)
+    bel = rbpf_initialize(initial_belief(paper_sc, noise), model.n_sops, N, rng, trace=True)
+    R = np.diag(paper_sc.measurement_variances)
     for k in range(steps):
         bel, _ = rbpf_update(model, bel, truth.measure(), truth.anchor, R, settings, rng)
         truth.step(2.5, 0.02 * k)
@@ -365,13 +356,13 @@ def _traced_run(paper, model, settings, steps=60, N=64, seed=2):
 
 
 @pytest.mark.parametrize("threshold,move", [(1e-9, "mh"), (1.0, "mh"), (1.0, "liu-west+mh")])
-def test_the_clock_replay_is_the_filter_itself(paper, model, threshold, move):
+def test_the_clock_replay_is_the_filter_itself(paper_sc, model, threshold, move):
     """Replaying the clocks' Kalman filter on a particle's own path and SOPs gives its clock means, its path
     ends at its position, and (without resampling) the replayed log-likelihoods differ as the log weights do."""
     from momp_opt.estimation.rbpf import clock_index, clock_replay, uav_paths
 
     settings = RBPFSettings(particles=64, resample_threshold=threshold, move=move)
-    bel = _traced_run(paper, model, settings)
+    bel = _traced_run(paper_sc, model, settings)
     paths = uav_paths(bel.trace)
     np.testing.assert_allclose(paths[:, -1], bel.means[:, :2], atol=1e-6)
     sops = bel.means[:, position_index(model.n_sops)[2:]].reshape(-1, model.n_sops, 2)

@@ -407,6 +407,39 @@ def rbpf_predict(
     return particle_belief(belief.weights, X, P, belief.updates, belief.resamples, trace)
 
 
+def reweight(
+    model: SystemModel, belief: ParticleBelief, z: np.ndarray, anchor_state: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pseudoranges' (14) likelihood weights of every particle, before any resampling.
+
+    Returns
+    -------
+    h : (N, m+1) h(m_i), exact at the particle's positions
+    nu : (N, m+1) z - h(m_i)
+    S, S_inv : (m+1, m+1) the shared innovation covariance H_l P H_l^T + R and its inverse
+    weights : (N,) w_i N(nu_i; 0, S), normalised (in logs)
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When every particle's likelihood underflows (the filter has lost the truth).
+    """
+    X, P, w = belief.means, belief.shared_cov, belief.weights
+    anchor = np.broadcast_to(np.asarray(anchor_state, dtype=float), (w.size, SOP_DIM))
+    h = pseudorange_stacked(X, anchor, model.n_sops)[0]
+    nu = np.asarray(z, dtype=float) - h
+    H = _clock_matrix(model.n_sops)
+    S = symmetrize(H @ (P @ H.T) + R)
+    S_inv = np.linalg.inv(S)
+    logw = np.log(np.maximum(w, 1e-300)) - 0.5 * np.einsum("ij,jk,ik->i", nu, S_inv, nu)
+    logw -= logw.max()
+    out = np.exp(logw)
+    total = out.sum()
+    if not (np.isfinite(total) and total > 0.0):
+        raise np.linalg.LinAlgError("rbpf: every particle's likelihood underflowed")
+    return h, nu, S, S_inv, out / total
+
+
 def rbpf_update(
     model: SystemModel, belief: ParticleBelief, z: np.ndarray, anchor_state: np.ndarray, R: np.ndarray,
     settings: RBPFSettings, rng: np.random.Generator,
@@ -433,26 +466,14 @@ def rbpf_update(
     n_sops = model.n_sops
     X, P, w = belief.means, belief.shared_cov, belief.weights
     N = w.size
-    anchor = np.broadcast_to(np.asarray(anchor_state, dtype=float), (N, SOP_DIM))
-    h = pseudorange_stacked(X, anchor, n_sops)[0]
-    nu = np.asarray(z, dtype=float) - h
+    h, nu, S, S_inv, w_new = reweight(model, belief, z, anchor_state, R)
     H = _clock_matrix(n_sops)
-    PHt = P @ H.T
-    S = symmetrize(H @ PHt + R)
-    S_inv = np.linalg.inv(S)
-    K = PHt @ S_inv
+    K = (P @ H.T) @ S_inv
     h_bar = w @ h
     Dh = h - h_bar
     S_bar = S + (Dh * w[:, None]).T @ Dh
     nu_bar = np.asarray(z, dtype=float) - h_bar
     nis = float(nu_bar @ np.linalg.solve(S_bar, nu_bar))
-    logw = np.log(np.maximum(w, 1e-300)) - 0.5 * np.einsum("ij,jk,ik->i", nu, S_inv, nu)
-    logw -= logw.max()
-    w_new = np.exp(logw)
-    total = w_new.sum()
-    if not (np.isfinite(total) and total > 0.0):
-        raise np.linalg.LinAlgError("rbpf: every particle's likelihood underflowed")
-    w_new /= total
     X = X + nu @ K.T
     IKH = np.eye(P.shape[0]) - K @ H
     P = symmetrize(IKH @ P @ IKH.T + K @ R @ K.T)
@@ -561,6 +582,7 @@ __all__ = [
     "rbpf_initialize",
     "rbpf_predict",
     "rbpf_update",
+    "reweight",
     "systematic_resample",
     "uav_paths",
 ]
