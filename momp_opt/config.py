@@ -28,9 +28,11 @@ from momp_opt.registry import STRATEGIES
 
 SPEED_OF_LIGHT = 299_792_458.0
 STRATEGY_NAMES = ("naive", "momp", "adaptive")
-ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "rbpf", "oracle-ekf")
+ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "rbpf", "ieks", "oracle-ekf")
 #: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
-ESTIMATOR_SUBTABLES = ("gsf", "rbpf")
+ESTIMATOR_SUBTABLES = ("gsf", "rbpf", "smoother")
+#: What makes the re-linearising smoother run (``estimator.smoother.trigger``).
+SMOOTHER_TRIGGERS = ("certificate", "indicator")
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
 STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
@@ -572,6 +574,46 @@ class RBPFSettings:
 
 
 @dataclass(frozen=True)
+class SmootherSettings:
+    """Settings of the re-linearising smoother of ``ieks`` (``[estimator.smoother]``; issue 33).
+
+    The iterated extended Kalman smoother over the mission's whole history
+    (:mod:`momp_opt.estimation.smoother`): Gauss-Newton passes, each a Kalman filter linearised at
+    the previous iterate's trajectory and a Rauch-Tung-Striebel pass, with a line search on the
+    batch MAP objective; the filter continues from the re-linearised posterior at the last step.
+
+    Attributes
+    ----------
+    trigger : str
+        ``"certificate"`` (default): re-linearise when the strategy's certificate (42) would declare
+        on the filter's belief; a declaration then stands only if the certificate still holds on
+        the converged re-linearised posterior of that step. ``"indicator"``: whenever the necessary
+        condition (48) holds (and the same veto).
+    min_interval : float
+        At most one triggered call per this much mission time, s (> 0); between calls the trigger
+        vetoes the declaration.
+    interval : float
+        Also re-linearise on a schedule, every this many seconds of mission time (0: never).
+    at_end : bool
+        Re-linearise the final belief of a mission that ends without a converged re-linearisation
+        at its last step (a timeout, naive's declaration), so its certified radius d* and final
+        NEES are of the re-linearised posterior.
+    max_iterations : int
+        Forward-backward passes per call (>= 1).
+    tolerance : float
+        Converged when an accepted Gauss-Newton step moves no UAV or SOP position at any step of the
+        history by more than this, m (> 0).
+    """
+
+    trigger: str = "certificate"
+    min_interval: float = 1.0
+    interval: float = 0.0
+    at_end: bool = True
+    max_iterations: int = 10
+    tolerance: float = 0.05
+
+
+@dataclass(frozen=True)
 class StoppingSettings:
     """When the mission is declared complete (``[stopping]``; :mod:`momp_opt.mission.step`).
 
@@ -614,6 +656,8 @@ class EstimatorSettings:
         ``"gsf"``: Gaussian-sum EKF (one Joseph-form EKF per component) certified with the mixture;
         ``"rbpf"``: Rao-Blackwellised particle filter (particles over the positions, a Kalman filter
         over velocities and clocks), certified over its particles;
+        ``"ieks"``: the paper's EKF that re-linearises its whole history with an iterated extended
+        Kalman smoother (:mod:`momp_opt.estimation.smoother`) and continues from it;
         ``"oracle-ekf"``: a diagnostic, the EKF linearised about the simulated *true* state
         (:mod:`momp_opt.estimation.oracle`; no real UAV can run it).
     iterations : int
@@ -622,12 +666,15 @@ class EstimatorSettings:
         ``[estimator.gsf]``: the Gaussian-sum filter.
     rbpf : RBPFSettings
         ``[estimator.rbpf]``: the Rao-Blackwellised particle filter.
+    smoother : SmootherSettings
+        ``[estimator.smoother]``: the re-linearising smoother of ``ieks``.
     """
 
     kind: str = "ekf"
     iterations: int = 20
     gsf: GSFSettings = field(default_factory=GSFSettings)
     rbpf: RBPFSettings = field(default_factory=RBPFSettings)
+    smoother: SmootherSettings = field(default_factory=SmootherSettings)
 
 
 @dataclass(frozen=True)
@@ -1206,7 +1253,28 @@ def _parse_estimator(table: Any, path: str) -> EstimatorSettings:
         raise ConfigError(f"{path}.kind", f"must be one of {list(ESTIMATOR_KINDS)}", kind)
     iterations = _integer(_take(table, "iterations", path, 20), f"{path}.iterations", 1)
     return EstimatorSettings(kind=kind, iterations=iterations, gsf=_parse_gsf(table.get("gsf", {}), f"{path}.gsf"),
-                             rbpf=_parse_rbpf(table.get("rbpf", {}), f"{path}.rbpf"))
+                             rbpf=_parse_rbpf(table.get("rbpf", {}), f"{path}.rbpf"),
+                             smoother=_parse_smoother(table.get("smoother", {}), f"{path}.smoother"))
+
+
+def _parse_smoother(table: Any, path: str) -> SmootherSettings:
+    """``[estimator.smoother]``: :class:`SmootherSettings`, every field checked, errors naming its field."""
+    d = _settings_table(table, SmootherSettings, path)
+    min_interval = _real(_take(table, "min_interval", path, d.min_interval), f"{path}.min_interval", positive=True)
+    interval = _real(_take(table, "interval", path, d.interval), f"{path}.interval", nonnegative=True)
+    for name, value in (("min_interval", min_interval), ("interval", interval)):
+        if value > 1e6:
+            raise ConfigError(f"{path}.{name}", "at most 1e6 s", value)
+    iterations = _integer(_take(table, "max_iterations", path, d.max_iterations), f"{path}.max_iterations", 1)
+    if iterations > 1000:
+        raise ConfigError(f"{path}.max_iterations", "at most 1000", iterations)
+    return SmootherSettings(
+        trigger=_choice(_take(table, "trigger", path, d.trigger), f"{path}.trigger", SMOOTHER_TRIGGERS),
+        min_interval=min_interval, interval=interval,
+        at_end=_boolean(_take(table, "at_end", path, d.at_end), f"{path}.at_end"),
+        max_iterations=iterations,
+        tolerance=_real(_take(table, "tolerance", path, d.tolerance), f"{path}.tolerance", positive=True),
+    )
 
 
 def _parse_rbpf(table: Any, path: str) -> RBPFSettings:

@@ -32,7 +32,9 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         :mod:`momp_opt.estimation.rbpf`), ``oracle-ekf`` (a diagnostic linearised about the true
         state, :mod:`momp_opt.estimation.oracle`); ``iterations`` for the iterated EKF, ``gsf``
         (:class:`~momp_opt.config.GSFSettings`) for the Gaussian-sum filter, ``rbpf``
-        (:class:`~momp_opt.config.RBPFSettings`) for the particle filter.
+        (:class:`~momp_opt.config.RBPFSettings`) for the particle filter; ``ieks`` (the EKF that re-linearises
+        its history, :mod:`momp_opt.estimation.smoother`) with ``smoother``
+        (:class:`~momp_opt.config.SmootherSettings`).
     model : SystemModel
     R : (m+1,) measurement noise variances
     """
@@ -59,6 +61,10 @@ def make_estimator(settings: Any, model: Any, R: np.ndarray) -> Any:
         from momp_opt.estimation.rbpf import RaoBlackwellisedParticleFilter
 
         return RaoBlackwellisedParticleFilter(model, R, settings.rbpf)
+    if kind == "ieks":
+        from momp_opt.estimation.smoother import IteratedSmootherEKF
+
+        return IteratedSmootherEKF(model, R, settings.smoother)
     if kind == "ckf":
         from momp_opt.estimation.ukf import CubatureKalmanFilter
 

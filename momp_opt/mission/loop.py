@@ -162,6 +162,7 @@ def run_mission(
     if initialize is not None:
         bel = initialize(bel)
     bel, nis = ekf.update(bel, truth.measure(), truth.anchor)
+    schedule = getattr(ekf, "schedule", None)  # an estimator that re-linearises its history says when
     status = STATUS_TIMEOUT
     rule = StoppingRule(sc.stopping, sc.alpha, K)
     infeasible = fallback = 0
@@ -170,6 +171,11 @@ def run_mission(
         if not (covariance_is_valid(bel.cov) and np.all(np.isfinite(bel.mean))):
             status = STATUS_DIVERGED
             break
+        components = position_components(bel) if isinstance(bel, GaussianMixture) else None
+        ind, decision = stop_test(strat, bel.mean[POS], bel.cov[POS, POS], components)
+        if schedule is not None and schedule.due(k, ind, decision):  # re-linearise the history (ieks)
+            bel = ekf.relinearise(bel)
+            ind, decision = stop_test(strat, bel.mean[POS], bel.cov[POS, POS], components)
         Sigma_r = bel.cov[POS, POS]
         r_hat = bel.mean[POS]
         err = (truth.x - bel.mean)[None]
@@ -177,9 +183,7 @@ def run_mission(
         nees_pos[k] = nees_stacked(err[:, POS], Sigma_r[None])[0]
         nis_series[k] = nis
         comp_series[k] = bel.n_components if isinstance(bel, GaussianMixture) else 1
-        components = position_components(bel) if isinstance(bel, GaussianMixture) else None
-        ind, decision = stop_test(strat, r_hat, Sigma_r, components)
-        declare = rule.declare(k, decision)
+        declare = rule.declare(k, decision) and (schedule is None or schedule.allows(k, decision))
         if rec is not None:
             store_step(rec, k, T * k, truth.x, bel, ind, decision.bound, nis, sop_pos_idx, scenario=sc)
         if declare:
@@ -211,6 +215,15 @@ def run_mission(
             break
         k += 1
 
+    if (schedule is not None and status != STATUS_DIVERGED and schedule.settings.at_end
+            and not schedule.fresh(k)):  # the final belief, re-linearised: the record's d* is of it
+        bel = ekf.relinearise(bel)
+        err = (truth.x - bel.mean)[None]
+        nees_full[k] = nees_stacked(err, bel.cov[None])[0]
+        nees_pos[k] = nees_stacked(err[:, POS], bel.cov[None, POS, POS])[0]
+        if rec is not None:
+            store_step(rec, k, T * k, truth.x, bel, rec.indicator[k], rec.stopping_bound[k], nis, sop_pos_idx,
+                       scenario=sc)
     if rec is not None:
         rec = trim_record(rec, k + 1 if status != STATUS_DIVERGED else k)
         if rec.t.size and np.isnan(rec.stopping_bound).any():
@@ -219,4 +232,5 @@ def run_mission(
         sc, strategy, seed, getattr(planner, "name", type(planner).__name__), status, k, truth.x, bel.mean,
         bel.cov, infeasible, fallback, time.perf_counter() - started, nees_pos, nees_full, nis_series, rec,
         final_components=position_components(bel), planner=planner, components_series=comp_series,
+        estimator=ekf,
     )

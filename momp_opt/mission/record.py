@@ -98,11 +98,20 @@ class StepRecord:
 _UAV_NAMES = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
 
 
-#: Keys of :attr:`MissionResult.planner_report`, columns of runs.csv and of the results store.
+#: What an estimator that re-linearises its history reports of a mission
+#: (:meth:`momp_opt.estimation.smoother.SmootherSchedule.report`): its calls, their Gauss-Newton
+#: passes, how many did not converge or fell back to the filter, and the median and longest call.
+ESTIMATOR_REPORT_KEYS: tuple[str, ...] = (
+    "smoother_calls", "smoother_iterations", "smoother_unconverged", "smoother_fallbacks", "smoother_median_ms",
+    "smoother_max_ms",
+)
+
+#: Keys of :attr:`MissionResult.planner_report`, columns of runs.csv and of the results store (the
+#: estimator's :data:`ESTIMATOR_REPORT_KEYS` among them).
 PLANNER_REPORT_KEYS: tuple[str, ...] = (
     "reach_certifiable", "reach_radius", "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
     "replan_median_ms", "rollout_deviation_share", "rollout_arrival_share", "rollout_predicted_time",
-    "rollout_prediction_error",
+    "rollout_prediction_error", *ESTIMATOR_REPORT_KEYS,
 )
 
 
@@ -238,6 +247,13 @@ class MissionResult:
         }
 
 
+def _estimator_report(estimator: object | None) -> dict:
+    if isinstance(estimator, dict):
+        return estimator
+    report = getattr(estimator, "report", None)
+    return report() if report is not None else {}
+
+
 def mission_result(
     sc: Scenario,
     strategy: str,
@@ -259,6 +275,7 @@ def mission_result(
     final_components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     planner: object | None = None,
     components_series: np.ndarray | None = None,
+    estimator: object | None = None,
 ) -> MissionResult:
     """Assemble the :class:`MissionResult` of a finished mission (shared by run_mission and the lockstep engine).
 
@@ -272,6 +289,9 @@ def mission_result(
 
     ``components_series`` (at least k + 1,) is the live component count after each update, cut
     like the other series (empty if not given).
+
+    ``estimator``: an estimator with ``report()`` (``ieks``) adds its :data:`ESTIMATOR_REPORT_KEYS`
+    to the planner's report; a dict is taken as that report.
     """
     r_true = x_true[POS].copy()
     r_hat = mean[POS].copy()
@@ -304,7 +324,8 @@ def mission_result(
         steps=int(k),
         wall_time=wall_time,
         certified_radius=certified,
-        planner_report=planner_report(planner, sc.T * k) if planner is not None else {},
+        planner_report={**(planner_report(planner, sc.T * k) if planner is not None else {}),
+                        **_estimator_report(estimator)},
         nees_position=nees_pos[: k + 1].copy(),
         nees_state=nees_full[: k + 1].copy(),
         nis=nis_series[: k + 1].copy(),
