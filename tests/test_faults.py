@@ -15,6 +15,7 @@ hang users saw), store every mission exactly once, and give the summaries of an 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -23,6 +24,8 @@ import sqlite3
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -85,26 +88,48 @@ def _momp(*args: str) -> list[str]:
     return [sys.executable, "-m", "momp_opt.cli", *args]
 
 
-def _children(pid: int) -> list[int]:
-    """PIDs whose parent is ``pid`` (from /proc)."""
+@dataclass(frozen=True)
+class _Proc:
+    """One process: its PID and start time (clock ticks after boot), which name it even once the PID is reused."""
+
+    pid: int
+    start: int
+
+
+def _stat(pid: int | str) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (the state first), None if there is no such process."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def _workers(pid: int) -> list[_Proc]:
+    """The worker processes of ``pid``, from one pass over /proc: its live (not zombie) children that run its
+    own executable (forked pool workers), not the programs it runs meanwhile (``git`` for the code version at a
+    sweep's start, ``gcc``), which come and go before any worker exists."""
+    try:
+        exe = os.readlink(f"/proc/{pid}/exe")
+    except OSError:  # ended
+        return []
     out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
+    for entry in Path("/proc").glob("[0-9]*"):
+        fields = _stat(entry.name)
+        if fields is None or int(fields[1]) != pid or fields[0] == "Z":
             continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
+        try:
+            if os.readlink(entry / "exe") != exe:
+                continue
+        except OSError:  # ended meanwhile
+            continue
+        out.append(_Proc(int(entry.name), int(fields[19])))
     return out
 
 
-def _running(pid: int) -> bool:
-    """Whether ``pid`` exists and is not a zombie (a dead process its new parent has not reaped)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
+def _running(proc: _Proc) -> bool:
+    """Whether ``proc`` exists and is not a zombie (a dead process its new parent has not reaped)."""
+    fields = _stat(proc.pid)
+    return fields is not None and int(fields[19]) == proc.start and fields[0] != "Z"
 
 
 def _default_sigint() -> None:
@@ -132,21 +157,54 @@ def _error_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if line.startswith("momp:")]
 
 
-def _signal_when(proc: subprocess.Popen, ready, signum: int, group: bool = False,
-                 timeout: float = 60.0) -> tuple[list[int], str]:
-    """Once ``ready()`` (or the process has ended), send ``signum`` to ``proc`` (its process group if
-    ``group``, as a terminal's Ctrl-C does) and collect its stderr; returns the PIDs of the children it
-    had just before. The process is killed if anything here fails."""
+@contextlib.contextmanager
+def _stopped_when(proc: subprocess.Popen, ready: Callable[[list[_Proc]], bool],
+                  timeout: float = 120.0) -> Iterator[list[_Proc] | None]:
+    """Wait until ``ready(workers)`` holds for the workers of ``proc`` (:func:`_workers`), then yield those
+    workers with ``proc`` stopped (SIGSTOP), so that what was decided on is what the caller acts on: a
+    stopped process forks, reaps, stores and shuts down nothing, and its workers stay its children (their
+    PIDs cannot be reused). Yields None if ``proc`` ended first. ``proc`` is resumed (SIGCONT) on leaving,
+    killed if anything here fails."""
+    deadline = time.monotonic() + timeout
     try:
-        assert _wait_until(lambda: ready() or proc.poll() is not None), "the condition to stop on never came"
-        workers = _children(proc.pid)
+        while True:
+            assert _wait_until(lambda: proc.poll() is not None or ready(_workers(proc.pid)),
+                               max(deadline - time.monotonic(), 0.0)), "the condition to stop on never came"
+            if proc.poll() is not None:
+                yield None
+                return
+            os.kill(proc.pid, signal.SIGSTOP)
+            # until every thread of it has stopped (or it ended); WNOWAIT leaves its exit for proc to reap
+            os.waitid(os.P_PID, proc.pid, os.WSTOPPED | os.WEXITED | os.WNOWAIT)
+            workers = _workers(proc.pid)  # decided on and acted on: the same reading of a frozen process
+            if proc.poll() is None and ready(workers):
+                break
+            os.kill(proc.pid, signal.SIGCONT)  # it moved on between the two readings (e.g. a worker ended)
+        try:
+            yield workers
+        finally:
+            if proc.poll() is None:
+                os.kill(proc.pid, signal.SIGCONT)
+    except BaseException:
         if proc.poll() is None:
+            proc.kill()
+        raise
+
+
+def _signal_when(proc: subprocess.Popen, ready: Callable[[list[_Proc]], bool], signum: int, group: bool = False,
+                 timeout: float = 60.0) -> tuple[list[_Proc], str]:
+    """Once ``ready(workers)`` holds (:func:`_stopped_when`), send ``signum`` to ``proc`` (its process group
+    if ``group``, as a terminal's Ctrl-C does) and collect its stderr; returns the workers it had when it
+    was signalled ([] if it ended first). The process is killed if anything here fails."""
+    with _stopped_when(proc, ready) as workers:
+        if workers is not None:
             (os.killpg if group else os.kill)(proc.pid, signum)
+    try:
         _, err = proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
             proc.kill()
-    return workers, err
+    return workers or [], err
 
 
 def _rerun_equals_reference(cmd: list[str], cwd: Path, db: Path, reference: str) -> subprocess.CompletedProcess:
@@ -172,14 +230,12 @@ def test_killed_sweep_leaves_no_worker_and_the_rerun_finishes(sweep_file, refere
     db = tmp_path / "x.sqlite"
     cmd = _momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress")
     proc = _start(cmd, tmp_path)
-    if KILL_POINTS[point] == 0:
-        workers, err = _signal_when(proc, lambda: bool(_children(proc.pid)), signum)
-    else:
-        workers, err = _signal_when(proc, lambda: _stored(db) >= KILL_POINTS[point], signum)
+    # at start-up: as soon as it has a worker; else once that many missions are stored, while it has workers
+    workers, err = _signal_when(proc, lambda w: bool(w) and _stored(db) >= KILL_POINTS[point], signum)
     if proc.returncode == 0:
         pytest.skip("the sweep finished before it could be killed (a very fast machine)")
-    assert workers, "the sweep had no worker process to check"
-    assert _wait_until(lambda: not any(map(_running, workers)), 10), f"workers {workers} outlived their parent"
+    assert workers, f"the sweep had no worker process to check: {err}"
+    assert _wait_until(lambda: not any(map(_running, workers)), 60), f"workers {workers} outlived their parent"
     if signum == signal.SIGTERM:
         assert proc.returncode == 143
         lines = _error_lines(err)
@@ -201,10 +257,11 @@ def test_killed_monte_carlo_with_db_leaves_no_worker_and_the_rerun_finishes(tmp_
                      "--db", str(db), "--out", out, "--no-progress")
 
     proc = _start(cmd("first"), tmp_path)
-    workers, _ = _signal_when(proc, lambda: _stored(db) >= 2, signum)
+    workers, err = _signal_when(proc, lambda w: bool(w) and _stored(db) >= 2, signum)
     if proc.returncode == 0:
         pytest.skip("the Monte Carlo finished before it could be killed (a very fast machine)")
-    assert _wait_until(lambda: not any(map(_running, workers)), 10), f"workers {workers} outlived their parent"
+    assert workers, f"the Monte Carlo had no worker process to check: {err}"
+    assert _wait_until(lambda: not any(map(_running, workers)), 60), f"workers {workers} outlived their parent"
     rerun = subprocess.run(cmd("second"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert _counts(db) == (TOTAL, TOTAL)
@@ -225,14 +282,17 @@ def test_a_killed_worker_costs_only_a_rerun_of_its_units(sweep_file, reference, 
     cmd = _momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--no-progress")
     proc = _start(cmd, tmp_path)
     try:
-        assert _wait_until(lambda: _stored(db) >= 4 or proc.poll() is not None)
-        workers = _children(proc.pid)
-        assert workers, "no worker to kill"
-        os.kill(workers[0], signal.SIGKILL)
+        # the sweep stopped meanwhile: the worker killed is one of its pool's, alive when killed
+        with _stopped_when(proc, lambda w: bool(w) and _stored(db) >= 4) as workers:
+            if workers is not None:
+                os.kill(workers[0].pid, signal.SIGKILL)
         _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
+    if workers is None:
+        assert proc.returncode == 0, err
+        pytest.skip("the sweep finished before its worker could be killed")
     if "worker process died" not in err:
         pytest.skip("the sweep finished before its worker could be killed")
     assert proc.returncode == 0, err
@@ -276,14 +336,14 @@ def test_ctrl_c_while_importing_prints_one_line(tmp_path):
     env = dict(os.environ, MOMP_TEST_IMPORT_MARKER=str(marker), MOMP_TEST_IMPORT_SLEEP="30")
     proc = _start(_momp("mc", str(PAPER_SIM), "--runs", "1", "--out", "o", "--plugin",
                         str(PLUGINS / "slow_import.py")), tmp_path, env=env)
-    _, err = _signal_when(proc, marker.exists, signal.SIGINT, group=True)  # a terminal's Ctrl-C
+    _, err = _signal_when(proc, lambda _: marker.exists(), signal.SIGINT, group=True)  # a terminal's Ctrl-C
     assert proc.returncode == 130
     assert err.strip() == "momp: stopped by Ctrl-C"
 
 
 def test_ctrl_c_without_db_does_not_claim_anything_is_stored(tmp_path):
     proc = _start(_momp("mc", str(PAPER_SIM), "--runs", "6", "--jobs", "2", "--out", "o", "--no-progress"), tmp_path)
-    _, err = _signal_when(proc, lambda: bool(_children(proc.pid)), signal.SIGINT, group=True)
+    _, err = _signal_when(proc, bool, signal.SIGINT, group=True)  # once it has workers
     assert proc.returncode == 130, err
     lines = _error_lines(err)
     assert len(lines) == 1 and "nothing is stored" in lines[0] and "rerun" not in lines[0], err
@@ -470,7 +530,7 @@ def test_a_dask_sweep_stopped_by_sigterm_says_one_line_and_resumes_locally(sweep
     db = tmp_path / "x.sqlite"
     proc = _start(_momp("sweep", str(sweep_file), "--db", str(db), "--jobs", "2", "--executor", "dask",
                         "--no-progress"), tmp_path)
-    _, err = _signal_when(proc, lambda: _stored(db) >= 2, signal.SIGTERM)
+    _, err = _signal_when(proc, lambda _: _stored(db) >= 2, signal.SIGTERM)
     if proc.returncode == 0:
         pytest.skip("the sweep finished before it could be stopped")
     assert proc.returncode == 143

@@ -18,8 +18,12 @@ import math
 import numpy as np
 from numba import njit
 
+#: Reassociation and fused multiply-adds let the compiler vectorise the small loops; NaN and inf keep
+#: their meaning (no ``nnan``/``ninf``), so the finiteness checks still hold.
+_FAST = {"reassoc", "contract", "nsz", "arcp"}
 
-@njit(cache=True)
+
+@njit(cache=True, fastmath=_FAST)
 def _predict(x, P, a, c, s, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta, xp, A, Pp):
     """Time update (13): xp = F x + Gamma g_r(u), A = F P, Pp = sym(F P F^T + G Q(u) G^T).
 
@@ -80,7 +84,7 @@ def _predict(x, P, a, c, s, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta
             Pp[j, i] = u
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def _linearise(lin, anchor, n_sops, h, H):
     """h(lin) of (14) and its Jacobian H at ``lin`` (anchor first), written into h (p,) and H (p, n)."""
     n = lin.shape[0]
@@ -113,56 +117,118 @@ def _linearise(lin, anchor, n_sops, h, H):
             H[j, b + 2] = -1.0
 
 
-@njit(cache=True)
-def _update(x, P, z, h, H, lin, R):
-    """Joseph-form update (14) in place, linearised at ``lin``: nu = z - h(lin) - H (x - lin).
+@njit(cache=True, fastmath=_FAST)
+def _cholesky(A, L):
+    """L L^T = A (lower L written into ``L``); False when A is not positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        acc = A[j, j]
+        for q in range(j):
+            acc -= L[j, q] * L[j, q]
+        if not acc > 0.0:
+            return False
+        d = math.sqrt(acc)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            acc = A[i, j]
+            for q in range(j):
+                acc -= L[i, q] * L[j, q]
+            L[i, j] = acc / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
 
-    Returns False when the innovation covariance is not positive (the pass has diverged).
+
+@njit(cache=True, fastmath=_FAST)
+def _cho_solve(L, b, y):
+    """y = (L L^T)^-1 b for a lower Cholesky factor L (b and y may not overlap)."""
+    n = L.shape[0]
+    for i in range(n):
+        acc = b[i]
+        for q in range(i):
+            acc -= L[i, q] * y[q]
+        y[i] = acc / L[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = y[i]
+        for q in range(i + 1, n):
+            acc -= L[q, i] * y[q]
+        y[i] = acc / L[i, i]
+
+
+@njit(cache=True, fastmath=_FAST)
+def _update(x, P, z, h, H, lin, R, PHt, S, Ls, K, col, sol):
+    """Kalman update (14) in place, linearised at ``lin``: nu = z - h(lin) - H (x - lin).
+
+    P <- sym(P - K (P H^T)^T) with K = P H^T S^-1, S = H P H^T + R: the Joseph form's value for
+    the optimal gain, in a sixth of its operations. Row j of H of (14) has its non-zeros at the
+    UAV position, the receiver clock and (unknown SOP j) its position and clock: products with H
+    touch those columns only. Returns False when S is not positive definite.
     """
     n = x.shape[0]
     p = z.shape[0]
-    nu = np.empty(p)
-    for j in range(p):
-        acc = z[j] - h[j]
-        for i in range(n):
-            acc -= H[j, i] * (x[i] - lin[i])
-        nu[j] = acc
-    PHt = np.dot(P, H.T)
-    S = np.dot(H, PHt) + R
+    for i in range(n):
+        Pi = P[i]
+        base = Pi[0] * H[0, 0] + Pi[1] * H[0, 1] + Pi[4]
+        PHt[i, 0] = base
+        for j in range(1, p):
+            b = 6 + 4 * (j - 1)
+            PHt[i, j] = (Pi[0] * H[j, 0] + Pi[1] * H[j, 1] + Pi[4]
+                         - Pi[b + 2] + Pi[b] * H[j, b] + Pi[b + 1] * H[j, b + 1])
+    for i in range(p):
+        for j in range(p):
+            acc = R[i, j] + H[i, 0] * PHt[0, j] + H[i, 1] * PHt[1, j] + PHt[4, j]
+            if i > 0:
+                b = 6 + 4 * (i - 1)
+                acc += H[i, b] * PHt[b, j] + H[i, b + 1] * PHt[b + 1, j] - PHt[b + 2, j]
+            S[i, j] = acc
     for i in range(p):
         for j in range(i + 1, p):
             u = 0.5 * (S[i, j] + S[j, i])
             S[i, j] = u
             S[j, i] = u
-        if not S[i, i] > 0.0:
-            return False
-    Kt = np.linalg.solve(S, np.ascontiguousarray(PHt.T))  # (p, n): K^T = S^-1 H P
-    K = np.ascontiguousarray(Kt.T)
-    IKH = -np.dot(K, H)
-    for i in range(n):
-        IKH[i, i] += 1.0
-    newP = np.dot(np.dot(IKH, P), IKH.T) + np.dot(np.dot(K, R), Kt)
-    for i in range(n):
-        for j in range(i, n):
-            u = 0.5 * (newP[i, j] + newP[j, i])
-            P[i, j] = u
-            P[j, i] = u
+    if not _cholesky(S, Ls):
+        return False
+    for i in range(n):  # row i of K = S^-1 (row i of P H^T)
+        for j in range(p):
+            col[j] = PHt[i, j]
+        _cho_solve(Ls, col, sol)
+        for j in range(p):
+            K[i, j] = sol[j]
+    d0 = x[0] - lin[0]
+    d1 = x[1] - lin[1]
+    d4 = x[4] - lin[4]
+    for j in range(p):
+        acc = z[j] - h[j] - H[j, 0] * d0 - H[j, 1] * d1 - d4
+        if j > 0:
+            b = 6 + 4 * (j - 1)
+            acc -= H[j, b] * (x[b] - lin[b]) + H[j, b + 1] * (x[b + 1] - lin[b + 1]) - (x[b + 2] - lin[b + 2])
+        col[j] = acc
     for i in range(n):
         acc = 0.0
         for j in range(p):
-            acc += K[i, j] * nu[j]
+            acc += K[i, j] * col[j]
         x[i] += acc
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for q in range(p):
+                acc += K[i, q] * PHt[j, q]
+            P[i, j] = P[i, j] - acc
+    for i in range(n):
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def smoother_pass(x0, P0, a, c, s, Z, anchors, lin, t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta, R,
-                  n_sops, xs, xK, PK):
+                  n_sops, xs, xK, PK, xf, xp, Pf, Lp):
     """One iteration of the iterated extended Kalman smoother over one mission's history.
 
     Forward: the Kalman filter of (13) from the prior x(0|-1), Sigma(0|-1), the update of z(k) at
     step k linearised at ``lin[k]``; backward: the Rauch-Tung-Striebel recursion of the means,
-    x_s(k) = x_f(k) + C_k (x_s(k+1) - x_p(k+1)), C_k = Sigma_f(k) F^T Sigma_p(k+1)^-1.
+    x_s(k) = x_f(k) + Sigma_f(k) F^T Sigma_p(k+1)^-1 (x_s(k+1) - x_p(k+1)), with the Cholesky
+    factor of Sigma_p(k+1) kept from the forward pass (one triangular solve per step backwards).
 
     Parameters
     ----------
@@ -182,6 +248,9 @@ def smoother_pass(x0, P0, a, c, s, Z, anchors, lin, t_rows, t_cols, t_vals, Q_fi
         Out: the smoothed means (the next iterate).
     xK : (n,), PK : (n, n)
         Out: the filtered posterior at the last step K (= the smoothed one there).
+    xf, xp : (>= K + 1, n), Pf : (>= K + 1, n, n), Lp : (>= K, n, n)
+        Workspace: filtered and predicted means, filtered covariances, Cholesky factors of the
+        predicted ones (allocated once per call of the smoother, reused by its passes).
 
     Returns
     -------
@@ -192,9 +261,6 @@ def smoother_pass(x0, P0, a, c, s, Z, anchors, lin, t_rows, t_cols, t_vals, Q_fi
     K = Z.shape[0] - 1
     n = x0.shape[0]
     p = Z.shape[1]
-    xf = np.empty((K + 1, n))
-    xp = np.empty((K + 1, n))
-    Ct = np.empty((max(K, 1), n, n))
     x = x0.copy()
     P = P0.copy()
     h = np.empty(p)
@@ -202,37 +268,50 @@ def smoother_pass(x0, P0, a, c, s, Z, anchors, lin, t_rows, t_cols, t_vals, Q_fi
     A = np.empty((n, n))
     Pp = np.empty((n, n))
     xpk = np.empty(n)
+    PHt = np.empty((n, p))
+    S = np.empty((p, p))
+    Ls = np.empty((p, p))
+    Kg = np.empty((n, p))
+    col = np.empty(p)
+    sol = np.empty(p)
     for k in range(K + 1):
         if k > 0:
             _predict(x, P, a[k - 1], c[k - 1], s[k - 1], t_rows, t_cols, t_vals, Q_fixed, pv, T, q_a, q_theta,
                      xpk, A, Pp)
-            for i in range(n):
-                if not Pp[i, i] > 0.0:
-                    return False
-            Ct[k - 1] = np.linalg.solve(Pp, A)  # Sigma_p^-1 F Sigma_f = C^T (both symmetric)
+            if not _cholesky(Pp, Lp[k - 1]):
+                return False
             for i in range(n):
                 x[i] = xpk[i]
                 xp[k, i] = xpk[i]
                 for j in range(n):
                     P[i, j] = Pp[i, j]
         _linearise(lin[k], anchors[k], n_sops, h, H)
-        if not _update(x, P, Z[k], h, H, lin[k], R):
+        if not _update(x, P, Z[k], h, H, lin[k], R, PHt, S, Ls, Kg, col, sol):
             return False
         for i in range(n):
             xf[k, i] = x[i]
+            for j in range(n):
+                Pf[k, i, j] = P[i, j]
     for i in range(n):
         xs[K, i] = xf[K, i]
         xK[i] = xf[K, i]
         for j in range(n):
             PK[i, j] = P[i, j]
     d = np.empty(n)
+    y = np.empty(n)
+    npair = t_rows.shape[0]
     for k in range(K - 1, -1, -1):
         for i in range(n):
             d[i] = xs[k + 1, i] - xp[k + 1, i]
+        _cho_solve(Lp[k], d, y)  # y = Sigma_p(k+1)^-1 d
+        for i in range(n):
+            d[i] = y[i]
+        for q in range(npair):  # d = F^T y, F = I + sum v e_r e_c^T
+            d[t_cols[q]] += t_vals[q] * y[t_rows[q]]
         for i in range(n):
             acc = xf[k, i]
             for j in range(n):
-                acc += Ct[k, j, i] * d[j]
+                acc += Pf[k, i, j] * d[j]
             xs[k, i] = acc
     finite = True
     for k in range(K + 1):
@@ -244,7 +323,7 @@ def smoother_pass(x0, P0, a, c, s, Z, anchors, lin, t_rows, t_cols, t_vals, Q_fi
     return finite
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FAST)
 def batch_cost(X, x0, P0inv, a, c, s, Z, anchors, Rinv, W_clock, Minv, t_rows, t_cols, t_vals, T, q_a, q_theta,
                n_sops):
     """The batch MAP objective (negative log-posterior, times 2) of a trajectory X (K + 1, n).

@@ -121,6 +121,8 @@ class SmootherOutcome:
         the filter's belief is kept.
     costs : list of float
         The batch MAP objective of each accepted iterate (non-increasing).
+    moves : list of float
+        The largest position change (m) each pass proposed.
     seconds : float
         Wall time of the call.
     """
@@ -131,6 +133,7 @@ class SmootherOutcome:
     converged: bool
     fell_back: bool
     costs: list[float]
+    moves: list[float]
     seconds: float
 
 
@@ -157,14 +160,20 @@ def model_arrays(model: SystemModel, R: np.ndarray) -> _ModelArrays:
     return _ModelArrays(model, np.asarray(R, dtype=float))
 
 
-def _pass(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, lin: np.ndarray):
+def _workspace(k: int, n: int) -> tuple[np.ndarray, ...]:
+    """Buffers of :func:`~momp_opt.estimation._smoother_kernels.smoother_pass` for a history of k steps."""
+    return np.empty((k + 1, n)), np.empty((k + 1, n)), np.empty((k + 1, n, n)), np.empty((max(k, 1), n, n))
+
+
+def _pass(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, lin: np.ndarray, work=None):
     n = lin.shape[1]
     xs = np.empty_like(lin)
     xK = np.empty(n)
     PK = np.empty((n, n))
+    work = _workspace(k, n) if work is None else work
     ok = smoother_pass(hist.prior_mean[i], hist.prior_cov[i], hist.a[i, :k], hist.cos_t[i, :k], hist.sin_t[i, :k],
                        hist.z[i, : k + 1], hist.anchor[i, : k + 1], lin, arr.t_rows, arr.t_cols, arr.t_vals,
-                       arr.Q_fixed, arr.pv, arr.T, arr.q_a, arr.q_theta, arr.R, arr.n_sops, xs, xK, PK)
+                       arr.Q_fixed, arr.pv, arr.T, arr.q_a, arr.q_theta, arr.R, arr.n_sops, xs, xK, PK, *work)
     return ok, xs, xK, PK
 
 
@@ -216,11 +225,13 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     pos = arr.positions
     cost = math.inf
     costs: list[float] = []
+    moves: list[float] = []
     mean = cov = None
     converged = False
     passes = 0
+    work = _workspace(k, X.shape[1])
     while passes < settings.max_iterations:
-        ok, Xn, xK, PK = _pass(arr, hist, i, k, X)
+        ok, Xn, xK, PK = _pass(arr, hist, i, k, X, work)
         passes += 1
         if not ok:
             break
@@ -228,6 +239,7 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
         if not math.isfinite(Jn):
             break
         step = float(np.max(np.abs(Xn[:, pos] - X[:, pos])))
+        moves.append(step)
         if Jn <= cost * (1.0 + 1e-12) or not costs:
             X, cost, mean, cov = Xn, Jn, xK, PK
             costs.append(Jn)
@@ -252,7 +264,7 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     fell_back = mean is None and not costs
     if mean is None:
         if costs:  # the last accepted iterate came from the line search: one more pass gives its posterior
-            ok, _, xK, PK = _pass(arr, hist, i, k, X)
+            ok, _, xK, PK = _pass(arr, hist, i, k, X, work)
             passes += 1
             mean, cov = (X[-1].copy(), PK) if ok else (None, None)
         if mean is None:
@@ -262,7 +274,7 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     if not fell_back:
         hist.lin[i, : k + 1] = X
     return SmootherOutcome(np.array(mean, dtype=float), np.array(cov, dtype=float), passes, converged, fell_back,
-                           costs, time.perf_counter() - started)
+                           costs, moves, time.perf_counter() - started)
 
 
 @dataclass

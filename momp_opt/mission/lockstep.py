@@ -69,8 +69,9 @@ SOLVER = "grid"
 
 
 #: Estimators the lockstep engine stacks: the paper's EKF, its first-estimates variant, the
-#: Gaussian second-order EKF, and the Gaussian-sum EKF with its components as one more stacked axis.
-ESTIMATORS = ("ekf", "ekf2", "fej-ekf", "gsf")
+#: Gaussian second-order EKF, the Gaussian-sum EKF with its components as one more stacked axis, and
+#: ``ieks``, the EKF that re-linearises its history (mission by mission, at the steps each one chooses).
+ESTIMATORS = ("ekf", "ekf2", "fej-ekf", "gsf", "ieks")
 
 
 def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool:
@@ -89,7 +90,7 @@ def supports(scenario: Scenario, solver: str = "grid", horizon: int = 1) -> bool
     return (
         solver == SOLVER
         and horizon == 1
-        and (est.kind in ("ekf", "ekf2", "fej-ekf")
+        and (est.kind in ("ekf", "ekf2", "fej-ekf", "ieks")
              or (est.kind == "gsf" and est.gsf.jacobians == "latest" and not est.gsf.adaptive_split))
         and getattr(planner, "move_block", 1) == 1
         and planner.infeasible_policy == "brake"
@@ -212,6 +213,66 @@ class _EKFBank:
             self.first = sop_positions_of(self.mean, self.model.n_sops)
         elif self.first is not None and keep is not None:
             self.first = self.first[keep]
+
+
+class _SmootherBank(_EKFBank):
+    """B stacked ``ieks`` beliefs: the paper's EKF that keeps each mission's history and re-linearises it.
+
+    Prediction and update are :class:`_EKFBank`'s; each mission's history lives in one row of a
+    :class:`~momp_opt.estimation.smoother.MissionHistory` (indexed by the mission, not by the row, so
+    missions that finish drop out without a copy) and its :class:`~momp_opt.estimation.smoother.SmootherSchedule`
+    says when :meth:`relinearise` runs :func:`~momp_opt.estimation.smoother.relinearise`, mission
+    by mission, exactly as :class:`~momp_opt.estimation.smoother.IteratedSmootherEKF` does in
+    run_mission.
+    """
+
+    def __init__(self, model: SystemModel, R: np.ndarray, priors: list, settings, n_steps: int):
+        from momp_opt.estimation.smoother import MissionHistory, SmootherSchedule, model_arrays
+
+        super().__init__(model, R, priors)
+        self.settings = settings
+        self.arrays = model_arrays(model, R)
+        self.rows = np.arange(len(priors))  # the mission index of each row
+        self.history = MissionHistory(len(priors), n_steps, model.dim, R.shape[0])
+        self.history.record_prior(self.rows, self.mean, self.cov)
+        self.schedules = [SmootherSchedule(settings, model.T) for _ in priors]
+        self.k = -1
+
+    def keep(self, keep: np.ndarray) -> None:
+        super().keep(keep)
+        self.rows = self.rows[keep]
+
+    def predict(self, a, cos_t, sin_t) -> None:
+        self.history.record_input(self.rows, self.k, a, cos_t, sin_t)
+        super().predict(a, cos_t, sin_t)
+
+    def update(self, z, anchor):
+        self.pending_data = (z, anchor)
+        return super().update(z, anchor)
+
+    def commit(self, keep: np.ndarray | None) -> None:
+        z, anchor = self.pending_data
+        rows = self.rows if keep is None else self.rows[keep]
+        super().commit(keep)
+        self.k += 1
+        self.rows = rows
+        self.history.record_update(rows, self.k, z if keep is None else z[keep],
+                                   anchor if keep is None else anchor[keep], self.mean)
+
+    def schedule(self, r: int):
+        return self.schedules[self.rows[r]]
+
+    def relinearise(self, r: int) -> None:
+        """Re-linearise row r's history up to the current step; the row continues from the result."""
+        from momp_opt.estimation.smoother import relinearise
+
+        i = int(self.rows[r])
+        out = relinearise(self.arrays, self.history, i, self.k, self.settings, self.mean[r], self.cov[r])
+        self.schedules[i].note(self.k, out)
+        self.mean[r], self.cov[r] = out.mean, out.cov
+
+    def report(self, i: int) -> dict:
+        return self.schedules[i].report()
 
 
 class _GSFBank:
@@ -371,9 +432,13 @@ def run_lockstep(
     X = np.tile(initial_truth(sc), (n_total, 1))
     anchor = np.tile(np.asarray(sc.anchor.state, dtype=float), (n_total, 1))
     beliefs = [initial_belief(sc, nz) for nz in noises]
-    bank = (_GSFBank(model, R, beliefs, sc.estimator.gsf) if sc.estimator.kind == "gsf"
-            else _EKFBank(model, R, beliefs, fej=sc.estimator.kind == "fej-ekf",
-                          second_order=sc.estimator.kind == "ekf2"))
+    if sc.estimator.kind == "gsf":
+        bank = _GSFBank(model, R, beliefs, sc.estimator.gsf)
+    elif sc.estimator.kind == "ieks":
+        bank = _SmootherBank(model, R, beliefs, sc.estimator.smoother, K)
+    else:
+        bank = _EKFBank(model, R, beliefs, fej=sc.estimator.kind == "fej-ekf", second_order=sc.estimator.kind == "ekf2")
+    smoothing = isinstance(bank, _SmootherBank)
     z = truth.measure_stacked(X, anchor, measurement[:, 0])
     nis, failed = bank.update(z, anchor)
     if failed.any():  # run_mission lets this first update raise; so does the lockstep path
@@ -391,6 +456,11 @@ def run_lockstep(
     def finish(rows: np.ndarray, status: str, k: int) -> None:
         for r in rows:
             i = int(ids[r])
+            if smoothing and status != STATUS_DIVERGED and sc.estimator.smoother.at_end and not bank.schedule(r).fresh(k):
+                bank.relinearise(r)  # run_mission's final re-linearisation: d* of the re-linearised belief
+                err = X[r] - bank.mean[r]
+                nees_full[i, k] = nees_stacked(err[None], bank.cov[r][None])[0]
+                nees_pos[i, k] = nees_stacked(err[None, POS], bank.cov[r][None, POS, POS])[0]
             finish_args[i] = (status, k, X[r].copy(), bank.mean[r].copy(), bank.cov[r].copy(),
                               bank.final_components(r))
 
@@ -403,27 +473,42 @@ def run_lockstep(
             finish(np.flatnonzero(~ok), STATUS_DIVERGED, k)
         keep = ok.copy()
         rows = np.flatnonzero(ok)
+        w1 = np.zeros(ids.size)
+        w2 = np.zeros(ids.size)
+        v_limit = np.zeros(ids.size)
+        indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
+
+        def test(r: int, indicators: np.ndarray):
+            strat = strategies[missions[ids[r]][0]]
+            r_hat = bank.mean[r, POS]
+            if type(strat).indicator_value is not Strategy.indicator_value:  # a plugin's own (48)
+                return stop_test(strat, r_hat, bank.cov[r, POS, POS], bank.components(r))
+            ind = float(indicators[r])
+            # Strategy.stop reads a mixture's components only where (48) holds.
+            lazy = ind > 0.0 and type(strat).stop is Strategy.stop
+            return stop_test(strat, r_hat, bank.cov[r, POS, POS], None if lazy else bank.components(r), ind)
+
+        tests = {int(r): test(r, indicators) for r in rows}
+        if smoothing:  # re-linearise where each mission's schedule says (run_mission's order), then test again
+            due = [r for r in tests if bank.schedule(r).due(k, *tests[r])]
+            for r in due:
+                bank.relinearise(r)
+            if due:
+                indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
+                for r in due:
+                    tests[r] = test(r, indicators)
+        mean, cov = bank.mean, bank.cov
         if rows.size:
             err = X[rows] - mean[rows]
             nees_full[ids[rows], k] = nees_stacked(err, cov[rows])
             nees_pos[ids[rows], k] = nees_stacked(err[:, POS], cov[rows][:, POS, POS])
             nis_series[ids[rows], k] = nis[rows]
             comp_series[ids[rows], k] = bank.live_counts()[rows]
-        w1 = np.zeros(ids.size)
-        w2 = np.zeros(ids.size)
-        v_limit = np.zeros(ids.size)
-        indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
         for r in rows:
             strat = strategies[missions[ids[r]][0]]
             r_hat = mean[r, POS]
-            if type(strat).indicator_value is not Strategy.indicator_value:  # a plugin's own (48)
-                ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], bank.components(r))
-            else:
-                ind = float(indicators[r])
-                # Strategy.stop reads a mixture's components only where (48) holds.
-                lazy = ind > 0.0 and type(strat).stop is Strategy.stop
-                ind, decision = stop_test(strat, r_hat, cov[r, POS, POS], None if lazy else bank.components(r), ind)
-            if rules[ids[r]].declare(k, decision):
+            ind, decision = tests[int(r)]
+            if rules[ids[r]].declare(k, decision) and (not smoothing or bank.schedule(r).allows(k, decision)):
                 keep[r] = False
                 finish(np.array([r]), STATUS_DECLARED, k)
                 continue
@@ -464,5 +549,6 @@ def run_lockstep(
             sc, strategy, seed, planner.name, status, k_i, x_i, m_i, c_i, int(infeasible[i]), 0,
             wall * (k_i + 1) / total_updates, nees_pos[i], nees_full[i], nis_series[i],
             final_components=comps, components_series=comp_series[i],
+            estimator=bank.report(i) if smoothing else None,
         )
     return results  # type: ignore[return-value]
