@@ -34,7 +34,7 @@ from momp_opt.mission.lockstep import run_lockstep, supports
 from momp_opt.study.spec import single_cell_sweep
 from momp_opt.study.units import make_units
 
-ESTIMATORS = ("ekf", "gsf", "oracle-ekf")
+ESTIMATORS = ("ekf", "gsf", "ieks", "oracle-ekf")
 SETS = ["scenario.timeout=4", "mission.waypoint=[30.0, 20.0]", "mission.d=100.0", "planner.n_accel=5",
         "planner.n_heading=16"]
 SEED, RUNS = 2, 3
@@ -44,6 +44,8 @@ TIMING_FIELDS = {
     "wall_time": "the mission's measured wall time (in a lockstep batch, its share of the batch's)",
     "finished_at": "the clock time at which the row was stored",
     "replan_median_ms": "the median measured planning time per replan",
+    "smoother_median_ms": "the median measured time of the re-linearising smoother's calls",
+    "smoother_max_ms": "the longest measured call of the re-linearising smoother",
 }
 #: summary.json's timing: the Monte Carlo's wall time.
 SUMMARY_TIMING = {"wall_time_s": "the Monte Carlo's measured wall time"}
@@ -163,5 +165,10 @@ def test_every_result_field_is_a_function_of_the_mission_alone(estimator):
     fields = [f for f in next(iter(ref.values())).__dataclass_fields__ if f not in TIMING_FIELDS]
     for batch in (missions, missions[::-1], missions[1::2], missions[::2]):
         for m, res in zip(batch, run_lockstep(sc, batch), strict=True):
-            differ = [f for f in fields if not same_bits(getattr(res, f), getattr(ref[m], f))]
+            differ = [f for f in fields if not same_bits(_untimed(getattr(res, f)), _untimed(getattr(ref[m], f)))]
             assert not differ, f"{estimator} {m} in a batch of {len(batch)}: {differ}"
+
+
+def _untimed(value):
+    """A report dict without its timing keys (:data:`TIMING_FIELDS`); any other value as it is."""
+    return {k: v for k, v in value.items() if k not in TIMING_FIELDS} if isinstance(value, dict) else value

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
@@ -37,9 +37,6 @@ from momp_opt.config import SmootherSettings
 from momp_opt.estimation._smoother_kernels import batch_cost, smoother_pass
 from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian
 from momp_opt.models import SOP_DIM, UAV_DIM, SystemModel, transition_pairs
-
-if TYPE_CHECKING:
-    from momp_opt.strategies import StopDecision
 
 
 def position_indices(n_sops: int) -> np.ndarray:
@@ -137,6 +134,13 @@ class SmootherOutcome:
     seconds: float
 
 
+class StopTest(Protocol):
+    """What :class:`SmootherSchedule` reads of a stopping test (a :class:`momp_opt.strategies.StopDecision`)."""
+
+    done: bool
+    bound: float
+
+
 class _ModelArrays:
     """The model's constants in the layout of the compiled passes (built once per model and R)."""
 
@@ -151,7 +155,8 @@ class _ModelArrays:
         self.W_clock = np.linalg.pinv(self.Q_fixed)
         self.R = np.ascontiguousarray(R, dtype=float)
         self.Rinv = np.linalg.inv(self.R)
-        self.T, self.q_a, self.q_theta, self.n_sops = float(model.T), float(model.q_a), float(model.q_theta), model.n_sops
+        self.T, self.q_a, self.q_theta = float(model.T), float(model.q_a), float(model.q_theta)
+        self.n_sops = model.n_sops
         self.positions = position_indices(model.n_sops)
 
 
@@ -308,7 +313,7 @@ class SmootherSchedule:
     def _steps(self, seconds: float) -> int:
         return max(1, int(round(seconds / self.T)))
 
-    def due(self, k: int, indicator: float, decision: StopDecision) -> bool:
+    def due(self, k: int, indicator: float, decision: StopTest) -> bool:
         """Whether step k re-linearises, given the filter's stopping test there."""
         s = self.settings
         since = k - self.last_call
@@ -320,7 +325,7 @@ class SmootherSchedule:
             return bool(decision.done) and math.isfinite(decision.bound)
         return indicator <= 0.0
 
-    def allows(self, k: int, decision: StopDecision) -> bool:
+    def allows(self, k: int, decision: StopTest) -> bool:
         """Whether a declaration at step k may stand (always, where no certificate was evaluated)."""
         return not math.isfinite(decision.bound) or self.fresh_step == k
 

@@ -456,7 +456,8 @@ def run_lockstep(
     def finish(rows: np.ndarray, status: str, k: int) -> None:
         for r in rows:
             i = int(ids[r])
-            if smoothing and status != STATUS_DIVERGED and sc.estimator.smoother.at_end and not bank.schedule(r).fresh(k):
+            at_end = smoothing and sc.estimator.smoother.at_end
+            if at_end and status != STATUS_DIVERGED and not bank.schedule(r).fresh(k):
                 bank.relinearise(r)  # run_mission's final re-linearisation: d* of the re-linearised belief
                 err = X[r] - bank.mean[r]
                 nees_full[i, k] = nees_stacked(err[None], bank.cov[r][None])[0]
@@ -478,7 +479,7 @@ def run_lockstep(
         v_limit = np.zeros(ids.size)
         indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
 
-        def test(r: int, indicators: np.ndarray):
+        def test(r: int, indicators: np.ndarray, ids: np.ndarray = ids):
             strat = strategies[missions[ids[r]][0]]
             r_hat = bank.mean[r, POS]
             if type(strat).indicator_value is not Strategy.indicator_value:  # a plugin's own (48)

@@ -48,6 +48,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 STUDIES: dict[str, str] = {
     "estimator-consistency": "momp_opt.studies.estimator_consistency",
     "certificate": "momp_opt.studies.certificate",
+    "honesty": "momp_opt.studies.honesty",
     "solver-comparison": "momp_opt.studies.solver_comparison",
     "horizon-length": "momp_opt.studies.horizon_length",
     "horizon-v2": "momp_opt.studies.horizon_v2",
