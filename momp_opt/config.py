@@ -32,7 +32,7 @@ ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "rbpf"
 #: Sub-tables of ``[estimator]``: one settings table per estimator that has its own settings.
 ESTIMATOR_SUBTABLES = ("gsf", "rbpf", "smoother")
 #: What makes the re-linearising smoother run (``estimator.smoother.trigger``).
-SMOOTHER_TRIGGERS = ("certificate", "indicator")
+SMOOTHER_TRIGGERS = ("certificate", "switch", "indicator")
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
 STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
@@ -585,10 +585,13 @@ class SmootherSettings:
     Attributes
     ----------
     trigger : str
-        ``"certificate"`` (default): re-linearise when the strategy's certificate (42) would declare
-        on the filter's belief; a declaration then stands only if the certificate still holds on
-        the converged re-linearised posterior of that step. ``"indicator"``: whenever the necessary
-        condition (48) holds (and the same veto).
+        ``"certificate"``: re-linearise when the strategy's certificate (42) would declare on the
+        filter's belief; a declaration then stands only if the certificate still holds on the
+        converged re-linearised posterior of that step. ``"switch"`` (default): that, and when the
+        necessary condition (48) starts to hold on the filter's belief (where adaptive MOMP's
+        weights (53) switch from information to the waypoint), so the planner does not head for the
+        waypoint on an over-confident belief. ``"indicator"``: whenever (48) holds. Chosen on
+        calibration seeds 2000-2199 (docs/results/smoother.md).
     min_interval : float
         At most one triggered call per this much mission time, s (> 0); between calls the trigger
         vetoes the declaration.
@@ -605,7 +608,7 @@ class SmootherSettings:
         history by more than this, m (> 0).
     """
 
-    trigger: str = "certificate"
+    trigger: str = "switch"
     min_interval: float = 1.0
     interval: float = 0.0
     at_end: bool = True

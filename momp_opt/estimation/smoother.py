@@ -288,8 +288,9 @@ class SmootherSchedule:
 
     ``due`` says whether step k calls the smoother: on a schedule (every ``settings.interval`` s of
     mission time), and when the trigger fires (``"certificate"``: the strategy's certificate (42)
-    would declare on the filter's belief; ``"indicator"``: the necessary condition (48) holds), at
-    most once per ``settings.min_interval`` s. ``allows`` vetoes a certificate's declaration unless
+    would declare on the filter's belief; ``"switch"``: that, or the necessary condition (48) starts
+    to hold, where adaptive MOMP's weights (53) switch to the waypoint; ``"indicator"``: (48)
+    holds), at most once per ``settings.min_interval`` s. ``allows`` vetoes a certificate's declaration unless
     the belief was re-linearised, to convergence, at that very step: every declaration is made on a
     re-linearised posterior.
 
@@ -304,6 +305,7 @@ class SmootherSchedule:
     T: float
     last_call: int = -(10**9)
     fresh_step: int = -1
+    held: bool = False
     calls: int = 0
     iterations: int = 0
     unconverged: int = 0
@@ -314,16 +316,21 @@ class SmootherSchedule:
         return max(1, int(round(seconds / self.T)))
 
     def due(self, k: int, indicator: float, decision: StopTest) -> bool:
-        """Whether step k re-linearises, given the filter's stopping test there."""
+        """Whether step k re-linearises, given the filter's stopping test there (called once per step)."""
         s = self.settings
         since = k - self.last_call
+        holds, onset = indicator <= 0.0, indicator <= 0.0 and not self.held
+        self.held = holds
         if s.interval > 0.0 and k > 0 and since >= self._steps(s.interval):
             return True
         if since < self._steps(s.min_interval):
             return False
+        certifies = bool(decision.done) and math.isfinite(decision.bound)
         if s.trigger == "certificate":
-            return bool(decision.done) and math.isfinite(decision.bound)
-        return indicator <= 0.0
+            return certifies
+        if s.trigger == "switch":
+            return certifies or onset
+        return holds
 
     def allows(self, k: int, decision: StopTest) -> bool:
         """Whether a declaration at step k may stand (always, where no certificate was evaluated)."""
