@@ -636,11 +636,19 @@ class StoppingSettings:
         Window of ``"confirm"``, in steps (>= 1; 1 is the paper's rule).
     spending_interval : int
         Steps between test epochs of ``"spending"`` (>= 1).
+    level : float
+        With ``"paper"`` or ``"confirm"``: the level alpha' <= ``mission.alpha`` at which the
+        certificate (42) is tested (0: ``mission.alpha``, the paper). ``mission.alpha`` stays the
+        promise: the certified radius d* and the declared precision are judged against it. A level
+        below alpha is a calibrated stopping rule (``momp study honesty --calibrate`` picks the
+        largest alpha' whose upper confidence bound on the wrong-declaration share is <= alpha on
+        calibration seeds, Learn-then-Test), to be evaluated on other seeds.
     """
 
     rule: str = "paper"
     confirm_steps: int = 20
     spending_interval: int = 50
+    level: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -792,7 +800,7 @@ class Scenario:
     def with_stopping(self, **changes: Any) -> Scenario:
         """Return a copy with some ``[stopping]`` settings replaced (validated)."""
         raw = {**dataclasses.asdict(self.stopping), **changes}
-        return self.replace(stopping=_parse_stopping(raw, "stopping"))
+        return self.replace(stopping=_parse_stopping(raw, "stopping", self.alpha))
 
     def with_estimator(self, **changes: Any) -> Scenario:
         """Return a copy with some estimator settings replaced (validated).
@@ -1238,10 +1246,17 @@ def _settings_table(table: Any, cls: type, path: str) -> Any:
     return cls()
 
 
-def _parse_stopping(table: Any, path: str) -> StoppingSettings:
-    """``[stopping]``: :class:`StoppingSettings`, every field checked, errors naming ``stopping.<field>``."""
+def _parse_stopping(table: Any, path: str, alpha: float | None = None) -> StoppingSettings:
+    """``[stopping]``: :class:`StoppingSettings`, every field checked, errors naming ``stopping.<field>``.
+
+    ``alpha`` (``mission.alpha``, when known) bounds ``level``.
+    """
     d = _settings_table(table, StoppingSettings, path)
+    level = _real(_take(table, "level", path, d.level), f"{path}.level", nonnegative=True)
+    if level >= 1.0 or (alpha is not None and level > alpha):
+        raise ConfigError(f"{path}.level", "must be in [0, mission.alpha] (0: mission.alpha)", level)
     return StoppingSettings(
+        level=level,
         rule=_choice(_take(table, "rule", path, d.rule), f"{path}.rule", STOP_RULES),
         confirm_steps=_integer(_take(table, "confirm_steps", path, d.confirm_steps), f"{path}.confirm_steps", 1),
         spending_interval=_integer(_take(table, "spending_interval", path, d.spending_interval),
@@ -1451,7 +1466,7 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
         pv_noise_model=pv_model,
         planner=_parse_planner(raw.get("planner", {}), "planner"),
         estimator=_parse_estimator(raw.get("estimator", {}), "estimator"),
-        stopping=_parse_stopping(raw.get("stopping", {}), "stopping"),
+        stopping=_parse_stopping(raw.get("stopping", {}), "stopping", alpha),
         source=source,
     )
 

@@ -43,7 +43,7 @@ from momp_opt import criteria
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.estimation.mixture import GaussianMixture
-from momp_opt.mission.step import next_anchor_state
+from momp_opt.mission.step import certificate_level, next_anchor_state
 from momp_opt.mission.truth import MissionNoise, TruthSimulator
 from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
@@ -516,7 +516,7 @@ def _stops(strat: Strategy, M: np.ndarray, P: np.ndarray, sc: Scenario) -> np.nd
         bound = np.asarray(criteria.stopping_bound(r_hat[rows], S[rows], sc.waypoint, sc.d))
         if kappa != 1.0:
             bound = np.maximum(bound, criteria.stopping_bound(r_hat[rows], kappa * S[rows], sc.waypoint, sc.d))
-        out[rows] = bound <= sc.alpha
+        out[rows] = bound <= certificate_level(sc)
     return out
 
 

@@ -81,6 +81,12 @@ def stop_test(
     return indicator, strategy.stop(r_hat, Sigma_r, indicator, components=components)
 
 
+def certificate_level(scenario) -> float:
+    """The level the certificate (42) is tested at: ``stopping.level``, or ``mission.alpha`` when 0."""
+    level = scenario.stopping.level
+    return level if 0.0 < level < scenario.alpha else scenario.alpha
+
+
 def planning_terms(strategy: Strategy, r_hat: np.ndarray, indicator: float) -> tuple[float, float, float]:
     """Weights and speed limit of the planning problem of a step that did not stop.
 
@@ -109,7 +115,8 @@ class StoppingRule:
     One object per mission (it remembers how many steps in a row the certificate has held).
     :meth:`declare` turns the strategy's test of a step (:func:`stop_test`) into the decision.
 
-    - ``paper``: declare when the certificate holds (Section IV-E): ``decision.done``.
+    - ``paper``: declare when the certificate holds (Section IV-E): ``decision.done`` (with
+      ``stopping.level`` alpha' < alpha, also its bound <= alpha').
     - ``confirm``: declare when it has held at each of the last ``confirm_steps`` steps.
     - ``spending``: test only at the epochs k = 0, I, 2I, ... (I = ``spending_interval``) and at
       each against alpha / J, J = floor(K / I) + 1 the number of epochs up to the timeout step K:
@@ -134,19 +141,26 @@ class StoppingRule:
         self.alpha = alpha
         self.epochs = n_steps // settings.spending_interval + 1
         self.streak = 0
+        self.test_level = settings.level if 0.0 < settings.level < alpha else alpha
 
     @property
     def level(self) -> float:
-        """The per-test level of ``spending``, alpha / J (alpha for the other rules)."""
-        return self.alpha / self.epochs if self.settings.rule == "spending" else self.alpha
+        """The per-test level: alpha / J of ``spending``, else ``stopping.level`` (alpha when 0)."""
+        return self.alpha / self.epochs if self.settings.rule == "spending" else self.test_level
+
+    def passes(self, decision: StopDecision) -> bool:
+        """The strategy's test at ``stopping.level``: ``decision.done``, and its certificate <= the level."""
+        if self.test_level == self.alpha or math.isnan(decision.bound):
+            return decision.done
+        return decision.done and decision.bound <= self.test_level
 
     def declare(self, k: int, decision: StopDecision) -> bool:
         """Whether the mission declares at step k, given its test ``decision`` there."""
         rule = self.settings.rule
         if rule == "paper":
-            return decision.done
+            return self.passes(decision)
         if rule == "confirm":
-            self.streak = self.streak + 1 if decision.done else 0
+            self.streak = self.streak + 1 if self.passes(decision) else 0
             return self.streak >= self.settings.confirm_steps
         if math.isnan(decision.bound):  # no certificate evaluated: (48) failed, or naive's radius test
             return decision.done

@@ -19,13 +19,22 @@ and a verdict in words: **keeps its promise** when the lower bound on precision 
 **breaks it** when the upper bound is below, otherwise **not decided** on these seeds (more seeds are
 needed). The verdict reads the declared precision; d* coverage is stated beside it.
 
+With ``--calibrate L1,L2,...`` it also flies the estimator with the certificate tested at each level
+alpha' (``stopping.level``) and picks a calibrated stopping level (Learn-then-Test, Angelopoulos et
+al. 2021): going up from the smallest level, each is accepted while the one-sided 95 % Clopper-Pearson
+upper bound on its wrong-declaration share (wrong declarations over declarations, per strategy,
+the largest over the strategies) is at most alpha; the calibrated level is the largest accepted
+(fixed-sequence testing, so the family of tests keeps its 95 %). It is fitted on these seeds:
+evaluate it on others (``--set stopping.level=VALUE``).
+
 Each variant is written to ``OUT/<label>/`` (``momp study certificate``'s layout) and reused on a
 rerun with the same settings.
 
 Usage::
 
     momp study honesty CONFIG [--estimator ieks] [--solver grid] [--runs 200] [--seed 10000]
-        [--strategies adaptive] [--set TABLE.FIELD=VALUE ...] [--jobs J] [--out results/honesty]
+        [--strategies adaptive] [--set TABLE.FIELD=VALUE ...] [--calibrate 0.05,0.04,0.03,0.02]
+        [--jobs J] [--out results/honesty]
 """
 
 from __future__ import annotations
@@ -97,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="TABLE.FIELD=VALUE",
                    help="override a scenario field for both variants (repeatable)")
     p.add_argument("--no-oracle", action="store_true", help="fly the estimator alone (no paired oracle)")
+    p.add_argument("--calibrate", default="", metavar="LEVELS",
+                   help="comma-separated stopping levels alpha' <= alpha to calibrate (Learn-then-Test)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--out", default="results/honesty", help="results directory (one folder per variant)")
     args = p.parse_args(argv)
@@ -113,6 +124,10 @@ def main(argv: list[str] | None = None) -> int:
         kinds = [args.estimator] + ([] if args.no_oracle or args.estimator == ORACLE else [ORACLE])
         variants = [(k, [*args.assignments, f"estimator.kind={k}"]) for k in kinds]
         scenarios = [load_scenario_with(args.config, a) for _, a in variants]
+        levels = _levels(args.calibrate, scenarios[0].alpha)
+        calibration = [(f"{args.estimator}@{lv:g}", [*args.assignments, f"estimator.kind={args.estimator}",
+                                                     f"stopping.level={lv!r}"]) for lv in levels]
+        calibration_scenarios = [load_scenario_with(args.config, a) for _, a in calibration]
         unknown = [s for s in strategies if s not in STRATEGIES]
         if unknown or not strategies:
             raise ConfigError("--strategies", "unknown strategy", ",".join(unknown) or args.strategies)
@@ -159,12 +174,52 @@ def main(argv: list[str] | None = None) -> int:
     for r in table:
         lines.append(f"- `{r['label']}`, {LABELS.get(r['strategy'], r['strategy'])}: the certificate "
                      f"{WORDS[r['verdict']]}; d* covers the truth in {_pct(r['d_star_coverage'])} of the missions.")
+    chosen = None
+    if levels:
+        lines += ["", f"Calibrated stopping level (Learn-then-Test, fixed sequence from the smallest level; "
+                      f"accepted while the 95 % upper bound on the wrong-declaration share is <= alpha = {alpha:g}):",
+                  "", "| stopping.level | strategy | declared | wrong | upper 95 % bound | accepted |",
+                  "|---|---|---|---|---|---|"]
+        going = True
+        for (label, assignments), sc, lv in zip(calibration, calibration_scenarios, levels, strict=True):
+            summary, rows = run_variant(sc, label, assignments, strategies, args.runs, args.seed, args.jobs, out,
+                                        solver=args.solver)
+            uppers = []
+            for st in strategies:
+                mine = [x for x in rows if x["strategy"] == st and x["status"] == "declared"]
+                wrong = sum(str(x["success"]) != "True" for x in mine)
+                upper = 1.0 - clopper_pearson_lower(len(mine) - wrong, len(mine)) if mine else math.nan
+                uppers.append(upper)
+                lines.append(f"| {lv:g} | {LABELS.get(st, st)} | {len(mine)} | {wrong} | {_pct(upper)} | "
+                             f"{'yes' if going and upper <= alpha else 'no'} |")
+            going = going and all(math.isfinite(u) and u <= alpha for u in uppers)
+            if going:
+                chosen = lv
+        lines += ["", "- calibrated level: " + (f"`stopping.level = {chosen:g}`, fitted on seeds {args.seed}-"
+                                                 f"{args.seed + args.runs - 1}: evaluate it on other seeds "
+                                                 f"(`--set stopping.level={chosen:g}`)." if chosen is not None else
+                                                 "none of the levels is accepted on these seeds.")]
     md = "\n".join(lines) + "\n"
     (out / "honesty.md").write_text(md)
     (out / "honesty.json").write_text(dumps_json({"config": args.config, "solver": args.solver, "runs": args.runs,
-                                                  "seed": args.seed, "alpha": alpha, "rows": table}))
+                                                  "seed": args.seed, "alpha": alpha, "rows": table,
+                                                  "calibrated_level": chosen}))
     print(md)
     return 0
+
+
+def _levels(text: str, alpha: float) -> list[float]:
+    """``--calibrate``'s levels, ascending; each in (0, alpha]."""
+    levels = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        try:
+            lv = float(part)
+        except ValueError:
+            raise ConfigError("--calibrate", "must be comma-separated numbers", text) from None
+        if not 0.0 < lv <= alpha:
+            raise ConfigError("--calibrate", f"each level must be in (0, alpha = {alpha:g}]", part)
+        levels.append(lv)
+    return sorted(set(levels))
 
 
 def _pct(x: float) -> str:
