@@ -33,6 +33,8 @@ ESTIMATOR_KINDS = ("ekf", "ekf2", "iekf", "ukf", "ckf", "fej-ekf", "gsf", "rbpf"
 ESTIMATOR_SUBTABLES = ("gsf", "rbpf", "smoother")
 #: What makes the re-linearising smoother run (``estimator.smoother.trigger``).
 SMOOTHER_TRIGGERS = ("certificate", "switch", "indicator")
+#: Second starts of the re-linearising smoother (``estimator.smoother.restart``).
+SMOOTHER_RESTARTS = ("none", "prior-sops")
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
 STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
@@ -606,6 +608,11 @@ class SmootherSettings:
     tolerance : float
         Converged when an accepted Gauss-Newton step moves no UAV or SOP position at any step of the
         history by more than this, m (> 0).
+    restart : str
+        ``"prior-sops"`` (default): each call also runs Gauss-Newton from its result with every
+        unknown SOP's position at its prior mean and keeps the run with the lower batch objective
+        (a local minimum inherited from the first seconds' linearisations has a higher one);
+        ``"none"``: one run.
     """
 
     trigger: str = "switch"
@@ -614,6 +621,7 @@ class SmootherSettings:
     at_end: bool = True
     max_iterations: int = 10
     tolerance: float = 0.05
+    restart: str = "prior-sops"
 
 
 @dataclass(frozen=True)
@@ -1292,6 +1300,7 @@ def _parse_smoother(table: Any, path: str) -> SmootherSettings:
         at_end=_boolean(_take(table, "at_end", path, d.at_end), f"{path}.at_end"),
         max_iterations=iterations,
         tolerance=_real(_take(table, "tolerance", path, d.tolerance), f"{path}.tolerance", positive=True),
+        restart=_choice(_take(table, "restart", path, d.restart), f"{path}.restart", SMOOTHER_RESTARTS),
     )
 
 

@@ -67,7 +67,7 @@ def test_truth_linearised_pass_is_the_oracle(paper_sc, model):
     steps = 80
     hist, X, _ = _fly(paper_sc, model, 3, steps)
     arr = model_arrays(model, np.diag(paper_sc.measurement_variances))
-    settings = SmootherSettings(max_iterations=1)
+    settings = SmootherSettings(max_iterations=1, restart="none")
     out = relinearise(arr, hist, 0, steps, settings, hist.lin[0, steps], np.eye(model.dim), lin=X)
 
     oracle = TruthLinearisedEKF(model, paper_sc.measurement_variances)
@@ -310,9 +310,53 @@ def test_lockstep_equals_run_mission(ieks_sc):
 
 @pytest.mark.parametrize(("field", "value"), [
     ("trigger", "sometimes"), ("min_interval", 0.0), ("interval", -1.0), ("max_iterations", 0),
-    ("tolerance", 0.0), ("at_end", "yes"), ("max_iterations", 10**6), ("window", 3.0),
+    ("tolerance", 0.0), ("at_end", "yes"), ("max_iterations", 10**6), ("window", 3.0), ("restart", "always"),
 ])
 def test_bad_settings_name_the_field(paper_sc, field, value):
     with pytest.raises(ConfigError) as err:
         paper_sc.with_estimator(kind="ieks", smoother={field: value})
     assert f"estimator.smoother.{field}" in str(err.value) or (field == "window" and "window" in str(err.value))
+
+
+def _copy(hist: MissionHistory) -> MissionHistory:
+    out = MissionHistory(1, 1, 1, 1)
+    for name in vars(hist):
+        setattr(out, name, getattr(hist, name).copy())
+    return out
+
+
+def test_restart_from_the_prior_sops_leaves_a_wrong_basin(paper_sc, model, monkeypatch):
+    """Seed 45 of Table II: without the restart, ieks declares 31.8 m off, an SOP 82 m off, on a
+    local minimum of the batch objective; Gauss-Newton from the prior's SOP positions finds the
+    lower one (docs/results/smoother.md section 1)."""
+    import momp_opt.mission.loop as loop
+
+    made = []
+
+    def capture(*args, **kwargs):
+        made.append(make_estimator(*args, **kwargs))
+        return made[-1]
+
+    monkeypatch.setattr(loop, "make_estimator", capture)
+    one = paper_sc.with_estimator(kind="ieks", smoother={"restart": "none"})
+    res = run_mission(one, "adaptive", 45, record=False)
+    assert res.declared and res.final_distance > one.d
+    est = made[-1]
+    k, arr, hist = est.k, est.arrays, est.history
+    X = hist.lin[0, : k + 1].copy()
+    J_one = trajectory_cost(arr, hist, 0, k, X)
+    out = relinearise(arr, hist, 0, k, SmootherSettings(restart="prior-sops"), X[-1], np.eye(model.dim))
+    assert out.restarted and out.converged
+    assert out.costs[-1] < J_one - 50.0  # chi-square units: a decisively better basin
+    assert trajectory_cost(arr, hist, 0, k, hist.lin[0, : k + 1]) == pytest.approx(out.costs[-1], rel=1e-12)
+    # the run kept is the one with the lower objective, whichever it is
+    arr2 = model_arrays(model, np.diag(paper_sc.measurement_variances))
+    for seed in (11, 12, 13):
+        hist2, _, bel = _fly(paper_sc, model, seed, 200)
+        a = relinearise(arr2, _copy(hist2), 0, 200, SmootherSettings(restart="none"), bel.mean, bel.cov)
+        b = relinearise(arr2, _copy(hist2), 0, 200, SmootherSettings(restart="prior-sops"), bel.mean, bel.cov)
+        assert b.iterations > a.iterations
+        if b.restarted:
+            assert b.costs[-1] < a.costs[-1]
+        else:
+            assert np.array_equal(a.mean, b.mean) and a.costs == b.costs

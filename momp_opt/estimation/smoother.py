@@ -122,6 +122,8 @@ class SmootherOutcome:
         The largest position change (m) each pass proposed.
     seconds : float
         Wall time of the call.
+    restarted : bool
+        The restart from the prior's SOP positions found a lower objective and was kept.
     """
 
     mean: np.ndarray
@@ -132,6 +134,7 @@ class SmootherOutcome:
     costs: list[float]
     moves: list[float]
     seconds: float
+    restarted: bool = False
 
 
 class StopTest(Protocol):
@@ -192,41 +195,26 @@ def trajectory_cost(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, X: 
                             arr.t_rows, arr.t_cols, arr.t_vals, arr.T, arr.q_a, arr.q_theta, arr.n_sops))
 
 
-def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, settings: SmootherSettings,
-                filter_mean: np.ndarray, filter_cov: np.ndarray, lin: np.ndarray | None = None) -> SmootherOutcome:
-    """Gauss-Newton over mission i's history up to step k, from its linearisation trajectory.
+@dataclass
+class _Run:
+    """One Gauss-Newton run from one initial trajectory (see :func:`relinearise`)."""
 
-    Iteration j runs :func:`~momp_opt.estimation._smoother_kernels.smoother_pass` linearised at the
-    current iterate X_j and proposes its smoothed means X~. The first proposal is taken (the
-    filter's trajectory, whose SOP positions move from step to step, is not a trajectory of (13));
-    after it a proposal whose batch MAP objective is higher than X_j's is shortened by halving
-    (a backtracking line search, down to 1/16), and the iterations stop when none decreases it. They
-    stop, converged, when an accepted step moves no UAV or SOP position at any step by more than
-    ``settings.tolerance``, or after ``settings.max_iterations`` passes. The posterior at step k is
-    the last pass's: linearised at the accepted iterate.
+    X: np.ndarray
+    mean: np.ndarray | None
+    cov: np.ndarray | None
+    costs: list[float]
+    moves: list[float]
+    passes: int
+    converged: bool
 
-    Parameters
-    ----------
-    arr : the model's constants (:func:`model_arrays`)
-    hist : MissionHistory
-    i : int
-        The mission's row.
-    k : int
-        The last step of the history (the current one).
-    settings : SmootherSettings
-    filter_mean, filter_cov : (n,), (n, n)
-        The filter's belief at step k, kept if the first pass fails.
-    lin : (k + 1, n), optional
-        The initial trajectory; default ``hist.lin[i, :k + 1]``. The accepted iterate is written
-        back into ``hist.lin[i, :k + 1]``.
+    @property
+    def cost(self) -> float:
+        return self.costs[-1] if self.costs and self.mean is not None else math.inf
 
-    Returns
-    -------
-    SmootherOutcome
-    """
-    started = time.perf_counter()
-    X = np.ascontiguousarray(hist.lin[i, : k + 1] if lin is None else lin, dtype=float)
-    P0inv = np.linalg.inv(hist.prior_cov[i])
+
+def _gauss_newton(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, settings: SmootherSettings,
+                  X: np.ndarray, P0inv: np.ndarray, work) -> _Run:
+    """The iterations of :func:`relinearise` from the initial trajectory X; ``mean`` None: no usable pass."""
     pos = arr.positions
     cost = math.inf
     costs: list[float] = []
@@ -234,7 +222,6 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     mean = cov = None
     converged = False
     passes = 0
-    work = _workspace(k, X.shape[1])
     while passes < settings.max_iterations:
         ok, Xn, xK, PK = _pass(arr, hist, i, k, X, work)
         passes += 1
@@ -266,20 +253,79 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
                 break
         else:
             break  # no shorter step decreases the objective: a minimum to the line search's resolution
-    fell_back = mean is None and not costs
-    if mean is None:
-        if costs:  # the last accepted iterate came from the line search: one more pass gives its posterior
-            ok, _, xK, PK = _pass(arr, hist, i, k, X, work)
-            passes += 1
-            mean, cov = (X[-1].copy(), PK) if ok else (None, None)
-        if mean is None:
-            fell_back = True
-            converged = False
-            mean, cov = filter_mean, filter_cov
-    if not fell_back:
-        hist.lin[i, : k + 1] = X
+    if mean is None and costs:  # the last accepted iterate came from the line search: its posterior
+        ok, _, xK, PK = _pass(arr, hist, i, k, X, work)
+        passes += 1
+        mean, cov = (X[-1].copy(), PK) if ok else (None, None)
+        converged = converged and ok
+    return _Run(X, mean, cov, costs, moves, passes, converged and mean is not None)
+
+
+def prior_sop_start(arr: _ModelArrays, hist: MissionHistory, i: int, X: np.ndarray) -> np.ndarray:
+    """A copy of trajectory X with every unknown SOP's position, at every step, at its prior mean."""
+    out = X.copy()
+    for j in range(arr.n_sops):
+        s = UAV_DIM + SOP_DIM * j
+        out[:, s : s + 2] = hist.prior_mean[i, s : s + 2]
+    return out
+
+
+def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, settings: SmootherSettings,
+                filter_mean: np.ndarray, filter_cov: np.ndarray, lin: np.ndarray | None = None) -> SmootherOutcome:
+    """Gauss-Newton over mission i's history up to step k, from its linearisation trajectory.
+
+    Iteration j runs :func:`~momp_opt.estimation._smoother_kernels.smoother_pass` linearised at the
+    current iterate X_j and proposes its smoothed means X~. The first proposal is taken (the
+    filter's trajectory, whose SOP positions move from step to step, is not a trajectory of (13));
+    after it a proposal whose batch MAP objective is higher than X_j's is shortened by halving
+    (a backtracking line search, down to 1/16), and the iterations stop when none decreases it. They
+    stop, converged, when an accepted step moves no UAV or SOP position at any step by more than
+    ``settings.tolerance``, or after ``settings.max_iterations`` passes. The posterior at step k is
+    the last pass's: linearised at the accepted iterate.
+
+    With ``settings.restart = "prior-sops"`` a second run starts from the result with every unknown
+    SOP's position at its prior mean, x(0|-1), the point no linearisation has moved yet; the run
+    with the lower objective is kept (a local minimum inherited from the first seconds' Jacobians,
+    an SOP tens of metres off, has a higher one: docs/results/smoother.md).
+
+    Parameters
+    ----------
+    arr : the model's constants (:func:`model_arrays`)
+    hist : MissionHistory
+    i : int
+        The mission's row.
+    k : int
+        The last step of the history (the current one).
+    settings : SmootherSettings
+    filter_mean, filter_cov : (n,), (n, n)
+        The filter's belief at step k, kept if no pass succeeds.
+    lin : (k + 1, n), optional
+        The initial trajectory; default ``hist.lin[i, :k + 1]``. The accepted iterate is written
+        back into ``hist.lin[i, :k + 1]``.
+
+    Returns
+    -------
+    SmootherOutcome
+    """
+    started = time.perf_counter()
+    X = np.ascontiguousarray(hist.lin[i, : k + 1] if lin is None else lin, dtype=float)
+    P0inv = np.linalg.inv(hist.prior_cov[i])
+    work = _workspace(k, X.shape[1])
+    run = _gauss_newton(arr, hist, i, k, settings, X, P0inv, work)
+    passes, restarted = run.passes, False
+    if settings.restart == "prior-sops" and run.mean is not None:
+        other = _gauss_newton(arr, hist, i, k, settings, prior_sop_start(arr, hist, i, run.X), P0inv, work)
+        passes += other.passes
+        if other.cost < run.cost * (1.0 - 1e-9):
+            run, restarted = other, True
+    fell_back = run.mean is None
+    if fell_back:
+        mean, cov, converged = filter_mean, filter_cov, False
+    else:
+        mean, cov, converged = run.mean, run.cov, run.converged
+        hist.lin[i, : k + 1] = run.X
     return SmootherOutcome(np.array(mean, dtype=float), np.array(cov, dtype=float), passes, converged, fell_back,
-                           costs, moves, time.perf_counter() - started)
+                           run.costs, run.moves, time.perf_counter() - started, restarted)
 
 
 @dataclass
@@ -310,6 +356,7 @@ class SmootherSchedule:
     iterations: int = 0
     unconverged: int = 0
     fallbacks: int = 0
+    restarts: int = 0
     seconds: list[float] = field(default_factory=list)
 
     def _steps(self, seconds: float) -> int:
@@ -347,6 +394,7 @@ class SmootherSchedule:
         self.iterations += outcome.iterations
         self.unconverged += not outcome.converged
         self.fallbacks += outcome.fell_back
+        self.restarts += getattr(outcome, "restarted", False)
         self.seconds.append(outcome.seconds)
         if outcome.converged and not outcome.fell_back:
             self.fresh_step = k
@@ -359,6 +407,7 @@ class SmootherSchedule:
             "smoother_iterations": float(self.iterations),
             "smoother_unconverged": float(self.unconverged),
             "smoother_fallbacks": float(self.fallbacks),
+            "smoother_restarts": float(self.restarts),
             "smoother_median_ms": float(np.median(ms)) if ms.size else math.nan,
             "smoother_max_ms": float(np.max(ms)) if ms.size else math.nan,
         }
@@ -425,6 +474,7 @@ __all__ = [
     "SmootherSchedule",
     "model_arrays",
     "position_indices",
+    "prior_sop_start",
     "relinearise",
     "trajectory_cost",
 ]

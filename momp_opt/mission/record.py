@@ -100,10 +100,11 @@ _UAV_NAMES = ("x", "y", "vx", "vy", "clk_bias", "clk_drift")
 
 #: What an estimator that re-linearises its history reports of a mission
 #: (:meth:`momp_opt.estimation.smoother.SmootherSchedule.report`): its calls, their Gauss-Newton
-#: passes, how many did not converge or fell back to the filter, and the median and longest call.
+#: passes, how many did not converge or fell back to the filter, how many kept the restart from the
+#: prior's SOP positions, and the median and longest call.
 ESTIMATOR_REPORT_KEYS: tuple[str, ...] = (
-    "smoother_calls", "smoother_iterations", "smoother_unconverged", "smoother_fallbacks", "smoother_median_ms",
-    "smoother_max_ms",
+    "smoother_calls", "smoother_iterations", "smoother_unconverged", "smoother_fallbacks", "smoother_restarts",
+    "smoother_median_ms", "smoother_max_ms",
 )
 
 #: Keys of :attr:`MissionResult.planner_report`, columns of runs.csv and of the results store (the

@@ -61,8 +61,8 @@ MISSION_COLUMNS: dict[str, str] = {
     "reach_lambda_lower_bound": "REAL", "replans": "REAL", "replan_median_ms": "REAL",
     "rollout_deviation_share": "REAL", "rollout_arrival_share": "REAL", "rollout_predicted_time": "REAL",
     "rollout_prediction_error": "REAL", "smoother_calls": "REAL", "smoother_iterations": "REAL",
-    "smoother_unconverged": "REAL", "smoother_fallbacks": "REAL", "smoother_median_ms": "REAL",
-    "smoother_max_ms": "REAL", "components_mean": "REAL", "components_max": "REAL",
+    "smoother_unconverged": "REAL", "smoother_fallbacks": "REAL", "smoother_restarts": "REAL",
+    "smoother_median_ms": "REAL", "smoother_max_ms": "REAL", "components_mean": "REAL", "components_max": "REAL",
     "infeasible_steps": "INTEGER", "fallback_steps": "INTEGER", "steps": "INTEGER", "wall_time": "REAL",
     "error": "TEXT", "code_version": "TEXT", "finished_at": "REAL",
 }
@@ -72,7 +72,8 @@ ADDED_COLUMNS: tuple[str, ...] = ("declared_success", "certified_radius", "reach
                                    "replan_median_ms", "rollout_deviation_share", "rollout_arrival_share",
                                    "rollout_predicted_time", "rollout_prediction_error", "components_mean",
                                    "components_max", "smoother_calls", "smoother_iterations",
-                                   "smoother_unconverged", "smoother_fallbacks", "smoother_median_ms",
+                                   "smoother_unconverged", "smoother_fallbacks", "smoother_restarts",
+                                   "smoother_median_ms",
                                    "smoother_max_ms")
 _BOOL_COLUMNS = ("declared", "success", "declared_success")
 #: How the error of a mission lost with its worker process starts. Such a row is not a result of the
