@@ -216,11 +216,14 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
     else:
         # Its processes ignore Ctrl-C (inherited through their exec: a terminal's SIGINT reaches the whole
         # process group, and each Dask process would print its traceback); closing the cluster stops them.
-        # Its logs below ERROR and its warnings (a dashboard port in use) are no concern of a sweep's user.
+        # Its logs below CRITICAL and its warnings (a dashboard port in use) are no concern of a sweep's user:
+        # a mission's own error reaches the sweep through its future, while a worker's ERROR log can be a
+        # heartbeat in flight when the cluster closes ("Failed to communicate with scheduler"), about one
+        # stop in 50.
         with warnings.catch_warnings(), _sigint_ignored():
             warnings.simplefilter("ignore")
             cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
-                                   env=BLAS_THREAD_ENV, silence_logs=logging.ERROR)
+                                   env=BLAS_THREAD_ENV, silence_logs=logging.CRITICAL)
         client = Client(cluster)
     try:
         # Workers of a running cluster were started by someone else: their BLAS is already loaded,
