@@ -5,15 +5,15 @@ at the last step of each mission, compares the batch MAP objective of the estima
 trajectory with two other Gauss-Newton runs over the same history:
 
 - from the *true* trajectory (a diagnostic: where the minimum nearest the truth is);
-- from the estimator's trajectory with every unknown SOP at its prior mean (the ``prior-sops``
-  restart a real UAV can run).
+- from the estimator's trajectory with every unknown SOP at its prior mean (the second start a real UAV can run).
 
 A declared solution whose objective is above the one reached from the truth sits in a local
 minimum (a wrong basin); the restart finds the lower one when its objective matches.
 
 Usage::
 
-    .venv/bin/python benchmarks/smoother_basins.py [--seeds 45,104,473,108,0,1,2] [--restart none|prior-sops]
+    .venv/bin/python benchmarks/smoother_basins.py [--seeds 45,104,473,108,0,1,2]
+        [--restart none|declaration|every-call]
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
 
     loop.make_estimator = capture  # keep the estimator to read its history after the mission
     settings = SmootherSettings(max_iterations=30, restart="none")
-    print("seed | status | final distance [m] | objective: estimator | from the truth | prior-sops restart | "
+    print("seed | status | final distance [m] | objective: estimator | from the truth | prior's SOPs | "
           "worst SOP error: estimator -> from the truth [m]")
     for seed in (int(s) for s in args.seeds.split(",")):
         truths: list[np.ndarray] = []

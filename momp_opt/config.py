@@ -34,7 +34,7 @@ ESTIMATOR_SUBTABLES = ("gsf", "rbpf", "smoother")
 #: What makes the re-linearising smoother run (``estimator.smoother.trigger``).
 SMOOTHER_TRIGGERS = ("certificate", "switch", "indicator")
 #: Second starts of the re-linearising smoother (``estimator.smoother.restart``).
-SMOOTHER_RESTARTS = ("none", "prior-sops")
+SMOOTHER_RESTARTS = ("none", "declaration", "every-call")
 #: Stopping rules (``[stopping].rule``): when a passing certificate becomes a declaration.
 STOP_RULES = ("paper", "confirm", "spending")
 #: Jacobians a Gaussian-sum filter's components linearise at (``estimator.gsf.jacobians``).
@@ -609,10 +609,11 @@ class SmootherSettings:
         Converged when an accepted Gauss-Newton step moves no UAV or SOP position at any step of the
         history by more than this, m (> 0).
     restart : str
-        ``"prior-sops"`` (default): each call also runs Gauss-Newton from its result with every
-        unknown SOP's position at its prior mean and keeps the run with the lower batch objective
-        (a local minimum inherited from the first seconds' linearisations has a higher one);
-        ``"none"``: one run.
+        The second start: Gauss-Newton again from the result with every unknown SOP's position at
+        its prior mean, the run with the lower batch objective kept (a local minimum inherited from
+        the first seconds' linearisations has a higher one). ``"declaration"`` (default): only
+        before a declaration, when the certificate passes on the re-linearised belief;
+        ``"every-call"``: at every call; ``"none"``: never.
     """
 
     trigger: str = "switch"
@@ -621,7 +622,7 @@ class SmootherSettings:
     at_end: bool = True
     max_iterations: int = 10
     tolerance: float = 0.05
-    restart: str = "prior-sops"
+    restart: str = "declaration"
 
 
 @dataclass(frozen=True)

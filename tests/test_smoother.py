@@ -345,7 +345,7 @@ def test_restart_from_the_prior_sops_leaves_a_wrong_basin(paper_sc, model, monke
     k, arr, hist = est.k, est.arrays, est.history
     X = hist.lin[0, : k + 1].copy()
     J_one = trajectory_cost(arr, hist, 0, k, X)
-    out = relinearise(arr, hist, 0, k, SmootherSettings(restart="prior-sops"), X[-1], np.eye(model.dim))
+    out = relinearise(arr, hist, 0, k, SmootherSettings(restart="every-call"), X[-1], np.eye(model.dim))
     assert out.restarted and out.converged
     assert out.costs[-1] < J_one - 50.0  # chi-square units: a decisively better basin
     assert trajectory_cost(arr, hist, 0, k, hist.lin[0, : k + 1]) == pytest.approx(out.costs[-1], rel=1e-12)
@@ -354,9 +354,33 @@ def test_restart_from_the_prior_sops_leaves_a_wrong_basin(paper_sc, model, monke
     for seed in (11, 12, 13):
         hist2, _, bel = _fly(paper_sc, model, seed, 200)
         a = relinearise(arr2, _copy(hist2), 0, 200, SmootherSettings(restart="none"), bel.mean, bel.cov)
-        b = relinearise(arr2, _copy(hist2), 0, 200, SmootherSettings(restart="prior-sops"), bel.mean, bel.cov)
+        b = relinearise(arr2, _copy(hist2), 0, 200, SmootherSettings(restart="every-call"), bel.mean, bel.cov)
         assert b.iterations > a.iterations
         if b.restarted:
             assert b.costs[-1] < a.costs[-1]
         else:
             assert np.array_equal(a.mean, b.mean) and a.costs == b.costs
+
+
+def test_the_second_start_runs_before_a_declaration(paper_sc, monkeypatch):
+    """restart = "declaration": seed 45 no longer declares on the wrong basin; the restart ran where the
+    certificate passed, and a mission flown with restart = "none" declares 31.8 m off."""
+    import momp_opt.mission.loop as loop
+
+    made = []
+
+    def capture(*args, **kwargs):
+        made.append(make_estimator(*args, **kwargs))
+        return made[-1]
+
+    monkeypatch.setattr(loop, "make_estimator", capture)
+    res = run_mission(paper_sc.with_estimator(kind="ieks"), "adaptive", 45, record=False)
+    schedule = made[-1].schedule
+    assert schedule.restarts >= 1 and res.planner_report["smoother_restarts"] == schedule.restarts
+    assert not (res.declared and res.final_distance > paper_sc.d)
+    assert res.declared and schedule.fresh_step == res.steps
+    lock = run_lockstep(paper_sc.with_estimator(kind="ieks"), [("adaptive", 45), ("adaptive", 46)])[0]
+    assert lock.status == res.status and lock.steps == res.steps
+    assert np.array_equal(lock.nees_state, res.nees_state, equal_nan=True)
+    assert lock.certified_radius == res.certified_radius
+    assert lock.planner_report["smoother_restarts"] == res.planner_report["smoother_restarts"]

@@ -283,10 +283,11 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     ``settings.tolerance``, or after ``settings.max_iterations`` passes. The posterior at step k is
     the last pass's: linearised at the accepted iterate.
 
-    With ``settings.restart = "prior-sops"`` a second run starts from the result with every unknown
+    With ``settings.restart = "every-call"`` a second run starts from the result with every unknown
     SOP's position at its prior mean, x(0|-1), the point no linearisation has moved yet; the run
     with the lower objective is kept (a local minimum inherited from the first seconds' Jacobians,
-    an SOP tens of metres off, has a higher one: docs/results/smoother.md).
+    an SOP tens of metres off, has a higher one: docs/results/smoother.md). With ``"declaration"``
+    the mission loop runs that second start only before a declaration (:func:`restart_from_prior`).
 
     Parameters
     ----------
@@ -313,7 +314,7 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     work = _workspace(k, X.shape[1])
     run = _gauss_newton(arr, hist, i, k, settings, X, P0inv, work)
     passes, restarted = run.passes, False
-    if settings.restart == "prior-sops" and run.mean is not None:
+    if settings.restart == "every-call" and run.mean is not None:
         other = _gauss_newton(arr, hist, i, k, settings, prior_sop_start(arr, hist, i, run.X), P0inv, work)
         passes += other.passes
         if other.cost < run.cost * (1.0 - 1e-9):
@@ -326,6 +327,39 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
         hist.lin[i, : k + 1] = run.X
     return SmootherOutcome(np.array(mean, dtype=float), np.array(cov, dtype=float), passes, converged, fell_back,
                            run.costs, run.moves, time.perf_counter() - started, restarted)
+
+
+def restart_from_prior(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, settings: SmootherSettings,
+                       outcome: SmootherOutcome) -> SmootherOutcome | None:
+    """Gauss-Newton from the last result with the unknown SOPs at their prior means (the second start).
+
+    ``outcome`` is the :func:`relinearise` call at step k whose accepted trajectory is in
+    ``hist.lin[i, :k + 1]``. Returns the second run's outcome (its trajectory written back) when its
+    batch objective is lower, else None (nothing changed).
+    """
+    if outcome.fell_back or not outcome.costs:
+        return None
+    started = time.perf_counter()
+    X = np.ascontiguousarray(hist.lin[i, : k + 1], dtype=float)
+    P0inv = np.linalg.inv(hist.prior_cov[i])
+    run = _gauss_newton(arr, hist, i, k, settings, prior_sop_start(arr, hist, i, X), P0inv, _workspace(k, X.shape[1]))
+    seconds = time.perf_counter() - started
+    if not run.cost < outcome.costs[-1] * (1.0 - 1e-9):
+        return SmootherOutcome(outcome.mean, outcome.cov, run.passes, outcome.converged, False, outcome.costs,
+                               outcome.moves, seconds, False)
+    hist.lin[i, : k + 1] = run.X
+    return SmootherOutcome(np.array(run.mean, dtype=float), np.array(run.cov, dtype=float), run.passes,
+                           run.converged, False, run.costs, run.moves, seconds, True)
+
+
+def wants_restart(settings: SmootherSettings, schedule: SmootherSchedule, k: int, decision: StopTest) -> bool:
+    """Whether step k runs :func:`restart_from_prior`: ``restart = "declaration"`` and a declaration is near.
+
+    That is: the belief was re-linearised, to convergence, at this step, and the strategy's
+    certificate passes on it.
+    """
+    return (settings.restart == "declaration" and schedule.fresh(k) and bool(decision.done)
+            and math.isfinite(decision.bound))
 
 
 @dataclass
@@ -399,6 +433,18 @@ class SmootherSchedule:
         if outcome.converged and not outcome.fell_back:
             self.fresh_step = k
 
+    def note_restart(self, k: int, outcome: SmootherOutcome) -> None:
+        """Record the second start at step k (:func:`restart_from_prior`): part of that step's call."""
+        self.iterations += outcome.iterations
+        self.seconds[-1] += outcome.seconds
+        if outcome.restarted:
+            self.restarts += 1
+            if outcome.converged:
+                self.fresh_step = k
+            else:
+                self.fresh_step = -1
+                self.unconverged += 1
+
     def report(self) -> dict:
         """The ``smoother_*`` keys of a mission's record (:data:`momp_opt.mission.record.ESTIMATOR_REPORT_KEYS`)."""
         ms = 1e3 * np.asarray(self.seconds)
@@ -460,7 +506,16 @@ class IteratedSmootherEKF(ExtendedKalmanFilter):
         """Re-linearise the history up to the current step; the posterior to continue from."""
         out = relinearise(self.arrays, self.history, 0, self.k, self.settings, belief.mean, belief.cov)
         self.schedule.note(self.k, out)
+        self.last = out
         return Gaussian(out.mean, out.cov)
+
+    def restart(self, belief: Gaussian) -> Gaussian:
+        """:func:`restart_from_prior` after this step's call: its posterior if it found a lower objective."""
+        out = restart_from_prior(self.arrays, self.history, 0, self.k, self.settings, self.last)
+        if out is None:
+            return belief
+        self.schedule.note_restart(self.k, out)
+        return Gaussian(out.mean, out.cov) if out.restarted else belief
 
     def report(self) -> dict:
         """The mission's ``smoother_*`` record keys."""
@@ -476,5 +531,7 @@ __all__ = [
     "position_indices",
     "prior_sop_start",
     "relinearise",
+    "restart_from_prior",
     "trajectory_cost",
+    "wants_restart",
 ]

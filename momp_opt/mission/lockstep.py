@@ -50,6 +50,7 @@ from momp_opt.estimation.gsf import (
 )
 from momp_opt.estimation.mixture import moment_match
 from momp_opt.estimation.second_order import ekf2_update_stacked
+from momp_opt.estimation.smoother import wants_restart
 from momp_opt.mission.record import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
@@ -236,6 +237,7 @@ class _SmootherBank(_EKFBank):
         self.history = MissionHistory(len(priors), n_steps, model.dim, R.shape[0])
         self.history.record_prior(self.rows, self.mean, self.cov)
         self.schedules = [SmootherSchedule(settings, model.T) for _ in priors]
+        self.last: dict = {}  # each mission's latest call (its second start compares with it)
         self.k = -1
 
     def keep(self, keep: np.ndarray) -> None:
@@ -269,7 +271,21 @@ class _SmootherBank(_EKFBank):
         i = int(self.rows[r])
         out = relinearise(self.arrays, self.history, i, self.k, self.settings, self.mean[r], self.cov[r])
         self.schedules[i].note(self.k, out)
+        self.last[i] = out
         self.mean[r], self.cov[r] = out.mean, out.cov
+
+    def restart(self, r: int) -> bool:
+        """The second start after row r's call at this step; whether it moved the belief."""
+        from momp_opt.estimation.smoother import restart_from_prior
+
+        i = int(self.rows[r])
+        out = restart_from_prior(self.arrays, self.history, i, self.k, self.settings, self.last[i])
+        if out is None:
+            return False
+        self.schedules[i].note_restart(self.k, out)
+        if out.restarted:
+            self.mean[r], self.cov[r] = out.mean, out.cov
+        return out.restarted
 
     def report(self, i: int) -> dict:
         return self.schedules[i].report()
@@ -497,6 +513,12 @@ def run_lockstep(
             if due:
                 indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
                 for r in due:
+                    tests[r] = test(r, indicators)
+            near = [r for r in due if wants_restart(bank.settings, bank.schedule(r), k, tests[r][1])]
+            moved = [r for r in near if bank.restart(r)]  # the second start, before a declaration
+            if moved:
+                indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
+                for r in moved:
                     tests[r] = test(r, indicators)
         mean, cov = bank.mean, bank.cov
         if rows.size:

@@ -17,6 +17,7 @@ from momp_opt.config import Scenario
 from momp_opt.estimation import make_estimator
 from momp_opt.estimation.ekf import Gaussian, covariance_is_valid
 from momp_opt.estimation.mixture import GaussianMixture, position_components
+from momp_opt.estimation.smoother import wants_restart
 from momp_opt.mission.record import (
     STATUS_DECLARED,
     STATUS_DIVERGED,
@@ -176,6 +177,11 @@ def run_mission(
         if schedule is not None and schedule.due(k, ind, decision):  # re-linearise the history (ieks)
             bel = ekf.relinearise(bel)
             ind, decision = stop_test(strat, bel.mean[POS], bel.cov[POS, POS], components)
+            if wants_restart(ekf.settings, schedule, k, decision):  # a declaration is near: the second start
+                restarted = ekf.restart(bel)
+                if restarted is not bel:
+                    bel = restarted
+                    ind, decision = stop_test(strat, bel.mean[POS], bel.cov[POS, POS], components)
         Sigma_r = bel.cov[POS, POS]
         r_hat = bel.mean[POS]
         err = (truth.x - bel.mean)[None]
