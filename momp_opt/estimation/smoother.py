@@ -26,6 +26,7 @@ trajectory held fixed a pass is the Kalman filter and RTS smoother of the model 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -310,23 +311,21 @@ def relinearise(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, setting
     """
     started = time.perf_counter()
     X = np.ascontiguousarray(hist.lin[i, : k + 1] if lin is None else lin, dtype=float)
-    P0inv = np.linalg.inv(hist.prior_cov[i])
-    work = _workspace(k, X.shape[1])
-    run = _gauss_newton(arr, hist, i, k, settings, X, P0inv, work)
-    passes, restarted = run.passes, False
-    if settings.restart == "every-call" and run.mean is not None:
-        other = _gauss_newton(arr, hist, i, k, settings, prior_sop_start(arr, hist, i, run.X), P0inv, work)
-        passes += other.passes
-        if other.cost < run.cost * (1.0 - 1e-9):
-            run, restarted = other, True
-    fell_back = run.mean is None
-    if fell_back:
-        mean, cov, converged = filter_mean, filter_cov, False
+    run = _gauss_newton(arr, hist, i, k, settings, X, np.linalg.inv(hist.prior_cov[i]), _workspace(k, X.shape[1]))
+    if run.mean is None:
+        out = SmootherOutcome(np.array(filter_mean, dtype=float), np.array(filter_cov, dtype=float), run.passes,
+                              False, True, run.costs, run.moves, 0.0)
     else:
-        mean, cov, converged = run.mean, run.cov, run.converged
         hist.lin[i, : k + 1] = run.X
-    return SmootherOutcome(np.array(mean, dtype=float), np.array(cov, dtype=float), passes, converged, fell_back,
-                           run.costs, run.moves, time.perf_counter() - started, restarted)
+        out = SmootherOutcome(np.array(run.mean, dtype=float), np.array(run.cov, dtype=float), run.passes,
+                              run.converged, False, run.costs, run.moves, 0.0)
+    if settings.restart == "every-call":
+        second = restart_from_prior(arr, hist, i, k, settings, out)
+        if second is not None:
+            out = dataclasses.replace(second if second.restarted else out,
+                                      iterations=out.iterations + second.iterations, restarted=second.restarted)
+    out.seconds = time.perf_counter() - started
+    return out
 
 
 def restart_from_prior(arr: _ModelArrays, hist: MissionHistory, i: int, k: int, settings: SmootherSettings,

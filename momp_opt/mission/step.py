@@ -81,10 +81,14 @@ def stop_test(
     return indicator, strategy.stop(r_hat, Sigma_r, indicator, components=components)
 
 
+def _test_level(level: float, alpha: float) -> float:
+    """``stopping.level`` where it is set below alpha, else alpha."""
+    return level if 0.0 < level < alpha else alpha
+
+
 def certificate_level(scenario) -> float:
     """The level the certificate (42) is tested at: ``stopping.level``, or ``mission.alpha`` when 0."""
-    level = scenario.stopping.level
-    return level if 0.0 < level < scenario.alpha else scenario.alpha
+    return _test_level(scenario.stopping.level, scenario.alpha)
 
 
 def planning_terms(strategy: Strategy, r_hat: np.ndarray, indicator: float) -> tuple[float, float, float]:
@@ -141,7 +145,7 @@ class StoppingRule:
         self.alpha = alpha
         self.epochs = n_steps // settings.spending_interval + 1
         self.streak = 0
-        self.test_level = settings.level if 0.0 < settings.level < alpha else alpha
+        self.test_level = _test_level(settings.level, alpha)
 
     @property
     def level(self) -> float:
