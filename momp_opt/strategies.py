@@ -114,8 +114,8 @@ class Strategy:
         """
         sc = self.scenario
         if self.name == "naive":
-            dist = float(np.linalg.norm(r_hat - sc.waypoint))
-            return StopDecision(dist <= sc.planner.naive_declare_radius, float("nan"))
+            return StopDecision(bool(criteria.distance_to(r_hat, sc.waypoint) <= sc.planner.naive_declare_radius),
+                                float("nan"))
         kappa = sc.planner.stop_inflation
         if components is not None and criteria.is_particle_set(components[2]):
             # point masses: (48) on the particles' spread is no necessary condition, so no shortcut

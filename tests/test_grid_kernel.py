@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from momp_opt import belief
+from momp_opt import belief, criteria
 from momp_opt.config import load_scenario
 from momp_opt.mission.truth import MissionNoise, initial_belief
 from momp_opt.models import SystemModel, sop_positions_stacked, transition_cov_stacked
@@ -147,3 +147,58 @@ def test_pruned_candidates_are_the_ones_the_bound_rules_out(planner):
             evaluated[least[b]] = True
         masked = np.where(evaluated, ref[b], np.inf)
         assert best[b] == np.argmin(masked) and cost[b] == masked.min()
+
+
+def _numpy_search(planner, mean, cov, anchor, w1, w2, v_limit):
+    """The grid search of (40) in numpy, every feasible candidate evaluated: (best, cost, any feasible)."""
+    sc = planner.scenario
+    feasible = criteria.satisfies_constraints(planner.a, planner.accel, mean[:, None, 2:4], sc.T, sc.a_max,
+                                              v_limit[:, None])
+    inputs = _kernel_inputs(planner, mean, cov, anchor, w1, w2)
+    j1 = inputs[9]
+    xx, _, yy = belief.posterior_position_terms_stacked(planner.model, mean, cov, inputs[7], inputs[8],
+                                                        *inputs[10:13], anchor, planner.R, need_xy=False)
+    B = mean.shape[0]
+    best, cost = np.zeros(B, dtype=np.int64), np.full(B, np.nan)
+    for b in range(B):
+        f = feasible[b]
+        if not f.any():
+            continue
+        if w2[b] == 0.0:
+            c = np.where(f, w1[b] * j1[b], np.inf)
+            pick = int(np.argmin(c))
+            pick = pick if f[pick] else int(np.argmax(f))
+            best[b], cost[b] = pick, c[pick]
+        else:
+            idx = np.flatnonzero(f)
+            c = w1[b] * j1[b, idx] + w2[b] * (xx[b, idx] + yy[b, idx])
+            best[b], cost[b] = idx[np.argmin(c)], c[np.argmin(c)]
+    return best, cost, feasible.any(axis=1)
+
+
+@pytest.mark.parametrize("seed", [10, 11, 12, 13])
+@pytest.mark.parametrize("prune", [True, False])
+def test_compiled_search_is_the_numpy_search(planner, seed, prune):
+    """plan_rows (the planner's one compiled call) chooses what the full numpy search chooses, with its cost's bits.
+
+    Random beliefs, weights of every strategy (J1 only, MOMP's, J2 only) and speed limits from
+    all-feasible to none feasible (braking); pruning on and off.
+    """
+    rng = np.random.default_rng(seed)
+    B = 24
+    mean, cov, anchor = _problems(planner.scenario, rng, B)
+    w1 = rng.choice([0.0, 1.0, 0.5, 1e-3], B)
+    w2 = rng.choice([0.0, 1.0, 0.3], B)
+    speed = np.hypot(mean[:, 2], mean[:, 3])
+    v_limit = speed * rng.choice([0.5, 0.98, 1.02, 3.0], B)
+    planner.prune = prune
+    try:
+        best, cost, feasible, evaluated = planner.search_rows(mean, cov, anchor, w1, w2, v_limit)
+    finally:
+        planner.prune = True
+    ref_best, ref_cost, ref_feasible = _numpy_search(planner, mean, cov, anchor, w1, w2, v_limit)
+    np.testing.assert_array_equal(feasible, ref_feasible)
+    assert 0 < feasible.sum() < B  # both kinds of rows occur
+    np.testing.assert_array_equal(best[feasible], ref_best[feasible])
+    np.testing.assert_array_equal(cost[feasible], ref_cost[feasible])
+    assert np.all(evaluated[w2 == 0.0] == 0)

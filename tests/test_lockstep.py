@@ -253,15 +253,33 @@ def test_lower_bound_is_tight_enough_to_prune(paper_sc):
     lb = belief.j2_lower_bound_stacked(model, M, P, A, planner.R, planner._max_offset)[0]
     j2 = xx + yy
     assert j2.min() > lb > 0.99 * j2.min()
-    r = bel.mean[:2] + paper_sc.T * bel.mean[2:4]
-    rx, ry = (r[0] + planner._half_g[0])[None], (r[1] + planner._half_g[1])[None]
-    j1 = (rx - paper_sc.waypoint[0]) ** 2 + (ry - paper_sc.waypoint[1]) ** 2
     one = np.array([1.0])
-    w2_lower, upper, c1, usable = planner._pruning_bounds(np.array([0]), M, P, A, one, one, j1,
-                                                          np.ones((1, planner.n_candidates), dtype=bool), rx, ry)
-    keep = j1[0] + w2_lower[0] <= upper[0]  # the candidates the search still evaluates
-    keep[c1[0]] = True
-    assert usable[0] and 0 < keep.sum() < 0.5 * planner.n_candidates
+    v_limit = np.array([paper_sc.v_max])
+    best, cost, feasible, evaluated = planner.search_rows(M, P, A, one, one, v_limit)
+    planner.prune = False
+    best_all, cost_all, _, evaluated_all = planner.search_rows(M, P, A, one, one, v_limit)
+    assert (best[0], cost[0]) == (best_all[0], cost_all[0]) and feasible[0]
+    n_feasible = int(planner._feasible_stacked(M, v_limit).sum())
+    assert evaluated_all[0] == n_feasible > 0.9 * planner.n_candidates  # unpruned: every feasible candidate
+    assert 0 < evaluated[0] < 0.5 * n_feasible
+
+
+def test_compiled_lower_bound_is_the_numpy_bound(paper_sc):
+    """The search's compiled J2 lower bound is :func:`belief.j2_lower_bound_stacked` to rounding."""
+    from momp_opt.models import transition_pairs
+    from momp_opt.solvers._grid_kernels import _j2_lower_bound, _predicted_cov
+
+    planner = GridPlanner(paper_sc)
+    rng = np.random.default_rng(7)
+    mean, cov = _random_beliefs(rng, paper_sc, 40)
+    anchor = np.tile(paper_sc.anchor.state, (40, 1)) + rng.normal(0, 1, (40, 4))
+    ref = belief.j2_lower_bound_stacked(planner.model, mean, cov, anchor, planner.R, planner._max_offset)
+    P0 = np.empty_like(cov[0])
+    for b in range(40):
+        _predicted_cov(cov[b], *transition_pairs(planner.model), planner.model.Q_fixed, P0)
+        got = _j2_lower_bound(P0, mean[b], anchor[b], paper_sc.T, planner._Rd, planner._max_offset,
+                              belief.BOUND_BALANCE, 6, 4)
+        assert got == pytest.approx(ref[b], rel=1e-9, abs=1e-9)
 
 
 def test_lockstep_equals_run_mission_experiment_config():

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from momp_opt.estimation._gsf_kernels import predict_slots
 from momp_opt.models import SystemModel
 
 
@@ -158,9 +159,9 @@ def ekf_predict_stacked(
     """Time update (13) of B stacked beliefs under inputs u_b = (a_b, theta_b), batch-invariant.
 
     x(k+1|k) = F x + Gamma g_r(u) and Sigma(k+1|k) = sym(F Sigma F^T + G Q(u) G^T), with the
-    structured F written out elementwise (:func:`momp_opt.models.transition_cov_stacked`) and
-    Q_pv(u) = M (x) Q_c(u) of (4)-(5). ``cos_t``/``sin_t`` are cos/sin of theta (from :func:`math.cos`).
-    The one-mission :class:`ExtendedKalmanFilter` is the B = 1 case, so both give identical bits.
+    structured F written out elementwise and Q_pv(u) = M (x) Q_c(u) of (4)-(5). ``cos_t``/``sin_t``
+    are cos/sin of theta (from :func:`math.cos`). The one-mission :class:`ExtendedKalmanFilter` is
+    the B = 1 case, so both give identical bits.
 
     Parameters
     ----------
@@ -171,28 +172,28 @@ def ekf_predict_stacked(
 
     Returns
     -------
-    mean, cov : (B, n), (B, n, n)
-    """
-    from momp_opt.models import process_noise_blocks_stacked, transition_cov_stacked, transition_mean_stacked
+    mean, cov : (B, n), (B, n, n) new arrays
 
-    T = model.T
-    half = 0.5 * T * T
-    ax, ay = a * cos_t, a * sin_t
-    x = transition_mean_stacked(model, mean)
-    x[:, 0] += half * ax
-    x[:, 1] += half * ay
-    x[:, 2] += T * ax
-    x[:, 3] += T * ay
-    P = transition_cov_stacked(model, cov) + model.Q_fixed
-    qxx, qxy, qyy = process_noise_blocks_stacked(model, a, cos_t, sin_t)
-    M = model.pv_kernel
-    for bi, bj in ((0, 0), (0, 2), (2, 0), (2, 2)):  # kron(M, Q_c), block by block
-        m = M[bi // 2, bj // 2]
-        P[:, bi, bj] += m * qxx
-        P[:, bi, bj + 1] += m * qxy
-        P[:, bi + 1, bj] += m * qxy
-        P[:, bi + 1, bj + 1] += m * qyy
-    return x, 0.5 * (P + np.swapaxes(P, -1, -2))
+    Notes
+    -----
+    Compiled (:func:`momp_opt.estimation._gsf_kernels.predict_slots`, each row a mixture of one
+    component): the floating-point operations of the numpy formula
+    (:func:`momp_opt.models.transition_mean_stacked`, ``transition_cov_stacked``,
+    ``process_noise_blocks_stacked``, then symmetrised) in its order, so the same bits
+    (``tests/test_ekf_kernels.py``).
+    """
+    from momp_opt.models import transition_pairs
+
+    rows, cols, vals = transition_pairs(model)
+    B, n = mean.shape
+    M = np.ascontiguousarray(mean, dtype=float).reshape(B, 1, n)
+    P = np.ascontiguousarray(cov, dtype=float).reshape(B, 1, n, n)
+    M2, P2 = np.empty_like(M), np.empty_like(P)
+    f = np.ascontiguousarray
+    predict_slots(M, P, np.ones((B, 1), dtype=bool), f(a, dtype=float), f(cos_t, dtype=float),
+                  f(sin_t, dtype=float), rows, cols, vals, model.Q_fixed, model.pv_kernel, float(model.T),
+                  float(model.q_a), float(model.q_theta), M2, P2, False)
+    return M2.reshape(B, n), P2.reshape(B, n, n)
 
 
 def ekf_update_stacked(

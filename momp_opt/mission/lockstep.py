@@ -12,14 +12,17 @@ field but ``wall_time``), bit for bit, whatever the batch. This holds by constru
 one-mission path uses the same stacked kernels with a batch of one —
 :func:`momp_opt.estimation.ekf.ekf_predict_stacked` / :func:`~momp_opt.estimation.ekf.ekf_update_stacked`
 (the EKF, Section III-F), :meth:`momp_opt.solvers.grid.GridPlanner.plan_stacked` (the grid search of
-(40), J2 of (39) by :func:`momp_opt.solvers._grid_kernels.j2_argmin_rows`, one candidate of one
+(40) in one compiled call, :func:`momp_opt.solvers._grid_kernels.plan_rows`, one candidate of one
 mission at a time),
 :meth:`momp_opt.mission.truth.TruthSimulator.step_stacked` and ``measure_stacked`` (the truth of (1)-(12))
 and :func:`momp_opt.mission.record.nees_stacked` — and those kernels are batch-invariant: they use only
 elementwise operations across missions and numpy's per-matrix BLAS/LAPACK loops, never a reduction
 across the batch axis. The scalar rules of a strategy (indicator (48)/(53), speed cap (41),
 stopping test (42)) are evaluated per mission with the very functions run_mission calls
-(:func:`momp_opt.mission.step.stop_test` and :func:`~momp_opt.mission.step.planning_terms`); the
+(:func:`momp_opt.mission.step.stop_test` and :func:`~momp_opt.mission.step.planning_terms`), except
+where they need no call: for the built-in MOMP and adaptive MOMP at a step where (48) fails, the
+test is (False, NaN) (Lemma IV.2, what ``Strategy.stop`` returns there) and the weights and the
+speed cap (41) are set for all those missions at once, with the same elementwise bits. The
 condition (48) of all missions comes from one call with the one-mission bits (the banks'
 ``indicators``), and
 the anchor's next state is :func:`~momp_opt.mission.step.next_anchor_state` of the stacked
@@ -64,7 +67,10 @@ from momp_opt.mission.truth import MissionNoise, TruthSimulator, initial_belief,
 from momp_opt.models import POS, SystemModel
 from momp_opt.registry import STRATEGIES
 from momp_opt.solvers.grid import GridPlanner
-from momp_opt.strategies import Strategy
+from momp_opt.strategies import StopDecision, Strategy
+
+#: The test of a step where (48) fails (Strategy.stop's answer there).
+NO_STOP = StopDecision(False, float("nan"))
 
 SOLVER = "grid"
 
@@ -482,6 +488,13 @@ def run_lockstep(
                               bank.final_components(r))
 
     rules = [StoppingRule(sc.stopping, sc.alpha, K) for _ in range(n_total)]
+    # Missions whose strategy is a built-in one (Strategy's own methods): MOMP, or adaptive MOMP with
+    # the indicator weights of (53). Their steps where (48) fails need no call per mission.
+    kinds = [strategies[name] for name, _ in missions]
+    is_momp = np.array([type(st) is Strategy and st.name == "momp" for st in kinds])
+    quick_kind = is_momp | np.array([type(st) is Strategy and st.name == "adaptive"
+                                     and sc.planner.weight_mode == "indicator" for st in kinds])
+    speed_capped = np.array([bool(getattr(st, "speed_capped", False)) for st in kinds])
     k = 0
     while ids.size:
         mean, cov = bank.mean, bank.cov
@@ -505,15 +518,20 @@ def run_lockstep(
             lazy = ind > 0.0 and type(strat).stop is Strategy.stop
             return stop_test(strat, r_hat, bank.cov[r, POS, POS], None if lazy else bank.components(r), ind)
 
-        tests = {int(r): test(r, indicators) for r in rows}
+        # Where (48) fails, a built-in MOMP or adaptive MOMP test is (False, NaN) without a call
+        # (Lemma IV.2; Strategy.stop returns exactly that): those rows take the stacked path below.
+        quick = ok & quick_kind[ids] & (np.asarray(indicators) > 0.0)
+        tests = {int(r): test(r, indicators) for r in rows if not quick[r]}
         if smoothing:  # re-linearise where each mission's schedule says (run_mission's order), then test again
-            due = [r for r in tests if bank.schedule(r).due(k, *tests[r])]
+            due = [int(r) for r in rows if bank.schedule(r).due(k, *(tests[int(r)] if int(r) in tests
+                                                                     else (float(indicators[r]), NO_STOP)))]
             for r in due:
                 bank.relinearise(r)
             if due:
                 indicators = bank.indicators(sc.d, sc.alpha, sc.planner.stop_inflation)
                 for r in due:
                     tests[r] = test(r, indicators)
+                    quick[r] = False
             near = [r for r in due if wants_restart(bank.settings, bank.schedule(r), k, tests[r][1])]
             moved = [r for r in near if bank.restart(r)]  # the second start, before a declaration
             if moved:
@@ -527,10 +545,10 @@ def run_lockstep(
             nees_pos[ids[rows], k] = nees_stacked(err[:, POS], cov[rows][:, POS, POS])
             nis_series[ids[rows], k] = nis[rows]
             comp_series[ids[rows], k] = bank.live_counts()[rows]
-        for r in rows:
+        for r in tests:
             strat = strategies[missions[ids[r]][0]]
             r_hat = mean[r, POS]
-            ind, decision = tests[int(r)]
+            ind, decision = tests[r]
             if rules[ids[r]].declare(k, decision) and (not smoothing or bank.schedule(r).allows(k, decision)):
                 keep[r] = False
                 finish(np.array([r]), STATUS_DECLARED, k)
@@ -540,6 +558,26 @@ def run_lockstep(
                 finish(np.array([r]), STATUS_TIMEOUT, k)
                 continue
             w1[r], w2[r], v_limit[r] = planning_terms(strat, r_hat, ind)
+        fast = np.flatnonzero(quick)
+        if fast.size:
+            # planning_terms of these rows: MOMP (1, 1), adaptive MOMP (1(Sigma), 1 - 1(Sigma)) = (0, 1)
+            # where (48) fails; v'_max of (41) where the strategy is capped (the same elementwise bits).
+            if sc.stopping.rule == "confirm":  # a failed test resets the streak
+                for r in fast:
+                    rules[ids[r]].declare(k, NO_STOP)
+            if k >= K:
+                keep[fast] = False
+                for r in fast:
+                    finish(np.array([r]), STATUS_TIMEOUT, k)
+            else:
+                momp_rows = is_momp[ids[fast]]
+                w1[fast] = np.where(momp_rows, 1.0, 0.0)
+                w2[fast] = 1.0
+                capped = speed_capped[ids[fast]]
+                v_limit[fast] = sc.v_max
+                if capped.any():
+                    v_limit[fast[capped]] = criteria.speed_cap(mean[fast[capped]][:, POS], sc.waypoint, sc.a_max,
+                                                               sc.v_max)
         if not keep.all():
             ids, X, anchor = ids[keep], X[keep], anchor[keep]
             bank.keep(keep)
