@@ -77,6 +77,16 @@ MAX_SOPS = 64
 # SOPs), four times the longest timeouts studied (3,000 s); a lockstep batch holds up to
 # batch_size missions' noise at once.
 MAX_MISSION_BYTES = 64 * 2**20
+# The RBPF (estimator.rbpf) carries one Gaussian mean over the whole state, 6 + 4m float64 numbers,
+# per particle, and a step holds about RBPF_PARTICLE_ARRAYS such (N, 6 + 4m) arrays at once (the
+# moved and resampled copies, the innovations, the moment matching): a paper_sim mission's peak
+# traced memory grew by 8.7 of them per particle from 100,000 to 300,000 particles. A particle
+# count whose arrays (particle_memory_bytes) exceed this is refused on load instead of failing in
+# the first allocation. 1 GiB is some 830,000 particles of paper_sim (three SOPs, n = 18), 26
+# times the largest start studied (32,000 initial_particles, docs/results/rbpf.md); every worker
+# of a Monte Carlo holds its own mission's.
+MAX_PARTICLE_BYTES = 2**30
+RBPF_PARTICLE_ARRAYS = 9
 
 
 FILE_FIELD = "<file>"  # ConfigError.field_path of a file that cannot be read as TOML at all
@@ -824,7 +834,9 @@ class Scenario:
                 raw[key] = (dataclasses.asdict(value) if dataclasses.is_dataclass(value)
                             else {**raw[key], **value} if isinstance(value, Mapping) else value)
         raw.update(changes)
-        return self.replace(estimator=_parse_estimator(raw, "estimator"))
+        estimator = _parse_estimator(raw, "estimator")
+        check_particle_memory(estimator.rbpf, len(self.sops))
+        return self.replace(estimator=estimator)
 
 
 # --------------------------------------------------------------------------------------
@@ -938,6 +950,53 @@ def check_mission_memory(T: float, timeout: float, n_sops: int, path: str = "sce
                       f"allocate {_bytes(need)} of noise and records before its first step (limit "
                       f"{_bytes(MAX_MISSION_BYTES)}); the largest accepted timeout for this scenario is "
                       f"{largest * T:,.6g} s", timeout if value is dataclasses.MISSING else value)
+
+
+def particle_memory_bytes(n_particles: int, n_sops: int) -> int:
+    """Bytes the RBPF's particle arrays take within a step, for ``n_particles`` particles and ``n_sops`` SOPs.
+
+    :data:`RBPF_PARTICLE_ARRAYS` float64 arrays of shape (N, 6 + 4m): each particle's mean over the
+    joint state (13), its moved and resampled copies and the per-particle innovations
+    (:mod:`momp_opt.estimation.rbpf`). The shared covariance, (6 + 4m)^2, is left out.
+
+    Parameters
+    ----------
+    n_particles : int
+        N, the most particles the filter holds (``max(particles, initial_particles)``).
+    n_sops : int
+        m, the number of unknown SOPs.
+
+    Returns
+    -------
+    int
+    """
+    return RBPF_PARTICLE_ARRAYS * 8 * int(n_particles) * (6 + 4 * int(n_sops))
+
+
+def check_particle_memory(rbpf: RBPFSettings, n_sops: int, path: str = "estimator.rbpf") -> None:
+    """Refuse a particle count whose arrays (:func:`particle_memory_bytes`) exceed :data:`MAX_PARTICLE_BYTES`.
+
+    The filter starts with ``max(particles, initial_particles)`` particles; the error names whichever
+    field that is.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``path.particles`` (or ``path.initial_particles``), the value, the memory needed and the
+        largest accepted count for this scenario.
+    """
+    field, count = ("initial_particles", rbpf.initial_particles) if rbpf.initial_particles > rbpf.particles \
+        else ("particles", rbpf.particles)
+    need = particle_memory_bytes(count, n_sops)
+    if need <= MAX_PARTICLE_BYTES:
+        return
+    largest = MAX_PARTICLE_BYTES // particle_memory_bytes(1, n_sops)
+    digits = len(str(count))
+    shown = f"{count:,}" if digits <= 30 else f"an integer of {digits:,} digits"
+    raise ConfigError(f"{path}.{field}", f"{shown} particles over the {6 + 4 * n_sops}-number state of {n_sops} "
+                      f"unknown SOPs would hold {_bytes(need if need < 2**1000 else math.inf)} of particle arrays "
+                      f"(limit {_bytes(MAX_PARTICLE_BYTES)}, config.MAX_PARTICLE_BYTES); the largest accepted "
+                      f"count for this scenario is {largest:,}", count if digits <= 30 else dataclasses.MISSING)
 
 
 def _integer(value: Any, path: str, minimum: int) -> int:
@@ -1454,7 +1513,7 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
     check_mission_memory(T, timeout, len(sop_tables))
 
     anchor_table = _take(raw, "anchor", "")
-    return Scenario(
+    scenario = Scenario(
         name=name,
         T=T,
         timeout=timeout,
@@ -1479,6 +1538,8 @@ def scenario_from_dict(raw: Mapping[str, Any], source: str = "") -> Scenario:
         stopping=_parse_stopping(raw.get("stopping", {}), "stopping", alpha),
         source=source,
     )
+    check_particle_memory(scenario.estimator.rbpf, len(scenario.sops))
+    return scenario
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -50,6 +50,13 @@ CASES = {
     "--seed beyond SQLite": (["mc", str(PAPER_SIM), "--runs", "2", "--seed", str(2**63 - 1)],
                              ["--seed", "9223372036854775807"]),
     "--runs too many": (["mc", str(PAPER_SIM), "--runs", "1000000000000"], ["--runs", "1,000,000"]),
+    "--set rbpf particles beyond the memory limit": (
+        ["mc", str(PAPER_SIM), "--estimator", "rbpf", "--set", "estimator.rbpf.particles=1000000000", "--runs", "1"],
+        ["paper_sim.toml", "estimator.rbpf.particles", "1,000,000,000", "1.2 TiB", "limit 1 GiB",
+         "largest accepted count for this scenario is 828,504"]),
+    "run --set rbpf initial particles beyond the memory limit": (
+        ["run", str(PAPER_SIM), "--strategy", "adaptive", "--set", "estimator.rbpf.initial_particles=100000000"],
+        ["estimator.rbpf.initial_particles", "100,000,000", "limit 1 GiB"]),
     "sweep name with a path": (["sweep", str(CORPUS / "sweep_name_traversal.toml")], ["sweep.name", "../../x"]),
     "sweep seed count": (["sweep", str(CORPUS / "sweep_huge_count.toml")], ["sweep.seeds.count", "1,000,000"]),
     "sweep seed overflow": (["sweep", str(CORPUS / "sweep_seed_overflow.toml")],
@@ -318,3 +325,125 @@ def test_plot_solvers_on_another_file_names_it(name, message, tmp_path, capsys):
     code, err = run_cli(["plot", "solvers", str(CORPUS / name), "--out", str(tmp_path / "s.png")], capsys)
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith(f"momp: {CORPUS / name}: {message}"), err
+
+
+# ------------------------------------------------------- momp study NAME: --runs and destinations (issue 34)
+
+# What starts the work of each study: replaced by a refusal, so a case that gets past validation fails.
+STUDY_WORK = {
+    "rollout_terminal": ["log_mission"], "reachability": ["greedy_paths", "best_arrival"],
+    "benchmark_gsf": ["step_costs", "table2_times"], "benchmark_long_horizon": ["replan_times"],
+    "benchmark_step": ["record_mission"], "nlp_timing": ["record_problems"], "certificate": ["run_variant"],
+    "honesty": ["run_variant"], "estimator_consistency": ["run_config"], "horizon_length": ["run_setting"],
+    "solver_comparison": ["record_beliefs"], "benchmark_mc": ["run_mode", "run_before"],
+    "benchmark_executors": ["run_sweep"],
+}
+
+
+@pytest.fixture
+def no_study_work(monkeypatch):
+    """Fail the test if any study would start flying, recording or timing."""
+    import importlib
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the study started before its input was validated")
+
+    for module, names in STUDY_WORK.items():
+        mod = importlib.import_module(f"momp_opt.studies.{module}")
+        for name in names:
+            monkeypatch.setattr(mod, name, refuse)
+
+
+HUGE = "1000000000000"
+THROUGH_A_FILE = str(CORPUS / "README.md" / "x.json")  # its directory would be a file
+CONFIG = ["--config", str(PAPER_SIM)]
+STUDY_CASES = {
+    # --runs: momp mc's rule (at most 1,000,000 missions per strategy) for every study
+    "rollout-terminal --runs": (["rollout-terminal", *CONFIG, "--runs", HUGE], ["--runs 1000000000000", "1,000,000"]),
+    "certificate --runs": (["certificate", *CONFIG, "--variant", "grid:", "--runs", HUGE], ["--runs", "1,000,000"]),
+    "horizon-v2 --runs": (["horizon-v2", *CONFIG, "--variant", "grid:", "--runs", HUGE], ["--runs", "1,000,000"]),
+    "honesty --runs": (["honesty", str(PAPER_SIM), "--runs", HUGE], ["--runs", "1,000,000"]),
+    "estimator-consistency --runs": (["estimator-consistency", *CONFIG, "--runs", HUGE], ["--runs", "1,000,000"]),
+    "estimator-consistency --calibration-runs": (["estimator-consistency", *CONFIG, "--calibration-runs", HUGE],
+                                                 ["--calibration-runs", "1,000,000"]),
+    "estimator-consistency --kappa-runs": (["estimator-consistency", *CONFIG, "--kappa-runs", HUGE],
+                                           ["--kappa-runs", "1,000,000"]),
+    "horizon-length --runs": (["horizon-length", *CONFIG, "--runs", HUGE], ["--runs", "1,000,000"]),
+    "benchmark-mc --runs": (["benchmark-mc", str(PAPER_SIM), "--runs", HUGE], ["--runs", "1,000,000"]),
+    "benchmark-executors --runs": (["benchmark-executors", *CONFIG, "--runs", HUGE], ["--runs", "1,000,000"]),
+    "benchmark-gsf --table2-runs": (["benchmark-gsf", *CONFIG, "--table2-runs", HUGE], ["--table2-runs", "1,000,000"]),
+    "reachability --greedy-seeds": (["reachability", *CONFIG, "--arrivals", "5", "--greedy-seeds", HUGE],
+                                    ["--greedy-seeds", "1,000,000"]),
+    "certificate --seed beyond SQLite": (["certificate", *CONFIG, "--variant", "grid:", "--runs", "2", "--seed",
+                                          str(2**63 - 1)], ["--seed 9223372036854775807 with --runs 2"]),
+    "certificate --seed negative": (["certificate", *CONFIG, "--variant", "grid:", "--seed", "-1"], ["--seed -1"]),
+    # a file destination: checked before any work (its directory is a file here)
+    "rollout-terminal --json": (["rollout-terminal", *CONFIG, "--runs", "4", "--json", THROUGH_A_FILE],
+                                ["--json", "README.md' is a file, not a directory"]),
+    "reachability --json": (["reachability", *CONFIG, "--arrivals", "5", "--json", THROUGH_A_FILE],
+                            ["--json", "is a file, not a directory"]),
+    "benchmark-gsf --json": (["benchmark-gsf", *CONFIG, "--json", THROUGH_A_FILE], ["--json", "is a file"]),
+    "benchmark-long-horizon --json": (["benchmark-long-horizon", *CONFIG, "--horizons", "5", "--json",
+                                       THROUGH_A_FILE], ["--json", "is a file"]),
+    "benchmark-step --json": (["benchmark-step", str(PAPER_SIM), "--json", THROUGH_A_FILE], ["--json", "is a file"]),
+    "benchmark-step --json a directory": (["benchmark-step", str(PAPER_SIM), "--json", str(CORPUS)],
+                                          ["--json", "is a directory"]),
+    "nlp-timing --out": (["nlp-timing", *CONFIG, "--out", THROUGH_A_FILE], ["--out", "is a file"]),
+    "solver-comparison --beliefs": (["solver-comparison", *CONFIG, "--out", "/tmp/momp-bad-input-solvers",
+                                     "--beliefs", THROUGH_A_FILE], ["--beliefs", "is a file"]),
+    # a results directory: checked before any work
+    "certificate --out": (["certificate", *CONFIG, "--variant", "grid:", "--out", str(PAPER_SIM)],
+                          ["--out", "exists and is not a directory"]),
+    "horizon-v2 --out": (["horizon-v2", *CONFIG, "--variant", "grid:", "--out", str(PAPER_SIM)],
+                         ["--out", "exists and is not a directory"]),
+    "honesty --out": (["honesty", str(PAPER_SIM), "--out", str(PAPER_SIM)], ["--out", "not a directory"]),
+    "estimator-consistency --out": (["estimator-consistency", *CONFIG, "--out", str(PAPER_SIM)],
+                                    ["--out", "not a directory"]),
+    "horizon-length --out": (["horizon-length", *CONFIG, "--out", str(PAPER_SIM)], ["--out", "not a directory"]),
+    "solver-comparison --out": (["solver-comparison", *CONFIG, "--out", str(PAPER_SIM)], ["--out", "not a directory"]),
+    "benchmark-mc --out": (["benchmark-mc", str(PAPER_SIM), "--out", str(PAPER_SIM)], ["--out", "not a directory"]),
+    "benchmark-executors --out into /proc": (["benchmark-executors", *CONFIG, "--out", "/proc/momp-x"],
+                                             ["--out /proc/momp-x", "cannot write there"]),
+}
+
+
+@pytest.mark.parametrize("name", list(STUDY_CASES))
+def test_study_refuses_bad_runs_and_destinations_in_one_line(name, capsys, no_study_work):
+    """``momp study NAME``: an absurd run count or an unwritable --json / --out is one line naming the option
+    and the value, exit status 2, before any mission flies (it used to fly all of them first)."""
+    argv, needles = STUDY_CASES[name]
+    code, err = run_cli(["study", *argv], capsys)
+    assert code == 2, (name, err)
+    assert len(err) == 1, err
+    assert err[0].startswith(f"momp study {argv[0]}: error: "), err[0]
+    for needle in needles:
+        assert needle in err[0], (needle, err[0])
+
+
+def test_study_json_into_a_missing_directory_is_written(tmp_path, capsys):
+    """``--json DIR/missing/x.json``: the directory is created and the numbers written (the write used to raise
+    after every mission had flown)."""
+    out = tmp_path / "missing" / "x.json"
+    code = main(["study", "rollout-terminal", "--config", str(PAPER_SIM), "--runs", "4", "--every", "50",
+                 "--set", "scenario.timeout=3.0", "--json", str(out)])
+    assert code == 0, capsys.readouterr().err
+    import json
+
+    assert json.loads(out.read_text())["seeds"] == [10000, 10003]
+
+
+def test_study_write_that_fails_after_the_run_is_one_line_and_kept(tmp_path, monkeypatch):
+    """A destination that fails at the end anyway (a disk filled meanwhile) loses nothing: one line says where
+    the text went instead."""
+    from momp_opt import io
+    from momp_opt.studies import write_output
+
+    def full(path, write):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(io, "write_file", full)
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    line = write_output(tmp_path / "x.json", '{"kept": true}', "--json")
+    assert "--json" in line and "writing failed after the run (No space left on device)" in line
+    rescued = line.split("it was saved to ")[1].removesuffix(" instead")
+    assert Path(rescued).read_text() == '{"kept": true}' and not (tmp_path / "x.json").exists()

@@ -396,6 +396,41 @@ def test_too_many_sops(raw):
     _expect_error(raw, "sop", contains=f"at most {MAX_SOPS}")
 
 
+def test_largest_particle_count_stated_is_accepted_and_one_more_is_not(raw):
+    """estimator.rbpf.particles: the arrays of N particles over the 6 + 4m state are bounded (issue 34, item 6)."""
+    from momp_opt.config import MAX_PARTICLE_BYTES, particle_memory_bytes
+
+    raw["estimator"] = {"kind": "rbpf", "rbpf": {"particles": 1_000_000_000}}
+    exc = _expect_error(raw, "estimator.rbpf.particles", contains="1,000,000,000 particles over the 18-number state")
+    assert "1.2 TiB" in str(exc) and "limit 1 GiB" in str(exc) and "MAX_PARTICLE_BYTES" in str(exc)
+    largest = int(str(exc).split("count for this scenario is ")[1].split(" ")[0].replace(",", ""))
+    assert particle_memory_bytes(largest, 3) <= MAX_PARTICLE_BYTES < particle_memory_bytes(largest + 1, 3)
+    assert largest >= 10 * 32_000  # well above the largest start studied (docs/results/rbpf.md)
+    raw["estimator"]["rbpf"]["particles"] = largest
+    assert scenario_from_dict(raw).estimator.rbpf.particles == largest
+    raw["estimator"]["rbpf"]["particles"] = largest + 1
+    _expect_error(raw, "estimator.rbpf.particles", contains=f"is {largest:,}")
+
+
+def test_particle_limit_names_the_larger_start_and_follows_the_sops(raw):
+    raw["estimator"] = {"rbpf": {"particles": 1000, "initial_particles": 10**7}}
+    _expect_error(raw, "estimator.rbpf.initial_particles", contains="10,000,000 particles")
+    raw["estimator"] = {"rbpf": {"particles": 10**400}}  # no 400-digit number in the message
+    exc = _expect_error(raw, "estimator.rbpf.particles", contains="an integer of 401 digits")
+    assert len(str(exc)) < 400
+    raw["estimator"] = {"rbpf": {"particles": 100_000}}  # accepted with three SOPs, not with 64
+    assert scenario_from_dict(copy.deepcopy(raw)).estimator.rbpf.particles == 100_000
+    raw["sop"] = [dict(raw["sop"][0], name=f"s{j}") for j in range(64)]
+    _expect_error(raw, "estimator.rbpf.particles", contains="262-number state of 64 unknown SOPs")
+
+
+def test_with_estimator_checks_the_particle_memory(raw):
+    sc = scenario_from_dict(raw)
+    assert sc.with_estimator(kind="rbpf", rbpf={"particles": 10_000}).estimator.rbpf.particles == 10_000
+    with pytest.raises(ConfigError, match="estimator.rbpf.particles"):
+        sc.with_estimator(kind="rbpf", rbpf={"particles": 10**9})
+
+
 def test_deepest_nesting_skips_strings_and_comments():
     from momp_opt.config import deepest_nesting
 

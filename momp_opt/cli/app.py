@@ -17,7 +17,7 @@ from momp_opt.cli.types import nonnegative as _nonnegative
 from momp_opt.cli.types import positive as _positive
 from momp_opt.cli.types import strategies as _strategies
 from momp_opt.cli.types import unknown_strategies
-from momp_opt.config import ESTIMATOR_KINDS, MAX_SEED, STRATEGY_NAMES, ConfigError, load_scenario_with
+from momp_opt.config import ESTIMATOR_KINDS, STRATEGY_NAMES, ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.registry import PLANNERS, PluginError, absolute_plugins, load_plugins
 
@@ -160,21 +160,13 @@ def run(argv: list[str] | None = None) -> int:
 
 def _cmd_mc(args, scenario) -> int:
     from momp_opt.solvers.base import make_planner
-    from momp_opt.study import (
-        MAX_SEEDS_PER_SWEEP,
-        SchedulerUnreachable,
-        StoreError,
-        SweepInterrupted,
-        format_table,
-        run_monte_carlo,
-    )
+    from momp_opt.studies import runs_problem
+    from momp_opt.study import SchedulerUnreachable, StoreError, SweepInterrupted, format_table, run_monte_carlo
     from momp_opt.study.executors import scheduler_problem
 
-    if args.runs > MAX_SEEDS_PER_SWEEP:
-        return fail(f"--runs {args.runs}: at most {MAX_SEEDS_PER_SWEEP:,} missions per strategy")
-    if args.seed + args.runs - 1 > MAX_SEED:
-        return fail(f"--seed {args.seed} with --runs {args.runs}: the last seed exceeds {MAX_SEED} (the largest "
-                    "seed a results database stores)")
+    problem = runs_problem(args.runs, seed=args.seed)  # the rule every study's --runs shares
+    if problem:
+        return fail(problem)
     try:
         make_planner(args.solver, scenario, args.horizon)
     except ValueError as exc:

@@ -31,7 +31,6 @@ import platform
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
@@ -41,7 +40,7 @@ from momp_opt.estimation.gsf import gsf_predict_stacked, gsf_update_stacked, spl
 from momp_opt.io import dumps_json
 from momp_opt.mission import StepEvent, run_mission
 from momp_opt.models import SystemModel
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_output_file, runs_problem, write_output
 from momp_opt.studies.certificate import parse_variant
 
 
@@ -161,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         scenarios = table2_scenarios(args.config, args.variant or TABLE2_VARIANTS)
+        problem = (runs_problem(args.table2_runs, "--table2-runs", minimum=0)
+                   or (None if args.json is None else check_output_file(args.json, "--json")))
+        if problem:  # before any timing runs, not when the numbers are written
+            raise ValueError(problem)
     except (ConfigError, ValueError) as exc:
         print(f"momp study benchmark-gsf: error: {exc}", file=sys.stderr)
         return 2
@@ -178,8 +181,11 @@ def main(argv: list[str] | None = None) -> int:
         result["table2"] = table2_times(scenarios, args.table2_runs, args.jobs)
         for r in result["table2"]:
             print(f"Table II with {r['estimator']}: {r['missions']} missions in {r['wall_s']:.0f} s wall")
-    if args.json:
-        Path(args.json).write_text(dumps_json(result))
+    if args.json is not None:
+        problem = write_output(args.json, dumps_json(result), "--json")
+        if problem:
+            print(f"momp study benchmark-gsf: error: {problem}", file=sys.stderr)
+            return 1
     return 0
 
 

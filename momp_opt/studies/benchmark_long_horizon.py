@@ -23,7 +23,6 @@ import os
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -31,7 +30,7 @@ from momp_opt.config import ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.mission import run_mission
 from momp_opt.solvers.long_horizon import LongHorizonPlanner
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_output_file, write_output
 
 
 class _Timed(LongHorizonPlanner):
@@ -84,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
         for h in horizons:  # every setting is checked before any mission flies
             LongHorizonPlanner(load_scenario_with(args.config, [*args.set, f"planner.long_horizon.horizon={h}",
                                                                 f"planner.long_horizon.block={args.block}"]))
+        problem = None if args.json is None else check_output_file(args.json, "--json")
+        if problem:  # before any mission flies, not when the numbers are written
+            raise ValueError(problem)
     except (ConfigError, ValueError) as exc:
         print(f"momp study benchmark-long-horizon: error: {exc}", file=sys.stderr)
         return 2
@@ -95,10 +97,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['horizon_s']:g} | {r['block_s']:g} | {r['replans']} | {r['build_s']:.2f} | "
               f"{r['wall_median_ms']:.1f} | {r['wall_p95_ms']:.1f} | {r['cpu_median_ms']:.1f} | "
               f"{r['cpu_p95_ms']:.1f} |")
-    if args.json:
-        Path(args.json).write_text(dumps_json({"rows": rows, "platform": platform.platform(),
-                                               "python": sys.version.split()[0], "loadavg": os.getloadavg(),
-                                               "settings": args.set, "seeds": seeds, "timeout_s": args.timeout}))
+    if args.json is not None:
+        problem = write_output(args.json, dumps_json({"rows": rows, "platform": platform.platform(),
+                                                      "python": sys.version.split()[0], "loadavg": os.getloadavg(),
+                                                      "settings": args.set, "seeds": seeds,
+                                                      "timeout_s": args.timeout}), "--json")
+        if problem:
+            print(f"momp study benchmark-long-horizon: error: {problem}", file=sys.stderr)
+            return 1
     return 0
 
 

@@ -42,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from momp_opt.config import STRATEGY_NAMES, Scenario, load_scenario
+from momp_opt.config import STRATEGY_NAMES, ConfigError, Scenario, load_scenario
 from momp_opt.mission import MissionResult, run_mission
 from momp_opt.mission.lockstep import run_lockstep
 from momp_opt.solvers.base import make_planner
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_destination, runs_problem
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 TABLE2_RUNS = 500
@@ -166,15 +166,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--before-jobs", type=int, default=2, help="worker processes of the --before-src pool")
     ap.add_argument("--out", default="results/benchmark_mc")
     args = ap.parse_args(argv)
-    if args.runs < 1:
-        ap.error(f"--runs: must be a positive integer, got {args.runs}")
+    # one line each, before any mission flies; an existing --out is written over (benchmark.csv / .md)
+    problem = runs_problem(args.runs, seed=args.seed)
     if args.batch < 1:
         ap.error(f"--batch: must be a positive integer, got {args.batch}")
     strategies = [s for s in args.strategies.split(",") if s]
     for s in strategies:
         if s not in STRATEGY_NAMES:
             ap.error(f"--strategies: unknown {s!r}")
-    sc = load_scenario(args.config)
+    try:
+        sc = load_scenario(args.config)
+        problem = problem or check_destination(args.out, "", force=True)
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
     missions = [(s, args.seed + i) for i in range(args.runs) for s in strategies]
     rows, reference, checks = [], None, {}
     if args.before_src:

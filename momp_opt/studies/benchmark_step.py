@@ -39,20 +39,19 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import scipy
 
 from momp_opt import criteria
-from momp_opt.config import Scenario, load_scenario
+from momp_opt.config import ConfigError, Scenario, load_scenario
 from momp_opt.estimation.ekf import ExtendedKalmanFilter, Gaussian
 from momp_opt.mission import MissionNoise, StepEvent, TruthSimulator, run_mission
 from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.strategies import Strategy
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_output_file, write_output
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 GRIDS = ((5, 24), (10, 36), (20, 72), (40, 144))
@@ -267,7 +266,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     started = time.perf_counter()
-    sc = load_scenario(args.config)
+    try:  # everything is checked before the mission is recorded, not when the numbers are written
+        sc = load_scenario(args.config)
+        problem = None if args.json is None else check_output_file(args.json, "--json")
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
     model = SystemModel.from_scenario(sc)
     snaps, mission = record_mission(sc, args.seed, args.beliefs, model)
     record_s = time.perf_counter() - started
@@ -311,10 +317,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "total_runtime_s": total_s,
             "results": rows,
         }
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(out, indent=2) + "\n")
-        print(f"Wrote {path}")
+        problem = write_output(args.json, json.dumps(out, indent=2) + "\n", "--json")
+        if problem:
+            print(f"{ap.prog}: error: {problem}", file=sys.stderr)
+            return 1
+        print(f"Wrote {args.json}")
     return 0
 
 

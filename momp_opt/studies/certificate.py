@@ -41,7 +41,7 @@ import numpy as np
 from momp_opt.config import ConfigError, Scenario, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.solvers.base import make_planner
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_destination, runs_problem
 from momp_opt.study import (
     LABELS,
     certified_radius_coverage,
@@ -258,6 +258,10 @@ def main(argv: list[str] | None = None, *, name: str = "certificate", doc: str |
         scenarios = [load_scenario_with(args.config, split_solver(assignments)[1]) for _, assignments in variants]
         for solver, sc in zip(solvers, scenarios, strict=True):
             make_planner(solver, sc)  # an unknown solver or bad planner settings fail here, before any work
+        # an existing --out is reused (its variants' folders are reloaded), so only whether it can be written
+        problem = runs_problem(args.runs, seed=args.seed) or check_destination(args.out, "", force=True)
+        if problem:
+            raise ValueError(problem)
     except (ConfigError, ValueError) as exc:
         print(f"momp study {name}: error: {exc}", file=sys.stderr)
         return 2

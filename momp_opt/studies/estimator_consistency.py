@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from momp_opt.config import Scenario, load_scenario
-from momp_opt.studies import HelpFormatter
+from momp_opt.config import ConfigError, Scenario, load_scenario
+from momp_opt.studies import HelpFormatter, check_destination, runs_problem
 from momp_opt.study import LABELS, mcnemar_exact, read_summary, run_monte_carlo
 
 CALIBRATION_SEED_OFFSET = 1_000_000  # calibration seeds never overlap evaluation seeds
@@ -102,7 +102,20 @@ def main(argv: list[str] | None = None) -> int:
                    help="a finished `momp mc` output directory on the same config and seeds to use as the EKF rows")
     args = p.parse_args(argv)
 
-    base = load_scenario(args.config)
+    try:  # everything is checked before any mission flies
+        base = load_scenario(args.config)
+        calibration_seed = args.seed + CALIBRATION_SEED_OFFSET
+        problem = (runs_problem(args.runs, seed=args.seed)
+                   or runs_problem(args.calibration_runs, "--calibration-runs", seed=calibration_seed,
+                                   seed_option=f"--seed {args.seed} + {CALIBRATION_SEED_OFFSET:,} =")
+                   or (args.kappa_runs is not None and runs_problem(args.kappa_runs, "--kappa-runs", seed=args.seed))
+                   # an existing --out is reused (its runs' folders are reloaded), so only whether it can be written
+                   or check_destination(args.out, "", force=True))
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{p.prog}: error: {exc}", file=sys.stderr)
+        return 2
     estimators = [e.strip() for e in args.estimators.split(",") if e.strip()]
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
     out = Path(args.out)

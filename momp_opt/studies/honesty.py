@@ -51,7 +51,7 @@ from momp_opt.config import ESTIMATOR_KINDS, ConfigError, load_scenario_with
 from momp_opt.io import dumps_json
 from momp_opt.registry import STRATEGIES
 from momp_opt.solvers.base import make_planner
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_destination, runs_problem
 from momp_opt.studies.certificate import row_metrics, run_variant
 from momp_opt.study import LABELS, clopper_pearson_lower
 
@@ -115,10 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.estimator not in ESTIMATOR_KINDS:
             raise ConfigError("--estimator", f"must be one of {list(ESTIMATOR_KINDS)}", args.estimator)
-        if args.runs < 1 or args.runs > 1_000_000:
-            raise ConfigError("--runs", "must be from 1 to 1,000,000", args.runs)
-        if args.seed < 0:
-            raise ConfigError("--seed", "must be >= 0", args.seed)
+        problem = runs_problem(args.runs, seed=args.seed)  # momp mc --runs's rule
+        if problem:
+            raise ValueError(problem)
         if not Path(args.config).is_file():
             raise ConfigError("config", "no such file", args.config)
         kinds = [args.estimator] + ([] if args.no_oracle or args.estimator == ORACLE else [ORACLE])
@@ -133,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--strategies", "unknown strategy", ",".join(unknown) or args.strategies)
         for sc in scenarios:
             make_planner(args.solver, sc)  # an unknown solver or bad planner settings fail here, before any work
+        # an existing --out is reused (its variants' folders are reloaded), so only whether it can be written
+        problem = check_destination(args.out, "", force=True)
+        if problem:
+            raise ValueError(problem)
     except (ConfigError, ValueError) as exc:
         print(f"momp study honesty: error: {exc}", file=sys.stderr)
         return 2

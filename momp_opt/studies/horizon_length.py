@@ -50,8 +50,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from momp_opt.config import Scenario, load_scenario
-from momp_opt.studies import HelpFormatter
+from momp_opt.config import ConfigError, Scenario, load_scenario
+from momp_opt.studies import HelpFormatter, check_destination, runs_problem
 from momp_opt.study import mcnemar_exact, read_summary, run_monte_carlo, scenario_sha256
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout holding configs/ and results/
@@ -443,13 +443,22 @@ def main(argv: list[str] | None = None) -> int:
     int
         Exit status.
     """
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.settings:
         settings = [parse_setting(t) for t in args.settings.split(",") if t.strip()]
     else:
         settings = [Setting(f"{args.solver}-N{n}", args.solver, n) for n in parse_horizons(args.horizons)]
     settings = [Setting(REFERENCE, "grid", 1)] + [x for x in settings if x.label != REFERENCE]
-    sc = load_scenario(args.config)
+    try:  # checked before any mission flies
+        sc = load_scenario(args.config)
+        # an existing --out is reused (its settings' folders are reloaded), so only whether it can be written
+        problem = runs_problem(args.runs, seed=args.seed) or check_destination(args.out, "", force=True)
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
     if args.timeout is not None:
         sc = sc.replace(timeout=float(args.timeout))
     out = Path(args.out)

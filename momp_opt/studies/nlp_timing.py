@@ -48,18 +48,17 @@ import platform
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import casadi
 import numpy as np
 
-from momp_opt.config import Scenario, load_scenario
+from momp_opt.config import ConfigError, Scenario, load_scenario
 from momp_opt.mission import StepEvent, run_mission
 from momp_opt.models import SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import NLPPlanner, NLPStats
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_output_file, write_output
 
 DEFAULT_CONFIG = "configs/paper_sim.toml"
 
@@ -242,7 +241,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="also write the table (markdown) to this file")
     args = ap.parse_args(argv)
 
-    sc = load_scenario(args.config)
+    try:  # everything is checked before any snapshot is recorded, not when the table is written
+        sc = load_scenario(args.config)
+        problem = None if args.out is None else check_output_file(args.out, "--out")
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
     horizons = {int(x) for x in args.horizons.split(",") if x.strip()}
     problems = record_problems(sc, args.strategy, args.seed, args.start, args.snapshots)
     variants = [v for v in VARIANTS if (v.headline or not args.quick) and v.horizon in horizons]
@@ -284,9 +290,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{np.median(gap):.1e} | {np.max(gap):.1e} |")
     md = "\n".join(lines) + "\n"
     print(md)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(md)
+    if args.out is not None:
+        problem = write_output(args.out, md, "--out")
+        if problem:
+            print(f"{ap.prog}: error: {problem}", file=sys.stderr)
+            return 1
     return 0
 
 

@@ -75,7 +75,7 @@ from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_bound
 from momp_opt.strategies import Strategy
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_output_file, runs_problem, write_output
 from momp_opt.study.spec import load_sweep
 
 #: Radii of the circles of via points around the waypoint, m.
@@ -288,6 +288,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--iterations: must be >= 1, got {args.iterations}")
         if args.greedy_seeds < 0:
             raise ValueError(f"--greedy-seeds: must be >= 0, got {args.greedy_seeds}")
+        problem = runs_problem(args.greedy_seeds, "--greedy-seeds", minimum=0)  # seeds 0 .. N-1, each a mission
+        if problem:
+            raise ValueError(problem)
         arrivals = {}
         for env, sc in scenarios:
             arrivals[env] = _arrivals(args.arrivals, sc, args.block)
@@ -296,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                  "replan": args.block}))
         if args.json is not None and Path(args.json).exists():
             raise ValueError(f"--json: {args.json} exists; choose a new file (nothing is overwritten)")
+        problem = None if args.json is None else check_output_file(args.json, "--json")
+        if problem:  # before any search runs, not when the numbers are written
+            raise ValueError(problem)
     except (ConfigError, ValueError) as exc:
         print(f"momp study reachability: error: {exc}", file=sys.stderr)
         return 2
@@ -325,11 +331,14 @@ def main(argv: list[str] | None = None) -> int:
         first = summary[0]["earliest_certifiable_s"]
         print(f"earliest certifiable arrival found: {'none' if first is None else f'{first:g} s'}")
     if args.json is not None:
-        Path(args.json).write_text(dumps_json({
+        problem = write_output(args.json, dumps_json({
             "source": str(Path(args.family if family else args.config).resolve()), "settings": args.set,
             "starts": args.starts, "greedy_seeds": args.greedy_seeds, "iterations": args.iterations,
             "block_s": args.block, "rows": rows,
-            "summary": summary, "platform": platform.platform(), "python": sys.version.split()[0]}))
+            "summary": summary, "platform": platform.platform(), "python": sys.version.split()[0]}), "--json")
+        if problem:
+            print(f"momp study reachability: error: {problem}", file=sys.stderr)
+            return 1
     return 0
 
 

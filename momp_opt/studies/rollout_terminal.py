@@ -46,7 +46,7 @@ from momp_opt.mission.rollout import TERMINAL_FEATURES, terminal_features
 from momp_opt.models import SystemModel
 from momp_opt.process import init_worker
 from momp_opt.registry import STRATEGIES
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_output_file, runs_problem, write_output
 
 
 def log_mission(scenario: Scenario, strategy: str, seed: int, every: int,
@@ -124,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--strategy: must be one of {', '.join(STRATEGIES.names())}, got {args.strategy!r}")
         if args.runs < 4:
             raise ValueError(f"--runs: must be >= 4 (half fits, half is held out), got {args.runs}")
+        problem = runs_problem(args.runs, seed=args.seed)
+        if problem:
+            raise ValueError(problem)
         if args.every < 1:
             raise ValueError(f"--every: must be >= 1, got {args.every}")
         if args.jobs < 1:
@@ -132,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--seed: must be >= 0, got {args.seed}")
         if args.json is not None and Path(args.json).exists():
             raise ValueError(f"--json: {args.json} exists; choose a new file (nothing is overwritten)")
+        problem = None if args.json is None else check_output_file(args.json, "--json")
+        if problem:  # before any mission flies, not when the numbers are written
+            raise ValueError(problem)
     except (ConfigError, ValueError) as exc:
         print(f"momp study rollout-terminal: error: {exc}", file=sys.stderr)
         return 2
@@ -164,14 +170,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"features: {', '.join(TERMINAL_FEATURES)}")
     print(f"fitted on all seeds:\n[planner.rollout]\nterminal_cost = [{', '.join(f'{c:.3f}' for c in coef)}]")
     if args.json is not None:
-        Path(args.json).write_text(dumps_json({
+        problem = write_output(args.json, dumps_json({
             "source": str(Path(args.config).resolve()), "settings": args.set, "strategy": args.strategy,
             "estimator": sc.estimator.kind, "seeds": [seeds[0], seeds[-1]], "every": args.every,
             "features": list(TERMINAL_FEATURES), "terminal_cost": coef.tolist(),
             "held_out": {"fitted_first_half": {"coefficients": coef_half.tolist(), **held_fit},
                          "current": {"coefficients": current.tolist(), **held_cur}},
             "missions": [{"seed": s, **o} for s, (_, _, o) in zip(seeds, logs, strict=True)],
-            "platform": platform.platform(), "python": sys.version.split()[0]}))
+            "platform": platform.platform(), "python": sys.version.split()[0]}), "--json")
+        if problem:
+            print(f"momp study rollout-terminal: error: {problem}", file=sys.stderr)
+            return 1
     return 0
 
 

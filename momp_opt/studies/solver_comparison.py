@@ -62,7 +62,7 @@ import casadi
 import numpy as np
 
 from momp_opt import belief, criteria
-from momp_opt.config import Scenario, load_scenario
+from momp_opt.config import ConfigError, Scenario, load_scenario
 from momp_opt.mission import run_mission
 from momp_opt.models import POS, VEL, SystemModel, accel_vector
 from momp_opt.objectives import J1
@@ -70,7 +70,7 @@ from momp_opt.solvers.base import PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.solvers.nlp import FEAS_TOL, NLPPlanner
 from momp_opt.solvers.scp import SCPPlanner
-from momp_opt.studies import HelpFormatter
+from momp_opt.studies import HelpFormatter, check_destination, check_output_file
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout holding configs/ and results/
 DEFAULT_CONFIG = REPO / "configs" / "paper_sim.toml"
@@ -707,10 +707,23 @@ def main(argv: list[str] | None = None) -> int:
     int
         Exit status.
     """
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.states < 1 or args.block < 1:
         raise SystemExit("--states and --block must be positive")
-    sc = load_scenario(args.config)
+    try:  # checked before any mission is recorded
+        sc = load_scenario(args.config)
+        # an existing --out is reused (its beliefs file is reloaded), so only whether it can be written
+        problem = check_destination(args.out, "", force=True)
+        recording = args.force_record or not (Path(args.beliefs) if args.beliefs else Path(args.out) / "beliefs.npz"
+                                              ).is_file()
+        if not problem and args.beliefs and recording:
+            problem = check_output_file(args.beliefs, "--beliefs")
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
     if args.timeout is not None:
         sc = sc.replace(timeout=float(args.timeout))
     out = Path(args.out)
