@@ -17,13 +17,13 @@ import numpy as np
 
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import Gaussian
-from momp_opt.mission.step import next_anchor_state
+from momp_opt.mission._truth_kernels import truth_step_rows
 from momp_opt.models import (
     SOP_DIM,
     UAV_DIM,
     SystemModel,
     pseudorange_stacked,
-    transition_mean_stacked,
+    transition_pairs,
 )
 
 
@@ -114,6 +114,8 @@ class TruthSimulator:
         self._L_clk_r = _psd_factor(model.receiver_Q)
         self._L_clk_a = _psd_factor(model.anchor_Q)
         self._L_clk_s = [_psd_factor(q) for q in model.sop_Q]
+        self._L_clk_s_stack = np.array(self._L_clk_s, dtype=float).reshape(-1, 2, 2)
+        self._sqrt_q = tuple(float(v) for v in self._sqrt_q)
         self._sigma = np.sqrt(scenario.measurement_variances)
 
     def step(self, a: float, theta: float) -> None:
@@ -145,29 +147,18 @@ class TruthSimulator:
         Returns
         -------
         X, anchor : the states one interval T later (new arrays).
+
+        Notes
+        -----
+        Compiled (:func:`momp_opt.mission._truth_kernels.truth_step_rows`): x(k+1) = F x + Gamma g_r(u)
+        + the actuation noise D(u) w of (6) through the factor of M, the clock noises of (10)-(11), with
+        the operations of the numpy formula in its order (the same bits).
         """
-        T = self.sc.T
-        sq_a, sq_t = self._sqrt_q
-        L = self._L_M
-        # D(u) of (6) scaled by diag(sqrt q_a, sqrt q_theta); w_pv block i = sum_j L_M[i, j] A xi_j.
-        A = ((cos_t * sq_a, -a * sin_t * sq_t), (sin_t * sq_a, a * cos_t * sq_t))
-        AX = [[A[r][0] * xi[:, 2 * j] + A[r][1] * xi[:, 2 * j + 1] for j in range(2)] for r in range(2)]
-        ax, ay = a * cos_t, a * sin_t
-        half = 0.5 * T * T
-        x = transition_mean_stacked(self.model, X)
-        x[:, 0] += half * ax
-        x[:, 1] += half * ay
-        x[:, 2] += T * ax
-        x[:, 3] += T * ay
-        for i in range(2):
-            for r in range(2):
-                x[:, 2 * i + r] += AX[r][0] * L[i, 0] + AX[r][1] * L[i, 1]
-        _add_clock_noise(x, 4, self._L_clk_r, xi[:, 4], xi[:, 5])
-        for j, Lj in enumerate(self._L_clk_s):
-            _add_clock_noise(x, UAV_DIM + SOP_DIM * j + 2, Lj, xi[:, 8 + 2 * j], xi[:, 9 + 2 * j])
-        an = next_anchor_state(anchor, T)  # the anchor's clock mean of (11), then its noise
-        _add_clock_noise(an, 2, self._L_clk_a, xi[:, 6], xi[:, 7])
-        return x, an
+        f = np.ascontiguousarray
+        return truth_step_rows(f(X, dtype=float), f(anchor, dtype=float), f(xi, dtype=float), f(a, dtype=float),
+                               f(cos_t, dtype=float), f(sin_t, dtype=float), float(self.sc.T), *self._sqrt_q,
+                               self._L_M, self._L_clk_r, self._L_clk_a, self._L_clk_s_stack,
+                               *transition_pairs(self.model), UAV_DIM, SOP_DIM)
 
     def measure(self) -> np.ndarray:
         """Pseudoranges (12) at the current epoch, anchor first, with noise from R."""
@@ -176,9 +167,3 @@ class TruthSimulator:
     def measure_stacked(self, X: np.ndarray, anchor: np.ndarray, eps: np.ndarray) -> np.ndarray:
         """Noisy pseudoranges of B stacked missions: h(X) of (12) + sqrt(R) eps, eps (B, m+1) standard normal."""
         return pseudorange_stacked(X, anchor, self.model.n_sops)[0] + self._sigma * eps
-
-
-def _add_clock_noise(x: np.ndarray, s: int, L: np.ndarray, e0: np.ndarray, e1: np.ndarray) -> None:
-    """x[:, s:s+2] += L [e0; e1], elementwise over rows."""
-    x[:, s] += L[0, 0] * e0 + L[0, 1] * e1
-    x[:, s + 1] += L[1, 0] * e0 + L[1, 1] * e1
