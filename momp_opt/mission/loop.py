@@ -118,7 +118,8 @@ def run_mission(
     planner : Planner, optional
         Defaults to the grid planner of the scenario.
     record : bool
-        Keep the per-step history.
+        Keep the per-step history (its certified radius d*(k), a diagnostic, is computed when first
+        read: :meth:`momp_opt.mission.record.StepRecord.defer_certified_radius`).
     on_step : callable, optional
         Called once per planning step, in order k = 0 .. steps - 1, with a :class:`StepEvent`
         (its return value is ignored; an exception it raises ends the mission and propagates).

@@ -29,6 +29,32 @@ def nees_stacked(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return (err[:, None, :] @ sol)[:, 0, 0]
 
 
+#: The most bytes of mixture components a :class:`StepRecord` holds deferred (a Gaussian row holds
+#: none): past it the deferred rows are computed and dropped. A paper_sim gsf mission of 2000 steps
+#: (~84 components a step, momp seed 0) holds 8.9 MiB.
+DEFERRED_RADIUS_BYTES = 32 * 2**20
+
+
+class _CertifiedRadius:
+    """The ``certified_radius`` field of :class:`StepRecord`: an array whose deferred rows are filled when read.
+
+    Reading it computes the rows :meth:`StepRecord.defer_certified_radius` deferred; assigning it
+    (the constructor does; None is a NaN column) drops them.
+    """
+
+    def __get__(self, rec: StepRecord | None, owner: type | None = None) -> np.ndarray | None:
+        if rec is None:
+            return None  # the field's default, as the dataclass reads it
+        if rec.__dict__["_radius_deferred"]:
+            rec._compute_deferred_radii()
+        return rec.__dict__["_certified_radius"]
+
+    def __set__(self, rec: StepRecord, value: np.ndarray | None) -> None:
+        rec.__dict__["_certified_radius"] = np.full(np.shape(rec.t), np.nan) if value is None else value
+        rec.__dict__["_radius_deferred"] = {}
+        rec.__dict__["_radius_deferred_bytes"] = 0
+
+
 @dataclass
 class StepRecord:
     """Per-step history of a mission (row k = after the update at t = k T).
@@ -49,7 +75,10 @@ class StepRecord:
     certified_radius : (K,) m, d*(k): the smallest d for which the certificate (42) holds at 1 - alpha
         on the belief at k (its mixture form for a Gaussian-mixture belief, with the scenario's
         ``planner.stop_inflation``; :func:`momp_opt.criteria.certified_radius`). The mission may declare
-        at k exactly when d*(k) <= d. Optional when constructing: NaN-filled if not given.
+        at k exactly when d*(k) <= d. Optional when constructing: NaN-filled if not given. A diagnostic
+        (the stopping rule reads (48) and (42), never d*): :func:`store_step` defers it
+        (:meth:`defer_certified_radius`) and the first read computes every deferred row
+        (:func:`certified_radii_of`), the same bits as one call per step.
     """
 
     t: np.ndarray
@@ -63,11 +92,53 @@ class StepRecord:
     stopping_bound: np.ndarray
     nis: np.ndarray
     feasible: np.ndarray
-    certified_radius: np.ndarray | None = None
+    certified_radius: np.ndarray | None = _CertifiedRadius()  # a field whose deferred rows are computed when read
 
-    def __post_init__(self) -> None:
-        if self.certified_radius is None:  # a record built without it (e.g. from an older steps.csv)
-            self.certified_radius = np.full(np.shape(self.t), np.nan)
+    def defer_certified_radius(
+        self, k: int, scenario: Scenario, components: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        """Row k of :attr:`certified_radius` is d* of ``components``, computed when the column is first read.
+
+        ``components`` is the belief's position marginal (w (C,), r_hat (C, 2), Sigma_r (C, 2, 2),
+        :func:`momp_opt.estimation.mixture.position_components`), copied here; None for a Gaussian
+        belief, whose d* is then of row k's ``estimate[:2]`` and ``position_cov`` when read (so fill
+        those first, as :func:`store_step` does). A particle set (its d* is one row at a time either way,
+        and its particles would outweigh the record) is computed now, as is everything deferred once
+        the mixtures held pass :data:`DEFERRED_RADIUS_BYTES`. Deferring row k again replaces it.
+        """
+        state = self.__dict__
+        previous = state["_radius_deferred"].pop(k, (None, None))[1]
+        if previous is not None:
+            state["_radius_deferred_bytes"] -= sum(a.nbytes for a in previous)
+        if components is not None:
+            w, r_hat, Sigma_r = components
+            if criteria.is_particle_set(Sigma_r):
+                state["_certified_radius"][k] = certified_radius_of(scenario, w, r_hat, Sigma_r)
+                return
+            components = (np.array(w, dtype=float), np.array(r_hat, dtype=float), np.array(Sigma_r, dtype=float))
+            state["_radius_deferred_bytes"] += sum(a.nbytes for a in components)
+        state["_radius_deferred"][k] = (scenario, components)
+        if state["_radius_deferred_bytes"] > DEFERRED_RADIUS_BYTES:
+            self._compute_deferred_radii()
+
+    def _compute_deferred_radii(self) -> None:
+        """Write d* of every deferred row into the column (:func:`certified_radii_of`, per scenario)."""
+        deferred = self.__dict__["_radius_deferred"]
+        self.__dict__["_radius_deferred"], self.__dict__["_radius_deferred_bytes"] = {}, 0
+        out = self.__dict__["_certified_radius"]
+        by_scenario: dict[int, tuple[Scenario, list[int], list]] = {}
+        for k, (sc, comps) in deferred.items():
+            if comps is None:  # a Gaussian belief: position_components' one component, from the row
+                comps = (np.ones(1), self.estimate[k, None, :2], self.position_cov[k, None])
+            rows = by_scenario.setdefault(id(sc), (sc, [], []))
+            rows[1].append(k)
+            rows[2].append(comps)
+        for sc, rows, comps in by_scenario.values():
+            out[rows] = certified_radii_of(sc, comps)
+
+    def __getstate__(self) -> dict:  # a pickled or copied record carries its d*, not what it was deferred from
+        self._compute_deferred_radii()
+        return dict(self.__dict__)
 
     def as_columns(self) -> dict[str, np.ndarray]:
         """Flat named columns for CSV export."""
@@ -348,6 +419,28 @@ def certified_radius_of(sc: Scenario, weights: np.ndarray, r_hat: np.ndarray, Si
     return float(criteria.certified_radius(weights, r_hat, Sigma_r, sc.waypoint, sc.alpha, sc.planner.stop_inflation))
 
 
+def certified_radii_of(sc: Scenario, components: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """:func:`certified_radius_of` of each belief's position components (w, r_hat, Sigma_r), the same bits.
+
+    The mixtures of C > 1 components are stacked by C, one :func:`momp_opt.criteria.certified_radius`
+    call per C: its iteration is row by row (each row's bracket, steps and stopping its own, the sums
+    over a row's components in their order), so a row of the stack gets the bits of its own call. A
+    single Gaussian (C = 1, the float iteration of a lone call; a stack of them would run the array
+    one) and a particle set are computed one at a time. Shape (len(components),).
+    """
+    out = np.empty(len(components))
+    by_size: dict[int, list[int]] = {}
+    for i, (w, _, Sigma_r) in enumerate(components):
+        if np.shape(w)[0] == 1 or criteria.is_particle_set(Sigma_r):
+            out[i] = certified_radius_of(sc, *components[i])
+        else:
+            by_size.setdefault(np.shape(w)[0], []).append(i)
+    for rows in by_size.values():
+        w, r_hat, Sigma_r = (np.stack([components[i][j] for i in rows]) for j in range(3))
+        out[rows] = criteria.certified_radius(w, r_hat, Sigma_r, sc.waypoint, sc.alpha, sc.planner.stop_inflation)
+    return out
+
+
 def sop_position_index(m: int) -> np.ndarray:
     """Indices of the m unknown SOPs' positions in the joint state (13). Shape (m, 2)."""
     return np.array([[UAV_DIM + SOP_DIM * j, UAV_DIM + SOP_DIM * j + 1] for j in range(m)])
@@ -394,7 +487,8 @@ def store_step(
     sop_pos_idx : (m, 2) int
         :func:`sop_position_index` of the scenario.
     scenario : Scenario
-        For the certified radius d*(k) (:func:`certified_radius_of` of ``bel``'s position components).
+        For the certified radius d*(k) (:func:`certified_radius_of` of ``bel``'s position components),
+        deferred until the column is read (:meth:`StepRecord.defer_certified_radius`).
     """
     rec.t[k] = t
     rec.truth[k] = x_true[:UAV_DIM]
@@ -405,12 +499,18 @@ def store_step(
     rec.indicator[k] = indicator
     rec.stopping_bound[k] = bound
     rec.nis[k] = nis
-    rec.certified_radius[k] = certified_radius_of(scenario, *position_components(bel))
+    rec.defer_certified_radius(k, scenario, position_components(bel) if isinstance(bel, GaussianMixture) else None)
 
 
 def trim_record(rec: StepRecord, rows: int) -> StepRecord:
-    """The first ``rows`` rows of ``rec`` (views)."""
-    return StepRecord(**{name: getattr(rec, name)[:rows] for name in rec.__dataclass_fields__})
+    """The first ``rows`` rows of ``rec`` (views), its deferred d* rows among them still deferred."""
+    stored = {**rec.__dict__, "certified_radius": rec.__dict__["_certified_radius"]}
+    out = StepRecord(**{name: stored[name][:rows] for name in rec.__dataclass_fields__})
+    kept = {k: v for k, v in rec.__dict__["_radius_deferred"].items() if k < rows}
+    out.__dict__["_radius_deferred"] = kept
+    out.__dict__["_radius_deferred_bytes"] = sum(a.nbytes for _, comps in kept.values() if comps is not None
+                                                 for a in comps)
+    return out
 
 
 def fill_stopping_bounds(rec: StepRecord, sc: Scenario) -> None:
