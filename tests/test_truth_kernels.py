@@ -66,3 +66,23 @@ def test_compiled_truth_step_has_the_numpy_formulas_bits(config):
     one = sim.step_stacked(X[3:4], anchor[3:4], xi[3:4], a[3:4], cos_t[3:4], sin_t[3:4])
     np.testing.assert_array_equal(one[0][0], x[3])
     np.testing.assert_array_equal(one[1][0], an[3])
+
+
+def test_nees_is_the_lu_solves_quadratic_form_to_rounding():
+    """nees_stacked (compiled Cholesky) against numpy's LU solve and scipy's Cholesky solve."""
+    from scipy.linalg import cho_factor, cho_solve
+
+    from momp_opt.mission.record import nees_stacked
+
+    rng = np.random.default_rng(4)
+    for k in (2, 18):
+        A = rng.normal(size=(30, k, k)) * rng.uniform(0.01, 100.0, (30, 1, 1))
+        P = A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(k)
+        e = rng.normal(0.0, 30.0, (30, k))
+        got = nees_stacked(e, P)
+        lu = (e[:, None, :] @ np.linalg.solve(P, e[:, :, None]))[:, 0, 0]
+        np.testing.assert_allclose(got, lu, rtol=1e-9)
+        assert [float(e[b] @ cho_solve(cho_factor(P[b]), e[b])) == pytest.approx(got[b], rel=1e-10)
+                for b in range(30)] == [True] * 30
+    bad = np.array([[[1.0, 2.0], [2.0, 1.0]]])  # indefinite: no Cholesky factor
+    assert np.isnan(nees_stacked(np.ones((1, 2)), bad)).all()

@@ -82,3 +82,4 @@ def truth_step_rows(X, anchor, xi, a, cos_t, sin_t, T, sq_a, sq_t, L_M, L_r, L_a
         an[b, 2] = an[b, 2] + T * an[b, 3]
         _add_clock_noise(an[b], 2, L_a, xi[b, 6], xi[b, 7])
     return x, an
+

@@ -16,6 +16,7 @@ from momp_opt import criteria
 from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import Gaussian
 from momp_opt.estimation.mixture import GaussianMixture, position_components
+from momp_opt.mission._record_kernels import quadratic_forms
 from momp_opt.models import POS, SOP_DIM, UAV_DIM
 
 STATUS_DECLARED = "declared"
@@ -24,9 +25,12 @@ STATUS_DIVERGED = "diverged"
 
 
 def nees_stacked(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """e^T P^-1 e per row for err (B, k) and cov (B, k, k) (LAPACK solve per matrix). Shape (B,)."""
-    sol = np.linalg.solve(cov, err[:, :, None])
-    return (err[:, None, :] @ sol)[:, 0, 0]
+    """e^T P^-1 e per row for err (B, k) and cov (B, k, k), shape (B,); NaN where P is not positive definite.
+
+    Compiled (:func:`momp_opt.mission._record_kernels.quadratic_forms`, a Cholesky factorisation
+    per row); each row on its own, so the one-mission loop and the lockstep engine agree bit for bit.
+    """
+    return quadratic_forms(np.ascontiguousarray(err, dtype=float), np.ascontiguousarray(cov, dtype=float))
 
 
 #: The most bytes of mixture components a :class:`StepRecord` holds deferred (a Gaussian row holds
