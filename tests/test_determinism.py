@@ -1,13 +1,13 @@
 """Results do not depend on how missions are batched or where they fly (issue 27, item 8).
 
-``momp mc`` groups a strategy's missions into lockstep batches sized from the worker count
+``momp mc`` groups a cell's missions into lockstep batches split for the worker count
 (:func:`momp_opt.study.units.make_units`); a batch of one flies with ``run_mission``. So ``--jobs 1``,
 ``--jobs 2``, ``--executor dask`` and ``momp run`` fly the same missions by different code paths, and
 every number they write must be the same, bit for bit. The missions here (seeds 2-4 on a near
-waypoint, 4 s, a coarse grid) give lockstep batches of 3 (``--jobs 1``) and of 2 plus a lone mission
-(``--jobs 2``, Dask), and include declarations at different steps as well as timeouts, so that
-missions leave a batch mid-flight. Each case runs the real CLI in-process (the local pool and the
-Dask LocalCluster start their own workers).
+waypoint, 4 s, a coarse grid) give one lockstep batch of all 9 (``--jobs 1``) and two batches of
+mixed strategies of 4 and 5 (``--jobs 2``, Dask), and include declarations at different steps as
+well as timeouts, so that missions leave a batch mid-flight. Each case runs the real CLI
+in-process (the local pool and the Dask LocalCluster start their own workers).
 
 Before the fix the Gaussian-sum EKF's ``certified_radius`` of a lockstep batch was d* of the final
 moment-matched Gaussian, while a lone mission's was d* of its mixture, so ``--jobs 1`` and
@@ -79,14 +79,16 @@ def flown(request, tmp_path_factory):
 
 @pytest.mark.parametrize("estimator", ["ekf", "gsf"])
 def test_the_paths_fly_lockstep_batches_of_different_sizes(estimator):
-    """The comparisons below mean something: per strategy, one lockstep batch of 3 on one worker, a
-    batch of 2 and a lone mission (run_mission) on two (oracle-ekf always flies alone)."""
+    """The comparisons below mean something: one lockstep batch of all 9 missions on one worker, two
+    batches of mixed strategies (4 and 5 missions) on two (oracle-ekf always flies alone); ``momp
+    run`` flies each mission alone (run_mission)."""
     sc = load_scenario_with(PAPER_SIM, [f"estimator.kind={estimator}", *SETS])
     spec = single_cell_sweep(sc, STRATEGY_NAMES, range(SEED, SEED + RUNS))
     units = {w: make_units(spec, spec.tasks(), workers=w) for w in (1, 2)}
     assert all(u.lockstep for w in units for u in units[w])
     sizes = {w: sorted(len(u.missions) for u in units[w]) for w in units}
-    assert sizes == {1: [RUNS] * len(STRATEGY_NAMES), 2: [1] * len(STRATEGY_NAMES) + [2] * len(STRATEGY_NAMES)}
+    assert sizes == {1: [RUNS * len(STRATEGY_NAMES)], 2: [4, 5]}
+    assert all(len({s for _, s, _ in u.missions}) > 1 for u in units[2])
 
 
 def _rows(out: Path) -> tuple[list[str], list[dict[str, str]]]:

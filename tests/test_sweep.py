@@ -402,12 +402,10 @@ def test_momp_results_and_report_read_a_database(tmp_path, capsys):
 def test_work_units_cover_every_mission_once_in_balanced_batches(workers):
     from momp_opt.study import make_units
 
+    # The split itself (mixed strategies, LPT on the cost model) is tested in test_balanced_units.py.
     spec = single_cell_sweep(load_scenario(PAPER), ["naive", "momp", "adaptive"], range(250), batch_size=60)
     units = make_units(spec, spec.tasks(), workers=workers)
     keys = [k for u in units for k, _, _ in u.missions]
     assert sorted(keys) == sorted(mission_key(c.config_hash, s, seed) for c, s, seed in spec.tasks())
-    for strategy in spec.strategies:
-        sizes = [len(u.missions) for u in units if u.missions[0][1] == strategy]
-        assert all(len({m[1] for m in u.missions}) == 1 for u in units)
-        assert max(sizes) <= 60 and max(sizes) - min(sizes) <= max(sizes) // len(sizes) + 1
-        assert len(sizes) % workers == 0 or len(sizes) == 250
+    assert all(u.lockstep and len(u.missions) <= 60 for u in units)
+    assert -(-spec.n_missions // 60) <= len(units) <= -(-spec.n_missions // 60) + 4 * workers + 1

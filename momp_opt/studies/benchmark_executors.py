@@ -4,11 +4,14 @@ Usage (from the repository root)::
 
     .venv/bin/python studies/benchmark_executors.py [--config configs/paper_sim.toml] [--runs 20]
         [--strategies naive,momp,adaptive] [--jobs 1,2] [--executors local,dask] [--batch-size 25]
-        [--out results/benchmark_executors]
+        [--repeat 1] [--out results/benchmark_executors]
 
 Runs the same one-cell sweep (``runs`` seeds x strategies of the scenario, the paper's grid
 planner) into a fresh results database for every executor x worker count, checks that every run
-gives the identical summary, and prints wall time, missions/s and mission-steps/s. The table goes
+gives the identical summary, and prints wall time, missions/s and mission-steps/s, the number of
+work units the engine made for that worker count (:func:`momp_opt.study.make_units`) and the
+1-minute load average before the run (other processes on the machine slow it down). With
+``--repeat R`` each executor x worker count runs R times and the fastest counts. The table goes
 to ``OUT/table.md`` and ``OUT/table.csv``. Dask runs use a LocalCluster of ``jobs`` worker
 processes (scheduler and workers on loopback); its start-up is included in the wall time.
 """
@@ -18,14 +21,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
-from momp_opt.config import load_scenario
-from momp_opt.studies import HelpFormatter
-from momp_opt.study import ResultStore, cell_summaries, run_sweep, single_cell_sweep
+from momp_opt.config import ConfigError, load_scenario
+from momp_opt.studies import HelpFormatter, check_destination, runs_problem
+from momp_opt.study import ResultStore, cell_summaries, make_units, run_sweep, single_cell_sweep
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout holding configs/ and results/
 
@@ -39,10 +43,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", default="1,2")
     p.add_argument("--executors", default="local,dask")
     p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--repeat", type=int, default=1, help="runs per executor x worker count; the fastest counts")
     p.add_argument("--out", default=str(REPO / "results" / "benchmark_executors"))
     args = p.parse_args(argv)
 
-    scenario = load_scenario(args.config)
+    try:  # checked before any mission flies
+        scenario = load_scenario(args.config)
+        problem = runs_problem(args.runs, seed=0) or check_destination(args.out, "", force=True)
+        if problem:
+            raise ValueError(problem)
+    except (ConfigError, ValueError) as exc:
+        print(f"{p.prog}: error: {exc}", file=sys.stderr)
+        return 2
     strategies = args.strategies.split(",")
     kw = {} if args.batch_size is None else {"batch_size": args.batch_size}
     spec = single_cell_sweep(scenario, strategies, range(args.runs), name="bench", **kw)
@@ -53,29 +65,38 @@ def main(argv: list[str] | None = None) -> int:
     rows, reference = [], None
     for executor in args.executors.split(","):
         for jobs in (int(j) for j in args.jobs.split(",")):
-            db = out / f"{executor}-{jobs}.sqlite"
-            t0 = time.perf_counter()
-            run_sweep(spec, store=db, jobs=jobs, executor=executor, progress=False)
-            wall = time.perf_counter() - t0
-            with ResultStore(db) as st:
-                (res,) = cell_summaries(st)
-                steps = sum(r["steps"] or 0 for r in res.rows)
-                errors = sum(r["status"] == "error" for r in res.rows)
-            summary = json.dumps(res.summary, sort_keys=True, default=str)
-            reference = reference or summary
+            walls, loads, identical, errors = [], [], True, 0
+            for rep in range(max(1, args.repeat)):
+                db = out / f"{executor}-{jobs}-{rep}.sqlite"
+                loads.append(os.getloadavg()[0])
+                t0 = time.perf_counter()
+                run_sweep(spec, store=db, jobs=jobs, executor=executor, progress=False)
+                walls.append(time.perf_counter() - t0)
+                with ResultStore(db) as st:
+                    (res,) = cell_summaries(st)
+                    steps = sum(r["steps"] or 0 for r in res.rows)
+                    errors += sum(r["status"] == "error" for r in res.rows)
+                summary = json.dumps(res.summary, sort_keys=True, default=str)
+                reference = reference or summary
+                identical &= summary == reference
+            wall = min(walls)
             row = {"executor": executor, "jobs": jobs, "missions": spec.n_missions, "mission_steps": steps,
+                   "units": len(make_units(spec, spec.tasks(), workers=jobs)),
                    "wall_s": round(wall, 2), "missions_per_s": round(spec.n_missions / wall, 2),
-                   "steps_per_s": round(steps / wall), "errors": errors, "identical_summary": summary == reference}
+                   "steps_per_s": round(steps / wall), "load_1min": round(loads[walls.index(wall)], 2),
+                   "walls_s": " ".join(f"{w:.2f}" for w in walls), "errors": errors, "identical_summary": identical}
             rows.append(row)
             print(row, file=sys.stderr)
     with open(out / "table.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    lines = ["| executor | workers | missions | wall [s] | missions/s | mission-steps/s | identical summary |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['executor']} | {r['jobs']} | {r['missions']} | {r['wall_s']:.1f} | {r['missions_per_s']:.2f} | "
-              f"{r['steps_per_s']:,} | {'yes' if r['identical_summary'] else 'NO'} |" for r in rows]
+    lines = ["| executor | workers | missions | units | wall [s] | missions/s | mission-steps/s | load before "
+             "| identical summary |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['executor']} | {r['jobs']} | {r['missions']} | {r['units']} | {r['wall_s']:.1f} | "
+              f"{r['missions_per_s']:.2f} | {r['steps_per_s']:,} | {r['load_1min']:.2f} | "
+              f"{'yes' if r['identical_summary'] else 'NO'} |" for r in rows]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0 if all(r["identical_summary"] and not r["errors"] for r in rows) else 1

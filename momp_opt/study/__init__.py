@@ -1,9 +1,10 @@
 """The study engine: sweep specifications, work units, executors, the engine, the results store,
 metrics, results and tables (Section V-B).
 
-Layers, each importing only those before it: ``families`` and ``store`` (no study imports) ->
-``spec`` -> ``units`` -> ``executors`` -> ``engine``; ``metrics`` -> ``results`` -> ``tables`` -> ``compare``;
-``montecarlo`` (a one-cell sweep) on top. The names below are re-exported.
+Layers, each importing only those before it: ``families``, ``store`` and ``balance`` (the cost
+model of work units; no study imports) -> ``spec`` -> ``units`` -> ``executors`` -> ``engine``;
+``metrics`` -> ``results`` -> ``tables`` -> ``compare``; ``montecarlo`` (a one-cell sweep) on top.
+The names below are re-exported.
 """
 
 from momp_opt.study.compare import COMPARE_AXES, CompareError, check_axis, compare_missions, format_comparison

@@ -37,9 +37,10 @@ def run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: st
               on_note: Callable[[str], None] | None = None) -> None:
     """Run ``units`` with ``executor`` on ``jobs`` workers, calling ``on_done(outputs)`` as each finishes.
 
-    ``on_done`` runs in this process (where the results store is), in completion order. A unit that
-    raises outside its missions (a plugin that fails to import in a worker, say) comes back as error
-    rows for its missions; the others go on.
+    Units are started in the order given (:func:`momp_opt.study.units.make_units` gives them longest
+    first) as workers become free. ``on_done`` runs in this process (where the results store is), in
+    completion order. A unit that raises outside its missions (a plugin that fails to import in a
+    worker, say) comes back as error rows for its missions; the others go on.
 
     A local worker that dies (the out-of-memory killer, a ``kill -9``) breaks the process pool: the
     units in flight at that moment are re-flown afterwards one at a time, each in a fresh worker, so
@@ -229,7 +230,10 @@ def _run_dask(units: Sequence[WorkUnit], jobs: int, scheduler: str | None,
         # Workers of a running cluster were started by someone else: their BLAS is already loaded,
         # but the allocator setting still applies (run on every worker before any mission).
         client.run(configure_process)
-        futures = {client.submit(execute_unit, u, pure=False): u for u in units}
+        # Longest first, as make_units orders them (its LPT schedule): the scheduler hands out the
+        # highest priority first, and without one it would break ties between submissions its own way.
+        futures = {client.submit(execute_unit, u, pure=False, priority=len(units) - i): u
+                   for i, u in enumerate(units)}
         for fut in as_completed(futures):
             unit = futures[fut]
             try:

@@ -2,7 +2,8 @@
 
 Missions of a cell are batched and flown in lockstep by :func:`momp_opt.mission.run_lockstep`
 where it supports the setting (results identical to one mission at a time), else one mission per
-unit. A mission that raises becomes a row with status ``error`` and its traceback.
+unit; :mod:`momp_opt.study.balance` splits them so that the workers finish together. A mission
+that raises becomes a row with status ``error`` and its traceback.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from momp_opt.config import (
 from momp_opt.models import SystemModel
 from momp_opt.registry import load_plugins
 from momp_opt.solvers.base import make_planner
+from momp_opt.study.balance import MissionCost, balance, mission_cost
 from momp_opt.study.spec import SERIES_KEYS, SERIES_STRIDE, Cell, SweepSpec, mission_key
 from momp_opt.study.store import WORKER_DIED
 
@@ -118,26 +120,50 @@ def _lockstep_supported(scenario: Scenario, solver: str, horizon: int) -> bool:
 
 
 def make_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]], workers: int = 1) -> list[WorkUnit]:
-    """Group pending missions into work units: lockstep batches of one cell and strategy where supported.
+    """Group pending missions into work units for ``workers`` workers, longest expected work first.
 
-    A group of n missions becomes a multiple of ``workers`` batches of equal size (at most
-    ``spec.batch_size``), so that the workers finish each group together instead of one worker
-    flying the last batch alone. Batching never changes a result (:mod:`momp_opt.mission.lockstep`).
+    Missions of one cell fly in lockstep batches where supported, strategies mixed (a batch's fixed
+    cost per step is paid once for all its missions), else one mission per unit. Each cell's
+    missions are split into as few units of at most ``spec.batch_size`` missions as make the
+    workers finish together under the cost model of :mod:`momp_opt.study.balance` (dealt longest
+    first to the unit of least load, LPT, or cut into batches of like-length missions where a cell
+    needs several full batches anyway), and the units come back in decreasing predicted cost, the
+    order in which the executors hand them out. Within a unit the missions keep their order in
+    ``pending``. Deterministic, and batching never changes a result (:mod:`momp_opt.mission.lockstep`).
     """
-    units: list[WorkUnit] = []
-    by_group: dict[tuple[str, str], list[tuple[Cell, str, int]]] = {}
+    return [unit for unit, _ in plan_units(spec, pending, workers)]
+
+
+def plan_units(spec: SweepSpec, pending: Sequence[tuple[Cell, str, int]],
+               workers: int = 1) -> list[tuple[WorkUnit, float]]:
+    """:func:`make_units` with each unit's predicted cost (:func:`momp_opt.study.balance.unit_cost`, ms)."""
+    groups: list[list[tuple[Cell, str, int]]] = []
+    lockstep_groups: dict[str, int] = {}
+    batched_cells: dict[str, bool] = {}
     for task in pending:
-        by_group.setdefault((task[0].config_hash, task[1]), []).append(task)
-    for tasks in by_group.values():
-        cell = tasks[0][0]
-        batched = not spec.trajectories and _lockstep_supported(cell.scenario, cell.solver, cell.horizon)
-        size = 1
-        if batched:
-            n_units = workers * -(-len(tasks) // (workers * spec.batch_size))
-            size = max(1, -(-len(tasks) // n_units))
-        for i in range(0, len(tasks), size):
-            chunk = tasks[i : i + size]
-            units.append(WorkUnit(cell.scenario, cell.solver, cell.horizon,
-                                  tuple((mission_key(c.config_hash, s, seed), s, seed) for c, s, seed in chunk),
-                                  trajectories=spec.trajectories, lockstep=batched, plugins=spec.plugins))
+        cell = task[0]
+        if cell.config_hash not in batched_cells:
+            batched_cells[cell.config_hash] = (not spec.trajectories
+                                               and _lockstep_supported(cell.scenario, cell.solver, cell.horizon))
+        if batched_cells[cell.config_hash]:
+            if cell.config_hash not in lockstep_groups:
+                lockstep_groups[cell.config_hash] = len(groups)
+                groups.append([])
+            groups[lockstep_groups[cell.config_hash]].append(task)
+        else:
+            groups.append([task])
+    model: dict[tuple[str, str], MissionCost] = {}
+    for cell, strategy, _ in pending:
+        if (cell.config_hash, strategy) not in model:
+            model[cell.config_hash, strategy] = mission_cost(cell.scenario, strategy)
+    costs = [[model[c.config_hash, s] for c, s, _ in g] for g in groups]
+    plan = balance(costs, workers, spec.batch_size)
+    units = []
+    for (g, members), cost in zip(plan.units, plan.costs, strict=True):
+        cell = groups[g][0][0]
+        chunk = [groups[g][i] for i in members]
+        units.append((WorkUnit(cell.scenario, cell.solver, cell.horizon,
+                               tuple((mission_key(c.config_hash, s, seed), s, seed) for c, s, seed in chunk),
+                               trajectories=spec.trajectories, lockstep=batched_cells[cell.config_hash],
+                               plugins=spec.plugins), cost))
     return units
