@@ -642,8 +642,9 @@ def speed_cap(r_hat: np.ndarray, r_t: np.ndarray, a_max: float, v_max: float) ->
     """Adaptive velocity limit v'_max = min(sqrt(||r_hat - r_t|| a_max), v_max), eq. (41).
 
     ``r_hat`` (2,) gives a float, a stack (B, 2) an array (B,), with the same bits row by row:
-    ||e|| is sqrt(e_x^2 + e_y^2) elementwise (the rounding of ``np.linalg.norm`` of one vector
-    here, checked on 200,000 random vectors and on Table II's missions, which are unchanged).
+    ||e|| is sqrt(e_x^2 + e_y^2) elementwise, IEEE arithmetic with no BLAS, so its bits do not depend on
+    the CPU (``np.linalg.norm`` of one vector, used before, is a BLAS dot whose last bit does: it
+    agreed on 200,000 random vectors on one machine and differed by an ulp in 7.7 % on another).
     """
     cap = np.minimum(np.sqrt(np.asarray(distance_to(r_hat, r_t)) * a_max), v_max)
     return float(cap) if cap.ndim == 0 else cap

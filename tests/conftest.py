@@ -21,7 +21,9 @@ broader property runs (the same properties with many more examples) are the test
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import fcntl
 import math
 import os
 import tomllib
@@ -104,6 +106,51 @@ def spd_with_eigs(rng: np.random.Generator, eigs: np.ndarray) -> np.ndarray:
     """U diag(eigs) U^T with a random rotation U."""
     Q, _ = np.linalg.qr(rng.standard_normal((len(eigs), len(eigs))))
     return (Q * np.asarray(eigs)) @ Q.T
+
+
+def _fly_to_compile(kinds: tuple[str, ...]) -> None:
+    """Short missions of each strategy, alone and in a lockstep batch, with each estimator of ``kinds``: every
+    compiled kernel (numba, ``cache=True``) they call is compiled and cached, or loaded from the cache."""
+    from momp_opt.mission import run_mission
+    from momp_opt.mission.lockstep import run_lockstep, supports
+
+    base = load_scenario(PAPER_SIM).replace(timeout=2.0, waypoint=np.array([30.0, 20.0]), d=100.0)
+    for kind in kinds:
+        sc = base.with_planner(n_accel=5, n_heading=16).with_estimator(kind=kind)
+        for seed, strategy in enumerate(("naive", "momp", "adaptive")):
+            run_mission(sc, strategy, seed, record=True)
+        if supports(sc):
+            run_lockstep(sc, [("naive", 0), ("momp", 1), ("adaptive", 2)])
+
+
+#: What most tests compile on first use, in groups of about equal compile time (the EKF's grid, truth and
+#: record kernels; the Gaussian-sum and smoother kernels).
+_COMPILE_GROUPS = (("ekf",), ("gsf", "ieks"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _kernels_compiled_once(tmp_path_factory):
+    """Under pytest-xdist, compile the common kernels once per run rather than once per worker.
+
+    On a fresh clone no kernel is cached yet, and every worker would compile the same ones at the same time
+    (its first tests all fly missions). Instead each group of :data:`_COMPILE_GROUPS` is flown by the first
+    worker to take its lock, the others wait for it and then load the kernels from numba's cache: before its
+    first test every worker has all groups compiled, by itself or another. With the kernels cached this costs
+    a few short missions. In one process (``-n 0``) nothing is done here: each kernel compiles where first used.
+    """
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None:
+        return
+    shared = tmp_path_factory.getbasetemp().parent  # this run's directory, common to its workers
+    first = int(worker.removeprefix("gw") or 0) % len(_COMPILE_GROUPS)
+    for i in (*range(first, len(_COMPILE_GROUPS)), *range(first)):
+        with open(shared / f"kernels-{i}.lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # released on close
+            done = shared / f"kernels-{i}.done"
+            if not done.exists():
+                with contextlib.suppress(Exception):  # a failure here is for the tests to report
+                    _fly_to_compile(_COMPILE_GROUPS[i])
+                done.touch()
 
 
 @pytest.fixture(scope="session")

@@ -68,7 +68,10 @@ def test_compiled_time_update_has_the_numpy_formulas_bits(config):
 
 
 def test_stacked_speed_cap_is_the_one_belief_cap_row_by_row():
-    """(41) of a stack equals (41) of each row, and the distance is numpy's norm of one vector."""
+    """(41) of a stack equals (41) of each row, and the distance is IEEE sqrt(e_x^2 + e_y^2) in Python floats.
+
+    (Not ``np.linalg.norm`` of one vector: that is a BLAS dot whose last bit depends on the CPU's kernel,
+    FMA or not; on one machine here 154 of these 2,000 distances differed from it by an ulp, on another none.)"""
     rng = np.random.default_rng(2)
     r_hat = rng.normal(0.0, 400.0, (2000, 2))
     r_hat[:3] = [[0.0, 0.0], [1e-9, 0.0], [3.0, 4.0]]
@@ -76,7 +79,7 @@ def test_stacked_speed_cap_is_the_one_belief_cap_row_by_row():
     stacked = criteria.speed_cap(r_hat, r_t, 3.0, 20.0)
     one = np.array([criteria.speed_cap(r, r_t, 3.0, 20.0) for r in r_hat])
     np.testing.assert_array_equal(stacked, one)
-    norms = np.array([float(np.linalg.norm(r - r_t)) for r in r_hat])
+    norms = np.array([math.sqrt((x - r_t[0]) * (x - r_t[0]) + (y - r_t[1]) * (y - r_t[1])) for x, y in r_hat.tolist()])
     np.testing.assert_array_equal(criteria.distance_to(r_hat, r_t), norms)
     assert criteria.speed_cap(np.array([4.0, 1.0]), r_t, 3.0, 20.0) == pytest.approx(math.sqrt(math.sqrt(18.0) * 3.0))
     assert (stacked <= 20.0).all() and (stacked >= 0.0).any()

@@ -265,9 +265,9 @@ def test_killed_monte_carlo_with_db_leaves_no_worker_and_the_rerun_finishes(tmp_
     rerun = subprocess.run(cmd("second"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert _counts(db) == (TOTAL, TOTAL)
-    reference = subprocess.run(cmd("reference") + ["--jobs", "1"], cwd=tmp_path, capture_output=True, text=True,
-                               timeout=300)  # from the complete database: the same missions, read back
-    assert reference.returncode == 0, reference.stderr
+    # from the complete database: the same missions, read back (in this process: nothing is killed or
+    # flown here, so a separate interpreter would only add its start-up)
+    assert main([*cmd(str(tmp_path / "reference"))[3:], "--jobs", "1"]) == 0
     first = json.loads((tmp_path / "second" / "summary.json").read_text())
     again = json.loads((tmp_path / "reference" / "summary.json").read_text())
     first.pop("wall_time_s"), again.pop("wall_time_s")
@@ -374,7 +374,7 @@ def _mount_small_disk(where: Path, size: str) -> None:
 
 
 @pytest.mark.parametrize("size", ["16k", "64k", "256k"])
-def test_a_full_disk_gives_one_line_and_keeps_what_is_stored(sweep_file, reference, tmp_path, size):
+def test_a_full_disk_gives_one_line_and_keeps_what_is_stored(sweep_file, reference, tmp_path, size, capsys):
     disk = tmp_path / "disk"
     _mount_small_disk(disk, size)
     try:
@@ -388,9 +388,9 @@ def test_a_full_disk_gives_one_line_and_keeps_what_is_stored(sweep_file, referen
             assert run.returncode == 2 and len(lines) == 1, run.stderr
             assert "x.sqlite" in lines[0] and ("full" in lines[0] or "disk I/O" in lines[0]), run.stderr
         kept = _stored(db)
-        if kept:  # what is stored can be read on the full disk
-            shown = subprocess.run(_momp("results", str(db), "--json"), capture_output=True, text=True, timeout=120)
-            assert shown.returncode == 0, shown.stderr
+        if kept:  # what is stored can be read on the full disk (a reader: in this process)
+            assert main(["results", str(db), "--json"]) == 0, capsys.readouterr().err
+            assert json.loads(capsys.readouterr().out)
         moved = tmp_path / "moved.sqlite"
         if db.exists() and db.stat().st_size:
             shutil.copy(db, moved)
@@ -398,9 +398,15 @@ def test_a_full_disk_gives_one_line_and_keeps_what_is_stored(sweep_file, referen
                 shutil.copy(db.with_name("x.sqlite-wal"), tmp_path / "moved.sqlite-wal")
     finally:
         subprocess.run(["umount", str(disk)], check=False)
-    cmd = _momp("sweep", str(sweep_file), "--db", str(moved), "--jobs", "2", "--no-progress")
-    rerun = _rerun_equals_reference(cmd, tmp_path, moved, reference)
-    assert f"{kept} missions already stored" in rerun.stderr
+    # the run on the full disk ended on its own (no process was killed, no lock is left): the rerun on the
+    # copy runs in this process, and must complete the stored missions to the uninterrupted run's summaries
+    capsys.readouterr()
+    assert main(["sweep", str(sweep_file), "--db", str(moved), "--jobs", "2", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "waiting" not in err, err
+    assert _counts(moved) == (TOTAL, TOTAL)
+    assert _summaries(moved) == reference
+    assert f"{kept} missions already stored, {TOTAL - kept} run now" in err, err
 
 
 def test_monte_carlo_final_write_on_a_full_disk_leaves_no_partial_results(tmp_path, capsys):
