@@ -247,24 +247,38 @@ def test_killed_sweep_leaves_no_worker_and_the_rerun_finishes(sweep_file, refere
     assert f"{kept} missions already stored, {TOTAL - kept} run now" in rerun.stderr
 
 
+#: The Monte Carlo's missions: its work units are stored only as each ends, and the balanced units of two
+#: workers end together, just before the pool shuts down, so the test signals it while its workers run,
+#: before anything need be stored; 80 missions of 60 s keep them running for about a second.
+MC_SEEDS = 40
+MC_TOTAL = MC_SEEDS * len(STRATEGIES)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "SIGTERM"])
 def test_killed_monte_carlo_with_db_leaves_no_worker_and_the_rerun_finishes(tmp_path, signum):
     db = tmp_path / "mc.sqlite"
 
     def cmd(out: str) -> list[str]:
-        return _momp("mc", str(PAPER_SIM), "--runs", str(SEEDS), "--strategies", ",".join(STRATEGIES), "--jobs", "2",
-                     "--set", "scenario.timeout=30", "--set", "planner.n_accel=5", "--set", "planner.n_heading=16",
+        return _momp("mc", str(PAPER_SIM), "--runs", str(MC_SEEDS), "--strategies", ",".join(STRATEGIES), "--jobs", "2",
+                     "--set", "scenario.timeout=60", "--set", "planner.n_accel=5", "--set", "planner.n_heading=16",
                      "--db", str(db), "--out", out, "--no-progress")
 
     proc = _start(cmd("first"), tmp_path)
-    workers, err = _signal_when(proc, lambda w: bool(w) and _stored(db) >= 2, signum)
-    if proc.returncode == 0:
-        pytest.skip("the Monte Carlo finished before it could be killed (a very fast machine)")
-    assert workers, f"the Monte Carlo had no worker process to check: {err}"
+    workers, err = _signal_when(proc, lambda w: len(w) == 2, signum)
+    assert proc.returncode != 0 and workers, f"the Monte Carlo ended before its two workers were seen: {err}"
     assert _wait_until(lambda: not any(map(_running, workers)), 60), f"workers {workers} outlived their parent"
+    if signum == signal.SIGTERM:
+        assert proc.returncode == 143
+        lines = _error_lines(err)
+        assert len(lines) == 1 and "stopped by SIGTERM" in lines[0], err
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    kept = _stored(db)
     rerun = subprocess.run(cmd("second"), cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
-    assert _counts(db) == (TOTAL, TOTAL)
+    assert _counts(db) == (MC_TOTAL, MC_TOTAL)
+    if kept:
+        assert f"{kept} missions already stored, {MC_TOTAL - kept} run now" in rerun.stderr
     # from the complete database: the same missions, read back (in this process: nothing is killed or
     # flown here, so a separate interpreter would only add its start-up)
     assert main([*cmd(str(tmp_path / "reference"))[3:], "--jobs", "1"]) == 0
