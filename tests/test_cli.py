@@ -139,3 +139,22 @@ def test_bad_arguments_are_usage_errors(argv, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(("strategy", "timeout"), [("momp", "20"), ("adaptive", "200")])
+def test_run_says_how_close_in_one_line(tmp_path, capsys, strategy, timeout):
+    """After the row, ``momp run`` says on stderr what the certificate grants: the declaration's d, else d*."""
+    cfg = PAPER_SIM if timeout == "200" else _short_config(tmp_path, timeout=timeout)
+    assert main(["run", str(cfg), "--strategy", strategy, "--seed", "3"]) == 0
+    captured = capsys.readouterr()
+    row = json.loads(captured.out)
+    (line,) = captured.err.strip().splitlines()
+    sc = load_scenario(cfg)
+    d_star = f"d* = {row['certified_radius']:.1f} m"
+    truth = f"(simulated truth: {row['final_distance']:.1f} m from the waypoint)"
+    assert d_star in line and truth in line and "1 - alpha = 0.95" in line, line
+    if row["status"] == "declared":
+        assert line.startswith(f"declared at {row['end_time']:.1f} s: within d = {sc.d:g} m"), line
+    else:
+        assert row["status"] == "timeout", row
+        assert line.startswith(f"no declaration by the timeout ({sc.timeout:.1f} s)"), line

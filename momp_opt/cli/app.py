@@ -6,6 +6,7 @@ the subcommands of :data:`COMMAND_MODULES` add theirs."""
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import sys
 import tempfile
@@ -224,6 +225,7 @@ def _cmd_run(args, scenario) -> int:
     res = run_mission(scenario, args.strategy, args.seed, planner=planner)
     row = res.summary_row()
     print(dumps_json(row))
+    print(run_verdict(row, scenario), file=sys.stderr)
     if out is None:
         return 0
 
@@ -241,6 +243,27 @@ def _cmd_run(args, scenario) -> int:
                     f"{_rescue(write, 'momp-run-')}", 1)
     print(f"wrote {out / 'mission.json'} and {out / 'steps.csv'}", file=sys.stderr)
     return 0
+
+
+def run_verdict(row: dict, scenario) -> str:
+    """One line on how close a flown mission is, in the certificate's words first (Theorem IV.2, (42)).
+
+    A declaration says the UAV is within d of the waypoint with probability at least 1 - alpha. Without
+    one, the honest answer is the final belief's certified radius d*: the smallest distance the
+    certificate (42) grants at 1 - alpha. The simulated true distance follows, marked as what no UAV
+    knows. ``row`` is :meth:`MissionResult.summary_row`.
+    """
+    level = f"1 - alpha = {1 - scenario.alpha:.3g}"
+    d_star = row.get("certified_radius")
+    radius = "no certified radius" if d_star is None or not math.isfinite(d_star) else f"d* = {d_star:.1f} m"
+    truth = f"(simulated truth: {row['final_distance']:.1f} m from the waypoint)"
+    t = row["end_time"]
+    if row["status"] == "declared":
+        return (f"declared at {t:.1f} s: within d = {scenario.d:g} m of the waypoint with probability >= {level} "
+                f"by the certificate; {radius} {truth}")
+    if row["status"] == "timeout":
+        return f"no declaration by the timeout ({t:.1f} s): {radius} at {level} {truth}"
+    return f"{row['status']} at {t:.1f} s: {radius} {truth}"
 
 
 def _rescue(write, prefix: str) -> str:
