@@ -50,6 +50,8 @@ NLP_HESSIANS = ("auto", "exact", "limited-memory")
 SCP_BACKENDS = ("direct", "cvxpy")
 #: Sub-tables of ``[planner]``: one settings table per local solver.
 PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon", "rollout")
+#: What seeds a rollout decision's draws besides ``planner.rollout.seed`` and the step (``planner.rollout.draws``).
+ROLLOUT_DRAWS = ("belief", "mission")
 #: Candidate policies the rollout planner may score besides the greedy's own (``planner.rollout.candidates``).
 ROLLOUT_CANDIDATES = ("direct", "inform", "mix")
 #: NLP solvers of the long-horizon planner (``planner.long_horizon.solver``).
@@ -375,7 +377,13 @@ class RolloutSettings:
         that arrival is decided on simulated outcomes (at least ``horizon``; 60 s at v_max = 20 m/s
         is 1.2 km of flight to the waypoint).
     seed : int
-        Mixed into the planner's generator (itself derived from the belief and the step).
+        Mixed into every decision's generator.
+    draws : str
+        What else seeds a decision's generator, besides ``seed`` and the step index: ``"belief"`` the
+        belief's bytes (the draws of every figure in docs/results/rollout.md; a last-bit difference in
+        the filter's arithmetic redraws every scenario), ``"mission"`` the mission's seed (the draws
+        depend on the mission alone, not on the last bit of the belief; outside ``run_mission``, where
+        no seed is given, the belief's bytes).
     """
 
     epoch_steps: int = 20
@@ -393,6 +401,7 @@ class RolloutSettings:
     arrival_w2: float = 0.0
     arrival_horizon: float = 60.0
     seed: int = 0
+    draws: str = "belief"
 
 
 @dataclass(frozen=True)
@@ -1287,6 +1296,9 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     seed = _integer(_take(table, "seed", path, d.seed), f"{path}.seed", 0)
     if seed >= 2**63:
         raise ConfigError(f"{path}.seed", "must be below 2**63", seed)
+    draws = _take(table, "draws", path, d.draws)
+    if draws not in ROLLOUT_DRAWS:
+        raise ConfigError(f"{path}.draws", f"must be one of {list(ROLLOUT_DRAWS)}", draws)
     return RolloutSettings(
         epoch_steps=epoch, scenarios=scenarios, horizon=horizon, stride=stride,
         coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
@@ -1295,7 +1307,7 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         terminal_cost=_terminal_cost(_take(table, "terminal_cost", path, list(d.terminal_cost)),
                                      f"{path}.terminal_cost"),
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
-        arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"),
+        arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"), draws=draws,
     )
 
 

@@ -202,6 +202,7 @@ def test_jobs_1_and_2_give_identical_runs(tmp_path):
     ("planner.rollout.terminal_cost=[0, 1, 20, 1e7]", "planner.rollout.terminal_cost[3]"),
     ("planner.rollout.terminal_cost=[0, \"a\", 20, 0]", "planner.rollout.terminal_cost[1]"),
     ("planner.rollout.terminal_info=20", "planner.rollout.terminal_info"),
+    ('planner.rollout.draws="process"', "planner.rollout.draws"),
 ])
 def test_bad_rollout_settings_are_refused_naming_the_field(assignment, field):
     with pytest.raises(ConfigError) as info:
@@ -345,3 +346,54 @@ def test_arrival_flies_the_grid_plan_of_its_weights_under_the_cap(w2):
         cap = criteria.speed_cap(e.problem.mean[POS], sc.waypoint, sc.a_max, sc.v_max)
         want = grid.plan(dataclasses.replace(e.problem, w1=1.0, w2=w2, v_limit=min(e.problem.v_limit, cap)))
         assert (e.plan.a, e.plan.theta) == (want.a, want.theta)
+
+
+def _problem_at(sc, seed: int | None, nudge: float = 0.0) -> PlanningProblem:
+    from momp_opt.mission.truth import MissionNoise, initial_belief
+
+    bel = initial_belief(sc, MissionNoise.from_seed(3, sc))
+    mean = bel.mean.copy()
+    mean[0] = np.nextafter(mean[0], np.inf) if nudge else mean[0]  # one ulp: "exact in real numbers"
+    return PlanningProblem(mean, bel.cov, np.asarray(sc.anchor.state, dtype=float), 0.0, 1.0, sc.v_max,
+                           speed_capped=True, seed=seed)
+
+
+@pytest.mark.parametrize("draws", ["belief", "mission"])
+def test_mission_seeded_draws_do_not_depend_on_the_last_bit_of_the_belief(draws):
+    """Issue 35, item 4: with draws = "mission" a one-ulp change of the belief draws the same scenarios (and
+    another mission seed or step other ones); with "belief" it redraws them, as before."""
+    planner = RolloutPlanner(scenario(f'planner.rollout.draws="{draws}"'))
+    sc = planner.scenario
+
+    def draw(seed, nudge=0.0, k=20):
+        return planner.generator(_problem_at(sc, seed, nudge), k).standard_normal(8)
+
+    same_bits = draw(7)
+    assert np.array_equal(same_bits, draw(7)), "a generator is a function of its inputs"
+    assert not np.array_equal(same_bits, draw(7, k=40))
+    if draws == "mission":
+        assert np.array_equal(same_bits, draw(7, nudge=1.0))
+        assert not np.array_equal(same_bits, draw(8))
+    else:
+        assert not np.array_equal(same_bits, draw(7, nudge=1.0))
+        assert np.array_equal(same_bits, draw(8)), "the belief's draws ignore the mission's seed"
+    # without a mission seed (a problem posed outside run_mission) both fall back to the belief's bytes
+    default = RolloutPlanner(scenario()).generator(_problem_at(sc, None), 20)
+    assert np.array_equal(draw(None), default.standard_normal(8))
+
+
+def test_run_mission_gives_the_planner_its_seed_and_mission_draws_repeat():
+    sc = scenario('planner.rollout.draws="mission"', 'planner.rollout.candidates=["direct"]',
+                  "planner.rollout.safeguard_z=0", timeout=3.0)
+    seen = []
+    planner = make_planner("rollout", sc)
+    generator = planner.generator
+
+    def spy(problem, k):
+        seen.append(problem.seed)
+        return generator(problem, k)
+
+    planner.generator = spy
+    first = run_mission(sc, "adaptive", 5, planner=planner)
+    assert seen and set(seen) == {5}
+    _same_mission(first, run_mission(sc, "adaptive", 5, planner=make_planner("rollout", sc)))

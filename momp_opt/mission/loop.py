@@ -201,7 +201,8 @@ def run_mission(
         # The anchor is known at all times: the planner uses its (deterministic) next clock state.
         problem = PlanningProblem(bel.mean, bel.cov, next_anchor_state(truth.anchor, T),
                                   *planning_terms(strat, r_hat, ind), speed_capped=getattr(strat, "speed_capped", None),
-                                  certify=getattr(strat, "name", "") != "naive", k=k, strategy=strat, belief=bel)
+                                  certify=getattr(strat, "name", "") != "naive", k=k, strategy=strat, belief=bel,
+                                  seed=seed)
         plan = planner.plan(problem)
         infeasible += not plan.feasible
         fallback += plan.fallback

@@ -24,8 +24,10 @@ grid, :meth:`~momp_opt.mission.truth.TruthSimulator.step_stacked` / ``measure_st
 the interval ``stride`` T with the pseudorange variances of (12) divided by ``stride``: one update
 carries the information of ``stride`` epochs, ``stride`` times fewer kernel calls.
 
-The draws are seeded from the belief's bytes, the step index and ``planner.rollout.seed``, so a
-mission's result depends on nothing but the mission (not on ``--jobs``). :func:`make` is the
+The draws are seeded from ``planner.rollout.seed``, the step index and, by ``planner.rollout.draws``,
+the belief's bytes (``"belief"``, the default) or the mission's seed (``"mission"``: a last-bit
+difference in the filter's arithmetic then draws the same scenarios), so a mission's result
+depends on nothing but the mission (not on ``--jobs``). :func:`make` is the
 registry factory of ``rollout``.
 """
 
@@ -270,7 +272,11 @@ class RolloutPlanner:
         return make_strategy(name, self.scenario)
 
     def generator(self, problem: PlanningProblem, k: int) -> np.random.Generator:
-        """The decision's generator: from the belief's bytes, the step and the setting's seed (not the process)."""
+        """The decision's generator, from ``planner.rollout.seed``, the step and (``draws``) the mission's seed
+        or the belief's bytes; never from the process, so that ``--jobs`` changes nothing."""
+        if self.settings.draws == "mission" and problem.seed is not None:
+            # a leading 1 keeps these streams apart from the belief-seeded ones of the same seed and step
+            return np.random.default_rng(np.random.SeedSequence([self.settings.seed, 1, int(problem.seed), int(k)]))
         h = hashlib.blake2b(digest_size=16)
         h.update(np.ascontiguousarray(problem.mean, dtype=float).tobytes())
         h.update(np.ascontiguousarray(problem.cov, dtype=float).tobytes())

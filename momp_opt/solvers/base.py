@@ -53,6 +53,9 @@ class PlanningProblem:
     belief : Gaussian or GaussianMixture or None
         The estimator's full belief x_hat(k|k) (a mixture's components, where ``mean``/``cov`` are
         its moments); None: not given.
+    seed : int or None
+        The mission's seed, for planners that draw random numbers per mission (the rollout planner's
+        ``draws = "mission"``); None: not given (the loop fills it).
     """
 
     mean: np.ndarray
@@ -66,6 +69,7 @@ class PlanningProblem:
     k: int | None = None
     strategy: Any = None
     belief: Any = None
+    seed: int | None = None
 
 
 @dataclass(frozen=True)
