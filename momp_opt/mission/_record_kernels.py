@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from momp_opt._linalg_kernels import cholesky_lower, forward_norm2
+
 
 @njit(cache=True, error_model="numpy")
 def quadratic_forms(err, cov):
@@ -24,31 +26,5 @@ def quadratic_forms(err, cov):
     L = np.empty((k, k))
     y = np.empty(k)
     for b in range(B):
-        P = cov[b]
-        ok = True
-        for j in range(k):
-            acc = P[j, j]
-            for q in range(j):
-                acc -= L[j, q] * L[j, q]
-            if not acc > 0.0:
-                ok = False
-                break
-            d = np.sqrt(acc)
-            L[j, j] = d
-            for i in range(j + 1, k):
-                acc = P[i, j]
-                for q in range(j):
-                    acc -= L[i, q] * L[j, q]
-                L[i, j] = acc / d
-        if not ok:
-            out[b] = np.nan
-            continue
-        s = 0.0
-        for i in range(k):
-            acc = err[b, i]
-            for q in range(i):
-                acc -= L[i, q] * y[q]
-            y[i] = acc / L[i, i]
-            s += y[i] * y[i]
-        out[b] = s
+        out[b] = forward_norm2(L, err[b], y, 0.0) if cholesky_lower(cov[b], L) else np.nan
     return out

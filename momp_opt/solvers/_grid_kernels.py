@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from momp_opt._linalg_kernels import cholesky_lower, forward_norm2
+
 #: Candidates evaluated together (the innermost loops run over them, so they vectorise).
 BLOCK = 32
 
@@ -295,27 +297,10 @@ def _j2_lower_bound(P0, mean, anchor, T, Rd, max_offset, balance, uav_dim, sop_d
         S[k, k] += var[k]
     # Cholesky S = L L^T, then the gain tr(C S^-1 C^T) = ||L^-1 C^T||^2 with C = PHt[0:2].
     Lc = np.zeros((q, q))
-    for j in range(q):
-        d = S[j, j]
-        for k in range(j):
-            d -= Lc[j, k] * Lc[j, k]
-        if not d > 0.0:
-            return np.nan
-        Lc[j, j] = np.sqrt(d)
-        for i in range(j + 1, q):
-            acc = S[i, j]
-            for k in range(j):
-                acc -= Lc[i, k] * Lc[j, k]
-            Lc[i, j] = acc / Lc[j, j]
-    gain = 0.0
-    for col in range(2):
-        y = np.empty(q)
-        for j in range(q):
-            acc = PHt[col, j]
-            for k in range(j):
-                acc -= Lc[j, k] * y[k]
-            y[j] = acc / Lc[j, j]
-            gain += y[j] * y[j]
+    if not cholesky_lower(S, Lc):
+        return np.nan
+    y = np.empty(q)
+    gain = forward_norm2(Lc, PHt[1], y, forward_norm2(Lc, PHt[0], y, 0.0))
     tr0 = P0[0, 0] + P0[1, 1]
     return tr0 - gain - 1e-6 * abs(tr0)
 

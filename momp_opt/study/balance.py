@@ -191,6 +191,15 @@ def lpt_order(costs: Sequence[MissionCost]) -> list[int]:
     return sorted(range(len(costs)), key=lambda i: (-costs[i].mean_steps, -costs[i].work, i))
 
 
+def _check_split(n: int, n_units: int, capacity: int) -> int:
+    """``n``, once ``n`` missions are known to fit ``n_units`` units of at most ``capacity`` (else ValueError)."""
+    if not 1 <= n_units <= max(n, 1):
+        raise ValueError(f"n_units: must be in [1, {n}], got {n_units}")
+    if n_units * capacity < n:
+        raise ValueError(f"{n} missions do not fit in {n_units} units of {capacity}")
+    return n
+
+
 def partition(costs: Sequence[MissionCost], n_units: int, capacity: int) -> list[list[int]]:
     """LPT partition of one group's missions into ``n_units`` units of at most ``capacity`` missions.
 
@@ -198,11 +207,7 @@ def partition(costs: Sequence[MissionCost], n_units: int, capacity: int) -> list
     unit's first, so it adds only its work) goes to the unit of least :func:`deal_load` that has
     room, the lowest index on a tie. Returns the units' member indices, each in increasing order.
     """
-    n = len(costs)
-    if not 1 <= n_units <= max(n, 1):
-        raise ValueError(f"n_units: must be in [1, {n}], got {n_units}")
-    if n_units * capacity < n:
-        raise ValueError(f"{n} missions do not fit in {n_units} units of {capacity}")
+    _check_split(len(costs), n_units, capacity)
     order = lpt_order(costs)
     members: list[list[int]] = [[i] for i in order[:n_units]]
     heap = [(deal_load([costs[i]]), u) for u, i in enumerate(order[:n_units]) if capacity > 1]
@@ -222,11 +227,7 @@ def chunks(costs: Sequence[MissionCost], n_units: int, capacity: int) -> list[li
     group needs several full batches anyway (the least total of batch lengths for its unit count).
     Returns the units' member indices, each in increasing order; the first ones are the larger.
     """
-    n = len(costs)
-    if not 1 <= n_units <= max(n, 1):
-        raise ValueError(f"n_units: must be in [1, {n}], got {n_units}")
-    if n_units * capacity < n:
-        raise ValueError(f"{n} missions do not fit in {n_units} units of {capacity}")
+    n = _check_split(len(costs), n_units, capacity)
     order = lpt_order(costs)
     size, extra = divmod(n, n_units)
     out, start = [], 0
