@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "momp_opt"
 # Lowest first: the paper's structure, models -> estimator -> objectives and criteria -> planners ->
 # mission loop -> study engine -> figures and report -> command line.
 LAYERS: list[tuple[str, ...]] = [
-    ("process", "io", "registry"),
+    ("process", "io", "registry", "_linalg_kernels"),
     ("config",),
     ("models",),
     ("estimation",),
