@@ -52,6 +52,8 @@ SCP_BACKENDS = ("direct", "cvxpy")
 PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon", "rollout")
 #: What seeds a rollout decision's draws besides ``planner.rollout.seed`` and the step (``planner.rollout.draws``).
 ROLLOUT_DRAWS = ("belief", "mission")
+#: What the rollout planner's arrival flies (``planner.rollout.arrival_mode``).
+ROLLOUT_ARRIVAL_MODES = ("direct", "terminal")
 #: Candidate policies the rollout planner may score besides the greedy's own (``planner.rollout.candidates``).
 ROLLOUT_CANDIDATES = ("direct", "inform", "mix")
 #: NLP solvers of the long-horizon planner (``planner.long_horizon.solver``).
@@ -376,6 +378,17 @@ class RolloutSettings:
         Within this many seconds of the timeout the rollouts are not truncated but run to it, so
         that arrival is decided on simulated outcomes (at least ``horizon``; 60 s at v_max = 20 m/s
         is 1.2 km of flight to the waypoint).
+    arrival_mode : str
+        What arrival flies: ``"direct"`` the estimated waypoint at once (J1, ``arrival_w2``, under
+        (41)); ``"terminal"`` (issue 35) the best of ``arrival_tours`` policies "follow the greedy
+        for tau, then approach as direct does", tau = i / arrival_tours of the remaining time, scored
+        on the same K scenarios by the true distance to the waypoint at the end of the mission (the
+        timeout or a declaration) plus ``arrival_time_weight`` times the end time; it tours only when
+        its paired mean improvement over approaching now exceeds ``safeguard_z`` standard errors.
+    arrival_tours : int
+        ``terminal``: how many tour lengths tau are scored (tau = 0, the direct approach, among them).
+    arrival_time_weight : float
+        ``terminal``: the time cost added to the true final distance, m per s (a tie-breaker).
     seed : int
         Mixed into every decision's generator.
     draws : str
@@ -400,6 +413,9 @@ class RolloutSettings:
     arrival: bool = True
     arrival_w2: float = 0.0
     arrival_horizon: float = 60.0
+    arrival_mode: str = "direct"
+    arrival_tours: int = 6
+    arrival_time_weight: float = 0.01
     seed: int = 0
     draws: str = "belief"
 
@@ -1299,6 +1315,13 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     draws = _take(table, "draws", path, d.draws)
     if draws not in ROLLOUT_DRAWS:
         raise ConfigError(f"{path}.draws", f"must be one of {list(ROLLOUT_DRAWS)}", draws)
+    arrival_mode = _take(table, "arrival_mode", path, d.arrival_mode)
+    if arrival_mode not in ROLLOUT_ARRIVAL_MODES:
+        raise ConfigError(f"{path}.arrival_mode", f"must be one of {list(ROLLOUT_ARRIVAL_MODES)}", arrival_mode)
+    tours = _integer(_take(table, "arrival_tours", path, d.arrival_tours), f"{path}.arrival_tours", 1)
+    if tours > 64:
+        raise ConfigError(f"{path}.arrival_tours", "at most 64 (each tour length is a stacked rollout per scenario)",
+                          tours)
     return RolloutSettings(
         epoch_steps=epoch, scenarios=scenarios, horizon=horizon, stride=stride,
         coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
@@ -1308,6 +1331,7 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
                                      f"{path}.terminal_cost"),
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
         arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"), draws=draws,
+        arrival_mode=arrival_mode, arrival_tours=tours, arrival_time_weight=nonneg("arrival_time_weight"),
     )
 
 

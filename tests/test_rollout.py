@@ -397,3 +397,123 @@ def test_run_mission_gives_the_planner_its_seed_and_mission_draws_repeat():
     first = run_mission(sc, "adaptive", 5, planner=planner)
     assert seen and set(seen) == {5}
     _same_mission(first, run_mission(sc, "adaptive", 5, planner=make_planner("rollout", sc)))
+
+
+# -- terminal arrival (issue 35) --------------------------------------------------------------------
+
+TERMINAL = ["mission.d=1.0", 'planner.rollout.candidates=["direct"]', 'planner.rollout.arrival_mode="terminal"']
+
+
+def test_terminal_arrival_with_one_tour_length_is_direct_arrival_bit_for_bit():
+    """arrival_tours = 1 scores only tau = 0, the approach at once: the mission is direct arrival's."""
+    direct = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', timeout=3.0)
+    one = scenario(*TERMINAL, "planner.rollout.arrival_tours=1", timeout=3.0)
+    got = run_mission(one, "adaptive", 2, planner=make_planner("rollout", one), record=True)
+    ref = run_mission(direct, "adaptive", 2, planner=make_planner("rollout", direct), record=True)
+    _same_mission(got, ref)
+
+
+def test_terminal_arrival_keeps_8_and_41_and_flies_the_grid_plan_of_its_choice():
+    """Touring flies the greedy's grid plan, approaching the direct arrival's, under (8) and (41) at every step."""
+    sc = scenario(*TERMINAL, "planner.rollout.safeguard_z=0", "planner.rollout.arrival_tours=4", timeout=6.0)
+    planner = make_planner("rollout", sc)
+    grid = make_planner("grid", sc)
+    events = []
+    run_mission(sc, "adaptive", 4, planner=planner, on_step=events.append)
+    chosen = planner.stats.chosen
+    assert set(chosen) == {"tour", "arrival"}, chosen  # z = 0: both choices occur in this mission
+    epoch = sc.planner.rollout.epoch_steps
+    for e in events:
+        p = e.problem
+        cap = criteria.speed_cap(p.mean[POS], sc.waypoint, sc.a_max, sc.v_max)
+        assert p.v_limit == cap  # adaptive: (41)
+        assert criteria.satisfies_constraints(np.array(e.plan.a), accel_vector(e.plan.a, e.plan.theta),
+                                              p.mean[2:4], sc.T, sc.a_max, p.v_limit) or not e.plan.feasible
+        if chosen[e.k // epoch] == "tour":
+            want = grid.plan(p)
+        else:
+            want = grid.plan(dataclasses.replace(p, w1=1.0, w2=0.0, v_limit=min(p.v_limit, cap)))
+        assert (e.plan.a, e.plan.theta) == (want.a, want.theta)
+    report = planner.rollout_report(6.0)
+    assert report["rollout_tour_share"] == chosen.count("tour") / len(chosen)
+    assert report["rollout_arrival_share"] == chosen.count("arrival") / len(chosen)
+
+
+def _terminal_decision(sc, seed: int = 4, step: int = 10):
+    events = []
+    run_mission(sc, "adaptive", seed, on_step=events.append)
+    e = events[step]
+    planner = RolloutPlanner(sc)
+    return planner, planner.decide(e.problem, e.k), e
+
+
+def test_terminal_arrival_scores_the_true_final_distance_on_the_candidates_scenarios():
+    """Its rows are the same K truths as the candidates'; with no time cost and no declaration a row's cost is
+    the true distance of a rollout of its policy, recomputed here one row at a time."""
+    sc = scenario(*TERMINAL, "planner.rollout.arrival_tours=3", "planner.rollout.arrival_time_weight=0",
+                  timeout=4.0)
+    planner, d, e = _terminal_decision(sc)
+    assert d.arrival_costs.shape == (3, sc.planner.rollout.scenarios) and list(d.arrival_steps) == [0, 1, 2]
+    assert not d.declared.any()  # d = 1 m: nobody certifies, terminal arrival was entered
+    # the same draws again, each policy and scenario flown alone
+    rng = planner.generator(e.problem, e.k)
+    K = sc.planner.rollout.scenarios
+    truths = planner.draw_truths(e.problem, rng, K)
+    assert np.array_equal(truths, d.truths[0])
+    n_roll = d.arrival_steps.size and int(math.ceil((sc.timeout - e.k * sc.T) / planner.sc_r.T - 1e-9))
+    m = sc.n_sops
+    xi = rng.standard_normal((K, n_roll, 6 + 2 * (m + 1)))
+    eps = rng.standard_normal((K, n_roll, m + 1))
+    anchor0 = np.asarray(e.problem.anchor_state, dtype=float).copy()
+    anchor0[2] -= sc.T * anchor0[3]
+    strat = planner._strategy(e.problem)
+    for a, start in enumerate(d.arrival_steps):
+        for s_ in range(K):
+            one = planner._fly(strat, e.problem.mean, e.problem.cov, anchor0, truths[s_:s_ + 1], xi[s_:s_ + 1],
+                               eps[s_:s_ + 1], 1.0, np.full(1, np.nan), np.full(1, np.nan), 0,
+                               approach_at=np.array([start]))
+            want = math.sqrt(float(np.sum((one.final[0] - sc.waypoint) ** 2)))
+            assert d.arrival_costs[a, s_] == pytest.approx(want, rel=1e-12)
+
+
+def test_terminal_arrival_approaches_at_once_when_a_later_start_cannot_reach_the_waypoint():
+    """1.2 km from the waypoint with 60 s left at 20 m/s: only the approach at once gets there."""
+    sc = scenario(*TERMINAL, "planner.rollout.arrival_tours=4", "uav.state=[1200.0, 0.0, 0.0, 0.0, 0.0, 0.0]",
+                  "mission.waypoint=[0.0, 0.0]", "planner.rollout.arrival_horizon=60", timeout=60.0)
+    planner, d, _ = _terminal_decision(sc, step=0)
+    assert d.index == -1 and not d.tour
+    mean = d.arrival_costs.mean(axis=1)
+    assert (mean[0] < mean[1:]).all() and np.all(np.diff(mean) > 0)  # the later the start, the farther the end
+
+
+def test_terminal_arrival_tours_when_touring_is_better_in_every_scenario(monkeypatch):
+    """The choice: tour on (the greedy's plan) iff a later approach beats the approach at once by z SE."""
+    sc = scenario(*TERMINAL, timeout=4.0)
+    K = sc.planner.rollout.scenarios
+
+    def costs(better):
+        def fake(self, *args):
+            c = np.tile(np.array([[50.0], [40.0], [60.0]]), (1, K)) + np.arange(K)
+            if not better:
+                c[1] += 20.0
+            return c, np.array([0, 5, 10])
+        return fake
+
+    for better, tour in ((True, True), (False, False)):
+        monkeypatch.setattr(RolloutPlanner, "terminal_arrival", costs(better))
+        planner, d, e = _terminal_decision(sc)
+        assert d.tour == tour and d.index == (0 if tour else -1)
+        planner._next = 0
+        planner.plan(e.problem)
+        assert planner.stats.chosen[-1] == ("tour" if tour else "arrival")
+
+
+@pytest.mark.parametrize(("assignment", "field"), [
+    ('planner.rollout.arrival_mode="later"', "planner.rollout.arrival_mode"),
+    ("planner.rollout.arrival_tours=0", "planner.rollout.arrival_tours"),
+    ("planner.rollout.arrival_tours=65", "planner.rollout.arrival_tours"),
+    ("planner.rollout.arrival_time_weight=-1", "planner.rollout.arrival_time_weight"),
+])
+def test_bad_terminal_arrival_settings_are_refused_naming_the_field(assignment, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        scenario(assignment)

@@ -187,7 +187,7 @@ ESTIMATOR_REPORT_KEYS: tuple[str, ...] = (
 PLANNER_REPORT_KEYS: tuple[str, ...] = (
     "reach_certifiable", "reach_radius", "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
     "replan_median_ms", "rollout_deviation_share", "rollout_arrival_share", "rollout_predicted_time",
-    "rollout_prediction_error", *ESTIMATOR_REPORT_KEYS,
+    "rollout_prediction_error", "rollout_tour_share", *ESTIMATOR_REPORT_KEYS,
 )
 
 
@@ -195,8 +195,9 @@ def planner_report(planner: object, end_time: float = math.nan) -> dict:
     """:data:`PLANNER_REPORT_KEYS` of a planner that has ``reachability`` / ``stats`` (NaN otherwise).
 
     A planner with ``rollout_report(end_time)`` (the rollout planner) adds its ``rollout_*`` keys:
-    the share of decisions that left the greedy or switched to arrival, the declaration time its
-    first decision predicted, and the mean of (predicted - ``end_time``) over its decisions.
+    the share of decisions that left the greedy, switched to arrival or toured on before it, the
+    declaration time its first decision predicted, and the mean of (predicted - ``end_time``) over
+    its decisions.
     """
     out: dict = {}
     rollout = getattr(planner, "rollout_report", None)

@@ -15,7 +15,11 @@ d from the waypoint: the planner must not learn to declare early) or the timeout
 Safeguard: the planner leaves the greedy only when the paired mean improvement over the K
 scenarios exceeds ``safeguard_z`` standard errors. Arrival: when no scenario of any candidate
 declares before the timeout, it flies to the waypoint (J1 under the cap (41)) so that a timeout
-ends there, not on an information tour.
+ends there, not on an information tour. With ``arrival_mode = "terminal"`` (issue 35) arrival is a
+terminal problem instead: policies "follow the greedy for tau, then approach" are scored on the
+same K scenarios by the *true* distance to the waypoint at the end of the mission, and the
+planner keeps touring only while that beats approaching now by the safeguard's margin
+(:meth:`RolloutPlanner.terminal_arrival`).
 
 The rollouts are one stacked batch (candidates x scenarios rows) through the kernels of the
 lockstep engine: :func:`~momp_opt.estimation.ekf.ekf_predict_stacked` /
@@ -54,6 +58,7 @@ from momp_opt.strategies import Strategy, make_strategy
 
 GREEDY = "greedy"
 ARRIVAL = "arrival"
+TOUR = "tour"  # terminal arrival chose to tour on (the greedy's plan) before approaching
 
 
 @dataclass(frozen=True)
@@ -103,8 +108,9 @@ class RolloutStats:
         predicted = np.asarray(self.predicted)  # NaN at decisions with nothing to choose (no rollouts)
         first = predicted[np.isfinite(predicted)]
         return {
-            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL) for c in self.chosen) / n,
+            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL, TOUR) for c in self.chosen) / n,
             "rollout_arrival_share": sum(c == ARRIVAL for c in self.chosen) / n,
+            "rollout_tour_share": sum(c == TOUR for c in self.chosen) / n,
             "rollout_predicted_time": float(first[0]) if first.size else math.nan,
             "rollout_prediction_error": float(np.mean(first - end_time)) if first.size else math.nan,
         }
@@ -128,6 +134,14 @@ class Decision:
         Whether it declared with its truth farther than d from the waypoint.
     truths : (C, K, n) ndarray
         The initial truths of the rows (the same K for every candidate).
+    tour : bool
+        Terminal arrival (``arrival_mode = "terminal"``) chose to tour on: ``index`` is 0 (the
+        greedy's plan is flown), the planner approaches at a later decision.
+    arrival_costs : (A, K) ndarray or None
+        Terminal arrival's costs: true final distance (m) plus the time cost, of tour length
+        ``arrival_steps[a]`` on scenario s; None where terminal arrival was not entered.
+    arrival_steps : (A,) ndarray or None
+        The rollout step from which each of those policies approaches (0: at once).
     """
 
     index: int
@@ -136,6 +150,9 @@ class Decision:
     declared: np.ndarray
     wrong: np.ndarray
     truths: np.ndarray
+    tour: bool = False
+    arrival_costs: np.ndarray | None = None
+    arrival_steps: np.ndarray | None = None
 
 
 def rollout_scenario(scenario: Scenario, stride: int) -> Scenario:
@@ -236,7 +253,8 @@ class RolloutPlanner:
             c = max(decision.index, 0)  # arrival's prediction: the direct candidate's, else the greedy's
             if decision.index < 0:
                 c = next((i for i, cand in enumerate(self.candidates) if cand.name == "direct"), 0)
-            st.chosen.append(ARRIVAL if decision.index < 0 else self.candidates[decision.index].name)
+            st.chosen.append(ARRIVAL if decision.index < 0 else TOUR if decision.tour
+                             else self.candidates[decision.index].name)
             st.predicted.append(k * self.scenario.T + float(np.mean(decision.times[c])))
             st.declared_share.append(float(np.mean(decision.declared[c])))
         return self._act(problem)
@@ -327,14 +345,23 @@ class RolloutPlanner:
         times, declared, wrong = (a.reshape(C, K) for a in (times, declared, wrong))
         costs = times + s.wrong_penalty * wrong + s.timeout_penalty * alive_left.reshape(C, K)
         index = self._safeguard(costs)
+        extra: dict = {}
         if s.arrival and to_timeout and not declared.any():
             index = -1
-        decision = Decision(index, costs, times, declared, wrong, np.broadcast_to(truths, (C, K, truths.shape[1])))
+            if s.arrival_mode == "terminal":
+                a_costs, a_steps = self.terminal_arrival(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
+                                                         remaining)
+                tour = self._safeguard(a_costs) > 0
+                index = 0 if tour else -1
+                extra = dict(tour=tour, arrival_costs=a_costs, arrival_steps=a_steps)
+        decision = Decision(index, costs, times, declared, wrong, np.broadcast_to(truths, (C, K, truths.shape[1])),
+                            **extra)
         self.last_decision = decision
         return decision
 
     def _safeguard(self, costs: np.ndarray) -> int:
-        """The best candidate if its paired mean improvement over the greedy exceeds z standard errors, else 0."""
+        """The best row if its paired mean improvement over row 0 (the greedy; for terminal arrival the
+        approach at once) exceeds z standard errors, else 0."""
         z = self.settings.safeguard_z
         if costs.shape[0] == 1 or math.isinf(z):
             return 0
@@ -366,14 +393,72 @@ class RolloutPlanner:
         """
         s, sc = self.settings, self.scenario
         C, K = len(self.candidates), truths.shape[0]
-        B = C * K
+        rows = np.arange(C * K)
+        cw1 = np.array([np.nan if c.w1 is None else c.w1 for c in self.candidates])[rows // K]
+        cw2 = np.array([np.nan if c.w2 is None else c.w2 for c in self.candidates])[rows // K]
+        macro = int(math.ceil(s.epoch_steps / s.stride))
+        f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, cw1, cw2, macro)
+        times, timed_out = f.times, f.failed.copy()
+        ids = f.alive
+        if ids.size:  # undeclared at the end of the rollout
+            if to_timeout:
+                err = f.final[ids] - sc.waypoint
+                times[ids] = remaining + np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
+                timed_out[ids] = True
+            else:  # truncated: the terminal cost-to-go of the greedy from the rollout's last belief
+                times[ids] = xi.shape[1] * self.sc_r.T + terminal_cost(f.mean, f.cov, sc, getattr(strat, "name", ""))
+        return times, f.declared, f.wrong, timed_out
+
+    def terminal_arrival(
+        self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
+        xi: np.ndarray, eps: np.ndarray, remaining: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Score "follow the greedy for tau, then approach" on the K scenarios by the true final distance.
+
+        Policy a (a = 0 .. ``arrival_tours`` - 1) flies the strategy's own weights (53) for the first
+        ``round(a n / arrival_tours)`` of the n rollout steps to the timeout, then arrival's approach:
+        w = (1, ``arrival_w2``) of (40) under min(the strategy's limit (8), v'_max of (41)), holding at
+        the estimated waypoint. Its cost on scenario s is the true distance ||r(T_end) - r_t|| at the
+        end of the mission (a declaration (42) or the timeout), m, plus ``arrival_time_weight`` times
+        the time to that end; the same truths and noise (common random numbers) as the candidates'.
+
+        Returns
+        -------
+        costs : (A, K) ndarray
+            m; row 0 approaches at once (today's ``direct`` arrival).
+        steps : (A,) ndarray of int
+            The rollout step from which each policy approaches.
+        """
+        s, sc = self.settings, self.scenario
+        K, n_roll, A = truths.shape[0], xi.shape[1], s.arrival_tours
+        steps = np.array([int(round(a * n_roll / A)) for a in range(A)])
+        rows = np.arange(A * K)
+        nan = np.full(rows.size, np.nan)
+        f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, nan, nan, 0, approach_at=steps[rows // K])
+        end = np.where(np.isnan(f.times), remaining, f.times)  # undeclared rows flew to the timeout
+        err = f.final - sc.waypoint
+        dist = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
+        return (dist + s.arrival_time_weight * end).reshape(A, K), steps
+
+    def _fly(
+        self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
+        xi: np.ndarray, eps: np.ndarray, remaining: float, cw1: np.ndarray, cw2: np.ndarray, macro: int,
+        approach_at: np.ndarray | None = None,
+    ) -> _Flown:
+        """The stacked closed loop of the rollouts: row r flies scenario r mod K.
+
+        Row r plans with weights (cw1[r], cw2[r]) of (40) for its first ``macro`` steps where they
+        are not NaN, else the strategy's (53); from step ``approach_at[r]`` on with arrival's
+        (1, ``arrival_w2``) under the cap (41). It ends at its certificate (42), at a filter failure
+        (time ``remaining``), or after ``xi.shape[1]`` steps.
+        """
+        s, sc = self.settings, self.scenario
+        K = truths.shape[0]
+        B = cw1.size
         n_roll = xi.shape[1]
         T_r = self.sc_r.T
-        macro = int(math.ceil(s.epoch_steps / s.stride))
         ids = np.arange(B)
         scen = ids % K
-        cw1 = np.array([np.nan if c.w1 is None else c.w1 for c in self.candidates])[ids // K]
-        cw2 = np.array([np.nan if c.w2 is None else c.w2 for c in self.candidates])[ids // K]
         X = truths[scen].copy()
         A = np.tile(anchor0, (B, 1))
         M = np.tile(mean, (B, 1))
@@ -381,7 +466,8 @@ class RolloutPlanner:
         times = np.full(B, np.nan)
         declared = np.zeros(B, dtype=bool)
         wrong = np.zeros(B, dtype=bool)
-        timed_out = np.zeros(B, dtype=bool)
+        failed_rows = np.zeros(B, dtype=bool)
+        final = np.empty((B, 2))
         wp = sc.waypoint
         for j in range(n_roll):
             ind = criteria.indicator_condition(P[:, POS, POS], sc.d, sc.alpha, sc.planner.stop_inflation)
@@ -391,6 +477,14 @@ class RolloutPlanner:
                 w1 = np.where(own, cw1[ids], w1)
                 w2 = np.where(own, cw2[ids], w2)
             v_limit = _velocity_limits(strat, M[:, POS], sc)
+            if approach_at is not None:
+                near = j >= approach_at[ids]
+                if near.any():  # arrival's approach, as RolloutPlanner._act flies it
+                    w1 = np.where(near, 1.0, w1)
+                    w2 = np.where(near, s.arrival_w2, w2)
+                    e = M[:, POS] - wp
+                    cap = np.minimum(np.sqrt(np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2) * sc.a_max), sc.v_max)
+                    v_limit = np.where(near, np.minimum(v_limit, cap), v_limit)
             plan = self.grid_r.plan_stacked(M, P, next_anchor_state(A, T_r), w1, w2, v_limit)
             X, A = self.truth_r.step_stacked(X, A, xi[scen[ids], j], plan.a, plan.cos_t, plan.sin_t)
             M, P = ekf_predict_stacked(self.model_r, M, P, plan.a, plan.cos_t, plan.sin_t)
@@ -407,20 +501,33 @@ class RolloutPlanner:
             if failed.any():  # a rollout whose filter failed counts as a timeout
                 r = ids[failed]
                 times[r] = remaining
-                timed_out[r] = True
+                failed_rows[r] = True
             keep = ~(done | failed)
             if not keep.all():
+                final[ids[~keep]] = X[~keep][:, POS]
                 ids, X, A, M, P = ids[keep], X[keep], A[keep], M[keep], P[keep]
             if not ids.size:
                 break
-        if ids.size:  # undeclared at the end of the rollout
-            if to_timeout:
-                err = X[:, POS] - wp
-                times[ids] = remaining + np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2) / sc.v_max
-                timed_out[ids] = True
-            else:  # truncated: the terminal cost-to-go of the greedy from the rollout's last belief
-                times[ids] = n_roll * T_r + terminal_cost(M, P, sc, getattr(strat, "name", ""))
-        return times, declared, wrong, timed_out
+        final[ids] = X[:, POS]
+        return _Flown(times, declared, wrong, failed_rows, final, ids, M, P)
+
+
+@dataclass(frozen=True)
+class _Flown:
+    """What :meth:`RolloutPlanner._fly` returns: per row (B,) its end; the rows still flying at the end.
+
+    ``times`` is NaN for those rows, ``final`` (B, 2) the true position where each row ended, and
+    ``mean`` / ``cov`` the beliefs of the rows ``alive`` (in that order).
+    """
+
+    times: np.ndarray
+    declared: np.ndarray
+    wrong: np.ndarray
+    failed: np.ndarray
+    final: np.ndarray
+    alive: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
 
 
 TERMINAL_FEATURES = ("1", "distance / v_max", "info", "info / (1 + info)")
