@@ -372,31 +372,40 @@ class RolloutSettings:
         under (41)) instead.
     arrival_w2 : float
         The weight of J2 in arrival's w1 J1 + w2 J2 of (40), w1 = 1: 0 flies to the estimated
-        waypoint; 1 minimises J_Markov (17), tr Sigma_r + ||r_hat - r_t||^2, the expected squared
-        true distance one step ahead (it keeps the position information up while arriving).
+        waypoint; 1 (the default since issue 35) minimises J_Markov (17), tr Sigma_r +
+        ||r_hat - r_t||^2, the expected squared true distance one step ahead (it keeps the position
+        information up while arriving).
     arrival_horizon : float
         Within this many seconds of the timeout the rollouts are not truncated but run to it, so
         that arrival is decided on simulated outcomes (at least ``horizon``; 60 s at v_max = 20 m/s
         is 1.2 km of flight to the waypoint).
     arrival_mode : str
         What arrival flies: ``"direct"`` the estimated waypoint at once (J1, ``arrival_w2``, under
-        (41)); ``"terminal"`` (issue 35) the best of ``arrival_tours`` policies "follow the greedy
-        for tau, then approach as direct does", tau = i / arrival_tours of the remaining time, scored
-        on the same K scenarios by the true distance to the waypoint at the end of the mission (the
-        timeout or a declaration) plus ``arrival_time_weight`` times the end time; it tours only when
-        its paired mean improvement over approaching now exceeds ``safeguard_z`` standard errors.
+        (41)); ``"terminal"`` (issue 35) the best of the policies "follow the greedy for tau, then
+        approach as direct does", tau = i / arrival_tours of the remaining time (i = 0 ..
+        arrival_tours, the last never approaching), scored on the same K scenarios by the true
+        distance to the waypoint at the end of the mission (the timeout or a declaration) plus
+        ``arrival_time_weight`` times the end time; it tours only when its paired mean improvement
+        over approaching now exceeds ``safeguard_z`` standard errors. It is entered within
+        ``terminal_horizon`` of the timeout when none of those policies declares in any scenario
+        (the greedy to the timeout among them); otherwise the candidates decide, as with
+        ``"direct"``. The default since issue 35 (calibrated on seeds >= 1000 of the random family
+        and >= 10000 of Table III).
     arrival_tours : int
-        ``terminal``: how many tour lengths tau are scored (tau = 0, the direct approach, among them).
+        ``terminal``: tau = 0 and ``arrival_tours`` later starts are scored.
+    terminal_horizon : float
+        ``terminal``: within this many seconds of the timeout terminal arrival may be entered, s.
     arrival_time_weight : float
         ``terminal``: the time cost added to the true final distance, m per s (a tie-breaker).
     seed : int
         Mixed into every decision's generator.
     draws : str
-        What else seeds a decision's generator, besides ``seed`` and the step index: ``"belief"`` the
-        belief's bytes (the draws of every figure in docs/results/rollout.md; a last-bit difference in
-        the filter's arithmetic redraws every scenario), ``"mission"`` the mission's seed (the draws
-        depend on the mission alone, not on the last bit of the belief; outside ``run_mission``, where
-        no seed is given, the belief's bytes).
+        What else seeds a decision's generator, besides ``seed`` and the step index: ``"mission"``
+        (the default since issue 35) the mission's seed (the draws depend on the mission alone, not
+        on the last bit of the belief; outside ``run_mission``, where no seed is given, the belief's
+        bytes); ``"belief"`` the belief's bytes (the draws of the figures in docs/results/rollout.md
+        measured before issue 35; a last-bit difference in the filter's arithmetic redraws every
+        scenario).
     """
 
     epoch_steps: int = 20
@@ -411,13 +420,14 @@ class RolloutSettings:
     timeout_penalty: float = 100.0
     terminal_cost: tuple[float, float, float, float] = (27.621, 0.806, 1.750, 72.015)
     arrival: bool = True
-    arrival_w2: float = 0.0
+    arrival_w2: float = 1.0
     arrival_horizon: float = 60.0
-    arrival_mode: str = "direct"
+    arrival_mode: str = "terminal"
     arrival_tours: int = 6
+    terminal_horizon: float = 120.0
     arrival_time_weight: float = 0.01
     seed: int = 0
-    draws: str = "belief"
+    draws: str = "mission"
 
 
 @dataclass(frozen=True)
@@ -1318,6 +1328,9 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     arrival_mode = _take(table, "arrival_mode", path, d.arrival_mode)
     if arrival_mode not in ROLLOUT_ARRIVAL_MODES:
         raise ConfigError(f"{path}.arrival_mode", f"must be one of {list(ROLLOUT_ARRIVAL_MODES)}", arrival_mode)
+    terminal_horizon = nonneg("terminal_horizon")
+    if terminal_horizon > 10_000.0:
+        raise ConfigError(f"{path}.terminal_horizon", "at most 10,000 s", terminal_horizon)
     tours = _integer(_take(table, "arrival_tours", path, d.arrival_tours), f"{path}.arrival_tours", 1)
     if tours > 64:
         raise ConfigError(f"{path}.arrival_tours", "at most 64 (each tour length is a stacked rollout per scenario)",
@@ -1331,7 +1344,8 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
                                      f"{path}.terminal_cost"),
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
         arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"), draws=draws,
-        arrival_mode=arrival_mode, arrival_tours=tours, arrival_time_weight=nonneg("arrival_time_weight"),
+        arrival_mode=arrival_mode, arrival_tours=tours, terminal_horizon=terminal_horizon,
+        arrival_time_weight=nonneg("arrival_time_weight"),
     )
 
 

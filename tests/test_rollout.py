@@ -26,6 +26,9 @@ FAST = ["planner.n_accel=5", "planner.n_heading=16", "planner.rollout.scenarios=
         "planner.rollout.coarse_grid=[3, 8]", "planner.rollout.epoch_steps=10"]
 
 
+DIRECT = 'planner.rollout.arrival_mode="direct"'  # the arrival of issue 25: the estimated waypoint at once
+
+
 def scenario(*sets: str, timeout: float = 6.0):
     return load_scenario_with(PAPER_SIM, [*FAST, f"scenario.timeout={timeout}", *sets])
 
@@ -145,8 +148,8 @@ def test_the_safeguard_needs_z_standard_errors():
 
 
 def test_arrival_when_no_candidate_certifies_before_the_timeout():
-    """d = 1 m is out of reach in 3 s: every decision switches to arrival (J1 under (41))."""
-    sc = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', timeout=3.0)
+    """d = 1 m is out of reach in 3 s: every decision switches to (direct) arrival (J1 under (41))."""
+    sc = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', DIRECT, timeout=3.0)
     planner = make_planner("rollout", sc)
     res = run_mission(sc, "adaptive", 2, planner=planner)
     assert res.status == "timeout" and set(planner.stats.chosen) == {"arrival"}
@@ -293,7 +296,7 @@ def test_the_terminal_cost_study_refuses_bad_input_in_one_line(tmp_path, capsys)
 def test_within_the_arrival_horizon_the_rollouts_run_to_the_timeout():
     """No truncation (and so no terminal cost) once the timeout is within arrival_horizon."""
     events = []
-    sc = scenario("planner.rollout.horizon=3", timeout=12.0)
+    sc = scenario("planner.rollout.horizon=3", DIRECT, timeout=12.0)
     run_mission(sc, "adaptive", 10003, on_step=events.append)
     e = events[20]  # t = 2 s: 10 s remain
     for arrival_horizon, truncated_expected in ((0.0, True), (10.0, False)):
@@ -336,7 +339,7 @@ def test_rollout_summary_pairs_a_stored_study_against_independent_counts(tmp_pat
 def test_arrival_flies_the_grid_plan_of_its_weights_under_the_cap(w2):
     """In arrival every input is the full grid's minimiser of J1 + w2 J2 (40) under v'_max of (41)."""
     sc = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', f"planner.rollout.arrival_w2={w2}",
-                  timeout=3.0)
+                  DIRECT, timeout=3.0)
     planner = make_planner("rollout", sc)
     events = []
     run_mission(sc, "adaptive", 2, planner=planner, on_step=events.append)
@@ -404,10 +407,12 @@ def test_run_mission_gives_the_planner_its_seed_and_mission_draws_repeat():
 TERMINAL = ["mission.d=1.0", 'planner.rollout.candidates=["direct"]', 'planner.rollout.arrival_mode="terminal"']
 
 
-def test_terminal_arrival_with_one_tour_length_is_direct_arrival_bit_for_bit():
-    """arrival_tours = 1 scores only tau = 0, the approach at once: the mission is direct arrival's."""
-    direct = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', timeout=3.0)
-    one = scenario(*TERMINAL, "planner.rollout.arrival_tours=1", timeout=3.0)
+def test_terminal_arrival_that_never_tours_is_direct_arrival_bit_for_bit():
+    """With safeguard_z = inf (and no window beyond arrival_horizon) it approaches at once wherever direct
+    arrival does: the same mission."""
+    direct = scenario("mission.d=1.0", 'planner.rollout.candidates=["direct"]', "planner.rollout.safeguard_z=inf",
+                      DIRECT, timeout=3.0)
+    one = scenario(*TERMINAL, "planner.rollout.safeguard_z=inf", "planner.rollout.terminal_horizon=0", timeout=3.0)
     got = run_mission(one, "adaptive", 2, planner=make_planner("rollout", one), record=True)
     ref = run_mission(direct, "adaptive", 2, planner=make_planner("rollout", direct), record=True)
     _same_mission(got, ref)
@@ -419,7 +424,7 @@ def test_terminal_arrival_keeps_8_and_41_and_flies_the_grid_plan_of_its_choice()
     planner = make_planner("rollout", sc)
     grid = make_planner("grid", sc)
     events = []
-    run_mission(sc, "adaptive", 4, planner=planner, on_step=events.append)
+    run_mission(sc, "adaptive", 3, planner=planner, on_step=events.append)
     chosen = planner.stats.chosen
     assert set(chosen) == {"tour", "arrival"}, chosen  # z = 0: both choices occur in this mission
     epoch = sc.planner.rollout.epoch_steps
@@ -431,8 +436,9 @@ def test_terminal_arrival_keeps_8_and_41_and_flies_the_grid_plan_of_its_choice()
                                               p.mean[2:4], sc.T, sc.a_max, p.v_limit) or not e.plan.feasible
         if chosen[e.k // epoch] == "tour":
             want = grid.plan(p)
-        else:
-            want = grid.plan(dataclasses.replace(p, w1=1.0, w2=0.0, v_limit=min(p.v_limit, cap)))
+        else:  # the approach: J1 + arrival_w2 J2 (J_Markov (17) at the default 1)
+            w2 = sc.planner.rollout.arrival_w2
+            want = grid.plan(dataclasses.replace(p, w1=1.0, w2=w2, v_limit=min(p.v_limit, cap)))
         assert (e.plan.a, e.plan.theta) == (want.a, want.theta)
     report = planner.rollout_report(6.0)
     assert report["rollout_tour_share"] == chosen.count("tour") / len(chosen)
@@ -453,8 +459,8 @@ def test_terminal_arrival_scores_the_true_final_distance_on_the_candidates_scena
     sc = scenario(*TERMINAL, "planner.rollout.arrival_tours=3", "planner.rollout.arrival_time_weight=0",
                   timeout=4.0)
     planner, d, e = _terminal_decision(sc)
-    assert d.arrival_costs.shape == (3, sc.planner.rollout.scenarios) and list(d.arrival_steps) == [0, 1, 2]
-    assert not d.declared.any()  # d = 1 m: nobody certifies, terminal arrival was entered
+    assert d.arrival_costs.shape == (4, sc.planner.rollout.scenarios) and list(d.arrival_steps) == [0, 1, 2, 3]
+    assert d.arrival_costs is not None  # d = 1 m: nobody certifies, terminal arrival was entered
     # the same draws again, each policy and scenario flown alone
     rng = planner.generator(e.problem, e.k)
     K = sc.planner.rollout.scenarios
@@ -496,7 +502,7 @@ def test_terminal_arrival_tours_when_touring_is_better_in_every_scenario(monkeyp
             c = np.tile(np.array([[50.0], [40.0], [60.0]]), (1, K)) + np.arange(K)
             if not better:
                 c[1] += 20.0
-            return c, np.array([0, 5, 10])
+            return c, np.array([0, 5, 10]), np.zeros(c.shape, dtype=bool)
         return fake
 
     for better, tour in ((True, True), (False, False)):

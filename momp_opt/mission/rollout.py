@@ -137,11 +137,11 @@ class Decision:
     tour : bool
         Terminal arrival (``arrival_mode = "terminal"``) chose to tour on: ``index`` is 0 (the
         greedy's plan is flown), the planner approaches at a later decision.
-    arrival_costs : (A, K) ndarray or None
+    arrival_costs : (A + 1, K) ndarray or None
         Terminal arrival's costs: true final distance (m) plus the time cost, of tour length
         ``arrival_steps[a]`` on scenario s; None where terminal arrival was not entered.
-    arrival_steps : (A,) ndarray or None
-        The rollout step from which each of those policies approaches (0: at once).
+    arrival_steps : (A + 1,) ndarray or None
+        The rollout step from which each of those policies approaches (0: at once; the last, never).
     """
 
     index: int
@@ -319,7 +319,10 @@ class RolloutPlanner:
         Decision
             ``index`` is the candidate whose paired mean cost beats the greedy's by more than
             ``safeguard_z`` standard errors (the best such), else 0 (the greedy); -1 (arrival) when
-            ``arrival`` is on, the rollouts reach the timeout and none of them declared.
+            ``arrival`` is on, the rollouts reach the timeout and none of them declared. With
+            ``arrival_mode = "terminal"``, within ``terminal_horizon`` of the timeout, the tours of
+            :meth:`terminal_arrival` are flown first; if none of them declares in any scenario, the
+            decision is theirs (``tour``, or -1 to approach now) and the candidates are not scored.
         """
         s, sc = self.settings, self.scenario
         strat = self._strategy(problem)
@@ -340,22 +343,33 @@ class RolloutPlanner:
         eps = rng.standard_normal((K, n_roll, m + 1))
         anchor0 = np.asarray(problem.anchor_state, dtype=float).copy()
         anchor0[2] -= sc.T * anchor0[3]  # the anchor at k (the problem gives its mean at k + 1)
+        truths_ck = np.broadcast_to(truths, (C, K, truths.shape[1]))
+        if s.arrival and s.arrival_mode == "terminal" and remaining <= s.terminal_horizon + 1e-9:
+            n_end = max(1, int(math.ceil(remaining / T_r - 1e-9)))
+            xi_end, eps_end = xi, eps
+            if n_end > n_roll:  # the rest of the way to the timeout, drawn after the candidates' noise
+                xi_end = np.concatenate([xi, rng.standard_normal((K, n_end - n_roll, xi.shape[2]))], axis=1)
+                eps_end = np.concatenate([eps, rng.standard_normal((K, n_end - n_roll, eps.shape[2]))], axis=1)
+            a_costs, a_steps, a_declared = self.terminal_arrival(strat, problem.mean, problem.cov, anchor0, truths,
+                                                                 xi_end[:, :n_end], eps_end[:, :n_end], remaining)
+            if not a_declared.any():
+                # No scenario declares, whether the UAV approaches at once, later or never (the greedy to
+                # the timeout): the mission ends at the timeout, and the candidates' rollouts are not flown.
+                tour = self._safeguard(a_costs) > 0
+                nan = np.full((C, K), np.nan)
+                decision = Decision(0 if tour else -1, nan, nan, np.zeros((C, K), dtype=bool),
+                                    np.zeros((C, K), dtype=bool), truths_ck, tour=tour, arrival_costs=a_costs,
+                                    arrival_steps=a_steps)
+                self.last_decision = decision
+                return decision
         times, declared, wrong, alive_left = self.simulate(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
                                                            remaining, to_timeout)
         times, declared, wrong = (a.reshape(C, K) for a in (times, declared, wrong))
         costs = times + s.wrong_penalty * wrong + s.timeout_penalty * alive_left.reshape(C, K)
         index = self._safeguard(costs)
-        extra: dict = {}
         if s.arrival and to_timeout and not declared.any():
             index = -1
-            if s.arrival_mode == "terminal":
-                a_costs, a_steps = self.terminal_arrival(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
-                                                         remaining)
-                tour = self._safeguard(a_costs) > 0
-                index = 0 if tour else -1
-                extra = dict(tour=tour, arrival_costs=a_costs, arrival_steps=a_steps)
-        decision = Decision(index, costs, times, declared, wrong, np.broadcast_to(truths, (C, K, truths.shape[1])),
-                            **extra)
+        decision = Decision(index, costs, times, declared, wrong, truths_ck)
         self.last_decision = decision
         return decision
 
@@ -412,11 +426,12 @@ class RolloutPlanner:
     def terminal_arrival(
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
         xi: np.ndarray, eps: np.ndarray, remaining: float,
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score "follow the greedy for tau, then approach" on the K scenarios by the true final distance.
 
-        Policy a (a = 0 .. ``arrival_tours`` - 1) flies the strategy's own weights (53) for the first
-        ``round(a n / arrival_tours)`` of the n rollout steps to the timeout, then arrival's approach:
+        Policy a (a = 0 .. ``arrival_tours``) flies the strategy's own weights (53) for the first
+        ``round(a n / arrival_tours)`` of the n rollout steps to the timeout, then arrival's approach
+        (the last policy never approaches: the greedy to the timeout):
         w = (1, ``arrival_w2``) of (40) under min(the strategy's limit (8), v'_max of (41)), holding at
         the estimated waypoint. Its cost on scenario s is the true distance ||r(T_end) - r_t|| at the
         end of the mission (a declaration (42) or the timeout), m, plus ``arrival_time_weight`` times
@@ -424,21 +439,23 @@ class RolloutPlanner:
 
         Returns
         -------
-        costs : (A, K) ndarray
+        costs : (A + 1, K) ndarray
             m; row 0 approaches at once (today's ``direct`` arrival).
-        steps : (A,) ndarray of int
-            The rollout step from which each policy approaches.
+        steps : (A + 1,) ndarray of int
+            The rollout step from which each policy approaches (n: never).
+        declared : (A + 1, K) bool
+            Whether the rollout declared (42) before the timeout.
         """
         s, sc = self.settings, self.scenario
         K, n_roll, A = truths.shape[0], xi.shape[1], s.arrival_tours
-        steps = np.array([int(round(a * n_roll / A)) for a in range(A)])
-        rows = np.arange(A * K)
+        steps = np.array([int(round(a * n_roll / A)) for a in range(A + 1)])
+        rows = np.arange((A + 1) * K)
         nan = np.full(rows.size, np.nan)
         f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, nan, nan, 0, approach_at=steps[rows // K])
         end = np.where(np.isnan(f.times), remaining, f.times)  # undeclared rows flew to the timeout
         err = f.final - sc.waypoint
         dist = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
-        return (dist + s.arrival_time_weight * end).reshape(A, K), steps
+        return (dist + s.arrival_time_weight * end).reshape(A + 1, K), steps, f.declared.reshape(A + 1, K)
 
     def _fly(
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
