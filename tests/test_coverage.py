@@ -14,6 +14,7 @@ from conftest import PAPER_SIM
 from scipy import stats
 
 from momp_opt.study import certified_radius_coverage, compare_missions, format_comparison, format_table
+from momp_opt.study.tables import LABELS
 
 
 def _rows(dist, radius, status="timeout"):
@@ -98,7 +99,13 @@ def test_summary_tables_and_compare_carry_the_coverage(tiny_mc, capsys):
         if timeouts:
             kt = sum(r["final_distance"] <= r["certified_radius"] for r in timeouts)
             assert m["d_star_coverage_timeout"] == pytest.approx(kt / len(timeouts))
-    assert "d* covers the truth" in format_table(summary)
+    table = format_table(summary)
+    assert "d* covers the truth" in table
+    for name, m in summary["strategies"].items():  # the timeouts' coverage, where d* is what the user reads
+        line = next(l for l in table.splitlines() if "at the timeouts" in l and l.strip().startswith(LABELS[name]))
+        rate = m["d_star_coverage_timeout"]
+        assert line.rstrip().endswith("-" if not np.isfinite(rate) else "]") and (
+            not np.isfinite(rate) or f"at the timeouts (d* is what the user reads there) {100 * rate:.1f} [" in line)
     from momp_opt.study import ResultStore
 
     with ResultStore(db, create=False) as st:
@@ -109,7 +116,12 @@ def test_summary_tables_and_compare_carry_the_coverage(tiny_mc, capsys):
     mine = [r for r in stored if r["strategy"] == "adaptive"]
     assert level["d_star_coverage"] == pytest.approx(
         sum(r["final_distance"] <= r["certified_radius"] for r in mine) / len(mine))
-    assert "d* covers" in format_comparison(doc)
+    text = format_comparison(doc)
+    assert "d* covers" in text and "at timeouts" in text
+    timeouts = [r for r in mine if r["status"] == "timeout"]
+    if timeouts:
+        assert level["d_star_coverage_timeouts"] == pytest.approx(
+            sum(r["final_distance"] <= r["certified_radius"] for r in timeouts) / len(timeouts))
 
 
 def test_integrity_diagram_counts_the_missions_outside_d_star(tiny_mc):

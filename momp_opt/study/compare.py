@@ -247,6 +247,7 @@ def format_comparison(doc: dict[str, Any]) -> str:
         w = max([12, *(len(e["level"]) + 2 for e in entries)])
         head = (f"{'level':<{w}}{'missions':>9}{'success (II)':>14}{'95% CI':>16}{'success (V)':>13}{'declared':>10}"
                 f"{'precision':>11}{'prec. >=':>10}{'timeouts':>10}{'d* timeouts':>13}{'d* covers':>11}"
+                f"{'at timeouts':>13}"
                 f"{'decl. time':>12}"
                 f"{'distance':>10}{'error':>9}{'NEES':>7}{'fallbacks':>10}{'pairs':>7}"
                 "  vs reference: (II) +won/-lost, p (Holm); (V) +won/-lost, p")
@@ -264,6 +265,7 @@ def format_comparison(doc: dict[str, Any]) -> str:
                 f"{_pct(e['declared_success_rate']):>13}{e['declared']:>10d}{_pct(e['declared_precision']):>11}"
                 f"{_pct(e['declared_precision_lower95']):>10}{e['timeouts']:>10d}"
                 f"{_metres(e['median_radius_timeouts_m']):>13}{_pct(e['d_star_coverage']):>11}"
+                f"{_pct(e['d_star_coverage_timeouts']):>13}"
                 f"{_fixed(e['mean_declared_time_s'], 1, ' s'):>12}"
                 f"{_metres(e['median_final_distance_m']):>10}{_metres(e['median_final_error_m']):>9}"
                 f"{_fixed(e['median_final_nees'], 2):>7}{e['fallback_steps']:>10d}{e['pairs']:>7d}  {test}"

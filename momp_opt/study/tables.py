@@ -92,7 +92,9 @@ def _success_table(summary: dict[str, Any], w: int) -> list[str]:
         lines.append("d* covers the truth [%] (missions truly within their final d*; an honest belief: >= 1 - alpha), "
                      "95 % Wilson interval:")
         lines += [f"  {LABELS.get(n, n):<{w}}{_pct_plain(m.get('d_star_coverage')):>6} "
-                  f"{_interval(m.get('d_star_coverage_ci95'))}" for n, m in summary["strategies"].items()]
+                  f"{_interval(m.get('d_star_coverage_ci95'))}; at the timeouts (d* is what the user reads there) "
+                  f"{_pct_plain(m.get('d_star_coverage_timeout'))} {_interval(m.get('d_star_coverage_timeout_ci95'))}"
+                  for n, m in summary["strategies"].items()]
     return lines
 
 
