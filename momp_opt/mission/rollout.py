@@ -29,9 +29,9 @@ the interval ``stride`` T with the pseudorange variances of (12) divided by ``st
 carries the information of ``stride`` epochs, ``stride`` times fewer kernel calls.
 
 The draws are seeded from ``planner.rollout.seed``, the step index and, by ``planner.rollout.draws``,
-the belief's bytes (``"belief"``, the default) or the mission's seed (``"mission"``: a last-bit
-difference in the filter's arithmetic then draws the same scenarios), so a mission's result
-depends on nothing but the mission (not on ``--jobs``). :func:`make` is the
+the mission's seed (``"mission"``, the default since issue 35: a last-bit difference in the
+filter's arithmetic draws the same scenarios) or the belief's bytes (``"belief"``), so a mission's
+result depends on nothing but the mission (not on ``--jobs``). :func:`make` is the
 registry factory of ``rollout``.
 """
 
