@@ -26,7 +26,13 @@ from scipy import stats
 
 COLUMNS = ("solver, seed, status, declared, declared_success, end_time, final_distance, rollout_deviation_share, "
            "rollout_arrival_share, rollout_predicted_time, rollout_prediction_error, replans, replan_median_ms, "
-           "wall_time, success, certified_radius, environment")
+           "wall_time, success, certified_radius, environment, rollout_tour_share")
+
+
+def _mean(x: np.ndarray) -> float:
+    """The mean of the finite entries (NaN, and no warning, where there are none)."""
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else math.nan
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,16 +77,18 @@ def main(argv: list[str] | None = None) -> int:
                for i, name in enumerate(COLUMNS.split(", ")) if i >= 5}
         pred, end = col["rollout_predicted_time"], col["end_time"]
         ok = np.isfinite(pred)
-        print(f"   deviating decisions: mean share {np.nanmean(col['rollout_deviation_share']):.3f}; arrival share "
-              f"{np.nanmean(col['rollout_arrival_share']):.3f} (missions with any: "
-              f"{int(np.sum(col['rollout_arrival_share'] > 0))})")
+        print(f"   deviating decisions: mean share {_mean(col['rollout_deviation_share']):.3f}; arrival share "
+              f"{_mean(col['rollout_arrival_share']):.3f} (missions with any: "
+              f"{int(np.sum(col['rollout_arrival_share'] > 0))}); terminal arrival's touring share "
+              f"{_mean(col['rollout_tour_share']):.3f}")
         varies = ok.sum() > 1 and np.std(pred[ok]) > 0 and np.std(end[ok]) > 0
         r = np.corrcoef(pred[ok], end[ok])[0, 1] if varies else math.nan
-        print(f"   first decision's predicted declaration time: mean {np.mean(pred[ok]):.1f} s vs realised end "
-              f"{np.mean(end[ok]):.1f} s (correlation {r:.2f}); mean over missions "
-              f"of mean (predicted - realised) over the decisions {np.nanmean(col['rollout_prediction_error']):.1f} s")
+        print(f"   first decision's predicted declaration time: mean {_mean(pred[ok]):.1f} s vs realised end "
+              f"{_mean(end[ok]):.1f} s (correlation {r:.2f}); mean over missions "
+              f"of mean (predicted - realised) over the decisions {_mean(col['rollout_prediction_error']):.1f} s")
+        med = col["replan_median_ms"][np.isfinite(col["replan_median_ms"])]
         print(f"   decisions with rollouts per mission {np.mean(col['replans']):.1f}; median of the missions' median "
-              f"decision time {np.nanmedian(col['replan_median_ms']):.0f} ms; mean wall per mission "
+              f"decision time {np.median(med) if med.size else math.nan:.0f} ms; mean wall per mission "
               f"{np.mean(col['wall_time']):.1f} s")
         both = [s for s in seeds if s in ref and m[s][3] and ref[s][3]]
         if len(both) > 1:

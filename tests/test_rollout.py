@@ -523,3 +523,38 @@ def test_terminal_arrival_tours_when_touring_is_better_in_every_scenario(monkeyp
 def test_bad_terminal_arrival_settings_are_refused_naming_the_field(assignment, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         scenario(assignment)
+
+
+def test_paired_runs_counts_against_an_independent_reading_of_the_runs(tmp_path, capsys):
+    """benchmarks/paired_runs.py on two real ``momp mc`` runs: its counts, McNemar and medians are the files'."""
+    import importlib.util
+    from pathlib import Path
+
+    from momp_opt.plots._common import read_runs_csv
+    from momp_opt.study.metrics import mcnemar_exact
+
+    common = ["mc", str(PAPER_SIM), "--runs", "4", "--seed", "10000", "--strategies", "adaptive", "--no-progress",
+              "--jobs", "1", *[a for s in [*FAST, "scenario.timeout=8.0", "mission.d=40"] for a in ("--set", s)]]
+    for solver in ("grid", "rollout"):
+        assert main([*common, "--solver", solver, "--out", str(tmp_path / solver)]) == 0
+    capsys.readouterr()
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "paired_runs.py"
+    spec = importlib.util.spec_from_file_location("paired_runs", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    a, b = (read_runs_csv(tmp_path / s / "runs.csv") for s in ("grid", "rollout"))
+    assert module.main([f"grid={tmp_path / 'grid' / 'runs.csv'}", f"roll={tmp_path / 'rollout' / 'runs.csv'}"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("4 paired missions\n")
+    for label, rows in (("grid", a), ("roll", b)):
+        block = out.split(f"{label}: 4 missions\n")[1]
+        k = sum(bool(r["success"]) for r in rows)
+        assert f"success (II) {100 * k / 4:.1f} %" in block
+        fd = [r["final_distance"] for r in rows]
+        assert f"final distance: median {np.median(fd):.1f} m, mean {np.mean(fd):.1f} m" in block
+        cover = sum(r["final_distance"] <= r["certified_radius"] for r in rows)
+        assert f"d* covers the truth: {100 * cover / 4:.1f} %" in block
+    t = mcnemar_exact([bool(r["success"]) for r in b], [bool(r["success"]) for r in a])
+    assert f"vs grid: +{t['only_first']}/-{t['only_second']}, McNemar p = {t['p_value']:.2g}" in out
+    assert module.main(["grid=" + str(tmp_path / "missing.csv")]) == 2
+    assert module.main([str(tmp_path)]) == 2
