@@ -436,6 +436,8 @@ class RolloutPlanner:
         the estimated waypoint. Its cost on scenario s is the true distance ||r(T_end) - r_t|| at the
         end of the mission (a declaration (42) or the timeout), m, plus ``arrival_time_weight`` times
         the time to that end; the same truths and noise (common random numbers) as the candidates'.
+        A rollout whose filter fails (rare) is scored by its truth's distance where it failed, at
+        the timeout's time cost.
 
         Returns
         -------
