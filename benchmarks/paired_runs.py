@@ -1,7 +1,9 @@
 """Missions of several runs paired on the same (environment, strategy, seed), against the first run.
 
 Each argument is ``LABEL=PATH``, PATH a ``runs.csv`` of ``momp mc`` or a results database of
-``momp mc --db`` / ``momp sweep`` (``PATH::SOLVER`` keeps one solver's missions of a database).
+``momp mc --db`` / ``momp sweep``; ``PATH::SOLVER`` keeps one solver's missions, and
+``PATH::solver=rollout,estimator=ieks`` filters on those columns. A run with two missions for one
+(environment, strategy, seed) is refused: filter it.
 Missions that raised are left out; only keys every run has are compared. Per run it prints:
 missions, success (II) (true final position within d) with its Wilson 95 % interval and the exact
 McNemar test against the first run, success (V) (declared and within d) likewise, declarations and
@@ -29,6 +31,7 @@ from scipy import stats
 
 from momp_opt.study.metrics import clopper_pearson_lower, mcnemar_exact, wilson_interval
 
+FILTERABLE = ("solver", "estimator", "strategy")
 FIELDS = ("status", "declared", "success", "declared_success", "end_time", "final_distance", "final_error",
           "certified_radius", "wall_time")
 
@@ -42,26 +45,37 @@ def load(path: str) -> dict[tuple, dict]:
 
     Keyed by (environment, strategy, seed).
     """
-    solver = None
+    want: dict[str, str] = {}
     if "::" in path:
-        path, solver = path.split("::", 1)
+        path, spec = path.split("::", 1)
+        for part in spec.split(","):
+            name, _, value = part.partition("=")
+            if not value:  # a bare name is the solver
+                name, value = "solver", name
+            if name not in FILTERABLE:
+                raise ValueError(f"{path}: can filter on {list(FILTERABLE)}, not {name!r}")
+            want[name] = value
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     if p.suffix == ".csv":
         with p.open(newline="") as f:
-            rows = [r for r in csv.DictReader(f) if solver is None or r.get("solver") == solver]
+            rows = list(csv.DictReader(f))
     else:
         con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
         con.row_factory = sqlite3.Row
-        sql = "SELECT environment, strategy, seed, solver, " + ", ".join(FIELDS) + " FROM missions"
-        rows = [dict(r) for r in con.execute(sql) if solver is None or r["solver"] == solver]
-    out = {}
+        sql = "SELECT environment, strategy, seed, solver, estimator, " + ", ".join(FIELDS) + " FROM missions"
+        rows = [dict(r) for r in con.execute(sql)]
+    rows = [r for r in rows if all(r.get(k) == v for k, v in want.items())]
+    out: dict[tuple, dict] = {}
     for r in rows:
         if r["status"] == "error":
             continue
         env = r.get("environment")
         key = ("" if env in (None, "") else str(int(float(env))), r["strategy"], int(float(r["seed"])))
+        if key in out:
+            raise ValueError(f"{path}: two missions for environment {key[0] or '-'}, {key[1]}, seed {key[2]}; "
+                             f"keep one solver and estimator with ::solver=...,estimator=...")
         out[key] = {"status": r["status"], "declared": _flag(r["declared"]), "success": _flag(r["success"]),
                     "declared_success": _flag(r["declared_success"]),
                     **{k: float(r[k]) if r[k] not in (None, "") else math.nan

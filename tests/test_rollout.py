@@ -558,3 +558,11 @@ def test_paired_runs_counts_against_an_independent_reading_of_the_runs(tmp_path,
     assert f"vs grid: +{t['only_first']}/-{t['only_second']}, McNemar p = {t['p_value']:.2g}" in out
     assert module.main(["grid=" + str(tmp_path / "missing.csv")]) == 2
     assert module.main([str(tmp_path)]) == 2
+    both = tmp_path / "both.csv"  # two solvers' missions in one file: refused unless filtered
+    lines = [(tmp_path / s / "runs.csv").read_text().splitlines() for s in ("grid", "rollout")]
+    both.write_text("\n".join(lines[0] + lines[1][1:]) + "\n")
+    assert module.main([f"a={both}"]) == 2
+    assert module.main([f"a={both}::colour=red"]) == 2
+    capsys.readouterr()
+    assert module.main([f"grid={both}::grid", f"roll={both}::solver=rollout,strategy=adaptive"]) == 0
+    assert capsys.readouterr().out == out
