@@ -21,6 +21,7 @@ from momp_opt.studies import reachability
 from momp_opt.studies.reachability import (
     best_arrival,
     exact_rollout,
+    median_true_distance,
     route_family,
     truth_linearised_start,
     within_probability,
@@ -138,6 +139,18 @@ def test_within_probability_against_scipy():
     exact = float(np.trapezoid(stats.norm.pdf(xs, scale=20.0) * py, xs))
     assert within_probability(np.zeros(2), S, d) == pytest.approx(exact, abs=0.01)
     assert within_probability(np.array([1e4, 0.0]), S, d) == 0.0
+
+
+def test_median_true_distance_against_closed_forms():
+    # an isotropic error's norm is Rayleigh (sigma); an offset one is Rice (|offset| / sigma, sigma)
+    sigma = 20.0
+    S = sigma ** 2 * np.eye(2)
+    assert median_true_distance(np.zeros(2), S) == pytest.approx(stats.rayleigh.median(scale=sigma), rel=0.01)
+    off = np.array([30.0, -40.0])
+    assert median_true_distance(off, S) == pytest.approx(stats.rice.median(50.0 / sigma, scale=sigma), rel=0.01)
+    # the median is where within_probability crosses one half (the same draws)
+    m = median_true_distance(off, np.diag([900.0, 100.0]))
+    assert within_probability(off, np.diag([900.0, 100.0]), m) == pytest.approx(0.5, abs=1e-3)
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -132,12 +132,24 @@ def exact_rollout(planner: LongHorizonPlanner, problem: PlanningProblem, U: np.n
     return r, Sig
 
 
-def within_probability(offset: np.ndarray, Sigma_r: np.ndarray, d: float, draws: int = WITHIN_DRAWS) -> float:
-    """P(||offset + e|| <= d), e ~ N(0, Sigma_r), from ``draws`` fixed standard-normal draws."""
+def _true_distances(offset: np.ndarray, Sigma_r: np.ndarray, draws: int) -> np.ndarray:
+    """||offset + e|| for ``draws`` fixed draws e ~ N(0, Sigma_r) (the same draws for every call)."""
     z = np.random.default_rng(0).standard_normal((draws, 2))
     w, V = np.linalg.eigh(0.5 * (Sigma_r + Sigma_r.T))
     e = (z * np.sqrt(np.clip(w, 0.0, None))) @ V.T
-    return float(np.mean(np.hypot(*(offset + e).T) <= d))
+    return np.hypot(*(offset + e).T)
+
+
+def within_probability(offset: np.ndarray, Sigma_r: np.ndarray, d: float, draws: int = WITHIN_DRAWS) -> float:
+    """P(||offset + e|| <= d), e ~ N(0, Sigma_r), from ``draws`` fixed standard-normal draws."""
+    return float(np.mean(_true_distances(offset, Sigma_r, draws) <= d))
+
+
+def median_true_distance(offset: np.ndarray, Sigma_r: np.ndarray, draws: int = WITHIN_DRAWS) -> float:
+    """The median of ||offset + e||, e ~ N(0, Sigma_r), m: the median true final distance of missions
+    whose consistent estimate ends at ``offset`` from the waypoint with position covariance Sigma_r
+    (the figure issue 35's Table III target is stated in), from the draws of :func:`within_probability`."""
+    return float(np.median(_true_distances(offset, Sigma_r, draws)))
 
 
 def greedy_paths(scenario: Scenario, seeds: list[int], model: SystemModel | None = None) -> list[np.ndarray]:
@@ -173,7 +185,8 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
     dict with ``arrival_s``; ``d_star`` (m) of (42) at the arrival, the mean at the planned point;
     ``lambda_max`` (m^2) and ``distance`` (m, planned point to waypoint) there; ``certifiable``
     (d_star <= d); ``lambda_lower_bound`` (m^2, proven, any path) and its radius
-    ``lower_bound_radius`` = sqrt(eta_alpha lambda_lb); ``within_d``; ``found_by`` (``nlp``,
+    ``lower_bound_radius`` = sqrt(eta_alpha lambda_lb); ``within_d``; ``median_distance`` (m,
+    :func:`median_true_distance`); ``found_by`` (``nlp``,
     ``route`` or ``greedy``); ``nlp_solves``, ``nlp_failures``; ``violation`` (largest of (8)/(41) over the
     T-steps, <= 0); ``inputs`` (M, 2) block accelerations, m/s^2; ``seconds`` (wall).
     """
@@ -214,7 +227,8 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
     return {"arrival_s": arrival, "d_star": float(dstar[b]), "lambda_max": float(criteria.lambda_max(covs[b])),
             "distance": float(np.hypot(*offset)), "certifiable": bool(dstar[b] <= sc.d),
             "lambda_lower_bound": lb, "lower_bound_radius": math.sqrt(eta * lb),
-            "within_d": within_probability(offset, covs[b], sc.d), "found_by": origin[b],
+            "within_d": within_probability(offset, covs[b], sc.d),
+            "median_distance": median_true_distance(offset, covs[b]), "found_by": origin[b],
             "nlp_solves": len(seeds), "nlp_failures": failures, "violation": float(viol[b]),
             "inputs": cands[b].tolist(), "seconds": time.perf_counter() - started}
 
@@ -254,13 +268,13 @@ def _scenarios(args: argparse.Namespace) -> list[tuple[int | None, Scenario]]:
 def _print_rows(rows: list[dict], family: bool) -> None:
     env = "| environment " if family else ""
     print(f"{env}| arrival [s] | best d* found [m] | lambda_max [m^2] | distance [m] | certifiable | found by | "
-          "proven lambda_max >= [m^2] | radius bound [m] | P(within d) |")
-    print(("|---:" if family else "") + "|---:|---:|---:|---:|---|---|---:|---:|---:|")
+          "proven lambda_max >= [m^2] | radius bound [m] | P(within d) | median distance [m] |")
+    print(("|---:" if family else "") + "|---:|---:|---:|---:|---|---|---:|---:|---:|---:|")
     for r in rows:
         e = f"| {r['environment']} " if family else ""
         print(f"{e}| {r['arrival_s']:g} | {r['d_star']:.1f} | {r['lambda_max']:.1f} | {r['distance']:.1f} | "
               f"{'yes' if r['certifiable'] else 'no'} | {r['found_by']} | {r['lambda_lower_bound']:.3g} | "
-              f"{r['lower_bound_radius']:.2f} | {r['within_d']:.3f} |")
+              f"{r['lower_bound_radius']:.2f} | {r['within_d']:.3f} | {r['median_distance']:.1f} |")
 
 
 def main(argv: list[str] | None = None) -> int:
