@@ -397,6 +397,13 @@ class RolloutSettings:
         ``terminal``: within this many seconds of the timeout terminal arrival may be entered, s.
     arrival_time_weight : float
         ``terminal``: the time cost added to the true final distance, m per s (a tie-breaker).
+    arrival_detours : tuple of float
+        ``terminal``: detour policies scored beside the tours, from the geometry of the emitters:
+        for each fraction f here and each of the 2 (m + 1) headings perpendicular to the lines of
+        sight from the estimated position to the anchor and to each SOP's estimate (where the
+        bearing to that emitter turns fastest), fly that heading (J1 of (40) toward a point beyond
+        reach, w2 = 0, under the strategy's limit (8)/(41)) for f of the remaining time, then
+        approach. Empty (the default): no detours.
     seed : int
         Mixed into every decision's generator.
     draws : str
@@ -426,6 +433,7 @@ class RolloutSettings:
     arrival_tours: int = 6
     terminal_horizon: float = 120.0
     arrival_time_weight: float = 0.01
+    arrival_detours: tuple[float, ...] = ()
     seed: int = 0
     draws: str = "mission"
 
@@ -1335,6 +1343,13 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
     if tours > 64:
         raise ConfigError(f"{path}.arrival_tours", "at most 64 (each tour length is a stacked rollout per scenario)",
                           tours)
+    detours = _take(table, "arrival_detours", path, list(d.arrival_detours))
+    if isinstance(detours, (str, bytes)) or not isinstance(detours, Sequence) or len(detours) > 8:
+        raise ConfigError(f"{path}.arrival_detours", "must be a list of at most 8 fractions in (0, 1)", detours)
+    detours = tuple(_real(f, f"{path}.arrival_detours[{i}]", positive=True) for i, f in enumerate(detours))
+    for i, f in enumerate(detours):
+        if f >= 1.0:
+            raise ConfigError(f"{path}.arrival_detours[{i}]", "must be below 1 (a fraction of the remaining time)", f)
     return RolloutSettings(
         epoch_steps=epoch, scenarios=scenarios, horizon=horizon, stride=stride,
         coarse_grid=_coarse_grid(_take(table, "coarse_grid", path, list(d.coarse_grid)), f"{path}.coarse_grid"),
@@ -1345,7 +1360,7 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         arrival=_boolean(_take(table, "arrival", path, d.arrival), f"{path}.arrival"), seed=seed,
         arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"), draws=draws,
         arrival_mode=arrival_mode, arrival_tours=tours, terminal_horizon=terminal_horizon,
-        arrival_time_weight=nonneg("arrival_time_weight"),
+        arrival_time_weight=nonneg("arrival_time_weight"), arrival_detours=detours,
     )
 
 

@@ -566,3 +566,129 @@ def test_paired_runs_counts_against_an_independent_reading_of_the_runs(tmp_path,
     capsys.readouterr()
     assert module.main([f"grid={both}::grid", f"roll={both}::solver=rollout,strategy=adaptive"]) == 0
     assert capsys.readouterr().out == out
+
+
+# -- detours of terminal arrival (issue 35: approach directions from the emitters' geometry) -----------
+
+DETOURS = [*TERMINAL, "planner.rollout.arrival_detours=[0.5]"]
+
+
+def test_detour_targets_lie_across_every_line_of_sight_beyond_reach():
+    sc = scenario(*TERMINAL, "planner.rollout.arrival_detours=[0.25, 0.5]")
+    planner, _, e = _terminal_decision(sc, step=0)
+    mean = e.problem.mean
+    anchor = np.array([350.0, -420.0, 0.0, 0.0])
+    remaining = 37.0
+    targets = planner.detour_targets(mean, anchor, remaining)
+    m = sc.n_sops
+    assert targets.shape == (2 * 2 * (m + 1), 2)
+    emitters = [anchor[:2], *[mean[6 + 4 * j:8 + 4 * j] for j in range(m)]]
+    r = mean[:2]
+    for i, t in enumerate(targets):
+        e = emitters[(i // 2) % (m + 1)]
+        heading = t - r
+        assert np.hypot(*heading) == pytest.approx(sc.v_max * remaining + 1000.0, rel=1e-12)
+        assert np.dot(heading, e - r) == pytest.approx(0.0, abs=1e-6 * np.hypot(*heading) * np.hypot(*(e - r)))
+    H = 2 * (m + 1)
+    assert np.allclose(targets[:H], targets[H:])  # the same headings for each fraction
+    assert np.allclose(targets[0] - r, -(targets[1] - r))  # both senses of each perpendicular
+
+
+def test_a_detour_rollout_flies_its_heading_then_approaches():
+    """Paired on the same truths and noise, the rows of the two senses of a heading end apart along it: the
+    difference of their true displacements points along the heading (within the coarse grid's 22.5 deg)."""
+    sc = scenario(*TERMINAL, "planner.rollout.arrival_detours=[0.5]", timeout=20.0)
+    planner, d, e = _terminal_decision(sc, step=0)
+    A = sc.planner.rollout.arrival_tours
+    assert d.arrival_targets is not None and d.arrival_costs.shape[0] == A + 1 + 2 * (sc.n_sops + 1)
+    strat = planner._strategy(e.problem)
+    anchor0 = np.asarray(e.problem.anchor_state, dtype=float).copy()
+    anchor0[2] -= sc.T * anchor0[3]
+    K = sc.planner.rollout.scenarios
+    rng = np.random.default_rng(3)
+    truths = planner.draw_truths(e.problem, rng, K)
+    n = 10
+    xi = rng.standard_normal((K, n, 6 + 2 * (sc.n_sops + 1)))
+    eps = rng.standard_normal((K, n, sc.n_sops + 1))
+
+    def final(target):
+        out = planner._fly(strat, e.problem.mean, e.problem.cov, anchor0, truths, xi, eps, 20.0,
+                           np.full(K, np.nan), np.full(K, np.nan), 0, approach_at=np.full(K, n),
+                           via=np.tile(target, (K, 1)))
+        return out.final
+
+    r = e.problem.mean[:2]
+    for plus, minus in zip(d.arrival_targets[A + 1::2], d.arrival_targets[A + 2::2], strict=True):
+        heading = (plus - r) / np.hypot(*(plus - r))
+        apart = final(plus) - final(minus)
+        along = apart @ heading
+        across = apart @ np.array([-heading[1], heading[0]])
+        assert (along > 50.0).all() and (np.abs(across) < math.tan(math.radians(25.0)) * along).all(), (along, across)
+
+
+def test_the_mission_flies_the_chosen_detour_under_8_and_41():
+    """Where a decision chose a detour, every step until the next one is the grid's J1 plan toward its point."""
+    sc = scenario(*DETOURS, "planner.rollout.safeguard_z=0", timeout=6.0)
+    planner = make_planner("rollout", sc)
+    grid = make_planner("grid", sc)
+    decisions = []
+    decide = planner.decide
+
+    def spy(problem, k):
+        decisions.append(decide(problem, k))
+        return decisions[-1]
+
+    planner.decide = spy
+    events = []
+    run_mission(sc, "adaptive", 3, planner=planner, on_step=events.append)
+    chosen = planner.stats.chosen
+    assert "detour" in chosen, chosen  # z = 0: this mission detours
+    epoch = sc.planner.rollout.epoch_steps
+    checked = 0
+    for e in events:
+        p = e.problem
+        assert criteria.satisfies_constraints(np.array(e.plan.a), accel_vector(e.plan.a, e.plan.theta),
+                                              p.mean[2:4], sc.T, sc.a_max, p.v_limit) or not e.plan.feasible
+        d = decisions[e.k // epoch]
+        if chosen[e.k // epoch] != "detour":
+            continue
+        moved = p.mean.copy()
+        moved[:2] += sc.waypoint - d.detour
+        want = grid.plan(dataclasses.replace(p, mean=moved, w1=1.0, w2=0.0))
+        assert (e.plan.a, e.plan.theta) == (want.a, want.theta)
+        checked += 1
+    assert checked >= epoch
+    report = planner.rollout_report(6.0)
+    assert report["rollout_detour_share"] == chosen.count("detour") / len(chosen)
+
+
+def test_terminal_arrival_detours_when_a_detour_is_better_in_every_scenario(monkeypatch):
+    """The choice among tours and detours: the best row by z SE over the approach at once; its point is flown."""
+    sc = scenario(*DETOURS, timeout=4.0)
+    K = sc.planner.rollout.scenarios
+    A = sc.planner.rollout.arrival_tours
+
+    def fake(self, strat, mean, cov, anchor0, truths, xi, eps, remaining, targets):
+        c = np.full((A + 1 + targets.shape[0], K), 50.0) + np.arange(K)
+        c[A + 1 + 3] -= 20.0  # the fourth detour: across the first SOP's line of sight, minus sense
+        return c, np.arange(c.shape[0]), np.zeros(c.shape, dtype=bool)
+
+    monkeypatch.setattr(RolloutPlanner, "terminal_arrival", fake)
+    planner, d, e = _terminal_decision(sc)
+    assert d.index == 0 and not d.tour and d.detour is not None
+    assert d.arrival_targets.shape == (A + 1 + 2 * (sc.n_sops + 1), 2) and np.isnan(d.arrival_targets[:A + 1]).all()
+    assert np.array_equal(d.detour, d.arrival_targets[A + 1 + 3])
+    planner._next = 0
+    planner.plan(e.problem)
+    assert planner.stats.chosen[-1] == "detour"
+
+
+@pytest.mark.parametrize(("assignment", "field"), [
+    ("planner.rollout.arrival_detours=[1.0]", r"planner\.rollout\.arrival_detours\[0\]"),
+    ("planner.rollout.arrival_detours=[0.5, 0.0]", r"planner\.rollout\.arrival_detours\[1\]"),
+    ('planner.rollout.arrival_detours="half"', r"planner\.rollout\.arrival_detours"),
+    ("planner.rollout.arrival_detours=[0.1,0.2,0.3,0.4,0.5,0.6,0.7,0.8,0.9]", r"planner\.rollout\.arrival_detours"),
+])
+def test_bad_detour_settings_are_refused_naming_the_field(assignment, field):
+    with pytest.raises(ConfigError, match=field):
+        scenario(assignment)

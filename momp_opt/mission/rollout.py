@@ -51,7 +51,7 @@ from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.estimation.mixture import GaussianMixture
 from momp_opt.mission.step import certificate_level, next_anchor_state
 from momp_opt.mission.truth import MissionNoise, TruthSimulator
-from momp_opt.models import POS, SystemModel
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
 from momp_opt.strategies import Strategy, make_strategy
@@ -59,6 +59,7 @@ from momp_opt.strategies import Strategy, make_strategy
 GREEDY = "greedy"
 ARRIVAL = "arrival"
 TOUR = "tour"  # terminal arrival chose to tour on (the greedy's plan) before approaching
+DETOUR = "detour"  # terminal arrival chose a detour heading (``arrival_detours``) before approaching
 
 
 @dataclass(frozen=True)
@@ -108,9 +109,10 @@ class RolloutStats:
         predicted = np.asarray(self.predicted)  # NaN at decisions with nothing to choose (no rollouts)
         first = predicted[np.isfinite(predicted)]
         return {
-            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL, TOUR) for c in self.chosen) / n,
+            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL, TOUR, DETOUR) for c in self.chosen) / n,
             "rollout_arrival_share": sum(c == ARRIVAL for c in self.chosen) / n,
             "rollout_tour_share": sum(c == TOUR for c in self.chosen) / n,
+            "rollout_detour_share": sum(c == DETOUR for c in self.chosen) / n,
             "rollout_predicted_time": float(first[0]) if first.size else math.nan,
             "rollout_prediction_error": float(np.mean(first - end_time)) if first.size else math.nan,
         }
@@ -137,11 +139,17 @@ class Decision:
     tour : bool
         Terminal arrival (``arrival_mode = "terminal"``) chose to tour on: ``index`` is 0 (the
         greedy's plan is flown), the planner approaches at a later decision.
-    arrival_costs : (A + 1, K) ndarray or None
-        Terminal arrival's costs: true final distance (m) plus the time cost, of tour length
-        ``arrival_steps[a]`` on scenario s; None where terminal arrival was not entered.
-    arrival_steps : (A + 1,) ndarray or None
-        The rollout step from which each of those policies approaches (0: at once; the last, never).
+    arrival_costs : (A + 1 + D H, K) ndarray or None
+        Terminal arrival's costs: true final distance (m) plus the time cost, of policy a (the tour
+        of length ``arrival_steps[a]``, then the detours) on scenario s; None where terminal
+        arrival was not entered.
+    arrival_steps : (A + 1 + D H,) ndarray or None
+        The rollout step from which each of those policies approaches (0: at once; the last tour, never).
+    detour : (2,) ndarray or None
+        Terminal arrival chose a detour: the point whose J1 of (40) the mission flies toward
+        (``index`` is 0 and ``tour`` False); None otherwise.
+    arrival_targets : (A + 1 + D H, 2) ndarray or None
+        The detour policies' points (NaN rows for the tours).
     """
 
     index: int
@@ -153,6 +161,8 @@ class Decision:
     tour: bool = False
     arrival_costs: np.ndarray | None = None
     arrival_steps: np.ndarray | None = None
+    detour: np.ndarray | None = None
+    arrival_targets: np.ndarray | None = None
 
 
 def rollout_scenario(scenario: Scenario, stride: int) -> Scenario:
@@ -214,6 +224,7 @@ class RolloutPlanner:
         self._calls = 0
         self._next = 0
         self._active = 0
+        self._detour: np.ndarray | None = None
         self.stats = RolloutStats()
         self.last_decision: Decision | None = None
 
@@ -236,6 +247,7 @@ class RolloutPlanner:
             # Nothing to choose: every candidate plans with the greedy's weights now (they could differ
             # only if the weights (53) switched before the next decision), and arrival would too.
             self._active = 0
+            self._detour = None
             self._next = k + self.settings.epoch_steps
             st = self.stats  # plan_seconds times the rollouts only
             st.decision_times.append(k * self.scenario.T)
@@ -246,6 +258,7 @@ class RolloutPlanner:
             started = time.perf_counter()
             decision = self.decide(problem, k)
             self._active = decision.index
+            self._detour = decision.detour
             self._next = k + self.settings.epoch_steps
             st = self.stats
             st.plan_seconds.append(time.perf_counter() - started)
@@ -254,7 +267,7 @@ class RolloutPlanner:
             if decision.index < 0:
                 c = next((i for i, cand in enumerate(self.candidates) if cand.name == "direct"), 0)
             st.chosen.append(ARRIVAL if decision.index < 0 else TOUR if decision.tour
-                             else self.candidates[decision.index].name)
+                             else DETOUR if decision.detour is not None else self.candidates[decision.index].name)
             st.predicted.append(k * self.scenario.T + float(np.mean(decision.times[c])))
             st.declared_share.append(float(np.mean(decision.declared[c])))
         return self._act(problem)
@@ -263,12 +276,19 @@ class RolloutPlanner:
         """Whether every candidate, and arrival where enabled, would fly the greedy's plan of this step."""
         if any(c.w1 is not None and (c.w1, c.w2) != (problem.w1, problem.w2) for c in self.candidates):
             return False
-        if not self.settings.arrival:
+        s = self.settings
+        if not s.arrival:
             return True
+        if s.arrival_detours and s.arrival_mode == "terminal" and problem.k is not None and (
+                self.scenario.timeout - problem.k * self.scenario.T <= s.terminal_horizon + 1e-9):
+            return False  # a detour flies another plan than the greedy's or the approach's
         cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max, self.scenario.v_max)
         return (problem.w1, problem.w2) == (1.0, self.settings.arrival_w2) and problem.v_limit <= cap
 
     def _act(self, problem: PlanningProblem) -> PlanResult:
+        if self._detour is not None:  # J1 of (40) toward the detour's point, under the strategy's limit
+            return self.grid.plan(dataclasses.replace(problem, mean=_toward(problem.mean, self._detour,
+                                                                           self.scenario.waypoint), w1=1.0, w2=0.0))
         if self._active < 0:  # arrival: to the waypoint under the cap (41), holding near it
             cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max,
                                      self.scenario.v_max)
@@ -350,16 +370,23 @@ class RolloutPlanner:
             if n_end > n_roll:  # the rest of the way to the timeout, drawn after the candidates' noise
                 xi_end = np.concatenate([xi, rng.standard_normal((K, n_end - n_roll, xi.shape[2]))], axis=1)
                 eps_end = np.concatenate([eps, rng.standard_normal((K, n_end - n_roll, eps.shape[2]))], axis=1)
+            targets = self.detour_targets(problem.mean, anchor0, remaining)
             a_costs, a_steps, a_declared = self.terminal_arrival(strat, problem.mean, problem.cov, anchor0, truths,
-                                                                 xi_end[:, :n_end], eps_end[:, :n_end], remaining)
+                                                                 xi_end[:, :n_end], eps_end[:, :n_end], remaining,
+                                                                 targets)
             if not a_declared.any():
-                # No scenario declares, whether the UAV approaches at once, later or never (the greedy to
-                # the timeout): the mission ends at the timeout, and the candidates' rollouts are not flown.
-                tour = self._safeguard(a_costs) > 0
+                # No scenario declares, whether the UAV approaches at once, later, after a detour or never
+                # (the greedy to the timeout): the mission ends at the timeout, and the candidates'
+                # rollouts are not flown.
+                best = self._safeguard(a_costs)
+                n_tours = s.arrival_tours + 1
+                tour = 0 < best < n_tours
+                detour = targets[best - n_tours].copy() if best >= n_tours else None
                 nan = np.full((C, K), np.nan)
-                decision = Decision(0 if tour else -1, nan, nan, np.zeros((C, K), dtype=bool),
+                all_targets = np.vstack([np.full((n_tours, 2), np.nan), targets])
+                decision = Decision(0 if best > 0 else -1, nan, nan, np.zeros((C, K), dtype=bool),
                                     np.zeros((C, K), dtype=bool), truths_ck, tour=tour, arrival_costs=a_costs,
-                                    arrival_steps=a_steps)
+                                    arrival_steps=a_steps, detour=detour, arrival_targets=all_targets)
                 self.last_decision = decision
                 return decision
         times, declared, wrong, alive_left = self.simulate(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
@@ -423,9 +450,32 @@ class RolloutPlanner:
                 times[ids] = xi.shape[1] * self.sc_r.T + terminal_cost(f.mean, f.cov, sc, getattr(strat, "name", ""))
         return times, f.declared, f.wrong, timed_out
 
+    def detour_targets(self, mean: np.ndarray, anchor0: np.ndarray, remaining: float) -> np.ndarray:
+        """The points the detour policies of ``arrival_detours`` fly toward, (D H, 2), H = 2 (m + 1).
+
+        For each fraction (outer) and emitter e (the anchor first, then the SOPs' estimates in
+        ``mean``), the headings +-u_perp perpendicular to the line of sight from the estimated position
+        to e, where the bearing to e turns fastest and a range to it adds most across its line of
+        sight; the point is ``v_max * remaining`` plus 1 km along the heading, beyond reach, so that
+        J1 of (40) toward it flies the heading.
+        """
+        sc = self.scenario
+        fractions = self.settings.arrival_detours
+        if not fractions:
+            return np.zeros((0, 2))
+        r = np.asarray(mean[POS], dtype=float)
+        emitters = np.vstack([anchor0[None, :2], mean[UAV_DIM:].reshape(sc.n_sops, SOP_DIM)[:, :2]])
+        los = emitters - r
+        norm = np.hypot(los[:, 0], los[:, 1])
+        los = np.where(norm[:, None] > 0.0, los / np.where(norm > 0.0, norm, 1.0)[:, None], [[1.0, 0.0]])
+        perp = np.stack([-los[:, 1], los[:, 0]], axis=1)
+        headings = np.stack([perp, -perp], axis=1).reshape(-1, 2)  # e0+, e0-, e1+, ...
+        reach = sc.v_max * remaining + 1000.0
+        return np.tile(r + reach * headings, (len(fractions), 1))
+
     def terminal_arrival(
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
-        xi: np.ndarray, eps: np.ndarray, remaining: float,
+        xi: np.ndarray, eps: np.ndarray, remaining: float, targets: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score "follow the greedy for tau, then approach" on the K scenarios by the true final distance.
 
@@ -437,39 +487,50 @@ class RolloutPlanner:
         end of the mission (a declaration (42) or the timeout), m, plus ``arrival_time_weight`` times
         the time to that end; the same truths and noise (common random numbers) as the candidates'.
         A rollout whose filter fails (rare) is scored by its truth's distance where it failed, at
-        the timeout's time cost.
+        the timeout's time cost. After the tours come the detours of ``targets``
+        (:meth:`detour_targets`, D H rows, the fractions of ``arrival_detours`` in order of H): J1 of
+        (40) toward the target (w2 = 0) under the strategy's limit for round(f n) steps, then the approach.
 
         Returns
         -------
-        costs : (A + 1, K) ndarray
+        costs : (A + 1 + D H, K) ndarray
             m; row 0 approaches at once (today's ``direct`` arrival).
-        steps : (A + 1,) ndarray of int
+        steps : (A + 1 + D H,) ndarray of int
             The rollout step from which each policy approaches (n: never).
-        declared : (A + 1, K) bool
+        declared : (A + 1 + D H, K) bool
             Whether the rollout declared (42) before the timeout.
         """
         s, sc = self.settings, self.scenario
         K, n_roll, A = truths.shape[0], xi.shape[1], s.arrival_tours
-        steps = np.array([int(round(a * n_roll / A)) for a in range(A + 1)])
-        rows = np.arange((A + 1) * K)
+        steps = [int(round(a * n_roll / A)) for a in range(A + 1)]
+        targets = np.zeros((0, 2)) if targets is None else np.asarray(targets, dtype=float)
+        if targets.shape[0]:
+            per = targets.shape[0] // len(s.arrival_detours)
+            steps += [max(1, int(round(f * n_roll))) for f in s.arrival_detours for _ in range(per)]
+        steps = np.array(steps)
+        P = steps.size
+        rows = np.arange(P * K)
         nan = np.full(rows.size, np.nan)
-        f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, nan, nan, 0, approach_at=steps[rows // K])
+        via = np.vstack([np.full((A + 1, 2), np.nan), targets])[rows // K]
+        f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, nan, nan, 0, approach_at=steps[rows // K],
+                      via=via if targets.shape[0] else None)
         end = np.where(np.isnan(f.times), remaining, f.times)  # undeclared rows flew to the timeout
         err = f.final - sc.waypoint
         dist = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
-        return (dist + s.arrival_time_weight * end).reshape(A + 1, K), steps, f.declared.reshape(A + 1, K)
+        return (dist + s.arrival_time_weight * end).reshape(P, K), steps, f.declared.reshape(P, K)
 
     def _fly(
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
         xi: np.ndarray, eps: np.ndarray, remaining: float, cw1: np.ndarray, cw2: np.ndarray, macro: int,
-        approach_at: np.ndarray | None = None,
+        approach_at: np.ndarray | None = None, via: np.ndarray | None = None,
     ) -> _Flown:
         """The stacked closed loop of the rollouts: row r flies scenario r mod K.
 
         Row r plans with weights (cw1[r], cw2[r]) of (40) for its first ``macro`` steps where they
         are not NaN, else the strategy's (53); from step ``approach_at[r]`` on with arrival's
-        (1, ``arrival_w2``) under the cap (41). It ends at its certificate (42), at a filter failure
-        (time ``remaining``), or after ``xi.shape[1]`` steps.
+        (1, ``arrival_w2``) under the cap (41); before that step, where ``via[r]`` is not NaN, with
+        J1 of (40) toward the point ``via[r]`` (w2 = 0) under the strategy's limit. It ends at its
+        certificate (42), at a filter failure (time ``remaining``), or after ``xi.shape[1]`` steps.
         """
         s, sc = self.settings, self.scenario
         K = truths.shape[0]
@@ -504,7 +565,15 @@ class RolloutPlanner:
                     e = M[:, POS] - wp
                     cap = np.minimum(np.sqrt(np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2) * sc.a_max), sc.v_max)
                     v_limit = np.where(near, np.minimum(v_limit, cap), v_limit)
-            plan = self.grid_r.plan_stacked(M, P, next_anchor_state(A, T_r), w1, w2, v_limit)
+            M_plan = M
+            if via is not None:
+                out = ~np.isnan(via[ids, 0]) & (j < approach_at[ids])
+                if out.any():  # the detour: J1 toward its point
+                    w1 = np.where(out, 1.0, w1)
+                    w2 = np.where(out, 0.0, w2)
+                    M_plan = M.copy()
+                    M_plan[out] = _toward(M[out], via[ids[out]], wp)
+            plan = self.grid_r.plan_stacked(M_plan, P, next_anchor_state(A, T_r), w1, w2, v_limit)
             X, A = self.truth_r.step_stacked(X, A, xi[scen[ids], j], plan.a, plan.cos_t, plan.sin_t)
             M, P = ekf_predict_stacked(self.model_r, M, P, plan.a, plan.cos_t, plan.sin_t)
             z = self.truth_r.measure_stacked(X, A, eps[scen[ids], j])
@@ -595,6 +664,14 @@ def terminal_cost(mean: np.ndarray, cov: np.ndarray, scenario: Scenario, strateg
     """
     c = np.asarray(scenario.planner.rollout.terminal_cost, dtype=float)
     return terminal_features(mean, cov, scenario, strategy) @ c
+
+
+def _toward(mean: np.ndarray, point: np.ndarray, waypoint: np.ndarray) -> np.ndarray:
+    """The belief mean(s) (n,) or (B, n) moved by ``waypoint - point``: the grid's J1 of (40) to the waypoint
+    from it is J1 to ``point`` from ``mean`` (with w2 = 0 nothing else of the plan reads the position)."""
+    moved = np.array(mean, dtype=float)
+    moved[..., POS] += np.asarray(waypoint, dtype=float) - point
+    return moved
 
 
 def _factor(P: np.ndarray) -> np.ndarray:
