@@ -80,6 +80,14 @@ def test_mc_writes_summary_with_schema(tmp_path, capsys):
     assert summary["runs"] == 2 and summary["seed"] == 4
     assert summary["config"] == str(cfg)
     assert set(summary["strategies"]) == {"naive", "momp", "adaptive"}
+    import importlib.metadata
+    import platform
+
+    import numpy
+    env = summary["environment"]  # what the last bits of a closed loop depend on, recorded beside the results
+    assert env["numpy"] == numpy.__version__ and env["python"] == platform.python_version()
+    assert env["numba"] == importlib.metadata.version("numba") and env["machine"] == platform.machine()
+    assert env["cpu"]
     for name, m in summary["strategies"].items():
         assert SCHEMA_STRATEGY_KEYS <= set(m), name
         for k in RATE_KEYS:
@@ -92,6 +100,7 @@ def test_mc_writes_summary_with_schema(tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert len(rows) == 2 * 3
     assert {int(r["seed"]) for r in rows} == {4, 5}
+    assert {r["code_version"] for r in rows} == {env["code_version"]}
     assert "naive" in capsys.readouterr().out.lower()
 
 

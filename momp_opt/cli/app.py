@@ -163,6 +163,7 @@ def _cmd_mc(args, scenario) -> int:
     from momp_opt.solvers.base import make_planner
     from momp_opt.studies import runs_problem
     from momp_opt.study import SchedulerUnreachable, StoreError, SweepInterrupted, format_table, run_monte_carlo
+    from momp_opt.study.engine import environment_info
     from momp_opt.study.executors import scheduler_problem
 
     problem = runs_problem(args.runs, seed=args.seed)  # the rule every study's --runs shares
@@ -189,6 +190,7 @@ def _cmd_mc(args, scenario) -> int:
     except SweepInterrupted as exc:
         return fail(str(exc), exc.status)
     res.summary["wall_time_s"] = res.wall_time
+    res.summary["environment"] = environment_info()
     print(f"{scenario.name}: {args.runs} runs x {len(args.strategies)} strategies, seed {args.seed}, "
           f"solver {args.solver}, horizon {args.horizon}, estimator {scenario.estimator.kind}, "
           f"{res.wall_time:.1f} s wall")

@@ -56,6 +56,39 @@ def code_version() -> str:
         return __version__
 
 
+def environment_info() -> dict[str, str]:
+    """What a result's last bits depend on besides the code: the interpreter, the numerical packages, the CPU.
+
+    A closed loop amplifies a last-bit difference in the arithmetic (another CPU's instructions for the
+    same compiled kernel, another BLAS) into another mission, so a results directory records these
+    beside :func:`code_version` (``summary.json``'s ``environment``).
+    """
+    import importlib.metadata
+    import platform
+
+    info = {"code_version": code_version(), "python": platform.python_version(), "platform": platform.platform(),
+            "machine": platform.machine(), "cpu": _cpu_model()}
+    for name in ("numpy", "scipy", "numba", "llvmlite", "casadi"):
+        try:
+            info[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            info[name] = "not installed"
+    return info
+
+
+def _cpu_model() -> str:
+    import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 @dataclass
 class SweepOutcome:
     """What :func:`run_sweep` did.
