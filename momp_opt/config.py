@@ -404,6 +404,12 @@ class RolloutSettings:
         bearing to that emitter turns fastest), fly that heading (J1 of (40) toward a point beyond
         reach, w2 = 0, under the strategy's limit (8)/(41)) for f of the remaining time, then
         approach. Empty (the default): no detours.
+    arrival_incumbent : bool
+        ``terminal``: also score the previous decision's choice (a tour or a detour) with the mission
+        step of its approach kept, so that a policy chosen at one decision can be flown to its end
+        rather than re-planned from the new remaining time at every decision (the incumbent of a
+        rollout algorithm); the mission approaches at that step, also between decisions. False
+        (the default): each decision scores the fractions of the remaining time only.
     seed : int
         Mixed into every decision's generator.
     draws : str
@@ -434,6 +440,7 @@ class RolloutSettings:
     terminal_horizon: float = 120.0
     arrival_time_weight: float = 0.01
     arrival_detours: tuple[float, ...] = ()
+    arrival_incumbent: bool = False
     seed: int = 0
     draws: str = "mission"
 
@@ -1361,6 +1368,8 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         arrival_horizon=arrival_horizon, arrival_w2=nonneg("arrival_w2"), draws=draws,
         arrival_mode=arrival_mode, arrival_tours=tours, terminal_horizon=terminal_horizon,
         arrival_time_weight=nonneg("arrival_time_weight"), arrival_detours=detours,
+        arrival_incumbent=_boolean(_take(table, "arrival_incumbent", path, d.arrival_incumbent),
+                                   f"{path}.arrival_incumbent"),
     )
 
 

@@ -668,7 +668,7 @@ def test_terminal_arrival_detours_when_a_detour_is_better_in_every_scenario(monk
     K = sc.planner.rollout.scenarios
     A = sc.planner.rollout.arrival_tours
 
-    def fake(self, strat, mean, cov, anchor0, truths, xi, eps, remaining, targets):
+    def fake(self, strat, mean, cov, anchor0, truths, xi, eps, remaining, targets, incumbent=None):
         c = np.full((A + 1 + targets.shape[0], K), 50.0) + np.arange(K)
         c[A + 1 + 3] -= 20.0  # the fourth detour: across the first SOP's line of sight, minus sense
         return c, np.arange(c.shape[0]), np.zeros(c.shape, dtype=bool)
@@ -692,3 +692,79 @@ def test_terminal_arrival_detours_when_a_detour_is_better_in_every_scenario(monk
 def test_bad_detour_settings_are_refused_naming_the_field(assignment, field):
     with pytest.raises(ConfigError, match=field):
         scenario(assignment)
+
+
+INCUMBENT = [*DETOURS, "planner.rollout.arrival_incumbent=true", "planner.rollout.safeguard_z=0",
+             "planner.rollout.stride=5", "planner.rollout.arrival_tours=4"]
+
+
+def _decisions_of(sc, seed: int = 3):
+    planner = make_planner("rollout", sc)
+    decisions = []
+    decide = planner.decide
+
+    def spy(problem, k):
+        decisions.append((k, decide(problem, k)))
+        return decisions[-1][1]
+
+    planner.decide = spy
+    events = []
+    run_mission(sc, "adaptive", seed, planner=planner, on_step=events.append)
+    return planner, decisions, events
+
+
+def test_the_incumbent_is_scored_with_its_approach_step_kept():
+    """A decision after a tour or a detour scores one row more: that choice, approaching at the same mission step."""
+    sc = scenario(*INCUMBENT, timeout=6.0)
+    _, decisions, _ = _decisions_of(sc)
+    H = 2 * (sc.n_sops + 1)
+    base = sc.planner.rollout.arrival_tours + 1 + H
+    seen = 0
+    for (_, d0), (k1, d1) in zip(decisions, decisions[1:], strict=False):
+        if d0.approach_step is None or d0.approach_step <= k1:
+            assert d1.arrival_costs is None or d1.arrival_costs.shape[0] == base
+            continue
+        seen += 1
+        assert d1.arrival_costs.shape[0] == base + 1
+        if d0.detour is None:
+            assert np.isnan(d1.arrival_targets[-1]).all()
+        else:
+            assert np.array_equal(d1.arrival_targets[-1], d0.detour)
+        n_end = int(math.ceil((sc.timeout - k1 * sc.T) / (sc.T * 5) - 1e-9))
+        want = n_end if math.isinf(d0.approach_step) else math.ceil((d0.approach_step - k1) / 5 - 1e-9)
+        assert d1.arrival_steps[-1] == min(want, n_end)
+        if d1.approach_step is not None and np.argmin(d1.arrival_costs[1:].mean(axis=1)) + 1 == base:
+            assert d1.approach_step == d0.approach_step  # chosen again: the same approach step
+    assert seen >= 2
+
+
+def test_with_an_incumbent_the_mission_approaches_at_its_step_between_decisions():
+    sc = scenario(*INCUMBENT, "planner.rollout.epoch_steps=20", timeout=6.0)
+    planner, decisions, events = _decisions_of(sc, 6)
+    grid = make_planner("grid", sc)
+    epoch = sc.planner.rollout.epoch_steps
+    w2 = sc.planner.rollout.arrival_w2
+    mid = 0
+    for k, d in decisions:
+        at = d.approach_step
+        if at is None or math.isinf(at) or not k < at < k + epoch:
+            continue
+        for e in events[int(at):k + epoch]:  # from the approach step to the next decision
+            p = e.problem
+            cap = criteria.speed_cap(p.mean[POS], sc.waypoint, sc.a_max, sc.v_max)
+            want = grid.plan(dataclasses.replace(p, w1=1.0, w2=w2, v_limit=min(p.v_limit, cap)))
+            assert (e.plan.a, e.plan.theta) == (want.a, want.theta)
+            mid += 1
+        before = events[int(at) - 1]
+        if d.detour is not None:  # still the detour one step before
+            moved = before.problem.mean.copy()
+            moved[:2] += sc.waypoint - d.detour
+            want = grid.plan(dataclasses.replace(before.problem, mean=moved, w1=1.0, w2=0.0))
+            assert (before.plan.a, before.plan.theta) == (want.a, want.theta)
+    assert mid >= 5
+    assert "detour" in planner.stats.chosen
+
+
+def test_a_non_boolean_arrival_incumbent_is_refused_naming_the_field():
+    with pytest.raises(ConfigError, match=r"planner\.rollout\.arrival_incumbent"):
+        scenario("planner.rollout.arrival_incumbent=1")

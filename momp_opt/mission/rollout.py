@@ -149,7 +149,11 @@ class Decision:
         Terminal arrival chose a detour: the point whose J1 of (40) the mission flies toward
         (``index`` is 0 and ``tour`` False); None otherwise.
     arrival_targets : (A + 1 + D H, 2) ndarray or None
-        The detour policies' points (NaN rows for the tours).
+        The detour policies' points (NaN rows for the tours; with ``arrival_incumbent`` a last row,
+        the incumbent's point or NaN, where it was scored).
+    approach_step : float or None
+        The mission step from which the chosen terminal policy approaches (inf: never; None where
+        terminal arrival did not choose a tour or a detour): the incumbent of the next decision.
     """
 
     index: int
@@ -163,6 +167,7 @@ class Decision:
     arrival_steps: np.ndarray | None = None
     detour: np.ndarray | None = None
     arrival_targets: np.ndarray | None = None
+    approach_step: float | None = None
 
 
 def rollout_scenario(scenario: Scenario, stride: int) -> Scenario:
@@ -225,6 +230,8 @@ class RolloutPlanner:
         self._next = 0
         self._active = 0
         self._detour: np.ndarray | None = None
+        # the last terminal choice (its detour point or None for a tour, the mission step it approaches from)
+        self._incumbent: tuple[np.ndarray | None, float] | None = None
         self.stats = RolloutStats()
         self.last_decision: Decision | None = None
 
@@ -248,6 +255,7 @@ class RolloutPlanner:
             # only if the weights (53) switched before the next decision), and arrival would too.
             self._active = 0
             self._detour = None
+            self._incumbent = None
             self._next = k + self.settings.epoch_steps
             st = self.stats  # plan_seconds times the rollouts only
             st.decision_times.append(k * self.scenario.T)
@@ -259,6 +267,7 @@ class RolloutPlanner:
             decision = self.decide(problem, k)
             self._active = decision.index
             self._detour = decision.detour
+            self._incumbent = None if decision.approach_step is None else (decision.detour, decision.approach_step)
             self._next = k + self.settings.epoch_steps
             st = self.stats
             st.plan_seconds.append(time.perf_counter() - started)
@@ -270,6 +279,9 @@ class RolloutPlanner:
                              else DETOUR if decision.detour is not None else self.candidates[decision.index].name)
             st.predicted.append(k * self.scenario.T + float(np.mean(decision.times[c])))
             st.declared_share.append(float(np.mean(decision.declared[c])))
+        if self._incumbent is not None and self.settings.arrival_incumbent and k >= self._incumbent[1]:
+            # the chosen terminal policy's approach starts now, between decisions
+            self._active, self._detour, self._incumbent = -1, None, None
         return self._act(problem)
 
     def _same_as_greedy(self, problem: PlanningProblem) -> bool:
@@ -371,22 +383,37 @@ class RolloutPlanner:
                 xi_end = np.concatenate([xi, rng.standard_normal((K, n_end - n_roll, xi.shape[2]))], axis=1)
                 eps_end = np.concatenate([eps, rng.standard_normal((K, n_end - n_roll, eps.shape[2]))], axis=1)
             targets = self.detour_targets(problem.mean, anchor0, remaining)
+            incumbent = None
+            if s.arrival_incumbent and self._incumbent is not None:
+                point, at = self._incumbent
+                rel = n_end if math.isinf(at) else min(n_end, int(math.ceil((at - k) / s.stride - 1e-9)))
+                if rel >= 1:  # not yet approaching (else it is the approach at once, row 0)
+                    incumbent = (point, rel)
             a_costs, a_steps, a_declared = self.terminal_arrival(strat, problem.mean, problem.cov, anchor0, truths,
                                                                  xi_end[:, :n_end], eps_end[:, :n_end], remaining,
-                                                                 targets)
+                                                                 targets, incumbent)
             if not a_declared.any():
                 # No scenario declares, whether the UAV approaches at once, later, after a detour or never
                 # (the greedy to the timeout): the mission ends at the timeout, and the candidates'
                 # rollouts are not flown.
                 best = self._safeguard(a_costs)
                 n_tours = s.arrival_tours + 1
-                tour = 0 < best < n_tours
-                detour = targets[best - n_tours].copy() if best >= n_tours else None
+                points = [np.full((n_tours, 2), np.nan), targets]
+                if incumbent is not None:
+                    points.append(np.full((1, 2), np.nan) if incumbent[0] is None else incumbent[0][None])
+                all_targets = np.vstack(points)
+                detour = None if np.isnan(all_targets[best, 0]) else all_targets[best].copy()
+                tour = best > 0 and detour is None
+                approach_step = None
+                if best > 0:
+                    never = a_steps[best] >= n_end
+                    approach_step = (self._incumbent[1] if incumbent is not None and best == a_costs.shape[0] - 1
+                                     else math.inf if never else float(k + a_steps[best] * s.stride))
                 nan = np.full((C, K), np.nan)
-                all_targets = np.vstack([np.full((n_tours, 2), np.nan), targets])
                 decision = Decision(0 if best > 0 else -1, nan, nan, np.zeros((C, K), dtype=bool),
                                     np.zeros((C, K), dtype=bool), truths_ck, tour=tour, arrival_costs=a_costs,
-                                    arrival_steps=a_steps, detour=detour, arrival_targets=all_targets)
+                                    arrival_steps=a_steps, detour=detour, arrival_targets=all_targets,
+                                    approach_step=approach_step)
                 self.last_decision = decision
                 return decision
         times, declared, wrong, alive_left = self.simulate(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
@@ -476,6 +503,7 @@ class RolloutPlanner:
     def terminal_arrival(
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
         xi: np.ndarray, eps: np.ndarray, remaining: float, targets: np.ndarray | None = None,
+        incumbent: tuple[np.ndarray | None, int] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score "follow the greedy for tau, then approach" on the K scenarios by the true final distance.
 
@@ -490,6 +518,8 @@ class RolloutPlanner:
         the timeout's time cost. After the tours come the detours of ``targets``
         (:meth:`detour_targets`, D H rows, the fractions of ``arrival_detours`` in order of H): J1 of
         (40) toward the target (w2 = 0) under the strategy's limit for round(f n) steps, then the approach.
+        Last, ``incumbent`` (``arrival_incumbent``): the previous decision's choice with its approach
+        step kept, (its detour point or None for a tour, the rollout step it approaches from).
 
         Returns
         -------
@@ -507,13 +537,17 @@ class RolloutPlanner:
         if targets.shape[0]:
             per = targets.shape[0] // len(s.arrival_detours)
             steps += [max(1, int(round(f * n_roll))) for f in s.arrival_detours for _ in range(per)]
+        points = [np.full((A + 1, 2), np.nan), targets]
+        if incumbent is not None:
+            steps.append(int(incumbent[1]))
+            points.append(np.full((1, 2), np.nan) if incumbent[0] is None else np.asarray(incumbent[0])[None])
         steps = np.array(steps)
+        points = np.vstack(points)
         P = steps.size
         rows = np.arange(P * K)
         nan = np.full(rows.size, np.nan)
-        via = np.vstack([np.full((A + 1, 2), np.nan), targets])[rows // K]
         f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, nan, nan, 0, approach_at=steps[rows // K],
-                      via=via if targets.shape[0] else None)
+                      via=points[rows // K] if not np.isnan(points[:, 0]).all() else None)
         end = np.where(np.isnan(f.times), remaining, f.times)  # undeclared rows flew to the timeout
         err = f.final - sc.waypoint
         dist = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
