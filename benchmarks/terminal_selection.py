@@ -85,11 +85,15 @@ def main(argv: list[str] | None = None) -> int:
             anchor0 = np.asarray(problem.anchor_state, dtype=float).copy()
             anchor0[2] -= sc.T * anchor0[3]
             targets = planner.detour_targets(problem.mean, anchor0, remaining)
+            incumbent = None
+            if d.arrival_costs.shape[0] > n_tours + targets.shape[0]:  # arrival_incumbent: its row is last
+                point = d.arrival_targets[-1]
+                incumbent = (None if np.isnan(point[0]) else point, int(d.arrival_steps[-1]))
             costs, _, _ = planner.terminal_arrival(planner._strategy(problem), problem.mean, problem.cov, anchor0,
-                                                   truths, xi, eps, remaining, targets)
+                                                   truths, xi, eps, remaining, targets, incumbent)
             fresh = float(np.mean(costs[best] - costs[0]))
             tours_choice = planner._safeguard(d.arrival_costs[:n_tours])
-            rows.append(("tour" if best < n_tours else "detour", own, fresh,
+            rows.append(("tour" if np.isnan(d.arrival_targets[best, 0]) else "detour", own, fresh,
                          float(np.mean(costs[best] - costs[tours_choice]))))
     wall, cpu = time.perf_counter() - started, time.process_time() - cpu0
     print(f"{sc.name}, {args.estimator}, seeds {args.seed}..{args.seed + args.runs - 1}, K = {s.scenarios}, "
