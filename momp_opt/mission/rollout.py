@@ -229,7 +229,6 @@ class RolloutPlanner:
         self._calls = 0
         self._next = 0
         self._active = 0
-        self._detour: np.ndarray | None = None
         # the last terminal choice (its detour point or None for a tour, the mission step it approaches from)
         self._incumbent: tuple[np.ndarray | None, float] | None = None
         self.stats = RolloutStats()
@@ -254,7 +253,6 @@ class RolloutPlanner:
             # Nothing to choose: every candidate plans with the greedy's weights now (they could differ
             # only if the weights (53) switched before the next decision), and arrival would too.
             self._active = 0
-            self._detour = None
             self._incumbent = None
             self._next = k + self.settings.epoch_steps
             st = self.stats  # plan_seconds times the rollouts only
@@ -266,7 +264,6 @@ class RolloutPlanner:
             started = time.perf_counter()
             decision = self.decide(problem, k)
             self._active = decision.index
-            self._detour = decision.detour
             self._incumbent = None if decision.approach_step is None else (decision.detour, decision.approach_step)
             self._next = k + self.settings.epoch_steps
             st = self.stats
@@ -281,7 +278,7 @@ class RolloutPlanner:
             st.declared_share.append(float(np.mean(decision.declared[c])))
         if self._incumbent is not None and self.settings.arrival_incumbent and k >= self._incumbent[1]:
             # the chosen terminal policy's approach starts now, between decisions
-            self._active, self._detour, self._incumbent = -1, None, None
+            self._active, self._incumbent = -1, None
         return self._act(problem)
 
     def _same_as_greedy(self, problem: PlanningProblem) -> bool:
@@ -291,15 +288,21 @@ class RolloutPlanner:
         s = self.settings
         if not s.arrival:
             return True
-        if s.arrival_detours and s.arrival_mode == "terminal" and problem.k is not None and (
-                self.scenario.timeout - problem.k * self.scenario.T <= s.terminal_horizon + 1e-9):
+        if s.arrival_detours and problem.k is not None and self._in_terminal_window(
+                self.scenario.timeout - problem.k * self.scenario.T):
             return False  # a detour flies another plan than the greedy's or the approach's
         cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max, self.scenario.v_max)
         return (problem.w1, problem.w2) == (1.0, self.settings.arrival_w2) and problem.v_limit <= cap
 
+    def _in_terminal_window(self, remaining: float) -> bool:
+        """Whether terminal arrival may be entered with ``remaining`` seconds to the timeout."""
+        s = self.settings
+        return s.arrival and s.arrival_mode == "terminal" and remaining <= s.terminal_horizon + 1e-9
+
     def _act(self, problem: PlanningProblem) -> PlanResult:
-        if self._detour is not None:  # J1 of (40) toward the detour's point, under the strategy's limit
-            return self.grid.plan(dataclasses.replace(problem, mean=_toward(problem.mean, self._detour,
+        detour = None if self._incumbent is None else self._incumbent[0]
+        if detour is not None:  # J1 of (40) toward the detour's point, under the strategy's limit
+            return self.grid.plan(dataclasses.replace(problem, mean=_toward(problem.mean, detour,
                                                                            self.scenario.waypoint), w1=1.0, w2=0.0))
         if self._active < 0:  # arrival: to the waypoint under the cap (41), holding near it
             cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max,
@@ -376,7 +379,7 @@ class RolloutPlanner:
         anchor0 = np.asarray(problem.anchor_state, dtype=float).copy()
         anchor0[2] -= sc.T * anchor0[3]  # the anchor at k (the problem gives its mean at k + 1)
         truths_ck = np.broadcast_to(truths, (C, K, truths.shape[1]))
-        if s.arrival and s.arrival_mode == "terminal" and remaining <= s.terminal_horizon + 1e-9:
+        if self._in_terminal_window(remaining):
             n_end = max(1, int(math.ceil(remaining / T_r - 1e-9)))
             xi_end, eps_end = xi, eps
             if n_end > n_roll:  # the rest of the way to the timeout, drawn after the candidates' noise
@@ -397,11 +400,7 @@ class RolloutPlanner:
                 # (the greedy to the timeout): the mission ends at the timeout, and the candidates'
                 # rollouts are not flown.
                 best = self._safeguard(a_costs)
-                n_tours = s.arrival_tours + 1
-                points = [np.full((n_tours, 2), np.nan), targets]
-                if incumbent is not None:
-                    points.append(np.full((1, 2), np.nan) if incumbent[0] is None else incumbent[0][None])
-                all_targets = np.vstack(points)
+                all_targets = _policy_points(s.arrival_tours + 1, targets, incumbent)
                 detour = None if np.isnan(all_targets[best, 0]) else all_targets[best].copy()
                 tour = best > 0 and detour is None
                 approach_step = None
@@ -537,12 +536,10 @@ class RolloutPlanner:
         if targets.shape[0]:
             per = targets.shape[0] // len(s.arrival_detours)
             steps += [max(1, int(round(f * n_roll))) for f in s.arrival_detours for _ in range(per)]
-        points = [np.full((A + 1, 2), np.nan), targets]
         if incumbent is not None:
             steps.append(int(incumbent[1]))
-            points.append(np.full((1, 2), np.nan) if incumbent[0] is None else np.asarray(incumbent[0])[None])
         steps = np.array(steps)
-        points = np.vstack(points)
+        points = _policy_points(A + 1, targets, incumbent)
         P = steps.size
         rows = np.arange(P * K)
         nan = np.full(rows.size, np.nan)
@@ -698,6 +695,15 @@ def terminal_cost(mean: np.ndarray, cov: np.ndarray, scenario: Scenario, strateg
     """
     c = np.asarray(scenario.planner.rollout.terminal_cost, dtype=float)
     return terminal_features(mean, cov, scenario, strategy) @ c
+
+
+def _policy_points(n_tours: int, targets: np.ndarray, incumbent: tuple[np.ndarray | None, int] | None) -> np.ndarray:
+    """The point each terminal policy detours toward, in :meth:`RolloutPlanner.terminal_arrival`'s row order
+    (the tours, the detours, the incumbent): (P, 2), NaN rows where a policy tours instead."""
+    points = [np.full((n_tours, 2), np.nan), np.asarray(targets, dtype=float).reshape(-1, 2)]
+    if incumbent is not None:
+        points.append(np.full((1, 2), np.nan) if incumbent[0] is None else np.asarray(incumbent[0], dtype=float)[None])
+    return np.vstack(points)
 
 
 def _toward(mean: np.ndarray, point: np.ndarray, waypoint: np.ndarray) -> np.ndarray:
