@@ -49,7 +49,7 @@ NLP_HESSIANS = ("auto", "exact", "limited-memory")
 #: How the SCP planner solves its convex subproblem (``planner.scp.backend``).
 SCP_BACKENDS = ("direct", "cvxpy")
 #: Sub-tables of ``[planner]``: one settings table per local solver.
-PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon", "rollout")
+PLANNER_SUBTABLES = ("nlp", "scp", "long_horizon", "rollout", "planned_arrival")
 #: What seeds a rollout decision's draws besides ``planner.rollout.seed`` and the step (``planner.rollout.draws``).
 ROLLOUT_DRAWS = ("belief", "mission")
 #: What the rollout planner's arrival flies (``planner.rollout.arrival_mode``).
@@ -446,6 +446,32 @@ class RolloutSettings:
 
 
 @dataclass(frozen=True)
+class PlannedArrivalSettings:
+    """Settings of the planned-arrival planner ``planned-arrival`` (``[planner.planned_arrival]``;
+    :mod:`momp_opt.solvers.planned_arrival`).
+
+    Attributes
+    ----------
+    block : float
+        The plan's inputs are piecewise constant over blocks of this length, s (a multiple of T).
+    starts : int
+        Arrival NLP solves per search, from the best routes by the block rollout (0: the best route).
+    iterations : int
+        SQP iterations of one arrival NLP solve.
+    replan : float
+        Search again from the current belief this often, s (a multiple of T; 0: plan once).
+    omega : float
+        Natural frequency of the tracking law between searches, rad/s (critically damped).
+    """
+
+    block: float = 5.0
+    starts: int = 4
+    iterations: int = 60
+    replan: float = 50.0
+    omega: float = 0.15
+
+
+@dataclass(frozen=True)
 class PlannerSettings:
     """Settings of the greedy planners (Section IV-C).
 
@@ -492,6 +518,8 @@ class PlannerSettings:
         ``[planner.long_horizon]``: the long-horizon planner.
     rollout : RolloutSettings
         ``[planner.rollout]``: the rollout planner.
+    planned_arrival : PlannedArrivalSettings
+        ``[planner.planned_arrival]``: the planned-arrival planner.
     """
 
     n_accel: int = 20
@@ -507,6 +535,7 @@ class PlannerSettings:
     scp: SCPSettings = field(default_factory=SCPSettings)
     long_horizon: LongHorizonSettings = field(default_factory=LongHorizonSettings)
     rollout: RolloutSettings = field(default_factory=RolloutSettings)
+    planned_arrival: PlannedArrivalSettings = field(default_factory=PlannedArrivalSettings)
 
 
 @dataclass(frozen=True)
@@ -1187,6 +1216,7 @@ def _parse_planner(table: Any, path: str) -> PlannerSettings:
         scp=_parse_scp(table.get("scp", {}), f"{path}.scp"),
         long_horizon=_parse_long_horizon(table.get("long_horizon", {}), f"{path}.long_horizon"),
         rollout=_parse_rollout(table.get("rollout", {}), f"{path}.rollout"),
+        planned_arrival=_parse_planned_arrival(table.get("planned_arrival", {}), f"{path}.planned_arrival"),
     )
 
 
@@ -1295,6 +1325,24 @@ def _parse_long_horizon(table: Any, path: str) -> LongHorizonSettings:
         arrival_radius=optional("arrival_radius"), arrival_margin=margin,
         inform_distance_weight=nonneg("inform_distance_weight"), sop_clearance=nonneg("sop_clearance"),
     )
+
+
+def _parse_planned_arrival(table: Any, path: str) -> PlannedArrivalSettings:
+    """``[planner.planned_arrival]``: :class:`PlannedArrivalSettings`, every field checked, errors naming the field.
+
+    That ``block`` and ``replan`` are multiples of ``scenario.T`` is checked when the planner is built.
+    """
+    d = PlannedArrivalSettings()
+    _check_keys(table, {f.name for f in dataclasses.fields(PlannedArrivalSettings)}, path)
+    pos, nonneg = _real_readers(table, path, d)
+    starts = _integer(_take(table, "starts", path, d.starts), f"{path}.starts", 0)
+    if starts > 64:
+        raise ConfigError(f"{path}.starts", "at most 64 (each is an NLP solve per search)", starts)
+    iterations = _integer(_take(table, "iterations", path, d.iterations), f"{path}.iterations", 1)
+    if iterations > 10_000:
+        raise ConfigError(f"{path}.iterations", "at most 10,000", iterations)
+    return PlannedArrivalSettings(block=pos("block"), starts=starts, iterations=iterations, replan=nonneg("replan"),
+                                  omega=pos("omega"))
 
 
 def _parse_rollout(table: Any, path: str) -> RolloutSettings:

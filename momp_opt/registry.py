@@ -98,6 +98,7 @@ PLANNERS = Registry("solver", {
     "sqp": "momp_opt.solvers.nlp:make",
     "scp": "momp_opt.solvers.scp:make",
     "long-horizon": "momp_opt.solvers.long_horizon:make",
+    "planned-arrival": "momp_opt.solvers.planned_arrival:make",
     # It simulates closed-loop missions (truth, filter, greedy), so it sits in the mission layer.
     "rollout": "momp_opt.mission.rollout:make",
 })

@@ -72,16 +72,18 @@ from momp_opt.mission.step import next_anchor_state
 from momp_opt.mission.truth import initial_truth, prior_covariance
 from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import PlanningProblem
-from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_bound
+from momp_opt.solvers.planned_arrival import (  # noqa: F401  (route_family, exact_rollout: re-exported)
+    ROUTE_ANGLES,
+    ROUTE_RADII,
+    exact_rollout,
+    route_family,
+    search_arrival,
+)
 from momp_opt.strategies import Strategy
 from momp_opt.studies import HelpFormatter, check_output_file, runs_problem, write_output
 from momp_opt.study.spec import load_sweep
 
-#: Radii of the circles of via points around the waypoint, m.
-ROUTE_RADII = (100.0, 200.0, 350.0, 500.0)
-#: Bearings per circle.
-ROUTE_ANGLES = 12
 #: Fixed draws behind ``within_d``.
 WITHIN_DRAWS = 20_000
 
@@ -103,33 +105,6 @@ def truth_linearised_start(scenario: Scenario, model: SystemModel | None = None)
                             np.diag(sc.measurement_variances))
     v_limit = Strategy.from_name("adaptive", sc).velocity_limit(x0[POS])
     return PlanningProblem(x0, P, next_anchor_state(anchor, sc.T), 0.0, 1.0, v_limit, speed_capped=True)
-
-
-def route_family(planner: LongHorizonPlanner, problem: PlanningProblem) -> np.ndarray:
-    """Block inputs (S, M, 2) of the searched routes (module docstring), all within (8)/(41)."""
-    sc = planner.scenario
-    x = problem.mean
-    rt = np.asarray(sc.waypoint, dtype=float)
-    first = [rt, rt, *planner.sop_vias(x)]
-    bearings = np.arange(ROUTE_ANGLES) * (2.0 * math.pi / ROUTE_ANGLES)
-    circle = np.stack([np.cos(bearings), np.sin(bearings)], axis=1)
-    first += [p for radius in ROUTE_RADII for p in rt + radius * circle]
-    loiter = np.zeros(len(first), dtype=bool)
-    loiter[1] = True
-    return planner.track(problem, np.array(first), loiter, capped=True)
-
-
-def exact_rollout(planner: LongHorizonPlanner, problem: PlanningProblem, U: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Block-end positions (S, M + 1, 2) and Sigma_r (S, M, 2, 2) of plans U by the per-step EKF recursion.
-
-    One-step sub-blocks of :func:`~momp_opt.solvers.block_belief.rollout_numpy`: (13) then (14) at
-    every T-step, H at that step's planned position (tested equal to the per-step recursion).
-    """
-    one_step = BlockModel.from_model(planner.model, 1)
-    r, _, Sig, _ = rollout_numpy(one_step, planner.model, planner.R, problem.mean, problem.cov,
-                                 problem.anchor_state[:2], U, sub=planner.K)
-    return r, Sig
 
 
 def _true_distances(offset: np.ndarray, Sigma_r: np.ndarray, draws: int) -> np.ndarray:
@@ -196,31 +171,10 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
     planner = LongHorizonPlanner(sc, model=model)
     problem = truth_linearised_start(sc, model)
     eta = criteria.eta_alpha(sc.alpha)
-    routes = route_family(planner, problem)
-    r, Sig = planner.rollout(problem, routes)
-    proxy = np.sum((r[:, -1] - sc.waypoint) ** 2, axis=-1) + eta * criteria.lambda_max(Sig[:, -1])
-    cands, origin, failures = [routes], ["route"] * routes.shape[0], 0
-    # the best routes by the block rollout, then every greedy path (block-averaged, made feasible)
-    seeds = [routes[i] for i in np.argsort(proxy)[:starts]]
-    seeds += [planner.repair(problem, _blocks(path, planner.K, planner.M), capped=True) for path in paths]
-    if paths:
-        cands.append(np.array(seeds[-len(paths):]))
-        origin += ["greedy"] * len(paths)
-    for start in seeds:
-        U = planner.solve_arrival(problem, start, planner.M - 1, capped=True, max_iter=iterations)
-        if U is None:
-            failures += 1
-            continue
-        cands.append(U[None])
-        origin.append("nlp")
-    cands = np.concatenate(cands)
-    viol = planner.violation(problem, cands, capped=True)
-    r, Sig = exact_rollout(planner, problem, cands)
-    ends, covs = r[:, -1], Sig[:, -1]
-    dstar = np.asarray(criteria.certified_radius(np.ones((len(cands), 1)), ends[:, None], covs[:, None],
-                                                 sc.waypoint, sc.alpha))
-    dstar = np.where(viol <= 0.0, dstar, np.inf)
-    b = int(np.argmin(dstar))
+    extra = [("greedy", planner.repair(problem, _blocks(path, planner.K, planner.M), capped=True)) for path in paths]
+    found = search_arrival(planner, problem, starts, iterations, extra)
+    ends, covs, dstar, viol = found.ends, found.covs, found.d_star, found.violation
+    b = found.best
     steps = int(round(arrival / sc.T))
     lb = float(lambda_max_lower_bound(problem.cov, planner.R, sc.T, steps)[-1])
     offset = ends[b] - np.asarray(sc.waypoint)
@@ -228,9 +182,9 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
             "distance": float(np.hypot(*offset)), "certifiable": bool(dstar[b] <= sc.d),
             "lambda_lower_bound": lb, "lower_bound_radius": math.sqrt(eta * lb),
             "within_d": within_probability(offset, covs[b], sc.d),
-            "median_distance": median_true_distance(offset, covs[b]), "found_by": origin[b],
-            "nlp_solves": len(seeds), "nlp_failures": failures, "violation": float(viol[b]),
-            "inputs": cands[b].tolist(), "seconds": time.perf_counter() - started}
+            "median_distance": median_true_distance(offset, covs[b]), "found_by": found.origin[b],
+            "nlp_solves": found.nlp_solves, "nlp_failures": found.nlp_failures, "violation": float(viol[b]),
+            "inputs": found.inputs[b].tolist(), "seconds": time.perf_counter() - started}
 
 
 def _arrivals(text: str, sc: Scenario, block: float) -> list[float]:

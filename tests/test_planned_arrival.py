@@ -1,0 +1,139 @@
+"""The planned-arrival planner (momp_opt/solvers/planned_arrival.py): search, tracking, (8)/(41), settings."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from momp_opt import criteria
+from momp_opt.config import ConfigError, PlannedArrivalSettings, load_scenario_with
+from momp_opt.mission import run_mission
+from momp_opt.models import POS, VEL, SystemModel
+from momp_opt.solvers.base import PlanningProblem, make_planner
+from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner, exact_rollout, search_arrival
+from momp_opt.strategies import Strategy
+
+# Table III's scenario, cut to 30 s: six 5 s blocks to the timeout, a search every 10 s
+SETS = ["scenario.timeout=30", "planner.planned_arrival.starts=1", "planner.planned_arrival.iterations=10",
+        "planner.planned_arrival.replan=10"]
+SC = load_scenario_with("configs/paper_experiment.toml", SETS)
+MODEL = SystemModel.from_scenario(SC)
+
+
+def _first_problem(seed: int = 0) -> PlanningProblem:
+    got = []
+    sc = SC.replace(timeout=0.1)
+    run_mission(sc, "adaptive", seed, record=False, on_step=lambda ev: got.append(ev.problem), model=MODEL)
+    return got[0]
+
+
+@pytest.fixture(scope="module")
+def flown() -> tuple:
+    """One adaptive mission flown by the planner, every step's problem and answer kept."""
+    steps = []
+    planner = PlannedArrivalPlanner(SC, model=MODEL)
+    res = run_mission(SC, "adaptive", 3, planner=planner, on_step=steps.append, model=MODEL)
+    return res, steps, planner
+
+
+def test_the_search_keeps_the_smallest_certified_radius_within_the_constraints():
+    """The chosen plan satisfies (8)/(41); its d* is the smallest, recomputed from (42) independently."""
+    problem = _first_problem()
+    planner = PlannedArrivalPlanner(SC, model=MODEL)
+    lh = planner.long_horizon(planner.blocks_left(0))
+    found = search_arrival(lh, problem, starts=1, iterations=10)
+    assert found.feasible and found.nlp_solves == 1
+    b = found.best
+    assert found.violation[b] <= 0.0
+    r, Sig = exact_rollout(lh, problem, found.inputs[b][None])
+    again = float(criteria.certified_radius(np.ones((1, 1)), r[:, -1][:, None], Sig[:, -1][:, None],
+                                            SC.waypoint, SC.alpha)[0])
+    assert found.d_star[b] == pytest.approx(again, rel=1e-12)
+    ok = found.violation <= 0.0
+    assert found.d_star[b] == np.min(found.d_star[ok])
+    assert np.all(np.isinf(found.d_star[~ok]))
+
+
+def test_on_the_plan_the_tracker_applies_the_planned_input():
+    """With the estimate on the stored plan, the tracking law's error terms vanish: u = u_ff."""
+    problem = _first_problem()
+    planner = PlannedArrivalPlanner(SC, model=MODEL)
+    planner.plan(problem)  # k = 0: the first search
+    assert planner.stats.replans == 1
+    for i in (5, 40, 120):
+        mean = problem.mean.copy()
+        mean[POS], mean[VEL] = planner._r_ref[i], planner._v_ref[i]
+        vlim = Strategy.from_name("adaptive", SC).velocity_limit(mean[POS])
+        on_plan = PlanningProblem(mean, problem.cov, problem.anchor_state, 1.0, 0.0, vlim, k=i)
+        got = planner.track(on_plan, i)
+        u = got.a * np.array([math.cos(got.theta), math.sin(got.theta)])
+        np.testing.assert_allclose(u, planner._u_ref[i], rtol=1e-9, atol=1e-12)
+
+
+def test_8_and_41_hold_at_every_step_of_a_mission(flown):
+    res, steps, planner = flown
+    assert len(steps) == res.steps and res.status == "timeout"
+    sc = SC
+    for ev in steps:
+        p, u = ev.problem, ev.plan
+        assert p.v_limit == pytest.approx(min(sc.v_max, math.sqrt(sc.a_max * np.hypot(*(p.mean[POS] - sc.waypoint)))))
+        assert 0.0 <= u.a <= sc.a_max
+        v_next = p.mean[VEL] + sc.T * u.a * np.array([math.cos(u.theta), math.sin(u.theta)])
+        if u.feasible:
+            assert np.hypot(*v_next) <= p.v_limit * (1 + 1e-12)
+        else:  # the braking input of the loop's own rule
+            a, th = criteria.braking_input(p.mean[VEL], sc.T, sc.a_max)
+            assert (u.a, u.theta) == pytest.approx((a, th))
+    # a search at the first step whose speed allows one, then every 10 s while two blocks remain
+    first = next(ev.t for ev in steps if np.hypot(*ev.problem.mean[VEL]) <= ev.problem.v_limit)
+    due = [t for t in first + 10.0 * np.arange(4) if math.floor((sc.timeout - t) / 5.0 + 1e-9) >= 2]
+    assert planner.stats.replans == len(due) >= 2 and len(planner.stats.plan_seconds) == len(due)
+    assert res.planner_report["replans"] == len(due)
+    reach = planner.reachability
+    assert reach.predicted_radius == pytest.approx(math.sqrt(criteria.eta_alpha(sc.alpha) * reach.predicted_lambda_min))
+    assert res.planner_report["reach_radius"] == reach.predicted_radius
+
+
+def test_a_seed_fixes_the_mission(flown):
+    res, _, _ = flown
+    again = run_mission(SC, "adaptive", 3, planner=make_planner("planned-arrival", SC, model=MODEL), model=MODEL)
+    np.testing.assert_array_equal(again.final_true_position, res.final_true_position)
+    np.testing.assert_array_equal(again.record.input, res.record.input)
+
+
+def test_above_the_speed_limit_it_brakes_and_searches_later():
+    problem = _first_problem()
+    mean = problem.mean.copy()
+    mean[VEL] = [20.0, 0.0]  # above v_max = 12 m/s: no input satisfies (8)
+    fast = PlanningProblem(mean, problem.cov, problem.anchor_state, 1.0, 0.0, problem.v_limit, k=0)
+    planner = PlannedArrivalPlanner(SC, model=MODEL)
+    got = planner.plan(fast)
+    assert not got.feasible and planner.stats.replans == 0
+    assert (got.a, got.theta) == pytest.approx(criteria.braking_input(mean[VEL], SC.T, SC.a_max))
+
+
+def test_bad_settings_are_refused_naming_the_field():
+    with pytest.raises(ConfigError, match=r"planner\.planned_arrival\.block"):
+        load_scenario_with("configs/paper_experiment.toml", ["planner.planned_arrival.block=-5"])
+    with pytest.raises(ConfigError, match=r"planner\.planned_arrival\.starts"):
+        load_scenario_with("configs/paper_experiment.toml", ["planner.planned_arrival.starts=100000"])
+    with pytest.raises(ConfigError, match=r"planner\.planned_arrival\.nope"):
+        load_scenario_with("configs/paper_experiment.toml", ["planner.planned_arrival.nope=1"])
+    with pytest.raises(ValueError, match=r"planner\.planned_arrival\.replan"):
+        PlannedArrivalPlanner(SC.with_planner(planned_arrival=PlannedArrivalSettings(replan=0.05)))
+    with pytest.raises(ValueError, match="--horizon"):
+        make_planner("planned-arrival", SC, horizon=3)
+
+
+def test_the_command_line_refuses_a_bad_setting_in_one_line(tmp_path):
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "momp_opt.cli", "mc", "configs/paper_experiment.toml", "--solver",
+                        "planned-arrival", "--set", "planner.planned_arrival.omega=0", "--runs", "1", "--out",
+                        str(out)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and not out.exists()
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "planner.planned_arrival.omega" in lines[0], p.stderr
