@@ -50,6 +50,7 @@ from momp_opt.models import POS, VEL, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, LongHorizonStats, Reachability
+from momp_opt.solvers.long_horizon import _steps as _multiple  # the same check of (seconds / T)
 
 #: Radii of the circles of via points around the waypoint, m.
 ROUTE_RADII = (100.0, 200.0, 350.0, 500.0)
@@ -329,13 +330,6 @@ class PlannedArrivalPlanner:
                 feasible = bool(np.hypot(*(v + sc.T * u)) <= problem.v_limit)
         a = float(np.hypot(*u))
         return PlanResult(a, float(math.atan2(u[1], u[0])) if a > 0 else 0.0, math.nan, feasible=feasible)
-
-
-def _multiple(seconds: float, T: float, path: str) -> int:
-    k = round(seconds / T)
-    if k < 1 or abs(k * T - seconds) > 1e-9 * max(1.0, seconds):
-        raise ValueError(f"{path}: {seconds} s must be a positive multiple of T = {T} s")
-    return int(k)
 
 
 def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:
