@@ -171,6 +171,14 @@ class Reachability:
     unreachable_since: float = math.nan
     lambda_lower_bound: float = math.nan
 
+    def record(self, lam: float, eta: float, d: float, t: float) -> None:
+        """Store a predicted smallest lambda_max (m^2) at mission time t (s), with eta_alpha and the radius d."""
+        self.predicted_lambda_min = lam
+        self.predicted_radius = math.sqrt(eta * lam)
+        self.certifiable = self.predicted_radius <= d
+        if not self.certifiable and math.isnan(self.unreachable_since):
+            self.unreachable_since = t
+
     def as_dict(self) -> dict[str, float | bool | None]:
         """The fields, for the mission record."""
         return {"certifiable": self.certifiable, "predicted_lambda_min": self.predicted_lambda_min,
@@ -462,12 +470,7 @@ class LongHorizonPlanner:
     def _record_reach(self, lam: float, t: float, retarget: bool) -> None:
         """Store a predicted smallest lambda_max at mission time t; with ``retarget``, aim the objective
         at what can be certified (the best-effort radius, never below d)."""
-        reach = self.reachability
-        reach.predicted_lambda_min = lam
-        reach.predicted_radius = math.sqrt(self.eta * lam)
-        reach.certifiable = reach.predicted_radius <= self.scenario.d
-        if not reach.certifiable and math.isnan(reach.unreachable_since):
-            reach.unreachable_since = t
+        self.reachability.record(lam, self.eta, self.scenario.d, t)
         if retarget:
             self._target2 = max(self.d2, self.eta * lam * (1.0 + self.settings.best_effort_margin))
 

@@ -204,7 +204,7 @@ class PlannedArrivalPlanner:
         self.scenario, self.settings, self.name = scenario, s, name
         self.model = model if model is not None else SystemModel.from_scenario(scenario)
         T = scenario.T
-        self.block_steps = _multiple(s.block, T, "planner.planned_arrival.block")
+        _multiple(s.block, T, "planner.planned_arrival.block")
         if s.replan > 0:
             _multiple(s.replan, T, "planner.planned_arrival.replan")
         blocks = int(math.floor(scenario.timeout / s.block + 1e-9))
@@ -275,13 +275,7 @@ class PlannedArrivalPlanner:
             self._v_ref = problem.mean[VEL] + sc.T * np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)[:-1]])
             self._u_ref, self._k0 = steps, k
             self._next_search = k * sc.T + s.replan if s.replan > 0 else math.inf
-            lam = float(criteria.lambda_max(found.covs[b]))
-            reach = self.reachability
-            reach.predicted_lambda_min = lam
-            reach.predicted_radius = math.sqrt(self.eta * lam)
-            reach.certifiable = bool(found.d_star[b] <= sc.d)
-            if not reach.certifiable and math.isnan(reach.unreachable_since):
-                reach.unreachable_since = k * sc.T
+            self.reachability.record(float(criteria.lambda_max(found.covs[b])), self.eta, sc.d, k * sc.T)
         self._searched = True
         st.plan_seconds.append(time.perf_counter() - started)
         return found
