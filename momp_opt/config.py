@@ -410,6 +410,12 @@ class RolloutSettings:
         rather than re-planned from the new remaining time at every decision (the incumbent of a
         rollout algorithm); the mission approaches at that step, also between decisions. False
         (the default): each decision scores the fractions of the remaining time only.
+    arrival_planned : bool
+        ``terminal``: also score the planned arrival path of ``[planner.planned_arrival]``
+        (:class:`PlannedArrivalSettings`; the path arriving at the waypoint at the timeout with the
+        smallest d* of (42) on the mission's belief, searched on that planner's schedule), tracked on
+        each scenario's estimate to the timeout; the mission tracks it while it is chosen. False
+        (the default): not scored.
     seed : int
         Mixed into every decision's generator.
     draws : str
@@ -441,6 +447,7 @@ class RolloutSettings:
     arrival_time_weight: float = 0.01
     arrival_detours: tuple[float, ...] = ()
     arrival_incumbent: bool = False
+    arrival_planned: bool = False
     seed: int = 0
     draws: str = "mission"
 
@@ -1418,6 +1425,8 @@ def _parse_rollout(table: Any, path: str) -> RolloutSettings:
         arrival_time_weight=nonneg("arrival_time_weight"), arrival_detours=detours,
         arrival_incumbent=_boolean(_take(table, "arrival_incumbent", path, d.arrival_incumbent),
                                    f"{path}.arrival_incumbent"),
+        arrival_planned=_boolean(_take(table, "arrival_planned", path, d.arrival_planned),
+                                 f"{path}.arrival_planned"),
     )
 
 

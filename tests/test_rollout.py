@@ -668,7 +668,7 @@ def test_terminal_arrival_detours_when_a_detour_is_better_in_every_scenario(monk
     K = sc.planner.rollout.scenarios
     A = sc.planner.rollout.arrival_tours
 
-    def fake(self, strat, mean, cov, anchor0, truths, xi, eps, remaining, targets, incumbent=None):
+    def fake(self, strat, mean, cov, anchor0, truths, xi, eps, remaining, targets, incumbent=None, reference=None):
         c = np.full((A + 1 + targets.shape[0], K), 50.0) + np.arange(K)
         c[A + 1 + 3] -= 20.0  # the fourth detour: across the first SOP's line of sight, minus sense
         return c, np.arange(c.shape[0]), np.zeros(c.shape, dtype=bool)

@@ -187,7 +187,8 @@ ESTIMATOR_REPORT_KEYS: tuple[str, ...] = (
 PLANNER_REPORT_KEYS: tuple[str, ...] = (
     "reach_certifiable", "reach_radius", "reach_unreachable_since", "reach_lambda_lower_bound", "replans",
     "replan_median_ms", "rollout_deviation_share", "rollout_arrival_share", "rollout_predicted_time",
-    "rollout_prediction_error", "rollout_tour_share", "rollout_detour_share", *ESTIMATOR_REPORT_KEYS,
+    "rollout_prediction_error", "rollout_tour_share", "rollout_detour_share", "rollout_planned_share",
+    *ESTIMATOR_REPORT_KEYS,
 )
 
 

@@ -51,15 +51,17 @@ from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.estimation.mixture import GaussianMixture
 from momp_opt.mission.step import certificate_level, next_anchor_state
 from momp_opt.mission.truth import MissionNoise, TruthSimulator
-from momp_opt.models import POS, SOP_DIM, UAV_DIM, SystemModel
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, VEL, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
 from momp_opt.solvers.grid import GridPlanner
+from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner, track_stacked
 from momp_opt.strategies import Strategy, make_strategy
 
 GREEDY = "greedy"
 ARRIVAL = "arrival"
 TOUR = "tour"  # terminal arrival chose to tour on (the greedy's plan) before approaching
 DETOUR = "detour"  # terminal arrival chose a detour heading (``arrival_detours``) before approaching
+PLANNED = "planned"  # terminal arrival chose to track the planned arrival path (``arrival_planned``)
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,9 @@ class RolloutStats:
         where undeclared), s; NaN where nothing was to choose and no rollout ran.
     declared_share : list of float
         Share of the chosen candidate's scenarios that declared within the rollout.
+    search_seconds : list of float
+        Wall time of each search for the planned arrival path (``arrival_planned``), s; also inside
+        the decision's ``plan_seconds``.
     """
 
     plan_seconds: list[float] = field(default_factory=list)
@@ -100,6 +105,7 @@ class RolloutStats:
     chosen: list[str] = field(default_factory=list)
     predicted: list[float] = field(default_factory=list)
     declared_share: list[float] = field(default_factory=list)
+    search_seconds: list[float] = field(default_factory=list)
 
     def report(self, end_time: float = math.nan) -> dict:
         """The ``rollout_*`` keys of :data:`momp_opt.mission.record.PLANNER_REPORT_KEYS`, ending at ``end_time``."""
@@ -109,10 +115,11 @@ class RolloutStats:
         predicted = np.asarray(self.predicted)  # NaN at decisions with nothing to choose (no rollouts)
         first = predicted[np.isfinite(predicted)]
         return {
-            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL, TOUR, DETOUR) for c in self.chosen) / n,
+            "rollout_deviation_share": sum(c not in (GREEDY, ARRIVAL, TOUR, DETOUR, PLANNED) for c in self.chosen) / n,
             "rollout_arrival_share": sum(c == ARRIVAL for c in self.chosen) / n,
             "rollout_tour_share": sum(c == TOUR for c in self.chosen) / n,
             "rollout_detour_share": sum(c == DETOUR for c in self.chosen) / n,
+            "rollout_planned_share": sum(c == PLANNED for c in self.chosen) / n,
             "rollout_predicted_time": float(first[0]) if first.size else math.nan,
             "rollout_prediction_error": float(np.mean(first - end_time)) if first.size else math.nan,
         }
@@ -154,6 +161,9 @@ class Decision:
     approach_step : float or None
         The mission step from which the chosen terminal policy approaches (inf: never; None where
         terminal arrival did not choose a tour or a detour): the incumbent of the next decision.
+    planned : bool
+        Terminal arrival chose to track the planned arrival path (``arrival_planned``, the last row
+        of ``arrival_costs``): the mission flies :meth:`PlannedArrivalPlanner.track` until the next decision.
     """
 
     index: int
@@ -168,6 +178,7 @@ class Decision:
     detour: np.ndarray | None = None
     arrival_targets: np.ndarray | None = None
     approach_step: float | None = None
+    planned: bool = False
 
 
 def rollout_scenario(scenario: Scenario, stride: int) -> Scenario:
@@ -222,6 +233,8 @@ class RolloutPlanner:
             else:  # "mix": one candidate per weight
                 cands += [Candidate(f"mix{w:g}", 1.0, w) for w in s.mix_weights]
         self.candidates: tuple[Candidate, ...] = tuple(cands)
+        # The planned arrival path of [planner.planned_arrival], a terminal policy (arrival_planned).
+        self.planned = PlannedArrivalPlanner(sc, model=self.model) if s.arrival_planned else None
         self.reset()
 
     def reset(self) -> None:
@@ -231,6 +244,9 @@ class RolloutPlanner:
         self._active = 0
         # the last terminal choice (its detour point or None for a tour, the mission step it approaches from)
         self._incumbent: tuple[np.ndarray | None, float] | None = None
+        self._tracking = False  # flying the planned arrival path (Decision.planned)
+        if self.planned is not None:
+            self.planned.reset()
         self.stats = RolloutStats()
         self.last_decision: Decision | None = None
 
@@ -254,6 +270,7 @@ class RolloutPlanner:
             # only if the weights (53) switched before the next decision), and arrival would too.
             self._active = 0
             self._incumbent = None
+            self._tracking = False
             self._next = k + self.settings.epoch_steps
             st = self.stats  # plan_seconds times the rollouts only
             st.decision_times.append(k * self.scenario.T)
@@ -265,6 +282,7 @@ class RolloutPlanner:
             decision = self.decide(problem, k)
             self._active = decision.index
             self._incumbent = None if decision.approach_step is None else (decision.detour, decision.approach_step)
+            self._tracking = decision.planned
             self._next = k + self.settings.epoch_steps
             st = self.stats
             st.plan_seconds.append(time.perf_counter() - started)
@@ -272,7 +290,7 @@ class RolloutPlanner:
             c = max(decision.index, 0)  # arrival's prediction: the direct candidate's, else the greedy's
             if decision.index < 0:
                 c = next((i for i, cand in enumerate(self.candidates) if cand.name == "direct"), 0)
-            st.chosen.append(ARRIVAL if decision.index < 0 else TOUR if decision.tour
+            st.chosen.append(ARRIVAL if decision.index < 0 else TOUR if decision.tour else PLANNED if decision.planned
                              else DETOUR if decision.detour is not None else self.candidates[decision.index].name)
             st.predicted.append(k * self.scenario.T + float(np.mean(decision.times[c])))
             st.declared_share.append(float(np.mean(decision.declared[c])))
@@ -288,9 +306,9 @@ class RolloutPlanner:
         s = self.settings
         if not s.arrival:
             return True
-        if s.arrival_detours and problem.k is not None and self._in_terminal_window(
+        if (s.arrival_detours or s.arrival_planned) and problem.k is not None and self._in_terminal_window(
                 self.scenario.timeout - problem.k * self.scenario.T):
-            return False  # a detour flies another plan than the greedy's or the approach's
+            return False  # a detour or the planned path flies another plan than the greedy's or the approach's
         cap = criteria.speed_cap(problem.mean[POS], self.scenario.waypoint, self.scenario.a_max, self.scenario.v_max)
         return (problem.w1, problem.w2) == (1.0, self.settings.arrival_w2) and problem.v_limit <= cap
 
@@ -300,6 +318,8 @@ class RolloutPlanner:
         return s.arrival and s.arrival_mode == "terminal" and remaining <= s.terminal_horizon + 1e-9
 
     def _act(self, problem: PlanningProblem) -> PlanResult:
+        if self._tracking:  # the planned arrival path, tracked under (8)/(41)
+            return self.planned.track(problem, problem.k if problem.k is not None else self._calls - 1)
         detour = None if self._incumbent is None else self._incumbent[0]
         if detour is not None:  # J1 of (40) toward the detour's point, under the strategy's limit
             return self.grid.plan(dataclasses.replace(problem, mean=_toward(problem.mean, detour,
@@ -392,27 +412,30 @@ class RolloutPlanner:
                 rel = n_end if math.isinf(at) else min(n_end, int(math.ceil((at - k) / s.stride - 1e-9)))
                 if rel >= 1:  # not yet approaching (else it is the approach at once, row 0)
                     incumbent = (point, rel)
+            reference = self.planned_reference(problem, k, n_end)
             a_costs, a_steps, a_declared = self.terminal_arrival(strat, problem.mean, problem.cov, anchor0, truths,
                                                                  xi_end[:, :n_end], eps_end[:, :n_end], remaining,
-                                                                 targets, incumbent)
+                                                                 targets, incumbent, reference)
             if not a_declared.any():
                 # No scenario declares, whether the UAV approaches at once, later, after a detour or never
                 # (the greedy to the timeout): the mission ends at the timeout, and the candidates'
                 # rollouts are not flown.
                 best = self._safeguard(a_costs)
-                all_targets = _policy_points(s.arrival_tours + 1, targets, incumbent)
+                all_targets = _policy_points(s.arrival_tours + 1, targets, incumbent, reference is not None)
+                planned = reference is not None and best == a_costs.shape[0] - 1
                 detour = None if np.isnan(all_targets[best, 0]) else all_targets[best].copy()
-                tour = best > 0 and detour is None
+                tour = best > 0 and detour is None and not planned
                 approach_step = None
-                if best > 0:
+                if best > 0 and not planned:
                     never = a_steps[best] >= n_end
-                    approach_step = (self._incumbent[1] if incumbent is not None and best == a_costs.shape[0] - 1
+                    at_incumbent = incumbent is not None and best == s.arrival_tours + 1 + targets.shape[0]
+                    approach_step = (self._incumbent[1] if at_incumbent
                                      else math.inf if never else float(k + a_steps[best] * s.stride))
                 nan = np.full((C, K), np.nan)
                 decision = Decision(0 if best > 0 else -1, nan, nan, np.zeros((C, K), dtype=bool),
                                     np.zeros((C, K), dtype=bool), truths_ck, tour=tour, arrival_costs=a_costs,
                                     arrival_steps=a_steps, detour=detour, arrival_targets=all_targets,
-                                    approach_step=approach_step)
+                                    approach_step=approach_step, planned=planned)
                 self.last_decision = decision
                 return decision
         times, declared, wrong, alive_left = self.simulate(strat, problem.mean, problem.cov, anchor0, truths, xi, eps,
@@ -499,10 +522,32 @@ class RolloutPlanner:
         reach = sc.v_max * remaining + 1000.0
         return np.tile(r + reach * headings, (len(fractions), 1))
 
+    def planned_reference(self, problem: PlanningProblem, k: int, n: int
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The planned arrival path as n rollout steps from step k (``arrival_planned``), searching when due.
+
+        The search is :meth:`PlannedArrivalPlanner.search` on the mission's belief, on the planned-arrival
+        planner's own schedule: the first once the estimated speed is within (8), then every
+        ``planner.planned_arrival.replan`` seconds (1 s after a search with no feasible candidate).
+        Returns :meth:`PlannedArrivalPlanner.reference` at the rollouts' interval, or None (off, or no
+        plan yet).
+        """
+        pl = self.planned
+        if pl is None:
+            return None
+        if pl.search_due(problem, k):
+            started = time.perf_counter()
+            pl.search(problem, k)
+            self.stats.search_seconds.append(time.perf_counter() - started)
+        if not pl.has_plan:
+            return None
+        return pl.reference(k, n, self.settings.stride)
+
     def terminal_arrival(
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
         xi: np.ndarray, eps: np.ndarray, remaining: float, targets: np.ndarray | None = None,
         incumbent: tuple[np.ndarray | None, int] | None = None,
+        reference: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Score "follow the greedy for tau, then approach" on the K scenarios by the true final distance.
 
@@ -519,6 +564,9 @@ class RolloutPlanner:
         (40) toward the target (w2 = 0) under the strategy's limit for round(f n) steps, then the approach.
         Last, ``incumbent`` (``arrival_incumbent``): the previous decision's choice with its approach
         step kept, (its detour point or None for a tour, the rollout step it approaches from).
+        Last of all, ``reference`` (``arrival_planned``, :meth:`planned_reference`): the planned
+        arrival path tracked by the law of :func:`~momp_opt.solvers.planned_arrival.track_stacked` on
+        each row's estimate under the strategy's limit (8)/(41), to the timeout.
 
         Returns
         -------
@@ -538,13 +586,16 @@ class RolloutPlanner:
             steps += [max(1, int(round(f * n_roll))) for f in s.arrival_detours for _ in range(per)]
         if incumbent is not None:
             steps.append(int(incumbent[1]))
+        if reference is not None:
+            steps.append(n_roll)  # never approaches: tracks the plan to the timeout
         steps = np.array(steps)
-        points = _policy_points(A + 1, targets, incumbent)
+        points = _policy_points(A + 1, targets, incumbent, reference is not None)
         P = steps.size
         rows = np.arange(P * K)
         nan = np.full(rows.size, np.nan)
+        track = None if reference is None else (rows // K == P - 1, *reference)
         f = self._fly(strat, mean, cov, anchor0, truths, xi, eps, remaining, nan, nan, 0, approach_at=steps[rows // K],
-                      via=points[rows // K] if not np.isnan(points[:, 0]).all() else None)
+                      via=points[rows // K] if not np.isnan(points[:, 0]).all() else None, track=track)
         end = np.where(np.isnan(f.times), remaining, f.times)  # undeclared rows flew to the timeout
         err = f.final - sc.waypoint
         dist = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
@@ -554,14 +605,18 @@ class RolloutPlanner:
         self, strat: Strategy, mean: np.ndarray, cov: np.ndarray, anchor0: np.ndarray, truths: np.ndarray,
         xi: np.ndarray, eps: np.ndarray, remaining: float, cw1: np.ndarray, cw2: np.ndarray, macro: int,
         approach_at: np.ndarray | None = None, via: np.ndarray | None = None,
+        track: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> _Flown:
         """The stacked closed loop of the rollouts: row r flies scenario r mod K.
 
         Row r plans with weights (cw1[r], cw2[r]) of (40) for its first ``macro`` steps where they
         are not NaN, else the strategy's (53); from step ``approach_at[r]`` on with arrival's
         (1, ``arrival_w2``) under the cap (41); before that step, where ``via[r]`` is not NaN, with
-        J1 of (40) toward the point ``via[r]`` (w2 = 0) under the strategy's limit. It ends at its
-        certificate (42), at a filter failure (time ``remaining``), or after ``xi.shape[1]`` steps.
+        J1 of (40) toward the point ``via[r]`` (w2 = 0) under the strategy's limit. The rows of
+        ``track`` = (rows (B,) bool, r_ref, v_ref, u_ff (n, 2)) fly the tracking law of
+        :func:`~momp_opt.solvers.planned_arrival.track_stacked` toward that reference under the
+        strategy's limit instead. It ends at its certificate (42), at a filter failure (time
+        ``remaining``), or after ``xi.shape[1]`` steps.
         """
         s, sc = self.settings, self.scenario
         K = truths.shape[0]
@@ -605,8 +660,19 @@ class RolloutPlanner:
                     M_plan = M.copy()
                     M_plan[out] = _toward(M[out], via[ids[out]], wp)
             plan = self.grid_r.plan_stacked(M_plan, P, next_anchor_state(A, T_r), w1, w2, v_limit)
-            X, A = self.truth_r.step_stacked(X, A, xi[scen[ids], j], plan.a, plan.cos_t, plan.sin_t)
-            M, P = ekf_predict_stacked(self.model_r, M, P, plan.a, plan.cos_t, plan.sin_t)
+            a_in, cos_in, sin_in = plan.a, plan.cos_t, plan.sin_t
+            if track is not None and track[0][ids].any():  # the planned path's rows
+                trk = track[0][ids]
+                u, _ = track_stacked(M[trk][:, POS], M[trk][:, VEL], v_limit[trk], track[1][j], track[2][j],
+                                     track[3][j], T_r, sc.a_max, self.planned.settings.omega)
+                a_u = np.hypot(u[:, 0], u[:, 1])
+                safe = np.where(a_u > 0.0, a_u, 1.0)
+                a_in, cos_in, sin_in = (np.array(x, dtype=float) for x in (a_in, cos_in, sin_in))
+                a_in[trk] = a_u
+                cos_in[trk] = np.where(a_u > 0.0, u[:, 0] / safe, 1.0)
+                sin_in[trk] = np.where(a_u > 0.0, u[:, 1] / safe, 0.0)
+            X, A = self.truth_r.step_stacked(X, A, xi[scen[ids], j], a_in, cos_in, sin_in)
+            M, P = ekf_predict_stacked(self.model_r, M, P, a_in, cos_in, sin_in)
             z = self.truth_r.measure_stacked(X, A, eps[scen[ids], j])
             M, P, failed = _update(self.model_r, self.R_r, M, P, z, A)
             t = (j + 1) * T_r
@@ -697,12 +763,15 @@ def terminal_cost(mean: np.ndarray, cov: np.ndarray, scenario: Scenario, strateg
     return terminal_features(mean, cov, scenario, strategy) @ c
 
 
-def _policy_points(n_tours: int, targets: np.ndarray, incumbent: tuple[np.ndarray | None, int] | None) -> np.ndarray:
+def _policy_points(n_tours: int, targets: np.ndarray, incumbent: tuple[np.ndarray | None, int] | None,
+                   planned: bool = False) -> np.ndarray:
     """The point each terminal policy detours toward, in :meth:`RolloutPlanner.terminal_arrival`'s row order
-    (the tours, the detours, the incumbent): (P, 2), NaN rows where a policy tours instead."""
+    (the tours, the detours, the incumbent, the planned path): (P, 2), NaN rows where a policy does not detour."""
     points = [np.full((n_tours, 2), np.nan), np.asarray(targets, dtype=float).reshape(-1, 2)]
     if incumbent is not None:
         points.append(np.full((1, 2), np.nan) if incumbent[0] is None else np.asarray(incumbent[0], dtype=float)[None])
+    if planned:
+        points.append(np.full((1, 2), np.nan))
     return np.vstack(points)
 
 

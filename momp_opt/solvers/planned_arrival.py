@@ -280,6 +280,18 @@ class PlannedArrivalPlanner:
         st.plan_seconds.append(time.perf_counter() - started)
         return found
 
+    @property
+    def has_plan(self) -> bool:
+        """Whether a search has stored a plan."""
+        return self._r_ref is not None
+
+    def search_due(self, problem: PlanningProblem, k: int) -> bool:
+        """Whether step k searches (module docstring, 2): the first search once the estimated speed is
+        within (8)'s limit, then every ``replan`` seconds (``RETRY_S`` after an infeasible one)."""
+        if not self._searched:
+            return float(np.hypot(*problem.mean[VEL])) <= problem.v_limit
+        return k * self.scenario.T >= self._next_search - 1e-9
+
     def plan(self, problem: PlanningProblem) -> PlanResult:
         """u(k): track the stored plan, searching when due (module docstring)."""
         sc = self.scenario
@@ -288,42 +300,94 @@ class PlannedArrivalPlanner:
             self.reset()
         v = problem.mean[VEL]
         speed_ok = float(np.hypot(*v)) <= problem.v_limit
-        if (not self._searched and speed_ok) or k * sc.T >= self._next_search - 1e-9:
+        if self.search_due(problem, k):
             self.search(problem, k)
-        if self._r_ref is None:  # no plan yet: the loop's own rule where (8) cannot hold
+        if not self.has_plan:  # no plan yet: the loop's own rule where (8) cannot hold
             a, th = criteria.braking_input(v, sc.T, sc.a_max)
             return PlanResult(float(a), float(th), math.nan, feasible=speed_ok)
         return self.track(problem, k)
 
+    def reference(self, k: int, n: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The stored plan seen from step k at the interval ``stride`` T, for n such steps (module docstring, 3).
+
+        Returns
+        -------
+        r_ref, v_ref : (n, 2) ndarray
+            The planned position and velocity at the end of step j (mission step k + (j + 1) stride);
+            the waypoint and rest past the plan's end.
+        u_ff : (n, 2) ndarray
+            The plan's mean acceleration over step j (zero past its end), m/s^2.
+        """
+        sc = self.scenario
+        if not self.has_plan:
+            raise ValueError("no stored plan: search first")
+        end = (k - self._k0) + stride * (np.arange(n) + 1)  # indices into the plan at the steps' ends
+        inside = end < self._r_ref.shape[0]
+        idx = np.minimum(end, self._r_ref.shape[0] - 1)
+        r_ref = np.where(inside[:, None], self._r_ref[idx], np.asarray(sc.waypoint, dtype=float))
+        v_ref = np.where(inside[:, None], self._v_ref[idx], 0.0)
+        u_pad = np.concatenate([self._u_ref, np.zeros((stride * n + max(0, k - self._k0), 2))])
+        start = k - self._k0
+        u_ff = u_pad[start:start + stride * n].reshape(n, stride, 2).mean(axis=1)
+        return r_ref, v_ref, u_ff
+
     def track(self, problem: PlanningProblem, k: int) -> PlanResult:
         """The tracking law of the module docstring (3) at step k, within (8)/(41)."""
-        sc, w = self.scenario, self.settings.omega
-        r, v = problem.mean[POS], problem.mean[VEL]
-        i = k + 1 - self._k0
-        if i < self._r_ref.shape[0]:
-            r_ref, v_ref, u_ff = self._r_ref[i], self._v_ref[i], self._u_ref[i - 1]
-        else:  # past the plan: hold at the waypoint
-            r_ref, v_ref, u_ff = np.asarray(sc.waypoint, dtype=float), np.zeros(2), np.zeros(2)
-        r1 = r + sc.T * v + 0.5 * sc.T ** 2 * u_ff
-        v1 = v + sc.T * u_ff
-        u = u_ff + w ** 2 * (r_ref - r1) + 2.0 * w * (v_ref - v1)
-        n = float(np.hypot(*u))
-        if n > sc.a_max:
-            u = u * (sc.a_max * (1 - 1e-12) / n)
-        vn = v + sc.T * u
-        speed = float(np.hypot(*vn))
-        limit = problem.v_limit * (1 - 1e-12)
-        feasible = True
-        if speed > limit:  # the largest speed within (8) along the wanted velocity
-            u2 = (vn * (limit / speed) - v) / sc.T
-            if float(np.hypot(*u2)) <= sc.a_max:
-                u = u2
-            else:
-                a, th = criteria.braking_input(v, sc.T, sc.a_max)
-                u = a * np.array([math.cos(th), math.sin(th)])
-                feasible = bool(np.hypot(*(v + sc.T * u)) <= problem.v_limit)
-        a = float(np.hypot(*u))
-        return PlanResult(a, float(math.atan2(u[1], u[0])) if a > 0 else 0.0, math.nan, feasible=feasible)
+        sc = self.scenario
+        r_ref, v_ref, u_ff = self.reference(k, 1)
+        u, feasible = track_stacked(problem.mean[None, POS], problem.mean[None, VEL], np.array([problem.v_limit]),
+                                    r_ref, v_ref, u_ff, sc.T, sc.a_max, self.settings.omega)
+        a = float(np.hypot(*u[0]))
+        return PlanResult(a, float(math.atan2(u[0, 1], u[0, 0])) if a > 0 else 0.0, math.nan,
+                          feasible=bool(feasible[0]))
+
+
+def track_stacked(r: np.ndarray, v: np.ndarray, v_limit: np.ndarray, r_ref: np.ndarray, v_ref: np.ndarray,
+                  u_ff: np.ndarray, T: float, a_max: float, omega: float) -> tuple[np.ndarray, np.ndarray]:
+    """The tracking law of the module docstring (3) for B rows at once, within (8)/(41).
+
+    Parameters
+    ----------
+    r, v : (B, 2) ndarray
+        The estimated position and velocity, m, m/s.
+    v_limit : (B,) ndarray
+        The speed limit of (8) (v'_max of (41) where capped), m/s.
+    r_ref, v_ref, u_ff : (2,) or (B, 2) ndarray
+        The plan at the end of the step and its acceleration over it.
+    T : float
+        The step, s.
+    a_max, omega : float
+        The acceleration bound, m/s^2, and the law's natural frequency, rad/s.
+
+    Returns
+    -------
+    u : (B, 2) ndarray
+        The acceleration, m/s^2: u_ff + omega^2 (r_ref - r') + 2 omega (v_ref - v') on the one-step
+        prediction (r', v') under u_ff, scaled to |u| <= a_max, then to ||v + T u|| <= v_limit along
+        the wanted velocity; the braking input of :func:`momp_opt.criteria.braking_input` where that
+        needs more than a_max.
+    feasible : (B,) bool
+        Whether ||v + T u|| <= v_limit holds (false only where even braking cannot reach it).
+    """
+    r1 = r + T * v + 0.5 * T ** 2 * u_ff
+    v1 = v + T * u_ff
+    u = u_ff + omega ** 2 * (r_ref - r1) + 2.0 * omega * (v_ref - v1)
+    n = np.hypot(u[:, 0], u[:, 1])
+    u = np.where((n > a_max)[:, None], u * (a_max * (1 - 1e-12) / np.where(n > 0, n, 1.0))[:, None], u)
+    vn = v + T * u
+    speed = np.hypot(vn[:, 0], vn[:, 1])
+    limit = v_limit * (1 - 1e-12)
+    over = speed > limit
+    feasible = np.ones(r.shape[0], dtype=bool)
+    if over.any():  # the largest speed within (8) along the wanted velocity
+        u2 = (vn * (limit / np.where(over, speed, 1.0))[:, None] - v) / T
+        fits = np.hypot(u2[:, 0], u2[:, 1]) <= a_max
+        sp = np.hypot(v[:, 0], v[:, 1])
+        brake = -v * (np.minimum(a_max, sp / T) / np.where(sp > 0, sp, 1.0))[:, None]
+        u = np.where((over & fits)[:, None], u2, np.where(over[:, None], brake, u))
+        vb = v + T * u
+        feasible = ~over | fits | (np.hypot(vb[:, 0], vb[:, 1]) <= v_limit)
+    return u, feasible
 
 
 def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:

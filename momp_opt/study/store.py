@@ -61,6 +61,7 @@ MISSION_COLUMNS: dict[str, str] = {
     "reach_lambda_lower_bound": "REAL", "replans": "REAL", "replan_median_ms": "REAL",
     "rollout_deviation_share": "REAL", "rollout_arrival_share": "REAL", "rollout_predicted_time": "REAL",
     "rollout_prediction_error": "REAL", "rollout_tour_share": "REAL", "rollout_detour_share": "REAL",
+    "rollout_planned_share": "REAL",
     "smoother_calls": "REAL",
     "smoother_iterations": "REAL",
     "smoother_unconverged": "REAL", "smoother_fallbacks": "REAL", "smoother_restarts": "REAL",
@@ -76,7 +77,8 @@ ADDED_COLUMNS: tuple[str, ...] = ("declared_success", "certified_radius", "reach
                                    "components_max", "smoother_calls", "smoother_iterations",
                                    "smoother_unconverged", "smoother_fallbacks", "smoother_restarts",
                                    "smoother_median_ms",
-                                   "smoother_max_ms", "rollout_tour_share", "rollout_detour_share")
+                                   "smoother_max_ms", "rollout_tour_share", "rollout_detour_share",
+                                   "rollout_planned_share")
 _BOOL_COLUMNS = ("declared", "success", "declared_success")
 #: How the error of a mission lost with its worker process starts. Such a row is not a result of the
 #: mission (it may fly fine with more memory), so a rerun flies it again and replaces the row.
