@@ -1,18 +1,20 @@
 """Does terminal arrival's choice hold on fresh scenarios? (issue 35: the selection's own noise)
 
 Flies the rollout planner's missions (``--seed`` .. ``--seed + --runs - 1``, strategy adaptive) and,
-at every decision where terminal arrival (:meth:`momp_opt.mission.rollout.RolloutPlanner.terminal_arrival`)
-chose to deviate from approaching at once (a tour or, with ``planner.rollout.arrival_detours``, a
-detour), scores the same policies again from the same belief on ``--fresh`` new truths and noise
-drawn independently of the decision's. For the chosen policy it prints the mean improvement over
-approaching at once (m of true final distance plus the time cost) on the decision's own K
-scenarios, which selected it, and on the fresh ones, which did not: a choice that is real keeps
-its improvement on fresh scenarios; a choice that is the best of many noisy scores (the winner's
-curse) loses it. Also the share of those choices whose fresh improvement is negative (the choice
-was worse than approaching at once); for a detour, its fresh improvement over the choice the tours
-alone would have made (the safeguard over the tours' rows: a tour or approaching at once), and how
-often the next decision's detour heads the other way (a heading more than 90 deg from this one's:
-the receding-horizon flight then zig-zags instead of flying any scored policy). BLAS is held to one thread
+at every decision where terminal arrival
+(:meth:`momp_opt.mission.rollout.RolloutPlanner.terminal_arrival`) chose to deviate from approaching
+at once (a tour, with ``planner.rollout.arrival_detours`` a detour, with
+``planner.rollout.arrival_planned`` the planned path), scores the same policies again from the same
+belief on ``--fresh`` new truths and noise drawn independently of the decision's. For the chosen
+policy it prints the mean improvement over approaching at once (m of true final distance plus the
+time cost) on the decision's own K scenarios, which selected it, and on the fresh ones, which did
+not: a choice that is real keeps its improvement on fresh scenarios; a choice that is the best of
+many noisy scores (the winner's curse) loses it. Also the share of those choices whose fresh
+improvement is negative (the choice was worse than approaching at once); for a detour or the planned
+path, its fresh improvement over the choice the tours alone would have made (the safeguard over the
+tours' rows: a tour or approaching at once), and how often the next decision's detour heads the
+other way (a heading more than 90 deg from this one's: the receding-horizon flight then zig-zags
+instead of flying any scored policy). BLAS is held to one thread
 (:func:`momp_opt.process.configure_process`).
 
 Usage::
@@ -58,21 +60,24 @@ def main(argv: list[str] | None = None) -> int:
         decide = planner.decide
         kept = []
 
-        def spy(problem, k, decide=decide, kept=kept):
+        def spy(problem, k, decide=decide, kept=kept, planner=planner):
             d = decide(problem, k)
-            if d.arrival_costs is not None and (d.tour or d.detour is not None):
-                kept.append((problem, k, d))
+            if d.arrival_costs is not None and (d.tour or d.detour is not None or d.planned):
+                n_end = max(1, int(math.ceil((sc.timeout - k * sc.T) / planner.sc_r.T - 1e-9)))
+                # the plan the decision scored (a later search replaces it)
+                ref = planner.planned.reference(k, n_end, s.stride) if planner.planned is not None else None
+                kept.append((problem, k, d, ref))
             return d
 
         planner.decide = spy
         run_mission(sc, "adaptive", seed, planner=planner)
-        for (_, k0, d0), (_, k1, d1) in zip(kept, kept[1:], strict=False):
+        for (_, k0, d0, _), (_, k1, d1, _) in zip(kept, kept[1:], strict=False):
             if d0.detour is not None and d1.detour is not None and k1 - k0 == s.epoch_steps:
                 consecutive += 1
                 h0 = d0.detour - _position(kept, k0)
                 h1 = d1.detour - _position(kept, k1)
                 reversals += float(np.dot(h0, h1)) < 0.0
-        for problem, k, d in kept:
+        for problem, k, d, ref in kept:
             best = int(np.argmin(d.arrival_costs[1:].mean(axis=1) - d.arrival_costs[0].mean())) + 1
             own = float(np.mean(d.arrival_costs[best] - d.arrival_costs[0]))
             remaining = sc.timeout - k * sc.T
@@ -86,27 +91,28 @@ def main(argv: list[str] | None = None) -> int:
             anchor0[2] -= sc.T * anchor0[3]
             targets = planner.detour_targets(problem.mean, anchor0, remaining)
             incumbent = None
-            if d.arrival_costs.shape[0] > n_tours + targets.shape[0]:  # arrival_incumbent: its row is last
-                point = d.arrival_targets[-1]
-                incumbent = (None if np.isnan(point[0]) else point, int(d.arrival_steps[-1]))
+            if d.arrival_costs.shape[0] > n_tours + targets.shape[0] + (ref is not None):  # arrival_incumbent
+                at = n_tours + targets.shape[0]
+                point = d.arrival_targets[at]
+                incumbent = (None if np.isnan(point[0]) else point, int(d.arrival_steps[at]))
             costs, _, _ = planner.terminal_arrival(planner._strategy(problem), problem.mean, problem.cov, anchor0,
-                                                   truths, xi, eps, remaining, targets, incumbent)
+                                                   truths, xi, eps, remaining, targets, incumbent, ref)
             fresh = float(np.mean(costs[best] - costs[0]))
             tours_choice = planner._safeguard(d.arrival_costs[:n_tours])
-            rows.append(("tour" if np.isnan(d.arrival_targets[best, 0]) else "detour", own, fresh,
-                         float(np.mean(costs[best] - costs[tours_choice]))))
+            kind = "planned" if d.planned else "tour" if np.isnan(d.arrival_targets[best, 0]) else "detour"
+            rows.append((kind, own, fresh, float(np.mean(costs[best] - costs[tours_choice]))))
     wall, cpu = time.perf_counter() - started, time.process_time() - cpu0
     print(f"{sc.name}, {args.estimator}, seeds {args.seed}..{args.seed + args.runs - 1}, K = {s.scenarios}, "
           f"z = {s.safeguard_z}, {n_tours} tours, detours {list(s.arrival_detours)}; fresh K = {args.fresh}")
     print("chosen  decisions  mean improvement on its own K [m]  on fresh scenarios [m]  fresh worse than now"
           "  fresh improvement over the tours' choice [m]")
-    for kind in ("tour", "detour"):
+    for kind in ("tour", "detour", "planned"):
         r = [(o, f, v) for k_, o, f, v in rows if k_ == kind]
         if not r:
             continue
         own, fresh, vs = np.array(r).T
         print(f"{kind:7s} {len(r):9d}  {-own.mean():33.1f}  {-fresh.mean():22.1f}  {np.mean(fresh > 0) * 100:19.0f} %"
-              + (f"  {-vs.mean():44.1f}" if kind == "detour" else ""))
+              + (f"  {-vs.mean():44.1f}" if kind in ("detour", "planned") else ""))
     if consecutive:
         print(f"detour followed by a detour at the next decision: {consecutive}; heading the other way: "
               f"{reversals} ({reversals / consecutive * 100:.0f} %)")

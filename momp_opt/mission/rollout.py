@@ -250,6 +250,12 @@ class RolloutPlanner:
         self.stats = RolloutStats()
         self.last_decision: Decision | None = None
 
+    @property
+    def reachability(self):
+        """What the last search for the planned arrival path predicts at the timeout (``arrival_planned``; else
+        None): the record's ``reach_*`` columns (:class:`~momp_opt.solvers.long_horizon.Reachability`)."""
+        return None if self.planned is None else self.planned.reachability
+
     def rollout_report(self, end_time: float) -> dict:
         """The ``rollout_*`` report columns of this mission (:meth:`RolloutStats.report`)."""
         return self.stats.report(end_time)
