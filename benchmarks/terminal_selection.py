@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
             if d.arrival_costs is not None and (d.tour or d.detour is not None or d.planned):
                 n_end = max(1, int(math.ceil((sc.timeout - k * sc.T) / planner.sc_r.T - 1e-9)))
                 # the plan the decision scored (a later search replaces it)
-                ref = planner.planned.reference(k, n_end, s.stride) if planner.planned is not None else None
+                ref = (planner.planned.reference(k, n_end, s.stride)
+                       if planner.planned is not None and planner.planned.has_plan else None)
                 kept.append((problem, k, d, ref))
             return d
 

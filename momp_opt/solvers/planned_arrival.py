@@ -383,7 +383,9 @@ def track_stacked(r: np.ndarray, v: np.ndarray, v_limit: np.ndarray, r_ref: np.n
         u2 = (vn * (limit / np.where(over, speed, 1.0))[:, None] - v) / T
         fits = np.hypot(u2[:, 0], u2[:, 1]) <= a_max
         sp = np.hypot(v[:, 0], v[:, 1])
-        brake = -v * (np.minimum(a_max, sp / T) / np.where(sp > 0, sp, 1.0))[:, None]
+        th = np.arctan2(-v[:, 1], -v[:, 0])  # criteria.braking_input, row by row
+        brake = np.where((sp > 0)[:, None], np.minimum(a_max, sp / T)[:, None] * np.stack([np.cos(th), np.sin(th)], 1),
+                         0.0)
         u = np.where((over & fits)[:, None], u2, np.where(over[:, None], brake, u))
         vb = v + T * u
         feasible = ~over | fits | (np.hypot(vb[:, 0], vb[:, 1]) <= v_limit)
