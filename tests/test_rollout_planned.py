@@ -198,13 +198,18 @@ def test_the_mission_tracks_the_chosen_plan_under_8_and_41():
             assert (e.plan.a, e.plan.theta) == (want.a, want.theta)
             checked.append(e.k)
 
-    run_mission(sc, "adaptive", 3, planner=planner, on_step=check)
+    result = run_mission(sc, "adaptive", 3, planner=planner, on_step=check)
     chosen = planner.stats.chosen
     assert len(checked) == epoch * chosen.count("planned") >= epoch, chosen  # z = 0: this mission tracks
     assert len(planner.stats.search_seconds) == planner.planned.stats.replans >= 2  # every replan = 2 s
     report = planner.rollout_report(sc.timeout)
     assert report["rollout_planned_share"] == chosen.count("planned") / len(chosen)
     assert report["rollout_deviation_share"] == 0.0
+    # the record's reach_* columns: the last search's prediction at the timeout
+    reach = planner.planned.reachability
+    assert result.planner_report["reach_radius"] == reach.predicted_radius
+    assert reach.predicted_radius == pytest.approx(math.sqrt(criteria.eta_alpha(sc.alpha) * reach.predicted_lambda_min))
+    assert RolloutPlanner(scenario()).reachability is None
 
 
 def test_a_seed_fixes_a_mission_with_the_planned_path():
