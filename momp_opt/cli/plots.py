@@ -101,10 +101,12 @@ def _command(func: Callable[[Any], int]) -> Callable[[Any], int]:
     ``momp: warning: ...`` line on stderr; damaged input (a ResultsError, ConfigError or missing file)
     exactly one ``momp: ...`` line and exit status 2; with ``--strict`` any warning also gives exit
     status 2."""
-    from momp_opt.plots._common import MissingDataWarning, ResultsError
 
     @functools.wraps(func)
     def run(args: Any) -> int:
+        # here, not at parser build: matplotlib costs every other command 0.4 s of start-up
+        from momp_opt.plots._common import MissingDataWarning, ResultsError
+
         problem = _destination_problem(args)
         if problem:  # before any mission is flown or any file read
             print(f"momp: {problem}", file=sys.stderr)
