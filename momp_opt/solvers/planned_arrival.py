@@ -326,9 +326,11 @@ class PlannedArrivalPlanner:
         idx = np.minimum(end, self._r_ref.shape[0] - 1)
         r_ref = np.where(inside[:, None], self._r_ref[idx], np.asarray(sc.waypoint, dtype=float))
         v_ref = np.where(inside[:, None], self._v_ref[idx], 0.0)
-        u_pad = np.concatenate([self._u_ref, np.zeros((stride * n + max(0, k - self._k0), 2))])
         start = k - self._k0
-        u_ff = u_pad[start:start + stride * n].reshape(n, stride, 2).mean(axis=1)
+        u = self._u_ref[start:start + stride * n]
+        if u.shape[0] < stride * n:  # past the plan's end: no acceleration
+            u = np.concatenate([u, np.zeros((stride * n - u.shape[0], 2))])
+        u_ff = u.reshape(n, stride, 2).mean(axis=1)
         return r_ref, v_ref, u_ff
 
     def track(self, problem: PlanningProblem, k: int) -> PlanResult:
