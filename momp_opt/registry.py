@@ -104,6 +104,10 @@ PLANNERS = Registry("solver", {
 })
 """Planners: ``factory(name, scenario, horizon, model=None) -> Planner`` (see :mod:`momp_opt.solvers.base`)."""
 
+EXECUTORS = ("local", "dask")
+"""Executors of the study engine (:mod:`momp_opt.study.executors`): a local process pool or a Dask cluster.
+Named here so the command line's parser knows them without importing the engine."""
+
 
 class PluginError(ImportError):
     """A ``--plugin`` module could not be imported."""

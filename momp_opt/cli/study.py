@@ -15,7 +15,7 @@ from momp_opt.registry import PluginError, absolute_plugins, load_plugins
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Add the ``sweep`` and ``results`` subcommands to the ``momp`` parser."""
     from momp_opt.cli.types import positive
-    from momp_opt.study import EXECUTORS
+    from momp_opt.registry import EXECUTORS
 
     sw = sub.add_parser("sweep", help="run a sweep file (strategies x solvers x horizons x ... x seeds), resumable")
     sw.add_argument("sweep", help="sweep TOML, e.g. configs/sweeps/table2.toml")

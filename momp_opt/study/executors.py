@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from momp_opt.process import BLAS_THREAD_ENV, configure_process, init_worker
+from momp_opt.registry import EXECUTORS  # noqa: F401  (re-exported: study.EXECUTORS)
 from momp_opt.study.store import WORKER_DIED
 from momp_opt.study.units import (
     MissionOutput,
@@ -28,8 +29,6 @@ from momp_opt.study.units import (
     lost_unit_outputs,
     unit_error_outputs,
 )
-
-EXECUTORS = ("local", "dask")
 
 
 def run_units(units: Sequence[WorkUnit], jobs: int, executor: str, scheduler: str | None,
