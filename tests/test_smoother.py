@@ -166,8 +166,30 @@ def _least_squares_map(model, sc, hist, K, x_init):
         r += [(hist.z[0, k] - model.measure(X[k], hist.anchor[0, k])) / sigma for k in range(K + 1)]
         return np.concatenate(r)
 
+    # the trajectory is affine in v: dX_k/dv = A[k], stacked once
+    nv = n + sum(sizes)
+    A = [np.hstack([np.eye(n), np.zeros((n, nv - n))])]
+    off = n
+    for k in range(K):
+        step = model.F @ A[-1]
+        step[:, off:off + sizes[k]] += factors[k]
+        off += sizes[k]
+        A.append(step)
+    prior_rows = linalg.solve_triangular(L0, A[0], lower=True)
+    noise_rows = np.hstack([np.zeros((nv - n, n)), np.eye(nv - n)])
+
+    def jacobian(v):  # model.jacobian is dh/dx; the residuals are (z - h) / sigma
+        X = trajectory(v)
+        rows = [prior_rows, noise_rows]
+        rows += [-(model.jacobian(X[k], hist.anchor[0, k]) @ A[k]) / sigma[:, None] for k in range(K + 1)]
+        return np.vstack(rows)
+
     v0 = np.concatenate([x_init, np.zeros(sum(sizes))])
-    sol = optimize.least_squares(residuals, v0, xtol=1e-14, ftol=1e-14, gtol=1e-14, method="trf")
+    for d in np.random.default_rng(0).standard_normal((3, nv)):  # the Jacobian against central differences
+        eps = 1e-3
+        np.testing.assert_allclose(jacobian(v0) @ d, (residuals(v0 + eps * d) - residuals(v0 - eps * d)) / (2 * eps),
+                                   rtol=1e-5, atol=1e-6)
+    sol = optimize.least_squares(residuals, v0, jac=jacobian, xtol=1e-14, ftol=1e-14, gtol=1e-14, method="trf")
     return trajectory(sol.x), 2.0 * sol.cost
 
 
