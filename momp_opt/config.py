@@ -469,6 +469,10 @@ class PlannedArrivalSettings:
         Search again from the current belief this often, s (a multiple of T; 0: plan once).
     omega : float
         Natural frequency of the tracking law between searches, rad/s (critically damped).
+    tours : int
+        Greedy information tours that also start the first search's arrival NLP: adaptive MOMP
+        (the grid, the EKF) flown in simulation for the time left, from the belief (its mean the
+        simulated truth, seeds 0 .. tours - 1; :mod:`momp_opt.mission.tours`). 0: none.
     """
 
     block: float = 5.0
@@ -476,6 +480,7 @@ class PlannedArrivalSettings:
     iterations: int = 60
     replan: float = 50.0
     omega: float = 0.15
+    tours: int = 0
 
 
 @dataclass(frozen=True)
@@ -1348,8 +1353,11 @@ def _parse_planned_arrival(table: Any, path: str) -> PlannedArrivalSettings:
     iterations = _integer(_take(table, "iterations", path, d.iterations), f"{path}.iterations", 1)
     if iterations > 10_000:
         raise ConfigError(f"{path}.iterations", "at most 10,000", iterations)
+    tours = _integer(_take(table, "tours", path, d.tours), f"{path}.tours", 0)
+    if tours > 64:
+        raise ConfigError(f"{path}.tours", "at most 64 (each is a simulated mission and an NLP solve)", tours)
     return PlannedArrivalSettings(block=pos("block"), starts=starts, iterations=iterations, replan=nonneg("replan"),
-                                  omega=pos("omega"))
+                                  omega=pos("omega"), tours=tours)
 
 
 def _parse_rollout(table: Any, path: str) -> RolloutSettings:

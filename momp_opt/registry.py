@@ -98,7 +98,8 @@ PLANNERS = Registry("solver", {
     "sqp": "momp_opt.solvers.nlp:make",
     "scp": "momp_opt.solvers.scp:make",
     "long-horizon": "momp_opt.solvers.long_horizon:make",
-    "planned-arrival": "momp_opt.solvers.planned_arrival:make",
+    # Its first search can start from greedy tours flown in simulation, so its factory is the mission layer's.
+    "planned-arrival": "momp_opt.mission.tours:make",
     # It simulates closed-loop missions (truth, filter, greedy), so it sits in the mission layer.
     "rollout": "momp_opt.mission.rollout:make",
 })

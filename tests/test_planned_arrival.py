@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -11,7 +12,8 @@ import pytest
 
 from momp_opt import criteria
 from momp_opt.config import ConfigError, PlannedArrivalSettings, load_scenario_with
-from momp_opt.mission import run_mission
+from momp_opt.mission import next_anchor_state, run_mission
+from momp_opt.mission.tours import belief_scenario, greedy_tours
 from momp_opt.models import POS, VEL, SystemModel
 from momp_opt.solvers.base import PlanningProblem, make_planner
 from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner, exact_rollout, search_arrival
@@ -137,3 +139,55 @@ def test_the_command_line_refuses_a_bad_setting_in_one_line(tmp_path):
     assert p.returncode == 2 and not out.exists()
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "planner.planned_arrival.omega" in lines[0], p.stderr
+
+
+def test_the_tours_start_from_the_belief_not_the_truth():
+    """belief_scenario: the truth is the belief's mean, the prior its blocks, the anchor that of step k."""
+    problem = _first_problem()
+    sim = belief_scenario(SC, problem, 25.0)
+    x, P = problem.mean, problem.cov
+    np.testing.assert_array_equal(sim.uav_state, x[:6])
+    np.testing.assert_array_equal(sim.uav_prior_covariance, P[:6, :6])
+    for j, sop in enumerate(sim.sops):
+        np.testing.assert_array_equal(sop.state, x[6 + 4 * j:10 + 4 * j])
+        np.testing.assert_array_equal(sop.prior_covariance, P[6 + 4 * j:10 + 4 * j, 6 + 4 * j:10 + 4 * j])
+    np.testing.assert_allclose(next_anchor_state(sim.anchor.state, SC.T), problem.anchor_state, rtol=0, atol=1e-12)
+    assert sim.timeout == 25.0 and sim.estimator.kind == "ekf"
+    # each tour is the simulated mission's inputs, whatever the scenario's own truth
+    moved = SC.replace(uav_state=SC.uav_state + np.array([300.0, -200.0, 1.0, 0.0, 5.0, 0.0]),
+                       sops=tuple(dataclasses.replace(s, state=s.state + 100.0) for s in SC.sops))
+    tours = greedy_tours(SC, problem, 25.0, 2, MODEL)
+    assert all(np.array_equal(a, b) for a, b in zip(tours, greedy_tours(moved, problem, 25.0, 2, MODEL), strict=True))
+    for seed, path in enumerate(tours):
+        rec = run_mission(sim, "adaptive", seed, model=MODEL).record
+        assert path.shape == (rec.input.shape[0] - 1, 2) and path.shape[0] == round(25.0 / SC.T)
+        a, th = rec.input[:-1, 0], rec.input[:-1, 1]
+        np.testing.assert_array_equal(path, np.stack([a * np.cos(th), a * np.sin(th)], axis=1))
+        assert np.all(a <= SC.a_max)
+
+
+def test_tours_add_starts_to_the_first_search_only():
+    """With tours the first search's candidates are a superset of those without: its best d* is no larger."""
+    problem = _first_problem()
+    plain = PlannedArrivalPlanner(SC, model=MODEL)
+    sc = SC.with_planner(planned_arrival={"tours": 2})
+    toured = make_planner("planned-arrival", sc, model=MODEL)
+    seen = []
+    original = toured.tours
+    toured.tours = lambda *args: seen.append(args) or original(*args)
+    a, b = plain.search(problem, 0), toured.search(problem, 0)
+    assert len(seen) == 1 and seen[0][1:] == (6 * 5.0, 2)
+    assert b.origin.count("tour") == 2 and "tour" not in a.origin
+    assert b.nlp_solves == a.nlp_solves + 2
+    assert all(any(np.array_equal(u, v) for v in b.inputs) for u in a.inputs)
+    assert b.d_star[b.best] <= a.d_star[a.best]
+    toured.search(problem, 100)  # a later search: the stored plan, no tours
+    assert len(seen) == 1
+
+
+def test_tours_are_refused_without_a_source_or_out_of_range():
+    for bad in ("-1", "65", "1.5", "true"):
+        with pytest.raises(ConfigError, match=r"planner\.planned_arrival\.tours"):
+            load_scenario_with("configs/paper_experiment.toml", [f"planner.planned_arrival.tours={bad}"])
+    with pytest.raises(ValueError, match=r"planner\.planned_arrival\.tours"):
+        PlannedArrivalPlanner(SC.with_planner(planned_arrival={"tours": 1}), model=MODEL)

@@ -50,6 +50,7 @@ from momp_opt.config import Scenario
 from momp_opt.estimation.ekf import ekf_predict_stacked, ekf_update_stacked
 from momp_opt.estimation.mixture import GaussianMixture
 from momp_opt.mission.step import certificate_level, next_anchor_state
+from momp_opt.mission.tours import tour_source
 from momp_opt.mission.truth import MissionNoise, TruthSimulator
 from momp_opt.models import POS, SOP_DIM, UAV_DIM, VEL, SystemModel
 from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
@@ -234,7 +235,8 @@ class RolloutPlanner:
                 cands += [Candidate(f"mix{w:g}", 1.0, w) for w in s.mix_weights]
         self.candidates: tuple[Candidate, ...] = tuple(cands)
         # The planned arrival path of [planner.planned_arrival], a terminal policy (arrival_planned).
-        self.planned = PlannedArrivalPlanner(sc, model=self.model) if s.arrival_planned else None
+        self.planned = (PlannedArrivalPlanner(sc, model=self.model, tours=tour_source(sc, self.model))
+                        if s.arrival_planned else None)
         self.reset()
 
     def reset(self) -> None:

@@ -15,7 +15,10 @@ the waypoint at the timeout* with the smallest d* of (42), and flies it:
    :meth:`~momp_opt.solvers.long_horizon.LongHorizonPlanner.solve_arrival` (minimise
    eta_alpha lambda_max(Sigma_r) at the last block, arrive within 1 m, (8)/(41) at every T-step);
    every candidate is scored by d* of (42) at its end under the per-step recursion (13)-(14)
-   (:func:`exact_rollout`), those violating (8)/(41) excluded; the smallest is kept.
+   (:func:`exact_rollout`), those violating (8)/(41) excluded; the smallest is kept. With
+   ``tours`` > 0 the first search also starts the NLP from that many greedy information tours
+   (adaptive MOMP flown in simulation from the belief, supplied by the mission layer:
+   :func:`momp_opt.mission.tours.greedy_tours`), block-averaged by :func:`block_average`.
 2. **Re-plan** the same way every ``replan`` seconds, the arrival still at the timeout. The
    first search waits until the estimated speed is within (8)'s limit (no path satisfies (8)
    from above it; the UAV brakes meanwhile); a search whose every candidate violates (8)/(41)
@@ -39,7 +42,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +50,7 @@ import numpy as np
 from momp_opt import criteria
 from momp_opt.config import PlannedArrivalSettings, Scenario
 from momp_opt.models import POS, VEL, SystemModel
-from momp_opt.solvers.base import Planner, PlanningProblem, PlanResult
+from momp_opt.solvers.base import PlanningProblem, PlanResult
 from momp_opt.solvers.block_belief import BlockModel, rollout_numpy
 from momp_opt.solvers.long_horizon import LongHorizonPlanner, LongHorizonStats, Reachability
 from momp_opt.solvers.long_horizon import _steps as _multiple  # the same check of (seconds / T)
@@ -58,6 +61,18 @@ ROUTE_RADII = (100.0, 200.0, 350.0, 500.0)
 ROUTE_ANGLES = 12
 #: A search whose every candidate violates (8)/(41) is tried again this much later, s.
 RETRY_S = 1.0
+
+TourSource = Callable[[PlanningProblem, float, int], Sequence[np.ndarray]]
+"""``tours(problem, seconds, n)``: n per-step input paths (steps, 2), m/s^2, flown from the belief for
+``seconds`` (:func:`momp_opt.mission.tours.greedy_tours`)."""
+
+
+def block_average(path: np.ndarray, K: int, M: int) -> np.ndarray:
+    """Per-step inputs (steps, 2) averaged over blocks of K steps, cut or padded (no acceleration) to M blocks."""
+    steps = np.zeros((M * K, 2))
+    n = min(M * K, path.shape[0])
+    steps[:n] = path[:n]
+    return steps.reshape(M, K, 2).mean(axis=1)
 
 
 def route_family(planner: LongHorizonPlanner, problem: PlanningProblem) -> np.ndarray:
@@ -187,6 +202,8 @@ class PlannedArrivalPlanner:
     model : SystemModel, optional
     name : str
         Reported name.
+    tours : callable, optional
+        The source of the greedy tours (:data:`TourSource`); needed when ``settings.tours`` > 0.
 
     Attributes
     ----------
@@ -199,9 +216,13 @@ class PlannedArrivalPlanner:
     """
 
     def __init__(self, scenario: Scenario, settings: PlannedArrivalSettings | None = None,
-                 model: SystemModel | None = None, name: str = "planned-arrival"):
+                 model: SystemModel | None = None, name: str = "planned-arrival", tours: TourSource | None = None):
         s = settings if settings is not None else scenario.planner.planned_arrival
         self.scenario, self.settings, self.name = scenario, s, name
+        if s.tours > 0 and tours is None:
+            raise ValueError(f"planner.planned_arrival.tours = {s.tours}: the tours are flown by the mission layer; "
+                             "build the planner with momp_opt.mission.tours.make (the registry's planned-arrival)")
+        self.tours = tours
         self.model = model if model is not None else SystemModel.from_scenario(scenario)
         T = scenario.T
         _multiple(s.block, T, "planner.planned_arrival.block")
@@ -258,6 +279,9 @@ class PlannedArrivalPlanner:
             rest = self._u_ref[k - self._k0:k - self._k0 + blocks * lh.K]
             if rest.shape[0] == blocks * lh.K:
                 extra.append(("stored", lh.repair(problem, rest.reshape(blocks, lh.K, 2).mean(axis=1), capped=True)))
+        if s.tours > 0 and not self._searched:
+            extra += [("tour", lh.repair(problem, block_average(path, lh.K, blocks), capped=True))
+                      for path in self.tours(problem, blocks * s.block, s.tours)]
         found = search_arrival(lh, problem, s.starts, s.iterations, extra)
         st = self.stats
         st.replans += 1
@@ -392,11 +416,3 @@ def track_stacked(r: np.ndarray, v: np.ndarray, v_limit: np.ndarray, r_ref: np.n
         vb = v + T * u
         feasible = ~over | fits | (np.hypot(vb[:, 0], vb[:, 1]) <= v_limit)
     return u, feasible
-
-
-def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> Planner:
-    """Registry factory of ``planned-arrival`` (the horizon is the timeout: ``--horizon`` must stay 1)."""
-    if horizon != 1:
-        raise ValueError(f"--horizon: the planned-arrival planner plans to the timeout "
-                         f"(planner.planned_arrival); got {horizon}")
-    return PlannedArrivalPlanner(scenario, model=model, name=name)

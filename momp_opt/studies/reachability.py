@@ -76,6 +76,7 @@ from momp_opt.solvers.long_horizon import LongHorizonPlanner, lambda_max_lower_b
 from momp_opt.solvers.planned_arrival import (  # noqa: F401  (route_family, exact_rollout: re-exported)
     ROUTE_ANGLES,
     ROUTE_RADII,
+    block_average,
     exact_rollout,
     route_family,
     search_arrival,
@@ -142,14 +143,6 @@ def greedy_paths(scenario: Scenario, seeds: list[int], model: SystemModel | None
     return out
 
 
-def _blocks(path: np.ndarray, K: int, M: int) -> np.ndarray:
-    """Per-step inputs (steps, 2) averaged over blocks of K steps, cut or padded (hover) to M blocks."""
-    steps = np.zeros((M * K, 2))
-    n = min(M * K, path.shape[0])
-    steps[:n] = path[:n]
-    return steps.reshape(M, K, 2).mean(axis=1)
-
-
 def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations: int = 60, block: float = 1.0,
                  model: SystemModel | None = None,
                  paths: Sequence[np.ndarray] = ()) -> dict:
@@ -171,7 +164,8 @@ def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations
     planner = LongHorizonPlanner(sc, model=model)
     problem = truth_linearised_start(sc, model)
     eta = criteria.eta_alpha(sc.alpha)
-    extra = [("greedy", planner.repair(problem, _blocks(path, planner.K, planner.M), capped=True)) for path in paths]
+    extra = [("greedy", planner.repair(problem, block_average(path, planner.K, planner.M), capped=True))
+             for path in paths]
     found = search_arrival(planner, problem, starts, iterations, extra)
     ends, covs, dstar, viol = found.ends, found.covs, found.d_star, found.violation
     b = found.best
