@@ -214,7 +214,7 @@ def test_greedy_paths_join_the_search_and_never_make_it_worse():
     paths = reachability.greedy_paths(SC, [0], MODEL)
     assert paths[0].shape[1] == 2 and paths[0].shape[0] > 300
     assert np.all(np.hypot(*paths[0].T) <= SC.a_max + 1e-9)
-    blocks = reachability._blocks(paths[0], 10, 3)
+    blocks = reachability.block_average(paths[0], 10, 3)
     np.testing.assert_allclose(blocks[1], paths[0][10:20].mean(axis=0))
     without = best_arrival(SC, 30.0, starts=0, model=MODEL)
     with_greedy = best_arrival(SC, 30.0, starts=0, iterations=10, model=MODEL, paths=paths)

@@ -22,6 +22,7 @@ import numpy as np
 
 from momp_opt.config import Scenario
 from momp_opt.mission.loop import run_mission
+from momp_opt.mission.record import StepRecord
 from momp_opt.models import SOP_DIM, UAV_DIM, SystemModel
 from momp_opt.solvers.base import PlanningProblem
 from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner
@@ -63,12 +64,14 @@ def greedy_tours(scenario: Scenario, problem: PlanningProblem, seconds: float, n
         timeout ``seconds``, or a declaration).
     """
     sim = belief_scenario(scenario, problem, seconds)
-    out = []
-    for seed in range(n):
-        rec = run_mission(sim, "adaptive", seed, model=model).record
-        a, th = rec.input[:-1, 0], rec.input[:-1, 1]
-        out.append(np.stack([a * np.cos(th), a * np.sin(th)], axis=1))
-    return out
+    return [applied_accelerations(run_mission(sim, "adaptive", seed, model=model).record) for seed in range(n)]
+
+
+def applied_accelerations(record: StepRecord) -> np.ndarray:
+    """The accelerations a (cos theta, sin theta) a mission applied, (steps, 2) m/s^2 (the last row,
+    the declaration or timeout step, applies none)."""
+    a, th = record.input[:-1, 0], record.input[:-1, 1]
+    return np.stack([a * np.cos(th), a * np.sin(th)], axis=1)
 
 
 def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | None = None) -> PlannedArrivalPlanner:

@@ -69,6 +69,7 @@ from momp_opt.estimation.ekf import joseph_update, linearize_pseudoranges_stacke
 from momp_opt.io import dumps_json
 from momp_opt.mission import run_mission
 from momp_opt.mission.step import next_anchor_state
+from momp_opt.mission.tours import applied_accelerations
 from momp_opt.mission.truth import initial_truth, prior_covariance
 from momp_opt.models import POS, SystemModel
 from momp_opt.solvers.base import PlanningProblem
@@ -135,12 +136,7 @@ def greedy_paths(scenario: Scenario, seeds: list[int], model: SystemModel | None
     end (declared or timeout) and its applied accelerations a (cos theta, sin theta) returned.
     """
     sc = scenario.replace(estimator=dataclasses.replace(scenario.estimator, kind="oracle-ekf"))
-    out = []
-    for seed in seeds:
-        rec = run_mission(sc, "adaptive", seed, model=model).record
-        a, th = rec.input[:-1, 0], rec.input[:-1, 1]
-        out.append(np.stack([a * np.cos(th), a * np.sin(th)], axis=1))
-    return out
+    return [applied_accelerations(run_mission(sc, "adaptive", seed, model=model).record) for seed in seeds]
 
 
 def best_arrival(scenario: Scenario, arrival: float, starts: int = 8, iterations: int = 60, block: float = 1.0,
