@@ -48,8 +48,9 @@ def main() -> None:
         median.append(row["median_distance"])
         print(f"| {seed} | {row['d_star']:.1f} | {row['median_distance']:.1f} | {time.perf_counter() - started:.1f} |",
               flush=True)
-    print(f"d* over {len(seeds)} starts: min {min(d_star):.1f}, median {np.median(d_star):.1f}, max {max(d_star):.1f} m; "
-          f"median distance: min {min(median):.1f}, median {np.median(median):.1f}, max {max(median):.1f} m")
+    print(f"d* over {len(seeds)} starts: min {min(d_star):.1f}, median {np.median(d_star):.1f}, "
+          f"max {max(d_star):.1f} m; median distance: min {min(median):.1f}, median {np.median(median):.1f}, "
+          f"max {max(median):.1f} m")
 
 
 if __name__ == "__main__":
