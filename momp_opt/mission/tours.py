@@ -25,7 +25,7 @@ from momp_opt.mission.loop import run_mission
 from momp_opt.mission.record import StepRecord
 from momp_opt.models import SOP_DIM, UAV_DIM, SystemModel
 from momp_opt.solvers.base import PlanningProblem
-from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner
+from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner, TourSource
 
 
 def belief_scenario(scenario: Scenario, problem: PlanningProblem, seconds: float) -> Scenario:
@@ -83,7 +83,7 @@ def make(name: str, scenario: Scenario, horizon: int = 1, model: SystemModel | N
     return PlannedArrivalPlanner(scenario, model=model, name=name, tours=tour_source(scenario, model))
 
 
-def tour_source(scenario: Scenario, model: SystemModel):
+def tour_source(scenario: Scenario, model: SystemModel) -> TourSource:
     """:func:`greedy_tours` on this scenario and model, as a planner's ``tours`` argument."""
     def tours(problem: PlanningProblem, seconds: float, n: int) -> list[np.ndarray]:
         return greedy_tours(scenario, problem, seconds, n, model)
