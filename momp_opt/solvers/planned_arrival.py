@@ -278,7 +278,7 @@ class PlannedArrivalPlanner:
         if self._u_ref is not None:  # the rest of the stored plan, block-averaged and made feasible
             rest = self._u_ref[k - self._k0:k - self._k0 + blocks * lh.K]
             if rest.shape[0] == blocks * lh.K:
-                extra.append(("stored", lh.repair(problem, rest.reshape(blocks, lh.K, 2).mean(axis=1), capped=True)))
+                extra.append(("stored", lh.repair(problem, block_average(rest, lh.K, blocks), capped=True)))
         if s.tours > 0 and not self._searched:
             extra += [("tour", lh.repair(problem, block_average(path, lh.K, blocks), capped=True))
                       for path in self.tours(problem, blocks * s.block, s.tours)]
@@ -351,10 +351,7 @@ class PlannedArrivalPlanner:
         r_ref = np.where(inside[:, None], self._r_ref[idx], np.asarray(sc.waypoint, dtype=float))
         v_ref = np.where(inside[:, None], self._v_ref[idx], 0.0)
         start = k - self._k0
-        u = self._u_ref[start:start + stride * n]
-        if u.shape[0] < stride * n:  # past the plan's end: no acceleration
-            u = np.concatenate([u, np.zeros((stride * n - u.shape[0], 2))])
-        u_ff = u.reshape(n, stride, 2).mean(axis=1)
+        u_ff = block_average(self._u_ref[start:start + stride * n], stride, n)  # zero past the plan's end
         return r_ref, v_ref, u_ff
 
     def track(self, problem: PlanningProblem, k: int) -> PlanResult:
