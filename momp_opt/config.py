@@ -700,6 +700,10 @@ class SmootherSettings:
         vetoes the declaration.
     interval : float
         Also re-linearise on a schedule, every this many seconds of mission time (0: never).
+    interval_from : float
+        The schedule starts at this mission time, s (0: from the start). With the timeout minus a
+        window it re-linearises only the last approach, where the UAV navigates to the waypoint
+        on its estimate (docs/results/arrival.md § (l)).
     at_end : bool
         Re-linearise the final belief of a mission that ends without a converged re-linearisation
         at its last step (a timeout, naive's declaration), so its certified radius d* and final
@@ -720,6 +724,7 @@ class SmootherSettings:
     trigger: str = "switch"
     min_interval: float = 1.0
     interval: float = 0.0
+    interval_from: float = 0.0
     at_end: bool = True
     max_iterations: int = 10
     tolerance: float = 0.05
@@ -1487,7 +1492,9 @@ def _parse_smoother(table: Any, path: str) -> SmootherSettings:
     d = _settings_table(table, SmootherSettings, path)
     min_interval = _real(_take(table, "min_interval", path, d.min_interval), f"{path}.min_interval", positive=True)
     interval = _real(_take(table, "interval", path, d.interval), f"{path}.interval", nonnegative=True)
-    for name, value in (("min_interval", min_interval), ("interval", interval)):
+    interval_from = _real(_take(table, "interval_from", path, d.interval_from), f"{path}.interval_from",
+                          nonnegative=True)
+    for name, value in (("min_interval", min_interval), ("interval", interval), ("interval_from", interval_from)):
         if value > 1e6:
             raise ConfigError(f"{path}.{name}", "at most 1e6 s", value)
     iterations = _integer(_take(table, "max_iterations", path, d.max_iterations), f"{path}.max_iterations", 1)
@@ -1495,7 +1502,7 @@ def _parse_smoother(table: Any, path: str) -> SmootherSettings:
         raise ConfigError(f"{path}.max_iterations", "at most 1000", iterations)
     return SmootherSettings(
         trigger=_choice(_take(table, "trigger", path, d.trigger), f"{path}.trigger", SMOOTHER_TRIGGERS),
-        min_interval=min_interval, interval=interval,
+        min_interval=min_interval, interval=interval, interval_from=interval_from,
         at_end=_boolean(_take(table, "at_end", path, d.at_end), f"{path}.at_end"),
         max_iterations=iterations,
         tolerance=_real(_take(table, "tolerance", path, d.tolerance), f"{path}.tolerance", positive=True),

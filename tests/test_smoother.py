@@ -258,6 +258,9 @@ def test_schedule_triggers_and_veto():
     assert not s.allows(15, passing)  # an unconverged smoother does not certify
     every = SmootherSchedule(SmootherSettings(interval=2.0), T=0.1)
     assert not every.due(0, 1.0, failing) and every.due(20, 1.0, failing)
+    late = SmootherSchedule(SmootherSettings(interval=2.0, interval_from=30.0), T=0.1)
+    due = [k for k in range(400) if late.due(k, 1.0, failing) and late.note(k, Outcome) is None]
+    assert due == [300, 320, 340, 360, 380]  # the schedule starts at 30 s, then every 2 s
     ind = SmootherSchedule(SmootherSettings(trigger="indicator"), T=0.1)
     assert ind.due(3, -0.5, failing) and not ind.due(3, 0.5, failing)
     switch = SmootherSchedule(SmootherSettings(trigger="switch"), T=0.1)
@@ -333,6 +336,7 @@ def test_lockstep_equals_run_mission(ieks_sc):
 @pytest.mark.parametrize(("field", "value"), [
     ("trigger", "sometimes"), ("min_interval", 0.0), ("interval", -1.0), ("max_iterations", 0),
     ("tolerance", 0.0), ("at_end", "yes"), ("max_iterations", 10**6), ("window", 3.0), ("restart", "always"),
+    ("interval_from", -5.0), ("interval_from", 2e6),
 ])
 def test_bad_settings_name_the_field(paper_sc, field, value):
     with pytest.raises(ConfigError) as err:

@@ -366,11 +366,12 @@ class SmootherSchedule:
     """When a mission re-linearises, and what it did: one per mission (its state is the mission's).
 
     ``due`` says whether step k calls the smoother: on a schedule (every ``settings.interval`` s of
-    mission time), and when the trigger fires (``"certificate"``: the strategy's certificate (42)
-    would declare on the filter's belief; ``"switch"``: that, or the necessary condition (48) starts
-    to hold, where adaptive MOMP's weights (53) switch to the waypoint; ``"indicator"``: (48)
-    holds), at most once per ``settings.min_interval`` s. ``allows`` vetoes a certificate's declaration unless
-    the belief was re-linearised, to convergence, at that very step: every declaration is made on a
+    mission time, from ``settings.interval_from`` s on), and when the trigger fires
+    (``"certificate"``: the strategy's certificate (42) would declare on the filter's belief;
+    ``"switch"``: that, or the necessary condition (48) starts to hold, where adaptive MOMP's
+    weights (53) switch to the waypoint; ``"indicator"``: (48) holds), at most once per
+    ``settings.min_interval`` s. ``allows`` vetoes a certificate's declaration unless the belief
+    was re-linearised, to convergence, at that very step: every declaration is made on a
     re-linearised posterior.
 
     Parameters
@@ -395,13 +396,17 @@ class SmootherSchedule:
     def _steps(self, seconds: float) -> int:
         return max(1, int(round(seconds / self.T)))
 
+    def _from_step(self) -> int:
+        """The first step of the schedule (``settings.interval_from`` s of mission time)."""
+        return int(round(self.settings.interval_from / self.T))
+
     def due(self, k: int, indicator: float, decision: StopTest) -> bool:
         """Whether step k re-linearises, given the filter's stopping test there (called once per step)."""
         s = self.settings
         since = k - self.last_call
         holds, onset = indicator <= 0.0, indicator <= 0.0 and not self.held
         self.held = holds
-        if s.interval > 0.0 and k > 0 and since >= self._steps(s.interval):
+        if s.interval > 0.0 and k > 0 and since >= self._steps(s.interval) and k >= self._from_step():
             return True
         if since < self._steps(s.min_interval):
             return False
