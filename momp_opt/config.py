@@ -703,7 +703,7 @@ class SmootherSettings:
     interval_from : float
         The schedule starts at this mission time, s (0: from the start). With the timeout minus a
         window it re-linearises only the last approach, where the UAV navigates to the waypoint
-        on its estimate (docs/results/arrival.md § (l)).
+        on its estimate (docs/results/arrival.md § (l): in Table III no closer, 50 / 50).
     at_end : bool
         Re-linearise the final belief of a mission that ends without a converged re-linearisation
         at its last step (a timeout, naive's declaration), so its certified radius d* and final
