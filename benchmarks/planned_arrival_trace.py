@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
-
 from momp_opt import criteria
 from momp_opt.config import load_scenario_with
 from momp_opt.mission import run_mission
@@ -42,7 +40,7 @@ def main() -> None:
     def observe(ev) -> None:
         if planner.stats.replans > seen[0]:
             seen[0] = planner.stats.replans
-            now = math.sqrt(eta * np.linalg.eigvalsh(ev.problem.cov[:2, :2])[-1])
+            now = math.sqrt(eta * criteria.lambda_max(ev.problem.cov[:2, :2]))
             predicted = planner.reachability.predicted_radius
             print(f"t = {ev.t:6.1f} s, search {seen[0]}: the plan predicts {predicted:6.1f} m at the timeout;"
                   f" the belief's radius now {now:6.1f} m; {planner.stats.plan_seconds[-1]:.1f} s",

@@ -59,7 +59,7 @@ def main() -> None:
     inputs = res.record.input
 
     def radius(cov: np.ndarray) -> float:
-        return math.sqrt(eta * np.linalg.eigvalsh(cov[:2, :2])[-1])
+        return math.sqrt(eta * criteria.lambda_max(cov[POS, POS]))
 
     print("    t [s]  filter error [m]  radius [m]  re-linearised error [m]  radius [m]  distance to waypoint [m]")
     for k in range(inputs.shape[0]):
