@@ -14,7 +14,7 @@ from momp_opt import criteria
 from momp_opt.config import ConfigError, PlannedArrivalSettings, load_scenario_with
 from momp_opt.mission import next_anchor_state, run_mission
 from momp_opt.mission.tours import belief_scenario, greedy_tours
-from momp_opt.models import POS, VEL, SystemModel
+from momp_opt.models import POS, SOP_DIM, UAV_DIM, VEL, SystemModel, sop_slice
 from momp_opt.solvers.base import PlanningProblem, make_planner
 from momp_opt.solvers.planned_arrival import PlannedArrivalPlanner, exact_rollout, search_arrival
 from momp_opt.strategies import Strategy
@@ -191,3 +191,41 @@ def test_tours_are_refused_without_a_source_or_out_of_range():
             load_scenario_with("configs/paper_experiment.toml", [f"planner.planned_arrival.tours={bad}"])
     with pytest.raises(ValueError, match=r"planner\.planned_arrival\.tours"):
         PlannedArrivalPlanner(SC.with_planner(planned_arrival={"tours": 1}), model=MODEL)
+
+
+def _benchmark(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_plan_vs_flown_keeps_the_true_relative_geometry():
+    """benchmarks/plan_vs_flown.py (arrival.md § (m)): the SOPs move to the truth shifted by the UAV's
+    error, so every UAV-to-SOP vector is the truth's; the rest of the mean is kept; at the truth, nothing moves."""
+    m = _benchmark("plan_vs_flown")
+    rng = np.random.default_rng(5)
+    n = UAV_DIM + SOP_DIM * SC.n_sops
+    mean, truth = rng.normal(0.0, 300.0, n), rng.normal(0.0, 300.0, n)
+    out = m.true_geometry(mean, truth, SC.n_sops)
+    moved = np.zeros(n, dtype=bool)
+    for j in range(SC.n_sops):
+        s = sop_slice(j).start
+        np.testing.assert_allclose(out[s:s + 2] - out[POS], truth[s:s + 2] - truth[POS], rtol=0, atol=1e-9)
+        moved[s:s + 2] = True
+    np.testing.assert_array_equal(out[~moved], mean[~moved])
+    np.testing.assert_array_equal(m.true_geometry(truth, truth, SC.n_sops), truth)
+
+
+def test_plan_vs_flown_rolls_the_last_plan_to_the_planners_own_prediction():
+    """Its ``plan`` column is what the search predicted (the record's reach_radius), one row per search."""
+    m = _benchmark("plan_vs_flown")
+    searches, res = m.trace(SC, 3)
+    rows = m.radii(SC, searches, res)
+    assert len(rows) == res.planner_report["replans"] >= 2
+    assert rows[-1]["plan"] == pytest.approx(res.planner_report["reach_radius"], rel=1e-9)
+    assert all(r["plan"] > 0 and r["flown_true"] > 0 for r in rows)
