@@ -42,6 +42,7 @@ import numpy as np
 from momp_opt import criteria
 from momp_opt.config import load_scenario_with
 from momp_opt.mission import run_mission
+from momp_opt.mission.tours import applied_accelerations
 from momp_opt.models import POS, SystemModel, sop_slice
 from momp_opt.solvers.base import make_planner
 from momp_opt.solvers.planned_arrival import block_average, exact_rollout
@@ -83,9 +84,7 @@ def trace(sc, seed: int) -> tuple[list[dict], object]:
 def radii(sc, searches: list[dict], res) -> list[dict]:
     """Per search: the radius now, of the plan, of the plan on the true SOPs, of the flown inputs (both ways)."""
     eta = criteria.eta_alpha(sc.alpha)
-    rec = res.record
-    a, th = rec.input[:, 0], rec.input[:, 1]
-    applied = np.nan_to_num(np.stack([a * np.cos(th), a * np.sin(th)], axis=1))
+    applied = applied_accelerations(res.record)  # past its end block_average pads with no acceleration
 
     def radius(lh, problem, U: np.ndarray) -> float:
         _, Sig = exact_rollout(lh, problem, U[None])

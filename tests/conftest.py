@@ -84,6 +84,17 @@ def planning_problem(sc, pos, vel, shrink, weights, capped, anchor_shift=(0.0, 0
     return PlanningProblem(mean, cov, anchor, weights[0], weights[1], v_limit)
 
 
+def load_benchmark(name: str):
+    """The module ``benchmarks/<name>.py`` (a script, not a package), loaded from its file."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def same_bits(a, b) -> bool:
     """Exact equality: arrays by shape, dtype and bits (NaN equal to NaN), dicts key by key."""
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import load_benchmark
 
 from momp_opt import criteria
 from momp_opt.config import ConfigError, PlannedArrivalSettings, load_scenario_with
@@ -193,21 +194,10 @@ def test_tours_are_refused_without_a_source_or_out_of_range():
         PlannedArrivalPlanner(SC.with_planner(planned_arrival={"tours": 1}), model=MODEL)
 
 
-def _benchmark(name: str):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_plan_vs_flown_keeps_the_true_relative_geometry():
     """benchmarks/plan_vs_flown.py (arrival.md § (m)): the SOPs move to the truth shifted by the UAV's
     error, so every UAV-to-SOP vector is the truth's; the rest of the mean is kept; at the truth, nothing moves."""
-    m = _benchmark("plan_vs_flown")
+    m = load_benchmark("plan_vs_flown")
     rng = np.random.default_rng(5)
     n = UAV_DIM + SOP_DIM * SC.n_sops
     mean, truth = rng.normal(0.0, 300.0, n), rng.normal(0.0, 300.0, n)
@@ -223,7 +213,7 @@ def test_plan_vs_flown_keeps_the_true_relative_geometry():
 
 def test_plan_vs_flown_rolls_the_last_plan_to_the_planners_own_prediction():
     """Its ``plan`` column is what the search predicted (the record's reach_radius), one row per search."""
-    m = _benchmark("plan_vs_flown")
+    m = load_benchmark("plan_vs_flown")
     searches, res = m.trace(SC, 3)
     rows = m.radii(SC, searches, res)
     assert len(rows) == res.planner_report["replans"] >= 2

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import PAPER_SIM
+from conftest import PAPER_SIM, load_benchmark
 
 from momp_opt import criteria
 from momp_opt.cli import main
@@ -307,9 +307,7 @@ def test_within_the_arrival_horizon_the_rollouts_run_to_the_timeout():
 
 def test_rollout_summary_pairs_a_stored_study_against_independent_counts(tmp_path, capsys):
     """benchmarks/rollout_summary.py on a real ``momp mc --db`` store: its counts are the store's."""
-    import importlib.util
     import sqlite3
-    from pathlib import Path
 
     db = tmp_path / "r.sqlite"
     common = ["mc", str(PAPER_SIM), "--runs", "3", "--seed", "10000", "--strategies", "adaptive", "--no-progress",
@@ -317,10 +315,7 @@ def test_rollout_summary_pairs_a_stored_study_against_independent_counts(tmp_pat
     for solver in ("grid", "rollout"):
         assert main([*common, "--solver", solver, "--out", str(tmp_path / solver)]) == 0
     capsys.readouterr()
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "rollout_summary.py"
-    spec = importlib.util.spec_from_file_location("rollout_summary", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("rollout_summary")
     assert module.main([str(db)]) == 0
     out = capsys.readouterr().out
     con = sqlite3.connect(db)
@@ -527,8 +522,6 @@ def test_bad_terminal_arrival_settings_are_refused_naming_the_field(assignment, 
 
 def test_paired_runs_counts_against_an_independent_reading_of_the_runs(tmp_path, capsys):
     """benchmarks/paired_runs.py on two real ``momp mc`` runs: its counts, McNemar and medians are the files'."""
-    import importlib.util
-    from pathlib import Path
 
     from momp_opt.plots._common import read_runs_csv
     from momp_opt.study.metrics import mcnemar_exact
@@ -538,10 +531,7 @@ def test_paired_runs_counts_against_an_independent_reading_of_the_runs(tmp_path,
     for solver in ("grid", "rollout"):
         assert main([*common, "--solver", solver, "--out", str(tmp_path / solver)]) == 0
     capsys.readouterr()
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "paired_runs.py"
-    spec = importlib.util.spec_from_file_location("paired_runs", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("paired_runs")
     a, b = (read_runs_csv(tmp_path / s / "runs.csv") for s in ("grid", "rollout"))
     assert module.main([f"grid={tmp_path / 'grid' / 'runs.csv'}", f"roll={tmp_path / 'rollout' / 'runs.csv'}"]) == 0
     out = capsys.readouterr().out
